@@ -1,0 +1,333 @@
+"""The numba lattice engine: exact event-driven (Gillespie) dynamics.
+
+Knows nothing of scenes, files or MPI: it takes arrays and numbers, advances
+one realisation, and writes one row per finished avalanche into a buffer.
+
+State (all flat, site j = (j0*n1 + j1)*n2 + j2; 2D uses n0 = 1):
+
+* ``s``    stored stress. The physical stress is sigma_j = s_j + 1 - thr, where
+  ``thr`` = sc[THR] is the threshold in stored units: a uniform shift of every
+  stress (the extremal load, the -dgamma/N of the fixed-strain kernel) is one
+  change of ``thr`` instead of a pass over the lattice. Site j is unstable iff
+  x_j = thr - s_j <= 0. (x = 0 counts as unstable so that the extremal load,
+  which brings the weakest site exactly to threshold, makes it unstable.)
+* ``gpl``  plastic strain per site.
+* ``unst`` 1 where the site is in the unstable set, ``tree`` a Fenwick tree
+  over ``unst``: the k-th unstable site *in site order* is found in O(log N),
+  so which site yields depends only on the random stream and the physics, not
+  on a data-structure ordering (the numpy reference in tests relies on this).
+* ``sc``/``ic`` float and integer scalars, indexed by the constants below.
+
+Random stream: only ``rng.random()`` is drawn, in a fixed order per step
+(waiting time, choice, eps for a yield; site for a kick; eps for a forced
+yield), so a slow reference using the same Generator reproduces it exactly.
+"""
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+# float scalars
+THR, TIME, GAMMA, SBASE, INT_SIGMA_DT, AV_S, AV_T0, AV_T1, AV_SIGMA0, AV_DRIVE, AV_GAMMA0, AV_TIME0 = range(12)
+N_SC = 12
+# integer scalars
+NUNST, PHASE, EVENTS, AVALANCHES, KICKS, AV_EVENTS, NBUF, REASON, LOADS, NTRACE = range(10)
+N_IC = 10
+
+# protocol kinds and kicks
+EXTREMAL, FIXED_STRESS, FIXED_RATE = 0, 1, 2
+KICK_PROPAGATOR, KICK_WEAKEST = 0, 1
+
+# why run_chunk returned
+REST, HARD, BUFFER_FULL, MAX_EVENTS, KICK_LIMIT = 1, 2, 3, 4, 5
+REASONS = {REST: "at rest past the strain target", HARD: "strain target reached",
+           BUFFER_FULL: "avalanche buffer full", MAX_EVENTS: "event budget of the call used",
+           KICK_LIMIT: "kick limit reached without triggering an avalanche"}
+
+# avalanche buffer columns
+B_S, B_T, B_SIGMA0, B_DRIVE, B_EVENTS, B_GAMMA0, B_TIME0 = range(7)
+N_B = 7
+
+_opts = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
+
+
+@nb.njit(**_opts)
+def fenwick_add(tree, i, delta):
+    i += 1
+    n = tree.size - 1
+    while i <= n:
+        tree[i] += delta
+        i += i & (-i)
+
+
+@nb.njit(**_opts)
+def fenwick_select(tree, k):
+    """Index of the (k+1)-th set site in site order (0 <= k < total)."""
+    n = tree.size - 1
+    pos = 0
+    step = 1
+    while step * 2 <= n:
+        step *= 2
+    rem = k + 1
+    while step > 0:
+        nxt = pos + step
+        if nxt <= n and tree[nxt] < rem:
+            pos = nxt
+            rem -= tree[nxt]
+        step //= 2
+    return pos
+
+
+@nb.njit(**_opts)
+def rebuild_unstable(s, unst, tree, rowc, thr):
+    """Recompute the unstable set from scratch (initial state, restarts)."""
+    tree[:] = 0
+    rowc[:] = 0
+    n2 = s.size // rowc.size
+    n = 0
+    t = s.dtype.type(thr)
+    for j in range(s.size):
+        u = 1 if s[j] >= t else 0
+        unst[j] = u
+        if u:
+            n += 1
+            fenwick_add(tree, j, 1)
+            rowc[j // n2] += 1
+    return n
+
+
+@nb.njit(**_opts)
+def apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, thr, nunst):
+    """s_j += amp * G(j - site) for every j, in one pass that also updates the unstable set.
+
+    ``thr`` is the threshold after the update. Each target row takes one
+    contiguous slice of the doubled propagator; the inner loop only counts
+    sites at or past threshold (a vectorisable reduction), and a row is
+    rescanned for set changes only if that count or its previous number of
+    unstable sites (``rowc``) is non-zero, so the bookkeeping stays out of
+    the hot loop while the set stays exact.
+    """
+    i0 = site // (n1 * n2)
+    rem = site - i0 * n1 * n2
+    i1 = rem // n2
+    i2 = rem - i1 * n2
+    W = 2 * n2
+    a = s.dtype.type(amp)
+    tn = s.dtype.type(thr)
+    for j0 in range(n0):
+        r0 = j0 - i0
+        if r0 < 0:
+            r0 += n0
+        for j1 in range(n1):
+            r1 = j1 - i1
+            if r1 < 0:
+                r1 += n1
+            g = (r0 * n1 + r1) * W + n2 - i2
+            row = j0 * n1 + j1
+            o = row * n2
+            c = np.int32(0)
+            for k in range(n2):
+                new = s[o + k] + a * Gd[g + k]
+                s[o + k] = new
+                c += np.int32(new >= tn)
+            if c > 0 or rowc[row] > 0:
+                for k in range(n2):
+                    now = 1 if s[o + k] >= tn else 0
+                    if now != unst[o + k]:
+                        unst[o + k] = now
+                        if now:
+                            fenwick_add(tree, o + k, 1)
+                            rowc[row] += 1
+                            nunst += 1
+                        else:
+                            fenwick_add(tree, o + k, -1)
+                            rowc[row] -= 1
+                            nunst -= 1
+    return nunst
+
+
+@nb.njit(**_opts)
+def argmax_stable(s, unst):
+    """Index of the largest stored stress among stable sites (-1 if none)."""
+    best = -1
+    bv = -np.inf
+    for j in range(s.size):
+        if unst[j] == 0 and s[j] > bv:
+            bv = s[j]
+            best = j
+    return best
+
+
+@nb.njit(**_opts)
+def _mark_unstable(unst, tree, rowc, j, ic):
+    if unst[j] == 0:
+        unst[j] = 1
+        fenwick_add(tree, j, 1)
+        rowc[j // (unst.size // rowc.size)] += 1
+        ic[NUNST] += 1
+
+
+@nb.njit(**_opts)
+def _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, site, dg, fixed_strain, trace):
+    N = s.size
+    gpl[site] += dg
+    if fixed_strain:
+        sc[THR] += dg / N
+    ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, dg, sc[THR], ic[NUNST])
+    sc[GAMMA] += dg
+    ic[EVENTS] += 1
+    if ic[NTRACE] < trace.size:
+        trace[ic[NTRACE]] = site
+    ic[NTRACE] += 1
+    if ic[PHASE] == 1:
+        if ic[AV_EVENTS] == 0:
+            sc[AV_T0] = sc[TIME]
+        sc[AV_T1] = sc[TIME]
+        sc[AV_S] += dg
+        ic[AV_EVENTS] += 1
+
+
+@nb.njit(**_opts)
+def _sigma(sc):
+    return sc[SBASE] + 1.0 - sc[THR]
+
+
+@nb.njit(**_opts)
+def _start_avalanche(sc, ic, drive):
+    ic[PHASE] = 1
+    ic[AV_EVENTS] = 0
+    sc[AV_S] = 0.0
+    sc[AV_T0] = sc[TIME]
+    sc[AV_T1] = sc[TIME]
+    sc[AV_SIGMA0] = _sigma(sc)
+    sc[AV_DRIVE] = drive
+    sc[AV_GAMMA0] = sc[GAMMA]
+    sc[AV_TIME0] = sc[TIME]
+
+
+@nb.njit(**_opts)
+def _top_up(s, unst, tree, rowc, sc, ic, n_target):
+    """fixed_rate: raise Sigma until n_target sites are unstable (never lowers it)."""
+    while ic[NUNST] < n_target:
+        j = argmax_stable(s, unst)
+        if j < 0:
+            break
+        sc[THR] = s[j]
+        _mark_unstable(unst, tree, rowc, j, ic)
+        ic[LOADS] += 1
+
+
+@nb.njit(**_opts)
+def run_chunk(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
+              kind, kick, A, eps, fixed_strain, n_target, max_kicks,
+              buf, rest_target, hard_target, max_events, trace):
+    """Advance until a stop condition; return its code (REST, HARD, ...).
+
+    Targets are in units of total plastic strain sum_i gamma_pl_i (= N gamma).
+    REST: at rest with GAMMA >= rest_target. HARD: GAMMA >= hard_target even
+    mid-avalanche (flowing states never rest).
+    """
+    N = s.size
+    ev0 = ic[EVENTS]
+    while True:
+        if ic[EVENTS] - ev0 >= max_events:
+            ic[REASON] = MAX_EVENTS
+            return MAX_EVENTS
+        if ic[NUNST] == 0 and kind != FIXED_RATE:
+            if ic[PHASE] == 1:
+                r = ic[NBUF]
+                buf[r, B_S] = sc[AV_S]
+                buf[r, B_T] = sc[AV_T1] - sc[AV_T0]
+                buf[r, B_SIGMA0] = sc[AV_SIGMA0]
+                buf[r, B_DRIVE] = sc[AV_DRIVE]
+                buf[r, B_EVENTS] = ic[AV_EVENTS]
+                buf[r, B_GAMMA0] = sc[AV_GAMMA0]
+                buf[r, B_TIME0] = sc[AV_TIME0]
+                ic[NBUF] += 1
+                ic[AVALANCHES] += 1
+                ic[PHASE] = 0
+            if sc[GAMMA] >= rest_target:
+                ic[REASON] = REST
+                return REST
+            if sc[GAMMA] >= hard_target:
+                ic[REASON] = HARD
+                return HARD
+            if ic[NBUF] >= buf.shape[0]:
+                ic[REASON] = BUFFER_FULL
+                return BUFFER_FULL
+            # --- restart the dynamics ---
+            if kind == EXTREMAL:
+                j = argmax_stable(s, unst)
+                xmin = sc[THR] - s[j]
+                sc[THR] = s[j]
+                ic[LOADS] += 1
+                _start_avalanche(sc, ic, xmin)
+                _mark_unstable(unst, tree, rowc, j, ic)
+            elif kick == KICK_WEAKEST:
+                j = argmax_stable(s, unst)
+                _start_avalanche(sc, ic, sc[THR] - s[j])
+                e = eps * (2.0 * rng.random() - 1.0)
+                dg = (s[j] + 1.0 - sc[THR]) + e
+                _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, j, dg, fixed_strain, trace)
+                ic[KICKS] += 1
+            else:
+                nk = 0
+                while ic[NUNST] == 0:
+                    if nk >= max_kicks:
+                        ic[REASON] = KICK_LIMIT
+                        return KICK_LIMIT
+                    i = int(rng.random() * N)
+                    ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, i, A, sc[THR], ic[NUNST])
+                    nk += 1
+                ic[KICKS] += nk
+                _start_avalanche(sc, ic, nk)
+            continue
+        if sc[GAMMA] >= hard_target:
+            ic[REASON] = HARD
+            return HARD
+        if ic[NUNST] == 0:
+            # fixed_rate with nothing unstable (start, or a lattice with no stable site left)
+            if ic[PHASE] == 0:
+                _start_avalanche(sc, ic, 0.0)
+            _top_up(s, unst, tree, rowc, sc, ic, n_target)
+            if ic[NUNST] == 0:
+                ic[REASON] = HARD
+                return HARD
+            continue
+        # --- one Gillespie event: every unstable site yields at rate 1 ---
+        n = ic[NUNST]
+        wait = -math.log1p(-rng.random()) / n
+        sc[INT_SIGMA_DT] += _sigma(sc) * wait
+        sc[TIME] += wait
+        site = fenwick_select(tree, int(rng.random() * n))
+        e = eps * (2.0 * rng.random() - 1.0)
+        dg = (s[site] + 1.0 - sc[THR]) + e
+        _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, site, dg, fixed_strain, trace)
+        if kind == FIXED_RATE:
+            _top_up(s, unst, tree, rowc, sc, ic, n_target)
+
+
+@nb.njit(**_opts)
+def bare_loop(s, Gd, n0, n1, n2, sites, amp):
+    """Yardstick for benchmarks: only add the shifted propagator, no dynamics or bookkeeping."""
+    W = 2 * n2
+    a = s.dtype.type(amp)
+    for site in sites:
+        i0 = site // (n1 * n2)
+        rem = site - i0 * n1 * n2
+        i1 = rem // n2
+        i2 = rem - i1 * n2
+        for j0 in range(n0):
+            r0 = j0 - i0
+            if r0 < 0:
+                r0 += n0
+            for j1 in range(n1):
+                r1 = j1 - i1
+                if r1 < 0:
+                    r1 += n1
+                g = (r0 * n1 + r1) * W + n2 - i2
+                o = (j0 * n1 + j1) * n2
+                for k in range(n2):
+                    s[o + k] += a * Gd[g + k]

@@ -1,0 +1,171 @@
+"""Propagators G(r): the stress a unit plastic event at the origin adds at r.
+
+All kernels are real-space arrays of shape (L,)*d, indexed by the separation
+r = (j - i) mod L along each axis (axis order x, y[, z]; the last axis is
+contiguous), normalised so that G(0) = -1: the yielding site drops by exactly
+dgamma.
+
+* ``eshelby``  : SPEC §1, from its Fourier form, built with planned pyfftw real
+  transforms. ``discretisation`` chooses k^2 on the FFT grid:
+  ``continuum`` (default) k_a = 2 pi n_a / L, k_a^2 as is;
+  ``lattice``   k_a^2 -> 2 - 2 cos k_a (the lattice Laplacian's symbol).
+  Both vanish on the same modes, so both have the same conserved modes; they
+  differ in the short-range part, which moves non-universal numbers (Sigma_c).
+* ``laplacian``: the depinning neighbour (SPEC §5), G(0) = -1, +1/(2d) on the
+  2d nearest neighbours.
+* ``meanfield``: G(0) = -1, every other separation gets 1/(N-1) plus a
+  zero-mean Gaussian of standard deviation ``std/sqrt(N)``, re-centred so the
+  sum is exactly zero. The random part is quenched (a fixed random function of
+  the separation, drawn from the scene seed) rather than redrawn per event:
+  it keeps the engine's single fused update, and a site receives independent
+  kicks from sources at different separations, which is what the
+  Hebraud-Lequeux picture needs.
+
+``fixed_strain=True`` gives G - 1/N (each event lowers Sigma by dgamma/N).
+"""
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pyfftw
+
+from .scene import Scene
+
+_PLANNER = "FFTW_ESTIMATE"  # kernels are built once; measuring plans would cost more than it saves
+
+
+def _rfft_grid_q2(d: int, L: int, discretisation: str) -> list[np.ndarray]:
+    """k_a^2 (or its lattice form) for each axis, broadcastable on the rfftn grid."""
+    out = []
+    for a in range(d):
+        n = L // 2 + 1 if a == d - 1 else L
+        k = 2 * np.pi * (np.arange(n) if a == d - 1 else np.fft.fftfreq(L) * L) / L
+        q2 = k ** 2 if discretisation == "continuum" else 2.0 - 2.0 * np.cos(k)
+        shape = [1] * d
+        shape[a] = n
+        out.append(q2.reshape(shape))
+    return out
+
+
+def eshelby_fourier(d: int, L: int, discretisation: str = "continuum") -> np.ndarray:
+    """G(k) of SPEC §1 on the rfftn grid (before real-space normalisation), G(0) = 0."""
+    q2 = _rfft_grid_q2(d, L, discretisation)
+    k2 = sum(q2)
+    if d == 2:
+        num = 4.0 * q2[0] * q2[1]
+    else:
+        num = 4.0 * q2[0] * q2[1] + q2[2] * k2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        G = -num / k2 ** 2
+    G.flat[0] = 0.0
+    return np.ascontiguousarray(np.broadcast_to(G, k2.shape), dtype=np.float64)
+
+
+def _irfftn(Ghat: np.ndarray, shape: tuple) -> np.ndarray:
+    a = pyfftw.empty_aligned(Ghat.shape, dtype="complex128")
+    plan = pyfftw.builders.irfftn(a, s=shape, axes=tuple(range(len(shape))), planner_effort=_PLANNER)
+    a[...] = Ghat
+    return np.array(plan(), dtype=np.float64)
+
+
+def _exact_zero_sum(G: np.ndarray) -> None:
+    """Put the rounding residue of sum(G) on the farthest site, so sum(G) == 0 to ~1e-20.
+
+    Mean-stress conservation over 1e7 events rests on this.
+    """
+    far = tuple(s // 2 for s in G.shape)
+    G[far] -= math.fsum(G.ravel())
+
+
+def conserved_modes(d: int, L: int, kernel: str, discretisation: str = "continuum") -> np.ndarray:
+    """Boolean mask on the rfftn grid of the modes no yield or kick can change, k = 0 included."""
+    shape = (L,) * (d - 1) + (L // 2 + 1,)
+    if kernel == "eshelby":
+        Ghat = eshelby_fourier(d, L, discretisation)
+        mask = np.abs(Ghat) < 1e-12
+    else:
+        mask = np.zeros(shape, dtype=bool)
+    mask.flat[0] = True
+    return mask
+
+
+@functools.lru_cache(maxsize=16)
+def _build(d: int, L: int, kernel: str, discretisation: str, meanfield_std: float, seed: int) -> np.ndarray:
+    N = L ** d
+    shape = (L,) * d
+    if kernel == "eshelby":
+        G = _irfftn(eshelby_fourier(d, L, discretisation), shape)
+        G /= -G.flat[0]
+        G.flat[0] = -1.0
+        _exact_zero_sum(G)
+    elif kernel == "laplacian":
+        G = np.zeros(shape)
+        G.flat[0] = -1.0
+        for a in range(d):
+            for step in (1, -1):
+                idx = [0] * d
+                idx[a] = step % L
+                G[tuple(idx)] += 1.0 / (2 * d)
+    elif kernel == "meanfield":
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2 ** 32 + 7,)))
+        eta = rng.normal(0.0, meanfield_std / math.sqrt(N), size=N - 1)
+        eta -= eta.mean()
+        G = np.empty(N)
+        G[0] = -1.0
+        G[1:] = 1.0 / (N - 1) + eta
+        G = G.reshape(shape)
+        _exact_zero_sum(G)
+    else:
+        raise ValueError(f"model.kernel = {kernel!r}: one of eshelby, laplacian, meanfield")
+    G.setflags(write=False)
+    return G
+
+
+def propagator(d: int, L: int, kernel: str = "eshelby", discretisation: str = "continuum",
+               fixed_strain: bool = False, meanfield_std: float = 1.0, seed: int = 0) -> np.ndarray:
+    """Real-space propagator G(r) (a read-only array, cached per process)."""
+    G = _build(d, L, kernel, discretisation, float(meanfield_std), int(seed) if kernel == "meanfield" else 0)
+    if fixed_strain:
+        G = G - 1.0 / G.size
+    return G
+
+
+def scene_propagator(scene: Scene, fixed_strain: bool = False) -> np.ndarray:
+    return propagator(scene.lattice.d, scene.lattice.L, scene.model.kernel, scene.model.discretisation,
+                      fixed_strain, scene.model.meanfield_std, scene.run.seed)
+
+
+@functools.lru_cache(maxsize=16)
+def _doubled(d, L, kernel, discretisation, meanfield_std, seed, dtype) -> np.ndarray:
+    """The engine's layout: shape (n0, n1, 2*n2) with Gd[a, b, c] = G[a, b, c mod n2].
+
+    A yield at column i2 then updates each target row with the contiguous slice
+    Gd[a, b, n2 - i2 : 2*n2 - i2], one vectorisable run per row. In 2D the array
+    is given a leading axis of length 1 so 2D and 3D share one code path.
+    """
+    G = _build(d, L, kernel, discretisation, meanfield_std, seed)
+    G3 = G.reshape((1,) * (3 - d) + G.shape)
+    Gd = np.ascontiguousarray(np.concatenate([G3, G3], axis=2), dtype=dtype)
+    Gd.setflags(write=False)
+    return Gd
+
+
+def engine_propagator(scene: Scene) -> np.ndarray:
+    m = scene.model
+    return _doubled(scene.lattice.d, scene.lattice.L, m.kernel, m.discretisation, float(m.meanfield_std),
+                    int(scene.run.seed) if m.kernel == "meanfield" else 0, scene.engine.precision)
+
+
+def project_conserved(field: np.ndarray, mask: np.ndarray, mean: float) -> np.ndarray:
+    """Remove ``field``'s content in the conserved modes ``mask`` and set its mean to ``mean``."""
+    shape = field.shape
+    a = pyfftw.empty_aligned(shape, dtype="float64")
+    fwd = pyfftw.builders.rfftn(a, axes=tuple(range(len(shape))), planner_effort=_PLANNER)
+    a[...] = field
+    F = fwd().copy()
+    F[mask] = 0.0
+    out = _irfftn(F, shape)
+    out += mean
+    return out

@@ -1,0 +1,286 @@
+"""One realisation of a scene: initial state, warm-up, recording.
+
+:class:`Realisation` drives the numba engine (``engine.core.run_chunk``) in
+chunks and feeds what it returns to :class:`~epm_mpi.observables.Observables`.
+Between chunks it is a plain set of arrays (``get_state`` /
+``Realisation.from_state``), which is all a checkpoint needs; the random
+stream of realisation ``index`` is ``SeedSequence(run.seed,
+spawn_key=(index,))``, so a realisation is fully determined by (scene, index)
+and never by which process runs it.
+
+Protocol rules (SPEC §2), as implemented:
+
+* extremal: at rest, lower the stored threshold to the weakest site (every
+  stress rises by x_min, recorded as the increment) and mark it unstable; yields
+  use the fixed-strain kernel G - 1/N (each lowers Sigma by dgamma/N).
+* fixed_stress: kernel G. At rest, ``kick=propagator`` adds A G(r - i) at
+  random sites i until a site is unstable (the kicks are not yields: no
+  plastic strain, not part of S); ``kick=weakest`` makes the weakest site
+  yield (dgamma = sigma + eps), which is the avalanche's first event.
+* fixed_rate: fixed-strain kernel; whenever fewer than round(fraction*N)
+  sites are unstable, every stress is raised until the weakest stable site
+  reaches threshold (the stress is never lowered). Flow samples are
+  (time, strain, integral of Sigma dt) per strain window.
+
+Initial state (``model.init = uniform``): sigma_i = init_sigma + u_i with u_i
+uniform in [-init_width, init_width], after removing from u every Fourier
+mode the kernel conserves (SPEC §1: for eshelby the kx = 0 / ky = 0 axes in
+2D, every line and column sum; the kz = 0 planes' x- and y-axes in 3D) and
+its mean. Those modes are never changed by the dynamics, so this choice
+means no realisation carries a quenched bias in them.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time as _time
+
+import numpy as np
+
+from . import kernels
+from .engine import core
+from .observables import Observables
+from .scene import Scene
+
+_KIND = {"extremal": core.EXTREMAL, "fixed_stress": core.FIXED_STRESS, "fixed_rate": core.FIXED_RATE}
+_KICK = {"propagator": core.KICK_PROPAGATOR, "weakest": core.KICK_WEAKEST}
+BUFFER_ROWS = 4096
+_COUNTS = [core.EVENTS, core.AVALANCHES, core.KICKS, core.LOADS]
+
+
+class EngineError(RuntimeError):
+    """The dynamics could not go on (for example no avalanche after engine.max_kicks kicks)."""
+
+
+def realisation_seed(scene: Scene, index: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence(scene.run.seed, spawn_key=(index,))
+
+
+def initial_stress(scene: Scene, rng: np.random.Generator) -> np.ndarray:
+    """The default initial field: uniform fluctuations with no content in the conserved modes."""
+    d, L = scene.lattice.d, scene.lattice.L
+    u = scene.model.init_width * (2.0 * rng.random(scene.N) - 1.0)
+    mask = kernels.conserved_modes(d, L, scene.model.kernel, scene.model.discretisation)
+    return kernels.project_conserved(u.reshape((L,) * d), mask, scene.init_sigma).ravel()
+
+
+class Realisation:
+    def __init__(self, scene: Scene, index: int, trace: int = 0, _state: dict | None = None):
+        self.scene = scene
+        self.index = int(index)
+        d, L = scene.lattice.d, scene.lattice.L
+        self.shape3 = (1, L, L) if d == 2 else (L, L, L)
+        self.N = scene.N
+        self.Gd = kernels.engine_propagator(scene).reshape(-1)
+        self.dtype = np.dtype(scene.engine.precision)
+        self.kind = _KIND[scene.protocol.kind]
+        self.fixed_strain = scene.protocol.kind in ("extremal", "fixed_rate")
+        self.n_target = max(1, round(scene.protocol.fraction * self.N))
+        self.buf = np.zeros((BUFFER_ROWS, core.N_B))
+        self.trace = np.zeros(trace, np.int64)
+        self.obs = Observables(scene)
+        if _state is None:
+            self._fresh()
+        else:
+            self._restore(_state)
+
+    # --- state ---
+    def _fresh(self):
+        s = self.scene
+        self.rng = np.random.Generator(np.random.PCG64(realisation_seed(s, self.index)))
+        sigma = initial_stress(s, self.rng)
+        self.s = sigma.astype(self.dtype)
+        self.gpl = np.zeros(self.N)
+        self.unst = np.zeros(self.N, np.uint8)
+        self.tree = np.zeros(self.N + 1, np.int32)
+        self.rowc = np.zeros(self.N // self.shape3[2], np.int32)
+        self.sc = np.zeros(core.N_SC)
+        self.ic = np.zeros(core.N_IC, np.int64)
+        self.sc[core.THR] = 1.0
+        self.sc[core.SBASE] = math.fsum(self.s.astype(np.float64)) / self.N
+        self.ic[core.NUNST] = core.rebuild_unstable(self.s, self.unst, self.tree, self.rowc, 1.0)
+        self.stage = "warmup"
+        self.gamma_start = 0.0  # total plastic strain (sum units) when recording starts
+        self.next_px = 0.0
+        self.window = 0
+        self.window_mark = None
+        self.sigma_ref = None
+        self.wall = 0.0
+        self.mark0 = [0, 0, 0, 0, 0.0]  # events, avalanches, kicks, loads, time when recording starts
+
+    def mean_stress(self) -> float:
+        """Sigma from the field itself (not the bookkept value): what conservation tests check."""
+        return math.fsum(self.s.astype(np.float64)) / self.N + 1.0 - self.sc[core.THR]
+
+    def sigma(self) -> float:
+        return self.sc[core.SBASE] + 1.0 - self.sc[core.THR]
+
+    def x(self) -> np.ndarray:
+        """Distance to threshold of every site."""
+        return self.sc[core.THR] - self.s.astype(np.float64)
+
+    def stress(self) -> np.ndarray:
+        return (self.s.astype(np.float64) + (1.0 - self.sc[core.THR])).reshape((self.scene.lattice.L,) * self.scene.lattice.d)
+
+    @property
+    def strain(self) -> float:
+        """Mean plastic strain per site since the start."""
+        return self.sc[core.GAMMA] / self.N
+
+    @property
+    def done(self) -> bool:
+        return self.stage == "done"
+
+    @property
+    def progress(self) -> float:
+        r = self.scene.run
+        total = r.warmup_strain + r.strain
+        return 1.0 if self.done else min(1.0, self.strain / total)
+
+    def get_state(self) -> dict:
+        meta = {k: getattr(self, k) for k in ("stage", "gamma_start", "next_px", "window", "window_mark",
+                                               "sigma_ref", "wall", "mark0")}
+        meta["rng"] = self.rng.bit_generator.state
+        meta["ragged_lengths"] = {k: [len(p) for p in v] for k, v in self.obs.ragged.items()}
+        st = {"s": self.s, "gpl": self.gpl, "unst": self.unst, "tree": self.tree, "rowc": self.rowc,
+              "sc": self.sc, "ic": self.ic, "meta": np.array(json.dumps(meta))}
+        for k, v in self.obs.to_dict().items():
+            st["obs/" + k] = v
+        return {k: np.array(v, copy=True) for k, v in st.items()}
+
+    @classmethod
+    def from_state(cls, scene: Scene, index: int, state: dict) -> "Realisation":
+        return cls(scene, index, _state=state)
+
+    def _restore(self, st):
+        meta = json.loads(str(st["meta"][()] if np.ndim(st["meta"]) == 0 else st["meta"]))
+        self.s = np.array(st["s"], dtype=self.dtype)
+        self.gpl = np.array(st["gpl"], dtype=np.float64)
+        self.unst = np.array(st["unst"], dtype=np.uint8)
+        self.tree = np.array(st["tree"], dtype=np.int32)
+        self.rowc = np.array(st["rowc"], dtype=np.int32)
+        self.sc = np.array(st["sc"], dtype=np.float64)
+        self.ic = np.array(st["ic"], dtype=np.int64)
+        bg = np.random.PCG64()
+        bg.state = meta.pop("rng")
+        self.rng = np.random.Generator(bg)
+        lengths = meta.pop("ragged_lengths")
+        for k, v in meta.items():
+            setattr(self, k, v)
+        for k in self.obs.arrays:
+            self.obs.arrays[k][...] = st["obs/" + k]
+        for k in self.obs.ragged:
+            flat = np.asarray(st["obs/" + k])
+            self.obs.ragged[k] = list(np.split(flat, np.cumsum(lengths[k])[:-1])) if lengths[k] else []
+
+    # --- dynamics ---
+    def _chunk(self, rest_target: float, hard_target: float, max_events: int) -> int:
+        p = self.scene.protocol
+        self.ic[core.NBUF] = 0
+        reason = core.run_chunk(
+            self.s, self.gpl, self.unst, self.tree, self.rowc, self.Gd, *self.shape3, self.sc, self.ic, self.rng,
+            self.kind, _KICK[p.kick], float(p.A), float(self.scene.model.eps), self.fixed_strain, self.n_target,
+            int(self.scene.engine.max_kicks), self.buf, float(rest_target), float(hard_target), int(max_events),
+            self.trace)
+        rows = self.buf[: self.ic[core.NBUF]]
+        if self.stage == "record":
+            self.obs.add_avalanches(rows[rows[:, core.B_GAMMA0] >= self.gamma_start], self.gamma_start)
+        if reason == core.KICK_LIMIT:
+            raise EngineError(f"realisation {self.index}: no avalanche after engine.max_kicks = "
+                              f"{self.scene.engine.max_kicks} kicks of amplitude protocol.A = {p.A}")
+        return reason
+
+    def _slack(self, span: float) -> float:
+        # How far past a rest target a run may go inside one avalanche before it counts as flowing.
+        return self.N * max(2.0, 0.1 * span)
+
+    def advance(self, max_events: int | None = None) -> bool:
+        """Run one chunk (at most ``max_events`` events); return True when the realisation is done."""
+        if self.done:
+            return True
+        t0 = _time.perf_counter()
+        r, o = self.scene.run, self.scene.observables
+        max_events = max_events or self.scene.engine.chunk_events
+        N = self.N
+        if self.stage == "warmup":
+            target = r.warmup_strain * N
+            reason = self._chunk(target, target + self._slack(r.warmup_strain), max_events)
+            if reason in (core.REST, core.HARD):
+                self._start_recording()
+        else:
+            end = self.gamma_start + r.strain * N
+            rest_t, hard_t = end, end + self._slack(r.strain)
+            if "px" in self.obs.record:
+                rest_t = min(rest_t, self.next_px)
+            if "flow" in self.obs.record:
+                hard_t = min(hard_t, self._window_end())
+            reason = self._chunk(rest_t, hard_t, max_events)
+            g = self.sc[core.GAMMA]
+            if reason == core.REST and "px" in self.obs.record and g >= self.next_px:
+                self.obs.add_px(self.x())
+                self.next_px = g + o.px_interval * N
+            if "flow" in self.obs.record and (g >= self._window_end() or g >= end):
+                self._close_window()
+            self._track_drift()
+            if g >= end:
+                ends_flow = reason == core.HARD and ("flow" in self.obs.record or self.kind == core.FIXED_RATE)
+                if reason == core.REST or ends_flow or g >= hard_t:
+                    self._finish(reason)
+        self.wall += _time.perf_counter() - t0
+        if self.done:
+            self.obs.arrays["totals"][2] = self.wall
+        return self.done
+
+    def run(self) -> Observables:
+        while not self.advance():
+            pass
+        return self.obs
+
+    def _start_recording(self):
+        self.stage = "record"
+        self.gamma_start = float(self.sc[core.GAMMA])
+        self.next_px = self.gamma_start
+        self.mark0 = [int(v) for v in self.ic[_COUNTS]] + [float(self.sc[core.TIME])]
+        self.window = 0
+        self.window_mark = self._flow_mark()
+        self.sigma_ref = self.mean_stress() if self.kind == core.FIXED_STRESS else None
+
+    def _flow_mark(self):
+        return [float(self.sc[core.TIME]), float(self.sc[core.GAMMA]), float(self.sc[core.INT_SIGMA_DT]),
+                int(self.ic[core.EVENTS])]
+
+    def _window_end(self) -> float:
+        w = self.scene.run.strain * self.N / self.scene.observables.flow_windows
+        return self.gamma_start + (self.window + 1) * w
+
+    def _close_window(self):
+        now = self._flow_mark()
+        t0, g0, i0, e0 = self.window_mark
+        if self.window < self.scene.observables.flow_windows:
+            self.obs.add_flow(self.window, now[0] - t0, (now[1] - g0) / self.N, now[2] - i0, now[3] - e0)
+        self.window += 1
+        self.window_mark = now
+
+    def _track_drift(self):
+        if self.sigma_ref is None:
+            return
+        ref = self.sigma_ref
+        drift = abs(self.mean_stress() - ref) / max(abs(ref), 1e-300)
+        cur = self.obs.arrays["sigma_drift"][0]
+        self.obs.arrays["sigma_drift"][0] = drift if math.isnan(cur) else max(cur, drift)
+
+    def _finish(self, reason):
+        a = self.obs.arrays
+        a["counts"][:] = self.ic[_COUNTS] - np.array(self.mark0[:4])
+        a["totals"][0] = (self.sc[core.GAMMA] - self.gamma_start) / self.N
+        a["totals"][1] = self.sc[core.TIME] - self.mark0[4]
+        # Flowing: the run ends inside an avalanche that has already made every site yield about once.
+        in_avalanche = self.ic[core.PHASE] == 1 and reason != core.REST
+        a["flowing"][0] = int(self.kind == core.FIXED_RATE or
+                              (in_avalanche and self.sc[core.GAMMA] - self.sc[core.AV_GAMMA0] >= self.N))
+        self.stage = "done"
+
+
+def run_realisation(scene: Scene, index: int) -> dict:
+    """Run realisation ``index`` of ``scene`` from scratch; return its observables as arrays."""
+    return Realisation(scene, index).run().to_dict()

@@ -1,0 +1,351 @@
+"""A scene: one protocol on one lattice, declared in one place.
+
+Every setting is a dataclass field carrying its default, its type and a
+one-line description (``metadata["doc"]``); TOML files, ``--set
+section.key=value`` overrides and ``--help`` are all generated from these
+declarations, so a new setting is added here and nowhere else.
+
+Validation happens in :func:`validate`, before any work starts; a bad value
+raises :class:`SceneError` naming the field, the value and what is allowed.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+KERNELS = ("eshelby", "laplacian", "meanfield")
+DISCRETISATIONS = ("continuum", "lattice")
+PROTOCOLS = ("extremal", "fixed_stress", "fixed_rate")
+KICKS = ("propagator", "weakest")
+DYNAMICS = ("exact",)
+PRECISIONS = ("float64", "float32")
+INITS = ("uniform",)
+OBSERVABLES = ("S", "T", "px", "signal", "flow", "avalanches")
+
+#: What each protocol records when ``observables.record`` is left empty.
+DEFAULT_RECORD = {
+    "extremal": ("S", "T", "signal"),
+    "fixed_stress": ("S", "T", "px"),
+    "fixed_rate": ("flow",),
+}
+#: Observables that only make sense for some protocols.
+RECORD_NEEDS = {
+    "signal": ("extremal",),
+    "flow": ("fixed_stress", "fixed_rate"),
+    "px": ("extremal", "fixed_stress"),  # fixed_rate never stops
+}
+
+
+class SceneError(ValueError):
+    """A scene value that cannot be run. ``field`` is ``section.key``."""
+
+    def __init__(self, field_name: str, value: Any, allowed: str):
+        self.field = field_name
+        self.value = value
+        self.allowed = allowed
+        super().__init__(f"{field_name} = {value!r} is not allowed: {allowed}")
+
+
+def _f(default, doc, **extra):
+    if isinstance(default, (list, tuple)):
+        return field(default_factory=lambda: tuple(default), metadata={"doc": doc, **extra})
+    return field(default=default, metadata={"doc": doc, **extra})
+
+
+@dataclass
+class Lattice:
+    d: int = _f(2, "space dimension (2: square lattice, 3: cubic lattice)", choices=(2, 3))
+    L: int = _f(32, "linear size; N = L^d sites, periodic")
+
+
+@dataclass
+class Model:
+    kernel: str = _f("eshelby", "propagator: eshelby | laplacian (depinning) | meanfield (random, no space)",
+                     choices=KERNELS)
+    discretisation: str = _f("continuum", "k on the FFT grid: continuum (k^2 = kx^2+..) | lattice (k^2 -> 2-2cos k)",
+                             choices=DISCRETISATIONS)
+    eps: float = _f(0.1, "half-width of the uniform noise added to dgamma = sigma_i + eps per yield")
+    init: str = _f("uniform", "initial stress field: uniform (sigma_i uniform around the mean, "
+                   "conserved modes other than the mean projected out)", choices=INITS)
+    init_width: float = _f(0.5, "half-width of the initial uniform stress distribution")
+    init_sigma: float = _f(math.nan, "initial mean stress; nan = protocol.sigma at fixed stress, 0 otherwise")
+    meanfield_std: float = _f(1.0, "meanfield kernel: std of the random kicks in units of 1/sqrt(N)")
+
+
+@dataclass
+class Protocol:
+    kind: str = _f("extremal", "extremal (quasi-static strain) | fixed_stress | fixed_rate", choices=PROTOCOLS)
+    sigma: float = _f(0.5, "fixed_stress: the imposed mean stress Sigma")
+    kick: str = _f("propagator", "fixed_stress restart: propagator (random site, amplitude A) | weakest (forced yield)",
+                   choices=KICKS)
+    A: float = _f(1.0, "fixed_stress, kick=propagator: kick amplitude")
+    fraction: float = _f(0.01, "fixed_rate: fraction of sites held unstable")
+
+
+@dataclass
+class Run:
+    realisations: int = _f(4, "number of independent realisations")
+    seed: int = _f(0, "root seed; realisation i uses SeedSequence(seed, spawn_key=(i,))")
+    warmup_strain: float = _f(10.0, "plastic strain per site discarded before recording (grows with L)")
+    strain: float = _f(20.0, "plastic strain per site recorded after the warm-up")
+    blocks: int = _f(10, "strain blocks of the recorded part, for stationarity checks")
+
+
+@dataclass
+class Observables:
+    record: tuple = _f((), "what to record, from S, T, px, signal, flow, avalanches; empty = protocol default "
+                       "(extremal: S,T,signal; fixed_stress: S,T,px; fixed_rate: flow)")
+    bins_per_decade: int = _f(10, "log bins per decade for S, T and x histograms")
+    px_interval: float = _f(0.05, "plastic strain per site between two P(x) snapshots")
+    px_xmin: float = _f(1e-7, "smallest x bin edge of P(x) (x below goes to the underflow bin)")
+    flow_windows: int = _f(10, "number of strain windows in which flow-curve samples are taken")
+
+
+@dataclass
+class Engine:
+    dynamics: str = _f("exact", "exact: event-driven Gillespie over the unstable set", choices=DYNAMICS)
+    dt: float = _f(0.1, "time step of stepped dynamics (unused by exact)")
+    precision: str = _f("float64", "float64 | float32 stress field", choices=PRECISIONS)
+    max_kicks: int = _f(10_000_000, "fixed_stress: kicks allowed to restart one avalanche before giving up")
+    chunk_events: int = _f(2_000_000, "events per engine call between returns to Python (checkpoints, progress)")
+
+
+SECTIONS = {"lattice": Lattice, "model": Model, "protocol": Protocol, "run": Run,
+            "observables": Observables, "engine": Engine}
+
+
+@dataclass
+class Scene:
+    lattice: Lattice = field(default_factory=Lattice)
+    model: Model = field(default_factory=Model)
+    protocol: Protocol = field(default_factory=Protocol)
+    run: Run = field(default_factory=Run)
+    observables: Observables = field(default_factory=Observables)
+    engine: Engine = field(default_factory=Engine)
+
+    # --- derived quantities (one place) ---
+    @property
+    def N(self) -> int:
+        return self.lattice.L ** self.lattice.d
+
+    @property
+    def record(self) -> tuple:
+        return tuple(self.observables.record) or DEFAULT_RECORD[self.protocol.kind]
+
+    @property
+    def init_sigma(self) -> float:
+        if math.isnan(self.model.init_sigma):
+            return self.protocol.sigma if self.protocol.kind == "fixed_stress" else 0.0
+        return self.model.init_sigma
+
+    def to_dict(self) -> dict:
+        out = {}
+        for name in SECTIONS:
+            sec = getattr(self, name)
+            out[name] = {f.name: (list(v) if isinstance(v := getattr(sec, f.name), tuple) else v)
+                         for f in fields(sec)}
+        return out
+
+    def to_toml(self) -> str:
+        import tomli_w
+        d = self.to_dict()
+        # TOML has no nan: write the "unset" marker as a string the loader understands.
+        for sec in d.values():
+            for k, v in sec.items():
+                if isinstance(v, float) and math.isnan(v):
+                    sec[k] = "nan"
+        return tomli_w.dumps(d)
+
+    def replace(self, **sections) -> "Scene":
+        return dataclasses.replace(self, **sections)
+
+
+def settings():
+    """Yield (section, key, default, type, doc, choices) for every setting."""
+    for sname, cls in SECTIONS.items():
+        for f in fields(cls):
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            yield sname, f.name, default, f.type, f.metadata["doc"], f.metadata.get("choices")
+
+
+def _coerce(fname: str, default: Any, value: Any) -> Any:
+    """Convert ``value`` (from TOML or a --set string) to the type of ``default``."""
+    try:
+        if isinstance(default, bool):
+            if isinstance(value, str):
+                low = value.strip().lower()
+                if low in ("true", "1", "yes", "on"):
+                    return True
+                if low in ("false", "0", "no", "off"):
+                    return False
+                raise ValueError
+            if isinstance(value, bool):
+                return value
+            raise ValueError
+        if isinstance(default, int):
+            if isinstance(value, bool):
+                raise ValueError
+            if isinstance(value, float):
+                if not value.is_integer():
+                    raise ValueError
+                return int(value)
+            if isinstance(value, str):
+                v = float(value.replace("_", ""))
+                if not v.is_integer():
+                    raise ValueError
+                return int(v)
+            return int(value)
+        if isinstance(default, float):
+            if isinstance(value, bool):
+                raise ValueError
+            return float(value)
+        if isinstance(default, str):
+            if not isinstance(value, str):
+                raise ValueError
+            return value.strip()
+        if isinstance(default, tuple):
+            if isinstance(value, str):
+                return tuple(s.strip() for s in value.split(",") if s.strip())
+            if isinstance(value, (list, tuple)):
+                return tuple(str(s) for s in value)
+            raise ValueError
+    except (ValueError, TypeError, OverflowError):
+        pass
+    kind = {bool: "true or false", int: "an integer", float: "a number", str: "a string",
+            tuple: "a list of names"}[type(default)]
+    raise SceneError(fname, value, f"must be {kind}")
+
+
+def scene_from_dict(d: dict, overrides: list[str] | tuple = ()) -> Scene:
+    """Build and validate a scene from nested dicts (TOML layout) and ``section.key=value`` strings."""
+    d = {k: dict(v) if isinstance(v, dict) else v for k, v in d.items()}
+    for item in overrides:
+        if "=" not in item:
+            raise SceneError("--set", item, "expected section.key=value")
+        key, value = item.split("=", 1)
+        if "." not in key:
+            raise SceneError("--set", item, "expected section.key=value")
+        sname, k = key.strip().split(".", 1)
+        d.setdefault(sname, {})
+        if not isinstance(d[sname], dict):
+            raise SceneError(sname, d[sname], "must be a table of settings")
+        d[sname][k] = value
+    kwargs = {}
+    for sname, sec in d.items():
+        if sname not in SECTIONS:
+            raise SceneError(sname, "...", f"unknown section; sections are {', '.join(SECTIONS)}")
+        if not isinstance(sec, dict):
+            raise SceneError(sname, sec, "must be a table of settings")
+        cls = SECTIONS[sname]
+        known = {f.name: f for f in fields(cls)}
+        vals = {}
+        for k, v in sec.items():
+            if k not in known:
+                raise SceneError(f"{sname}.{k}", v, f"unknown setting; {sname} has {', '.join(known)}")
+            f = known[k]
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            vals[k] = _coerce(f"{sname}.{k}", default, v)
+        kwargs[sname] = cls(**vals)
+    scene = Scene(**kwargs)
+    validate(scene)
+    return scene
+
+
+def load_scene(path: str | Path | None = None, overrides: list[str] | tuple = ()) -> Scene:
+    """Read a TOML scene (None: the embedded default scene) and apply overrides."""
+    if path is None:
+        return scene_from_dict({}, overrides)
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise SceneError("scene file", str(p), f"cannot be read ({exc.strerror})") from None
+    try:
+        d = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError("scene file", str(p), f"is not valid TOML ({exc})") from None
+    return scene_from_dict(d, overrides)
+
+
+def scene_from_toml(text: str) -> Scene:
+    return scene_from_dict(tomllib.loads(text))
+
+
+def _choice(name, value, choices):
+    if value not in choices:
+        raise SceneError(name, value, "one of " + ", ".join(map(str, choices)))
+
+
+def _finite(name, value, lo=-math.inf, hi=math.inf, lo_open=False, what=None):
+    bad = not math.isfinite(value) or value < lo or value > hi or (lo_open and value <= lo)
+    if bad:
+        if what is None:
+            if lo_open:
+                what = f"a finite number > {lo}"
+            elif lo > -math.inf and hi < math.inf:
+                what = f"a finite number in [{lo}, {hi}]"
+            elif lo > -math.inf:
+                what = f"a finite number >= {lo}"
+            else:
+                what = "a finite number"
+        raise SceneError(name, value, what)
+
+
+def validate(s: Scene) -> None:
+    """Refuse impossible or meaningless scenes before any work starts."""
+    for sname, key, _, _, _, choices in settings():
+        if choices is not None:
+            _choice(f"{sname}.{key}", getattr(getattr(s, sname), key), choices)
+    L = s.lattice.L
+    if L < 2:
+        raise SceneError("lattice.L", L, "an integer >= 2")
+    if s.N > 2 ** 27:
+        raise SceneError("lattice.L", L, f"L^d <= 2^27 sites (got {s.N})")
+    m = s.model
+    _finite("model.eps", m.eps, lo=0.0, hi=1.0, what="a half-width in [0, 1] (eps uniform in [-eps, eps]; "
+            "a negative half-width is an inverted range)")
+    _finite("model.init_width", m.init_width, lo=0.0)
+    if not math.isnan(m.init_sigma):
+        _finite("model.init_sigma", m.init_sigma, lo=-10, hi=10)
+    _finite("model.meanfield_std", m.meanfield_std, lo=0.0, lo_open=True)
+    p = s.protocol
+    _finite("protocol.sigma", p.sigma, lo=-10.0, hi=10.0)
+    _finite("protocol.A", p.A, lo=0.0, lo_open=True)
+    _finite("protocol.fraction", p.fraction, lo=0.0, hi=1.0, lo_open=True)
+    if p.kind == "fixed_rate" and round(p.fraction * s.N) < 1:
+        raise SceneError("protocol.fraction", p.fraction, f"at least one unstable site: fraction >= 1/N = {1 / s.N:.3g}")
+    r = s.run
+    if r.realisations < 1:
+        raise SceneError("run.realisations", r.realisations, "an integer >= 1")
+    if not 0 <= r.seed < 2 ** 63:
+        raise SceneError("run.seed", r.seed, "an integer in [0, 2^63)")
+    _finite("run.warmup_strain", r.warmup_strain, lo=0.0)
+    _finite("run.strain", r.strain, lo=0.0, lo_open=True, what="a finite strain budget > 0")
+    if r.blocks < 1:
+        raise SceneError("run.blocks", r.blocks, "an integer >= 1")
+    o = s.observables
+    for name in o.record:
+        _choice("observables.record", name, OBSERVABLES)
+    if len(set(o.record)) != len(o.record):
+        raise SceneError("observables.record", list(o.record), "each observable at most once")
+    for name in s.record:
+        need = RECORD_NEEDS.get(name)
+        if need and p.kind not in need:
+            raise SceneError("observables.record", name,
+                             f"'{name}' is measured only with protocol.kind in {', '.join(need)} (got {p.kind})")
+    if not 1 <= o.bins_per_decade <= 100:
+        raise SceneError("observables.bins_per_decade", o.bins_per_decade, "an integer in [1, 100]")
+    _finite("observables.px_interval", o.px_interval, lo=0.0, lo_open=True)
+    _finite("observables.px_xmin", o.px_xmin, lo=0.0, hi=1e-2, lo_open=True, what="a number in (0, 1e-2]")
+    if o.flow_windows < 1:
+        raise SceneError("observables.flow_windows", o.flow_windows, "an integer >= 1")
+    e = s.engine
+    _finite("engine.dt", e.dt, lo=0.0, hi=1.0, lo_open=True, what="a time step in (0, 1]")
+    if e.max_kicks < 1:
+        raise SceneError("engine.max_kicks", e.max_kicks, "an integer >= 1")
+    if e.chunk_events < 1:
+        raise SceneError("engine.chunk_events", e.chunk_events, "an integer >= 1")

@@ -13,13 +13,16 @@ dgamma.
   differ in the short-range part, which moves non-universal numbers (Sigma_c).
 * ``laplacian``: the depinning neighbour (SPEC §5), G(0) = -1, +1/(2d) on the
   2d nearest neighbours.
-* ``meanfield``: G(0) = -1, every other separation gets 1/(N-1) plus a
-  zero-mean Gaussian of standard deviation ``std/sqrt(N)``, re-centred so the
-  sum is exactly zero. The random part is quenched (a fixed random function of
-  the separation, drawn from the scene seed) rather than redrawn per event:
-  it keeps the engine's single fused update, and a site receives independent
-  kicks from sources at different separations, which is what the
-  Hebraud-Lequeux picture needs.
+* ``meanfield``: the event kernel is G(0) = -1, 1/(N-1) at every other site,
+  plus eta(r - R): eta a zero-sum Gaussian field of standard deviation
+  ``std/sqrt(N)`` (drawn once from the scene seed) and R a centre drawn
+  afresh for every event, so every event kicks every site by a new,
+  spatially unstructured random amount (Hebraud-Lequeux). ``propagator``
+  returns the deterministic part (the average over R), ``meanfield_noise``
+  the field eta. A quenched random G(r) (no R) was tried first: a pair of
+  sites then kicks each other by the same amount at every yield, and P(x) did
+  not become linear. In Hebraud-Lequeux terms alpha = std^2 / 2; for
+  alpha >= 1/2 (std >= 1) there is no yield stress, hence the default 0.5.
 
 ``fixed_strain=True`` gives G - 1/N (each event lowers Sigma by dgamma/N).
 """
@@ -109,13 +112,13 @@ def _build(d: int, L: int, kernel: str, discretisation: str, meanfield_std: floa
                 idx[a] = step % L
                 G[tuple(idx)] += 1.0 / (2 * d)
     elif kernel == "meanfield":
+        G = np.full(shape, 1.0 / (N - 1))
+        G.flat[0] = -1.0
+        _exact_zero_sum(G)
+    elif kernel == "meanfield_noise":
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2 ** 32 + 7,)))
-        eta = rng.normal(0.0, meanfield_std / math.sqrt(N), size=N - 1)
-        eta -= eta.mean()
-        G = np.empty(N)
-        G[0] = -1.0
-        G[1:] = 1.0 / (N - 1) + eta
-        G = G.reshape(shape)
+        G = rng.normal(0.0, meanfield_std / math.sqrt(N), size=shape)
+        G -= G.mean()
         _exact_zero_sum(G)
     else:
         raise ValueError(f"model.kernel = {kernel!r}: one of eshelby, laplacian, meanfield")
@@ -124,12 +127,17 @@ def _build(d: int, L: int, kernel: str, discretisation: str, meanfield_std: floa
 
 
 def propagator(d: int, L: int, kernel: str = "eshelby", discretisation: str = "continuum",
-               fixed_strain: bool = False, meanfield_std: float = 1.0, seed: int = 0) -> np.ndarray:
+               fixed_strain: bool = False, meanfield_std: float = 0.5, seed: int = 0) -> np.ndarray:
     """Real-space propagator G(r) (a read-only array, cached per process)."""
     G = _build(d, L, kernel, discretisation, float(meanfield_std), int(seed) if kernel == "meanfield" else 0)
     if fixed_strain:
         G = G - 1.0 / G.size
     return G
+
+
+def meanfield_noise(d: int, L: int, std: float = 0.5, seed: int = 0) -> np.ndarray:
+    """The zero-sum random field eta of the meanfield kernel (read-only, cached)."""
+    return _build(d, L, "meanfield_noise", "continuum", float(std), int(seed))
 
 
 def scene_propagator(scene: Scene, fixed_strain: bool = False) -> np.ndarray:
@@ -141,11 +149,14 @@ def scene_propagator(scene: Scene, fixed_strain: bool = False) -> np.ndarray:
 def _doubled(d, L, kernel, discretisation, meanfield_std, seed, dtype) -> np.ndarray:
     """The engine's layout: shape (n0, n1, 2*n2) with Gd[a, b, c] = G[a, b, c mod n2].
 
+    For ``meanfield`` the engine applies the noise field eta this way and the
+    deterministic part as a threshold shift (see engine/core.py).
+
     A yield at column i2 then updates each target row with the contiguous slice
     Gd[a, b, n2 - i2 : 2*n2 - i2], one vectorisable run per row. In 2D the array
     is given a leading axis of length 1 so 2D and 3D share one code path.
     """
-    G = _build(d, L, kernel, discretisation, meanfield_std, seed)
+    G = _build(d, L, "meanfield_noise" if kernel == "meanfield" else kernel, discretisation, meanfield_std, seed)
     G3 = G.reshape((1,) * (3 - d) + G.shape)
     Gd = np.ascontiguousarray(np.concatenate([G3, G3], axis=2), dtype=dtype)
     Gd.setflags(write=False)

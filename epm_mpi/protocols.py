@@ -179,7 +179,8 @@ class Realisation:
         self.ic[core.NBUF] = 0
         reason = core.run_chunk(
             self.s, self.gpl, self.unst, self.tree, self.rowc, self.Gd, *self.shape3, self.sc, self.ic, self.rng,
-            self.kind, _KICK[p.kick], float(p.A), float(self.scene.model.eps), self.fixed_strain, self.n_target,
+            self.kind, _KICK[p.kick], float(p.A), float(self.scene.model.eps), self.fixed_strain,
+            self.scene.model.kernel == "meanfield", self.n_target,
             int(self.scene.engine.max_kicks), self.buf, float(rest_target), float(hard_target), int(max_events),
             self.trace)
         rows = self.buf[: self.ic[core.NBUF]]

@@ -73,7 +73,8 @@ class Model:
                    "conserved modes other than the mean projected out)", choices=INITS)
     init_width: float = _f(0.5, "half-width of the initial uniform stress distribution")
     init_sigma: float = _f(math.nan, "initial mean stress; nan = protocol.sigma at fixed stress, 0 otherwise")
-    meanfield_std: float = _f(1.0, "meanfield kernel: std of the random kicks in units of 1/sqrt(N)")
+    meanfield_std: float = _f(0.5, "meanfield kernel: std of the random kicks in units of 1/sqrt(N) "
+                              "(Hebraud-Lequeux alpha = std^2/2; no yield stress for std >= 1)")
 
 
 @dataclass

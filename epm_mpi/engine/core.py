@@ -20,7 +20,7 @@ State (all flat, site j = (j0*n1 + j1)*n2 + j2; 2D uses n0 = 1):
 
 Random stream: only ``rng.random()`` is drawn, in a fixed order per step
 (waiting time, choice, eps for a yield; site for a kick; eps for a forced
-yield), so a slow reference using the same Generator reproduces it exactly.
+yield; then, for the annealed meanfield kernel, the noise centre of the event), so a slow reference using the same Generator reproduces it exactly.
 """
 from __future__ import annotations
 
@@ -170,12 +170,29 @@ def _mark_unstable(unst, tree, rowc, j, ic):
 
 
 @nb.njit(**_opts)
-def _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, site, dg, fixed_strain, trace):
+def _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, amp, fixed_strain, annealed):
+    """Apply the propagator of an event of amplitude ``amp`` at ``site`` (a yield or a kick).
+
+    ``annealed`` (meanfield kernel): Gd holds a zero-sum random field eta; the
+    event kernel is -1 at ``site``, +1/(N-1) at every other site, plus
+    eta(r - R) for a centre R drawn per event, so each event kicks every site
+    by a fresh, spatially unstructured random amount (Hebraud-Lequeux).
+    """
     N = s.size
-    gpl[site] += dg
+    if annealed:
+        R = int(rng.random() * N)
+        s[site] -= s.dtype.type(amp * (1.0 + 1.0 / (N - 1)))
+        sc[THR] -= amp / (N - 1)
+        site = R
     if fixed_strain:
-        sc[THR] += dg / N
-    ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, dg, sc[THR], ic[NUNST])
+        sc[THR] += amp / N
+    ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, sc[THR], ic[NUNST])
+
+
+@nb.njit(**_opts)
+def _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed, trace):
+    gpl[site] += dg
+    _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed)
     sc[GAMMA] += dg
     ic[EVENTS] += 1
     if ic[NTRACE] < trace.size:
@@ -221,7 +238,7 @@ def _top_up(s, unst, tree, rowc, sc, ic, n_target):
 
 @nb.njit(**_opts)
 def run_chunk(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
-              kind, kick, A, eps, fixed_strain, n_target, max_kicks,
+              kind, kick, A, eps, fixed_strain, annealed, n_target, max_kicks,
               buf, rest_target, hard_target, max_events, trace):
     """Advance until a stop condition; return its code (REST, HARD, ...).
 
@@ -270,7 +287,7 @@ def run_chunk(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
                 _start_avalanche(sc, ic, sc[THR] - s[j])
                 e = eps * (2.0 * rng.random() - 1.0)
                 dg = (s[j] + 1.0 - sc[THR]) + e
-                _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, j, dg, fixed_strain, trace)
+                _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, j, dg, fixed_strain, annealed, trace)
                 ic[KICKS] += 1
             else:
                 nk = 0
@@ -279,7 +296,7 @@ def run_chunk(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
                         ic[REASON] = KICK_LIMIT
                         return KICK_LIMIT
                     i = int(rng.random() * N)
-                    ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, i, A, sc[THR], ic[NUNST])
+                    _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, i, A, False, annealed)
                     nk += 1
                 ic[KICKS] += nk
                 _start_avalanche(sc, ic, nk)
@@ -304,7 +321,7 @@ def run_chunk(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
         site = fenwick_select(tree, int(rng.random() * n))
         e = eps * (2.0 * rng.random() - 1.0)
         dg = (s[site] + 1.0 - sc[THR]) + e
-        _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, site, dg, fixed_strain, trace)
+        _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed, trace)
         if kind == FIXED_RATE:
             _top_up(s, unst, tree, rowc, sc, ic, n_target)
 

@@ -1,0 +1,232 @@
+"""The event-driven engine: reference agreement, conservation, determinism, balance."""
+import math
+
+import numpy as np
+import pytest
+
+from epm_mpi import kernels
+from epm_mpi.engine import core
+from epm_mpi.observables import signal_stats
+from epm_mpi.protocols import Realisation, initial_stress, realisation_seed, run_realisation
+from epm_mpi.scene import scene_from_dict
+
+from reference import reference_yields
+
+
+def scene(*over, **kw):
+    return scene_from_dict({}, list(over))
+
+
+REFERENCE_CASES = [
+    ("lattice.L=4", "run.warmup_strain=0", "run.strain=30"),
+    ("lattice.L=5", "model.discretisation=lattice", "run.warmup_strain=0", "run.strain=30"),
+    ("lattice.d=3", "lattice.L=3", "run.warmup_strain=0", "run.strain=30"),
+    ("lattice.L=4", "model.kernel=laplacian", "run.warmup_strain=0", "run.strain=30"),
+    ("lattice.L=4", "model.kernel=meanfield", "run.warmup_strain=0", "run.strain=30"),
+    ("lattice.L=4", "protocol.kind=fixed_stress", "protocol.sigma=0.45", "run.warmup_strain=0", "run.strain=30"),
+    ("lattice.L=4", "protocol.kind=fixed_stress", "protocol.sigma=0.45", "protocol.A=0.1",
+     "run.warmup_strain=0", "run.strain=30"),
+    ("lattice.L=4", "protocol.kind=fixed_stress", "protocol.kick=weakest", "protocol.sigma=0.4",
+     "run.warmup_strain=0", "run.strain=30"),
+    ("lattice.d=3", "lattice.L=3", "protocol.kind=fixed_stress", "protocol.kick=weakest", "protocol.sigma=0.4",
+     "run.warmup_strain=0", "run.strain=30"),
+    ("lattice.L=4", "protocol.kind=fixed_rate", "protocol.fraction=0.13", "run.warmup_strain=0", "run.strain=30"),
+]
+
+
+@pytest.mark.parametrize("over", REFERENCE_CASES, ids=lambda o: ",".join(x for x in o if "strain" not in x))
+def test_same_yields_as_numpy_reference(over):
+    sc = scene(*over)
+    K = 400
+    r = Realisation(sc, 3, trace=K)
+    while r.ic[core.NTRACE] < K and not r.done:
+        r.advance(max_events=K)
+    assert r.ic[core.NTRACE] >= K, "scene too short for the comparison"
+    ref = reference_yields(sc, 3, K)
+    np.testing.assert_array_equal(r.trace, ref)
+
+
+def test_initial_field_has_no_conserved_mode_content():
+    for over in [("lattice.L=16",), ("lattice.d=3", "lattice.L=6"),
+                 ("lattice.L=12", "protocol.kind=fixed_stress", "protocol.sigma=0.3")]:
+        sc = scene(*over)
+        rng = np.random.Generator(np.random.PCG64(realisation_seed(sc, 0)))
+        sig = initial_stress(sc, rng).reshape((sc.lattice.L,) * sc.lattice.d)
+        L, d = sc.lattice.L, sc.lattice.d
+        mean = sc.init_sigma
+        assert abs(sig.mean() - mean) < 1e-14
+        other = tuple(range(1, d)), tuple(a for a in range(d) if a != 1)
+        for axes in other:  # sums over planes normal to x, and normal to y
+            np.testing.assert_allclose(sig.sum(axis=axes) / L ** (d - 1), mean, atol=1e-13)
+        assert sig.std() > 0.2  # it is not trivially flat
+
+
+def _line_sums(r):
+    f = r.stress()
+    d = f.ndim
+    return f.sum(axis=tuple(range(1, d))), f.sum(axis=tuple(a for a in range(d) if a != 1))
+
+
+@pytest.mark.parametrize("over", [
+    ("lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=0.5"),
+    ("lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=0.5", "protocol.kick=weakest"),
+    ("lattice.d=3", "lattice.L=6", "protocol.kind=fixed_stress", "protocol.sigma=0.5"),
+    ("lattice.L=16",),  # extremal: sums shift uniformly with Sigma, their spread is conserved
+])
+def test_conserved_modes_unchanged_by_yields_and_kicks(over):
+    sc = scene(*over, )
+    r = Realisation(sc, 1)
+    a0, b0 = _line_sums(r)
+    S0 = r.mean_stress()
+    while not r.done:
+        r.advance()
+    assert r.ic[core.EVENTS] > 1000 and (r.ic[core.KICKS] > 0 or r.ic[core.LOADS] > 0)
+    a1, b1 = _line_sums(r)
+    per_line = r.N / sc.lattice.L
+    shift = (r.mean_stress() - S0) * per_line
+    np.testing.assert_allclose(a1 - shift, a0, atol=1e-9)
+    np.testing.assert_allclose(b1 - shift, b0, atol=1e-9)
+
+
+def test_fixed_stress_conserves_sigma_over_1e5_events():
+    sc = scene("lattice.L=32", "protocol.kind=fixed_stress", "protocol.sigma=0.55",
+               "run.warmup_strain=0", "run.strain=1000")
+    r = Realisation(sc, 0)
+    S0 = r.mean_stress()
+    while r.ic[core.EVENTS] < 100_000:
+        r.advance(max_events=20_000)
+    assert r.ic[core.EVENTS] >= 100_000
+    assert abs(r.mean_stress() - S0) / abs(S0) < 1e-12
+    assert abs(r.sigma() - 0.55) < 1e-12
+
+
+def test_determinism_by_scene_and_index():
+    sc = scene("lattice.L=12", "run.warmup_strain=2", "run.strain=5", "observables.record=S,T,signal,px,avalanches")
+    a, b, c = run_realisation(sc, 4), run_realisation(sc, 4), run_realisation(sc, 5)
+    for k in a:
+        if k != "totals":
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    np.testing.assert_array_equal(a["totals"][:2], b["totals"][:2])
+    assert not np.array_equal(a["S_counts"], c["S_counts"])
+    assert not np.array_equal(a["aval_S"][:50], c["aval_S"][:50])
+
+
+def test_restart_from_state_is_bitwise_identical():
+    sc = scene("lattice.L=12", "run.warmup_strain=2", "run.strain=6", "observables.record=S,T,signal,px,avalanches")
+    full = run_realisation(sc, 2)
+    r = Realisation(sc, 2)
+    for _ in range(7):
+        r.advance(max_events=997)
+    st = r.get_state()
+    r2 = Realisation.from_state(sc, 2, st)
+    out = r2.run().to_dict()
+    for k in full:
+        if k != "totals":
+            np.testing.assert_array_equal(full[k], out[k], err_msg=k)
+
+
+def _block_means(scene_over, n_real):
+    vals = []
+    for i in range(n_real):
+        o = run_realisation(scene(*scene_over), i)
+        vals.append(signal_stats(o["signal_blocks"]))
+    return vals
+
+
+@pytest.mark.slow
+def test_extremal_balance_and_realisations_agree():
+    """Stationary extremal dynamics: mean load increment = mean drop; indices agree within errors."""
+    over = ("lattice.L=16", "run.warmup_strain=30", "run.strain=120", "run.blocks=12")
+    per = []
+    for i in range(6):
+        o = run_realisation(scene(*over), i)
+        b = o["signal_blocks"]
+        # increment - drop per avalanche, one value per strain block (blocks are ~independent)
+        inc = b[:, 4] / b[:, 0]
+        drop = b[:, 8] / b[:, 0]
+        diff = inc - drop
+        assert abs(diff.mean()) < 3 * diff.std(ddof=1) / math.sqrt(diff.size) + 1e-12
+        per.append(signal_stats(b)["sigma_mean"])
+        per_block = b[:, 2] / b[:, 1]
+        per[-1] = (per[-1], per_block.std(ddof=1) / math.sqrt(per_block.size))
+    m = np.array([p[0] for p in per])
+    e = np.array([p[1] for p in per])
+    chi2 = np.sum((m - np.average(m, weights=1 / e ** 2)) ** 2 / e ** 2)
+    assert chi2 < 25  # 5 degrees of freedom: p ~ 1e-4; block errors are slightly optimistic
+
+
+def test_extremal_increments_balance_drops_quick():
+    o = run_realisation(scene("lattice.L=16", "run.warmup_strain=10", "run.strain=40"), 0)
+    st = signal_stats(o["signal_blocks"])
+    n = o["signal_blocks"][:, 0].sum()
+    b = o["signal_blocks"].sum(axis=0)
+    sd = math.sqrt(b[5] / n - (b[4] / n) ** 2) / math.sqrt(n)
+    assert abs(st["mean_increment"] - st["mean_drop"]) < 6 * sd
+    # every unit of strain of stress drop was loaded back, up to the last avalanche
+    assert abs(b[4] - b[8]) < 0.5
+
+
+def _px(over, n_real=3):
+    from epm_mpi.observables import density, scene_edges
+    sc = scene(*over)
+    counts = np.sum([run_realisation(sc, i)["px_counts"] for i in range(n_real)], axis=0)
+    e = scene_edges(sc)["x"]
+    return np.sqrt(e[1:] * e[:-1]), density(counts, e)
+
+
+def _loglog_slope(x, p, lo, hi):
+    sel = (x > lo) & (x < hi) & (p > 0)
+    return np.polyfit(np.log(x[sel]), np.log(p[sel]), 1)[0]
+
+
+PX = ("run.warmup_strain=20", "run.strain=20", "observables.record=px", "observables.bins_per_decade=5")
+
+
+def test_px_eshelby_vanishes_at_small_x():
+    x, p = _px(("lattice.L=32", "protocol.kind=fixed_stress", "protocol.sigma=0.5") + PX)
+    assert 0.2 < _loglog_slope(x, p, 3e-3, 0.1) < 1.0
+
+
+def test_px_laplacian_is_flat():
+    x, p = _px(("lattice.L=32", "model.kernel=laplacian", "protocol.kind=fixed_stress", "protocol.sigma=0.3") + PX)
+    assert abs(_loglog_slope(x, p, 3e-3, 0.1)) < 0.15
+
+
+def test_px_meanfield_rises_linearly():
+    from scipy.optimize import curve_fit
+    x, p = _px(("lattice.L=64", "model.kernel=meanfield", "model.meanfield_std=0.7") + PX)
+    sel = (x > 3e-3) & (x < 0.12)
+    # finite N levels P(x) off below the kick size std/sqrt(N) ~ 0.01: fit P0 + c x^theta
+    (p0, c, theta), _ = curve_fit(lambda x, p0, c, t: p0 + c * x ** t, x[sel], p[sel], p0=(0.05, 3.0, 1.0))
+    assert 0.75 < theta < 1.35
+    assert p0 < 0.1 * p[x < 1].max()
+
+
+def test_fixed_rate_holds_the_unstable_fraction():
+    sc = scene("lattice.L=16", "protocol.kind=fixed_rate", "protocol.fraction=0.02", "run.strain=5")
+    r = Realisation(sc, 0)
+    seen = []
+    while not r.done:
+        r.advance(max_events=500)
+        seen.append(r.ic[core.NUNST])
+    assert min(seen) >= round(0.02 * 256)
+    o = r.obs.to_dict()
+    w = o["flow_windows"]
+    assert np.all(w[:, 0] > 0) and np.all(w[:, 1] > 0)
+    rate = w[:, 1] / w[:, 0]
+    assert np.all(rate > 0)
+
+
+def test_float32_engine_runs_and_agrees_roughly():
+    base = ("lattice.L=16", "run.warmup_strain=10", "run.strain=40")
+    a = signal_stats(run_realisation(scene(*base), 0)["signal_blocks"])
+    b = signal_stats(run_realisation(scene(*base, "engine.precision=float32"), 0)["signal_blocks"])
+    assert abs(a["sigma_mean"] - b["sigma_mean"]) < 0.02
+
+
+def test_kick_limit_is_reported():
+    from epm_mpi.protocols import EngineError
+    sc = scene("lattice.L=8", "protocol.kind=fixed_stress", "protocol.sigma=0.1", "protocol.A=1e-6",
+               "engine.max_kicks=50", "run.warmup_strain=0")
+    with pytest.raises(EngineError, match="max_kicks"):
+        run_realisation(sc, 0)

@@ -1,0 +1,177 @@
+"""Checkpoints: the unfinished and finished realisations of one run, on disk.
+
+A checkpoint is a directory (by default ``<output>.ckpt/`` next to the
+results file) holding
+
+* ``scene.toml`` -- the scene the run was started with; a restart with a
+  different scene is refused, naming the settings that differ;
+* ``info.json`` -- format name and version, number of realisations;
+* ``state-<index>.npz`` -- the full state of an unfinished realisation
+  (``Realisation.get_state()``: stress field, engine counters, random
+  generator state, observables so far), written between two engine chunks;
+* ``done-<index>.npz`` -- the observables of a finished realisation.
+
+Files are keyed by realisation index, never by rank: a run checkpointed on
+four ranks can be resumed on one. Every file is written to a temporary name
+and renamed, so a process killed mid-write (even with SIGKILL) leaves the
+previous checkpoint intact. Because a realisation is resumed exactly at the
+chunk boundary where it was saved and its random stream is part of the
+state, a resumed run gives the same numbers as one never interrupted.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .scene import Scene, SceneError, scene_from_toml
+
+FORMAT = "epm_mpi-checkpoint"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint directory that cannot be used (foreign, damaged, other scene)."""
+
+
+def default_dir(output: str | os.PathLike) -> Path:
+    """The checkpoint directory that belongs to results file ``output``."""
+    p = Path(output)
+    return p.with_name(p.name + ".ckpt")
+
+
+def _atomic_savez(path: Path, arrays: dict) -> None:
+    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def scene_differences(a: Scene, b: Scene) -> list[str]:
+    """``section.key: a -> b`` for every setting that differs."""
+    da, db = a.to_dict(), b.to_dict()
+    out = []
+    for sec in da:
+        for k, va in da[sec].items():
+            vb = db[sec][k]
+            same = va == vb or (isinstance(va, float) and isinstance(vb, float) and va != va and vb != vb)
+            if not same:
+                out.append(f"{sec}.{k}: {va!r} (checkpoint) vs {vb!r} (now)")
+    return out
+
+
+class Checkpoint:
+    """One run's checkpoint directory. Every rank may use it; each writes only its own realisations."""
+
+    def __init__(self, directory: str | os.PathLike, scene: Scene):
+        self.dir = Path(directory)
+        self.scene = scene
+
+    # --- life cycle (root only) ---
+    @classmethod
+    def create(cls, directory, scene: Scene) -> "Checkpoint":
+        """Start a fresh checkpoint (an existing one in ``directory`` is discarded)."""
+        d = Path(directory)
+        if d.exists():
+            cls.discard(d)
+        d.mkdir(parents=True)
+        _atomic_text(d / "scene.toml", scene.to_toml())
+        _atomic_text(d / "info.json", json.dumps({"format": FORMAT, "format_version": FORMAT_VERSION,
+                                                  "realisations": scene.run.realisations}))
+        return cls(d, scene)
+
+    @classmethod
+    def resume(cls, directory, scene: Scene) -> "Checkpoint":
+        """Open an existing checkpoint for ``scene``; CheckpointError if it belongs to another scene."""
+        d = Path(directory)
+        try:
+            info = json.loads((d / "info.json").read_text())
+            saved = (d / "scene.toml").read_text()
+        except (OSError, ValueError) as exc:
+            raise CheckpointError(f"{d}: not a usable epm_mpi checkpoint ({exc})") from None
+        if info.get("format") != FORMAT:
+            raise CheckpointError(f"{d}: not an epm_mpi checkpoint (format {info.get('format')!r})")
+        if info.get("format_version", 0) > FORMAT_VERSION:
+            raise CheckpointError(f"{d}: checkpoint format version {info['format_version']} is newer than "
+                                  f"this epm_mpi understands ({FORMAT_VERSION})")
+        try:
+            old = scene_from_toml(saved)
+        except (SceneError, ValueError) as exc:
+            raise CheckpointError(f"{d}/scene.toml: cannot be read back ({exc})") from None
+        diff = scene_differences(old, scene)
+        if diff:
+            raise CheckpointError(f"{d}: checkpoint was written for a different scene; "
+                                  + "; ".join(diff))
+        return cls(d, scene)
+
+    @staticmethod
+    def exists(directory) -> bool:
+        return (Path(directory) / "info.json").exists()
+
+    @staticmethod
+    def discard(directory) -> None:
+        d = Path(directory)
+        if not d.exists():
+            return
+        if d.is_dir() and ((d / "info.json").exists() or not any(d.iterdir())):
+            shutil.rmtree(d)
+        else:
+            raise CheckpointError(f"{d}: exists but is not an epm_mpi checkpoint; not removing it")
+
+    # --- per realisation (any rank) ---
+    def _state_path(self, index: int) -> Path:
+        return self.dir / f"state-{index:06d}.npz"
+
+    def _done_path(self, index: int) -> Path:
+        return self.dir / f"done-{index:06d}.npz"
+
+    def save_state(self, index: int, state: dict) -> None:
+        _atomic_savez(self._state_path(index), state)
+
+    def load_state(self, index: int) -> dict | None:
+        return self._load(self._state_path(index))
+
+    def save_done(self, index: int, observables: dict) -> None:
+        _atomic_savez(self._done_path(index), observables)
+        try:
+            self._state_path(index).unlink()
+        except FileNotFoundError:
+            pass
+
+    def load_done(self, index: int) -> dict | None:
+        return self._load(self._done_path(index))
+
+    def _load(self, path: Path) -> dict | None:
+        if not path.exists():
+            return None
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return {k: z[k] for k in z.files}
+        except (OSError, ValueError, KeyError) as exc:
+            raise CheckpointError(f"{path}: damaged checkpoint file ({exc})") from None
+
+    def status(self) -> dict:
+        """{'done': [indices], 'partial': [indices]} found on disk."""
+        done = sorted(int(p.stem.split("-")[1]) for p in self.dir.glob("done-*.npz"))
+        partial = sorted(int(p.stem.split("-")[1]) for p in self.dir.glob("state-*.npz"))
+        return {"done": done, "partial": partial}

@@ -1,0 +1,421 @@
+"""The HDF5 results file: writer, reader and summary.
+
+This module owns h5py. The layout is documented in docs/results-format.md
+and is a contract with the analysis code (``epm_mpi.analysis``), which reads
+files through :func:`read_results` only.
+
+Two writers give the same file contents:
+
+* :func:`write_results` -- one process (the root rank, after a gather) writes
+  everything; the default with the registry (serial) h5py.
+* :func:`write_results_collective` -- every rank opens the file with the
+  ``mpio`` driver and writes its own realisation rows; then the root rank
+  reopens it serially to add the merged arrays. Used only when
+  ``h5py.get_config().mpi`` is true.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+from importlib import metadata as _metadata
+from pathlib import Path
+
+import numpy as np
+
+from . import observables as _obs
+from .scene import Scene, SceneError, scene_from_toml
+
+FORMAT = "epm_mpi-results"
+FORMAT_VERSION = 1
+
+#: One-line descriptions stored as the ``description`` attribute of each dataset.
+DESCRIPTIONS = {
+    "index": "realisation index i; its random stream is SeedSequence(seed_entropy[i], spawn_key=(i,))",
+    "seed_entropy": "root seed (run.seed) of each realisation's SeedSequence",
+    "seed_state": "SeedSequence(seed_entropy, spawn_key=(index,)).generate_state(4): a fingerprint of the stream",
+    "wall_time": "wall-clock seconds spent on each realisation (accumulated over restarts)",
+    "events": "plastic events in the recorded part of each realisation",
+    "counts": "[events, avalanches, kicks, loads] in the recorded part",
+    "totals": "[recorded plastic strain per site, recorded time, wall seconds]",
+    "sigma_drift": "largest relative change of the conserved mean stress (fixed stress; nan elsewhere)",
+    "flowing": "1 if the recorded part ended inside an avalanche that never stopped",
+    "S_counts": "avalanche sizes counted on edges/S, with underflow (first) and overflow (last) bins",
+    "T_counts": "avalanche durations counted on edges/T, with underflow (first, includes T=0) and overflow bins",
+    "px_counts": "x = 1 - sigma_i of all sites at each snapshot, counted on edges/x plus underflow/overflow",
+    "px_snapshots": "number of P(x) snapshots",
+    "signal_blocks": "per strain block sums, columns " + ", ".join(_obs.SIGNAL_FIELDS),
+    "flow_windows": "per strain window sums, columns " + ", ".join(_obs.FLOW_FIELDS),
+    "aval_S": "avalanche sizes in recording order (ragged: see <name>_offsets)",
+    "aval_T": "avalanche durations in recording order (ragged)",
+    "aval_sigma0": "mean stress at avalanche onset (ragged)",
+    "aval_drive": "drive that started each avalanche (ragged)",
+}
+
+
+class ResultsError(ValueError):
+    """A results file that cannot be read: missing, truncated, corrupt or not an epm_mpi file."""
+
+
+def package_version() -> str:
+    try:
+        return _metadata.version("epm-mpi")
+    except _metadata.PackageNotFoundError:
+        try:
+            import tomllib
+            pp = Path(__file__).resolve().parent.parent / "pyproject.toml"
+            return tomllib.loads(pp.read_text())["project"]["version"] + "+src"
+        except Exception:  # noqa: BLE001 - best effort only
+            return "unknown"
+
+
+def has_mpio() -> bool:
+    """True when the installed h5py is built against parallel HDF5 (``driver='mpio'`` works)."""
+    import h5py
+    return bool(h5py.get_config().mpi)
+
+
+# ---------------------------------------------------------------- writing
+def _scene_attr(v):
+    if isinstance(v, (list, tuple)):
+        import h5py
+        return np.array([str(s) for s in v], dtype=h5py.string_dtype())
+    return v
+
+
+def _root_meta(scene: Scene, meta: dict | None) -> dict:
+    meta = dict(meta or {})
+    attrs = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "epm_mpi_version": package_version(),
+        "scene_toml": scene.to_toml(),
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "n_ranks": int(meta.pop("n_ranks", 1)),
+    }
+    for k, v in meta.items():
+        if v is None:
+            continue
+        attrs[k] = json.dumps(v) if isinstance(v, (dict, list, tuple)) else v
+    return attrs
+
+
+def _split(dicts: list[dict]):
+    names = list(dicts[0]) if dicts else []
+    fixed = [k for k in names if k not in _obs.RAGGED]
+    ragged = [k for k in names if k in _obs.RAGGED]
+    return fixed, ragged
+
+
+def _write_header(f, scene: Scene, attrs: dict, indices: np.ndarray) -> None:
+    for k, v in attrs.items():
+        f.attrs[k] = v
+    g = f.create_group("scene")
+    for sec, vals in scene.to_dict().items():
+        sg = g.create_group(sec)
+        for k, v in vals.items():
+            sg.attrs[k] = _scene_attr(v)
+    e = f.create_group("edges")
+    for k, v in _obs.scene_edges(scene).items():
+        e.create_dataset(k, data=v)
+    r = f.create_group("realisations")
+    r.attrs["n_realisations"] = len(indices)
+    seeds = [np.random.SeedSequence(scene.run.seed, spawn_key=(int(i),)) for i in indices]
+    for name, data in (("index", np.asarray(indices, np.int64)),
+                       ("seed_entropy", np.full(len(indices), scene.run.seed, np.uint64)),
+                       ("seed_state", np.array([s.generate_state(4) for s in seeds], np.uint32).reshape(-1, 4))):
+        r.create_dataset(name, data=data).attrs["description"] = DESCRIPTIONS[name]
+
+
+def _write_merged(f, dicts: list[dict]) -> None:
+    m = f.create_group("merged")
+    if not dicts:
+        return
+    for k, v in _obs.merge(dicts).items():
+        ds = m.create_dataset(k, data=np.asarray(v))
+        if k in DESCRIPTIONS:
+            ds.attrs["description"] = DESCRIPTIONS[k]
+
+
+def write_results(path, scene: Scene, per_realisation_dicts: list[dict], indices, meta: dict | None = None) -> Path:
+    """Write one results file from every realisation's ``Observables.to_dict()`` (serial h5py).
+
+    ``indices[k]`` is the realisation index of ``per_realisation_dicts[k]``;
+    rows are stored in increasing index order. ``meta`` may carry
+    ``n_ranks`` and further scalar/JSON-able root attributes. The file is
+    written to ``path`` directly: callers wanting atomicity write to a
+    temporary name and rename (see :func:`epm_mpi.ensemble.run_to_file`).
+    """
+    import h5py
+    order = np.argsort(np.asarray(indices, np.int64), kind="stable")
+    idx = np.asarray(indices, np.int64)[order]
+    dicts = [per_realisation_dicts[k] for k in order]
+    attrs = _root_meta(scene, meta)
+    fixed, ragged = _split(dicts)
+    with h5py.File(path, "w") as f:
+        _write_header(f, scene, attrs, idx)
+        r = f["realisations"]
+        for k in fixed:
+            ds = r.create_dataset(k, data=np.stack([np.asarray(d[k]) for d in dicts]))
+            if k in DESCRIPTIONS:
+                ds.attrs["description"] = DESCRIPTIONS[k]
+        for k in ragged:
+            parts = [np.asarray(d[k]) for d in dicts]
+            offsets = np.concatenate([[0], np.cumsum([p.size for p in parts])]).astype(np.int64)
+            ds = r.create_dataset(k, data=np.concatenate(parts) if parts else np.zeros(0))
+            ds.attrs["description"] = DESCRIPTIONS.get(k, "ragged")
+            r.create_dataset(k + "_offsets", data=offsets)
+        _write_per_realisation_extras(r, dicts)
+        _write_merged(f, dicts)
+    return Path(path)
+
+
+def _write_per_realisation_extras(r, dicts):
+    wall = np.array([float(d["totals"][2]) for d in dicts]) if dicts else np.zeros(0)
+    events = np.array([int(d["counts"][0]) for d in dicts], np.int64) if dicts else np.zeros(0, np.int64)
+    r.create_dataset("wall_time", data=wall).attrs["description"] = DESCRIPTIONS["wall_time"]
+    r.create_dataset("events", data=events).attrs["description"] = DESCRIPTIONS["events"]
+
+
+def write_results_collective(comm, path, scene: Scene, local: dict, meta: dict | None = None) -> Path:
+    """Every rank writes its own rows with the ``mpio`` driver (needs ``h5py.get_config().mpi``).
+
+    ``comm`` is an mpi4py communicator; ``local`` maps realisation index ->
+    observables dict for the realisations this rank ran. Dataset creation is
+    collective (every rank learns every shape through an allgather of
+    small shape records); data writes are independent, one rank per row.
+    Then the root rank reopens the file serially and adds /merged, so the
+    contents equal :func:`write_results`'s.
+    """
+    import h5py
+    if not has_mpio():
+        raise RuntimeError("h5py was built without MPI: use write_results after a gather")
+    n = scene.run.realisations
+    mine = sorted(local)
+    # shapes/dtypes of every fixed array and ragged lengths per realisation, known to all ranks
+    shapes = comm.allgather({i: {k: (np.asarray(v).shape, np.asarray(v).dtype.str) for k, v in local[i].items()}
+                             for i in mine})
+    allinfo = {}
+    for part in shapes:
+        allinfo.update(part)
+    indices = np.array(sorted(allinfo), np.int64)
+    if indices.size != n:
+        raise RuntimeError(f"collective write: {indices.size} realisations gathered, scene has {n}")
+    row = {int(i): k for k, i in enumerate(indices)}
+    first = allinfo[int(indices[0])]
+    fixed = [k for k in first if k not in _obs.RAGGED]
+    ragged = [k for k in first if k in _obs.RAGGED]
+    attrs = comm.bcast(_root_meta(scene, meta) if comm.Get_rank() == 0 else None, root=0)
+    with h5py.File(path, "w", driver="mpio", comm=comm) as f:
+        _write_header(f, scene, attrs, indices)
+        r = f["realisations"]
+        dsets = {}
+        for k in fixed:
+            shape, dt = first[k]
+            dsets[k] = r.create_dataset(k, shape=(n,) + tuple(shape), dtype=np.dtype(dt))
+            if k in DESCRIPTIONS:
+                dsets[k].attrs["description"] = DESCRIPTIONS[k]
+        offsets = {}
+        for k in ragged:
+            lengths = [allinfo[int(i)][k][0][0] for i in indices]
+            offsets[k] = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+            dsets[k] = r.create_dataset(k, shape=(int(offsets[k][-1]),), dtype=np.dtype(first[k][1]))
+            dsets[k].attrs["description"] = DESCRIPTIONS.get(k, "ragged")
+            r.create_dataset(k + "_offsets", data=offsets[k])
+        wall = r.create_dataset("wall_time", shape=(n,), dtype=np.float64)
+        wall.attrs["description"] = DESCRIPTIONS["wall_time"]
+        ev = r.create_dataset("events", shape=(n,), dtype=np.int64)
+        ev.attrs["description"] = DESCRIPTIONS["events"]
+        f.create_group("merged")
+        for i in mine:
+            j = row[i]
+            d = local[i]
+            for k in fixed:
+                dsets[k][j] = np.asarray(d[k])
+            for k in ragged:
+                a, b = offsets[k][j], offsets[k][j + 1]
+                if b > a:
+                    dsets[k][a:b] = np.asarray(d[k])
+            wall[j] = float(d["totals"][2])
+            ev[j] = int(d["counts"][0])
+    comm.Barrier()
+    if comm.Get_rank() == 0:
+        with h5py.File(path, "a") as f:
+            res = _read_realisations(f, path)
+            dicts = _dicts_from(res[0], res[1], len(indices))
+            del f["merged"]
+            _write_merged(f, dicts)
+    comm.Barrier()
+    return Path(path)
+
+
+# ---------------------------------------------------------------- reading
+def _read_realisations(f, path):
+    r = f["realisations"]
+    n = int(r["index"].shape[0])
+    stacked, ragged = {}, {}
+    for k in r:
+        if k.endswith("_offsets"):
+            continue
+        if k in _obs.RAGGED:
+            off = r[k + "_offsets"][()]
+            flat = r[k][()]
+            if off.shape != (n + 1,) or off[-1] != flat.size:
+                raise ResultsError(f"{path}: /realisations/{k}_offsets does not match /realisations/{k}")
+            ragged[k] = [flat[off[j]:off[j + 1]] for j in range(n)]
+        else:
+            a = r[k][()]
+            if a.ndim == 0 or a.shape[0] != n:
+                raise ResultsError(f"{path}: /realisations/{k} has shape {a.shape}, expected ({n}, ...)")
+            stacked[k] = a
+    return stacked, ragged
+
+
+def _dicts_from(stacked, ragged, n):
+    skip = {"index", "seed_entropy", "seed_state", "wall_time", "events"}
+    out = []
+    for j in range(n):
+        d = {k: v[j] for k, v in stacked.items() if k not in skip}
+        d.update({k: v[j] for k, v in ragged.items()})
+        out.append(d)
+    return out
+
+
+def read_results(path) -> dict:
+    """Read a results file into plain numpy arrays.
+
+    Returns ``{'path', 'scene' (Scene), 'scene_dict', 'attrs', 'realisations'
+    {name: (n_real, ...) array, including index, seed_entropy, wall_time,
+    events}, 'ragged' {name: [array per realisation]}, 'merged' {name: array},
+    'edges' {'S', 'T', 'x'}}``. Raises :class:`ResultsError` naming the file
+    and the problem when it is missing, truncated, corrupt or not ours.
+    """
+    import h5py
+    p = Path(path)
+    if not p.exists():
+        raise ResultsError(f"{p}: no such file")
+    if p.is_dir():
+        raise ResultsError(f"{p}: is a directory, not a results file")
+    try:
+        f = h5py.File(p, "r")
+    except OSError as exc:
+        raise ResultsError(f"{p}: not a readable HDF5 file (truncated, corrupt or another format): {exc}") from None
+    try:
+        with f:
+            attrs = {k: _plain(v) for k, v in f.attrs.items()}
+            fmt = attrs.get("format")
+            if fmt != FORMAT:
+                raise ResultsError(f"{p}: not an epm_mpi results file (root attribute format = {fmt!r}, "
+                                   f"expected {FORMAT!r})")
+            ver = attrs.get("format_version")
+            if not isinstance(ver, (int, np.integer)) or ver > FORMAT_VERSION or ver < 1:
+                raise ResultsError(f"{p}: results format_version {ver!r} not supported (this epm_mpi reads "
+                                   f"1..{FORMAT_VERSION})")
+            for grp in ("realisations", "merged", "edges", "scene"):
+                if grp not in f:
+                    raise ResultsError(f"{p}: group /{grp} is missing (incomplete file)")
+            if "index" not in f["realisations"]:
+                raise ResultsError(f"{p}: /realisations/index is missing (incomplete file)")
+            try:
+                scene = scene_from_toml(attrs.get("scene_toml", ""))
+            except (SceneError, ValueError) as exc:
+                raise ResultsError(f"{p}: the stored scene (attribute scene_toml) cannot be read: {exc}") from None
+            stacked, ragged = _read_realisations(f, p)
+            merged = {k: f["merged"][k][()] for k in f["merged"]}
+            edges = {k: f["edges"][k][()] for k in f["edges"]}
+    except ResultsError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as exc:
+        raise ResultsError(f"{p}: damaged results file ({type(exc).__name__}: {exc})") from None
+    for k in ("S", "T", "x"):
+        if k not in edges:
+            raise ResultsError(f"{p}: /edges/{k} is missing")
+    return {"path": str(p), "scene": scene, "scene_dict": scene.to_dict(), "attrs": attrs,
+            "realisations": stacked, "ragged": ragged, "merged": merged, "edges": edges}
+
+
+def _plain(v):
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.ndarray):
+        return [x.decode() if isinstance(x, bytes) else x for x in v.tolist()]
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+# ---------------------------------------------------------------- summary
+def _num(x):
+    if x is None:
+        return None
+    x = float(x)
+    return None if not math.isfinite(x) else x
+
+
+def _jsonable_scene(d):
+    return {s: {k: (_num(v) if isinstance(v, float) else v) for k, v in sec.items()} for s, sec in d.items()}
+
+
+def summarize(res: dict) -> dict:
+    """The summary of a results dict (from :func:`read_results`): JSON-ready (nan -> None)."""
+    scene: Scene = res["scene"]
+    m, e, real = res["merged"], res["edges"], res["realisations"]
+    n = int(real["index"].shape[0])
+    counts = m.get("counts", np.zeros(4, np.int64))
+    totals = m.get("totals", np.zeros(3))
+    out = {
+        "scene": _jsonable_scene(res["scene_dict"]),
+        "n_realisations": n,
+        "n_ranks": res["attrs"].get("n_ranks"),
+        "events": int(counts[0]),
+        "avalanches": int(counts[1]),
+        "kicks": int(counts[2]),
+        "loads": int(counts[3]),
+        "strain": _num(totals[0]),
+        "time": _num(totals[1]),
+        "wall_time": _num(np.sum(real["wall_time"])) if "wall_time" in real else None,
+        "flowing": int(np.sum(m["flowing"])) if "flowing" in m else 0,
+        "sigma_mean": None, "sigma_std": None, "mean_increment": None, "sigma_onset_mean": None,
+        "mean_S": None,
+        "sigma_drift": _num(m["sigma_drift"][0]) if "sigma_drift" in m else None,
+    }
+    N = scene.N
+    if "signal_blocks" in m:
+        st = _obs.signal_stats(m["signal_blocks"])
+        for k in ("sigma_mean", "sigma_std", "mean_increment", "sigma_onset_mean"):
+            out[k] = _num(st[k])
+        out["mean_drop"] = _num(st["mean_drop"])
+        b = m["signal_blocks"].sum(axis=0)
+        if b[0] > 0:
+            out["mean_S"] = _num(N * b[1] / b[0])
+        blocks = m["signal_blocks"]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out["sigma_blocks"] = [_num(v) for v in blocks[:, 2] / blocks[:, 1]]
+    elif "aval_S" in m and m["aval_S"].size:
+        out["mean_S"] = _num(np.mean(m["aval_S"]))
+    elif counts[1] > 0:
+        # S sums dgamma over an avalanche: recorded strain * N / avalanches
+        out["mean_S"] = _num(np.sum(real["totals"][:, 0]) * N / counts[1])
+    if "flow_windows" in m:
+        fw = m["flow_windows"]
+        t, dg, isd = fw[:, 0], fw[:, 1], fw[:, 2]
+        ok = t > 0
+        sig = np.where(ok, isd / np.where(ok, t, 1), np.nan)
+        rate = np.where(ok, dg / np.where(ok, t, 1), np.nan)
+        out["flow"] = {"sigma": [_num(v) for v in sig], "rate": [_num(v) for v in rate]}
+        if out["sigma_mean"] is None and t.sum() > 0:
+            out["sigma_mean"] = _num(isd.sum() / t.sum())
+            # spread of the time-averaged stress over realisations and windows
+            rw = real["flow_windows"]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                s_rw = (rw[..., 2] / rw[..., 0]).ravel()
+            s_rw = s_rw[np.isfinite(s_rw)]
+            out["sigma_std"] = _num(np.std(s_rw)) if s_rw.size > 1 else None
+        out["strain_rate"] = _num(dg.sum() / t.sum()) if t.sum() > 0 else None
+    for name, key, ek in (("S_hist", "S_counts", "S"), ("T_hist", "T_counts", "T"), ("px", "px_counts", "x")):
+        if key in m:
+            out[name] = {"edges": [float(v) for v in e[ek]],
+                         "density": [float(v) for v in _obs.density(m[key], e[ek])],
+                         "underflow": int(m[key][0]), "overflow": int(m[key][-1])}
+    return out

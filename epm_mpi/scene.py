@@ -238,7 +238,7 @@ def scene_from_dict(d: dict, overrides: list[str] | tuple = ()) -> Scene:
     kwargs = {}
     for sname, sec in d.items():
         if sname not in SECTIONS:
-            raise SceneError(sname, "...", f"unknown section; sections are {', '.join(SECTIONS)}")
+            raise SceneError(sname, sec, f"unknown section; sections are {', '.join(SECTIONS)}")
         if not isinstance(sec, dict):
             raise SceneError(sname, sec, "must be a table of settings")
         cls = SECTIONS[sname]

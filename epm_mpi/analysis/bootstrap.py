@@ -1,0 +1,163 @@
+"""Bootstrap over independent realisations.
+
+Every file (one L, one protocol) holds ``n`` independent realisations. A
+bootstrap replicate draws, for every file an estimator uses, ``n`` of its
+realisations with replacement (a stratified bootstrap: each file keeps its
+size), and recomputes the whole estimate, fit and all, from the resampled
+sums. The interval is the percentile interval of the replicates at the
+requested confidence level.
+
+A single :class:`Resampler` holds the resample indices of every file, keyed
+by the file's label: replicate ``r`` is one resample of the *whole data set*,
+shared by all estimators. Derived quantities (scaling-relation predictions
+from theta, d_f and z) are therefore computed replicate by replicate and keep
+the correlations between estimates that use the same files.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+import zlib
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .common import MIN_REALISATIONS, AnalysisError, check_realisations
+
+#: Exceptions that make one replicate fail (the replicate is dropped and counted) rather than the estimate.
+_REPLICATE_ERRORS = (AnalysisError, FloatingPointError, ZeroDivisionError, RuntimeError, np.linalg.LinAlgError)
+
+
+@dataclass
+class Estimate:
+    """One number of the table: value, bootstrap interval, and how it was obtained."""
+
+    name: str                 # e.g. "tau", "theta", "d_f"
+    value: float
+    lo: float
+    hi: float
+    confidence: float
+    n_resamples: int
+    n_failed: int = 0
+    method: str = ""
+    window: dict = field(default_factory=dict)   # {"S": [lo, hi]} etc.: the window actually used
+    source: str = ""          # which files / sizes
+    n_real: str = ""          # realisations used, e.g. "8" or "4,4,4"
+    extra: dict = field(default_factory=dict)    # auxiliary fitted parameters (for plots / JSON)
+    replicates: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def err(self) -> float:
+        """Half-width of the interval (a symmetric summary for the text table)."""
+        return 0.5 * (self.hi - self.lo)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "value": _num(self.value), "ci": [_num(self.lo), _num(self.hi)],
+                "confidence": self.confidence, "n_resamples": self.n_resamples, "n_failed": self.n_failed,
+                "method": self.method, "window": self.window, "source": self.source, "n_real": self.n_real,
+                "extra": {k: _jsonable(v) for k, v in self.extra.items()}}
+
+
+def _num(v):
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _jsonable(v):
+    if isinstance(v, np.ndarray):
+        return [_jsonable(x) for x in v.tolist()]
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (float, np.floating)):
+        return _num(v)
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    return v
+
+
+class Resampler:
+    """Resample indices of realisations, per file, shared by all estimators.
+
+    ``n_resamples`` replicates at ``confidence`` (e.g. 0.95); ``seed`` makes them
+    reproducible. Indices for a file depend only on (seed, file key, n)."""
+
+    def __init__(self, n_resamples: int = 500, confidence: float = 0.95, seed: int = 0,
+                 min_realisations: int = MIN_REALISATIONS, max_failed: float = 0.2):
+        if int(n_resamples) < 10:
+            raise AnalysisError(f"n_resamples = {n_resamples}: need at least 10 bootstrap replicates")
+        if not 0 < confidence < 1:
+            raise AnalysisError(f"confidence = {confidence}: a confidence level must lie in (0, 1)")
+        self.n_resamples = int(n_resamples)
+        self.confidence = float(confidence)
+        self.seed = int(seed)
+        self.min_realisations = int(min_realisations)
+        self.max_failed = float(max_failed)
+        self._cache: dict = {}
+
+    def indices(self, key: str, n: int) -> np.ndarray:
+        """(n_resamples, n) realisation indices for file ``key`` with ``n`` realisations."""
+        ck = (key, n)
+        if ck not in self._cache:
+            rng = np.random.default_rng([self.seed, zlib.crc32(str(key).encode()), n])
+            self._cache[ck] = rng.integers(0, n, size=(self.n_resamples, n))
+        return self._cache[ck]
+
+    def interval(self, reps: np.ndarray) -> tuple[float, float]:
+        a = (1 - self.confidence) / 2
+        return float(np.quantile(reps, a)), float(np.quantile(reps, 1 - a))
+
+    def run(self, name: str, stat: Callable[[list], float | Sequence[float]],
+            groups: Sequence[tuple[str, int]], **info) -> Estimate | list[Estimate]:
+        """Bootstrap ``stat(list_of_index_arrays)`` over ``groups`` = [(file key, n_real), ...].
+
+        ``stat`` returns one number, or a tuple of numbers when ``name`` is a
+        tuple of names (several estimates from one fit, sharing replicates).
+        Replicates whose fit fails are dropped and counted; more than
+        ``max_failed`` of them failing raises AnalysisError."""
+        if not groups:
+            raise AnalysisError(f"{name}: no data")
+        for key, n in groups:
+            check_realisations(n, f"{name} from {key}", self.min_realisations)
+        names = (name,) if isinstance(name, str) else tuple(name)
+        full = [np.arange(n) for _, n in groups]
+        value = np.atleast_1d(np.asarray(stat(full), dtype=float))
+        if value.size != len(names):
+            raise AnalysisError(f"internal: statistic returned {value.size} values for {names}")
+        idx = [self.indices(k, n) for k, n in groups]
+        reps = np.full((self.n_resamples, len(names)), np.nan)
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore")
+            for r in range(self.n_resamples):
+                try:
+                    reps[r] = stat([i[r] for i in idx])
+                except _REPLICATE_ERRORS:
+                    pass
+        out = []
+        for j, nm in enumerate(names):
+            rj = reps[:, j]
+            ok = np.isfinite(rj)
+            n_failed = int((~ok).sum())
+            if n_failed > self.max_failed * self.n_resamples:
+                raise AnalysisError(f"{nm}: the fit failed on {n_failed} of {self.n_resamples} bootstrap "
+                                    f"replicates (too few data in the window for a stable estimate)")
+            lo, hi = self.interval(rj[ok])
+            out.append(Estimate(name=nm, value=float(value[j]), lo=lo, hi=hi, confidence=self.confidence,
+                                n_resamples=self.n_resamples, n_failed=n_failed,
+                                n_real=",".join(str(n) for _, n in groups), replicates=rj, **info))
+        return out[0] if isinstance(name, str) else out
+
+    def derived(self, name: str, func: Callable[..., float], inputs: Sequence[Estimate], **info) -> Estimate:
+        """An estimate computed from others, replicate by replicate (keeps their correlations)."""
+        value = float(func(*[e.value for e in inputs]))
+        with np.errstate(all="ignore"):
+            reps = np.asarray(func(*[e.replicates for e in inputs]), dtype=float)
+        ok = np.isfinite(reps)
+        if ok.sum() < 0.5 * reps.size:
+            raise AnalysisError(f"{name}: undefined on most bootstrap replicates of its inputs")
+        lo, hi = self.interval(reps[ok])
+        return Estimate(name=name, value=value, lo=lo, hi=hi, confidence=self.confidence,
+                        n_resamples=self.n_resamples, n_failed=int((~ok).sum()), replicates=reps,
+                        source=", ".join(e.name for e in inputs), **info)

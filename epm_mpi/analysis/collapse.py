@@ -1,0 +1,225 @@
+"""Finite-size scaling: collapses of rho(S, L), rho(T, L); nu and Sigma_c; beta; scaling relations.
+
+Collapse of a size distribution (S, or T with z in place of d_f):
+rho(S, L) = S^-tau f(S / L^d_f), i.e. L^(d_f tau) rho(S, L) = g(S / L^d_f).
+Each histogram gives points (X, Y) = (log(S/L^d_f), log rho + d_f tau log L)
+with error 1/sqrt(count) on Y (Poisson, relative). The quality of a trial
+(d_f, tau) is the mean, over every ordered pair of curves (i, j) and every
+point of j inside the X-range of i, of (Y_j - Y_i(X_j))^2 / (var_j + var_i),
+with Y_i interpolated linearly in (X, Y) between neighbouring points of i
+(a chi^2 per overlapping point: about 1 for a collapse within errors).
+It is minimised with Nelder-Mead from the best point of a coarse grid.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.optimize import minimize
+
+from .bootstrap import Estimate, Resampler
+from .common import AnalysisError, Window, geometric_centres
+from .fits import fit_loglog
+
+MIN_COUNT = 5          # bins with fewer counts are left out of a collapse
+MIN_OVERLAP = 5        # overlapping points needed for a quality value
+_BAD = 1e6
+
+
+# --- collapse of size distributions ----------------------------------------------------------
+
+def _edges_list(edges, n: int, what: str) -> list[np.ndarray]:
+    """One edge array per L (the S edges of a scene depend on N)."""
+    if isinstance(edges, np.ndarray) and edges.ndim == 1:
+        return [edges] * n
+    edges = [np.asarray(e, float) for e in edges]
+    if len(edges) != n:
+        raise AnalysisError(f"collapse of rho({what}): {len(edges)} edge arrays for {n} histograms")
+    return edges
+
+
+def _curves(hists: list[np.ndarray], edges, window: Window, min_count: int):
+    """Per L: (log centre, log density, variance of log density) over usable bins."""
+    lo = -np.inf if window.lo is None else window.lo
+    hi = np.inf if window.hi is None else window.hi
+    out = []
+    for h, e in zip(hists, _edges_list(edges, len(hists), "")):
+        centres = geometric_centres(e)
+        widths = np.diff(e)
+        h = np.asarray(h, float)
+        if h.size != e.size + 1:
+            raise AnalysisError(f"histogram with {h.size} entries does not match {e.size} edges "
+                                f"(+ underflow and overflow)")
+        tot = h.sum()
+        if tot <= 0:
+            out.append(None)
+            continue
+        c = h[1:-1]
+        ok = (c >= min_count) & (centres >= lo) & (centres <= hi)
+        out.append((np.log(centres[ok]), np.log(c[ok] / (tot * widths[ok])), 1.0 / c[ok]))
+    return out
+
+
+def collapse_quality(curves, logL: np.ndarray, d_f: float, tau: float) -> float:
+    """Mean chi^2 per overlapping point of the collapse at (d_f, tau) (see module doc)."""
+    sc = []
+    for (x, y, v), lL in zip(curves, logL):
+        sc.append((x - d_f * lL, y + d_f * tau * lL, v))
+    total, npts = 0.0, 0
+    for i, (xi, yi, vi) in enumerate(sc):
+        if xi.size < 2:
+            continue
+        for j, (xj, yj, vj) in enumerate(sc):
+            if i == j:
+                continue
+            m = (xj >= xi[0]) & (xj <= xi[-1])
+            if not m.any():
+                continue
+            yint = np.interp(xj[m], xi, yi)
+            vint = np.interp(xj[m], xi, vi)
+            total += float(np.sum((yj[m] - yint) ** 2 / (vj[m] + vint)))
+            npts += int(m.sum())
+    if npts < MIN_OVERLAP:
+        return _BAD
+    return total / npts
+
+
+def fit_collapse(hists: list[np.ndarray], edges, Ls, window: Window = Window(),
+                 min_count: int = MIN_COUNT, tau: float | None = None, start: tuple | None = None,
+                 d_range: tuple = (0.3, 4.0), tau_range: tuple = (0.8, 3.0), what: str = "S") -> dict:
+    """Best (d_f, tau) collapsing the summed histograms ``hists`` (one per L, with under/overflow).
+
+    ``edges``: one array shared by all L, or a list with one array per L.
+    ``tau`` fixed: only d_f is fitted. ``start``: skip the grid and start Nelder-Mead there."""
+    Ls = np.asarray(Ls, float)
+    if len(hists) != Ls.size:
+        raise AnalysisError(f"collapse of rho({what}): {len(hists)} histograms for {Ls.size} sizes")
+    if np.unique(Ls).size < 2:
+        raise AnalysisError(f"collapse of rho({what}, L) needs at least 2 distinct L, got L = "
+                            f"{sorted(set(int(v) for v in Ls))}")
+    curves = _curves(hists, edges, window, min_count)
+    for c, L in zip(curves, Ls):
+        if c is None:
+            raise AnalysisError(f"collapse of rho({what}, L): the histogram at L = {int(L)} is empty")
+        if c[0].size < 2:
+            raise AnalysisError(f"collapse of rho({what}, L): at L = {int(L)} fewer than 2 bins have >= "
+                                f"{min_count} counts inside the window {window}")
+    logL = np.log(Ls)
+    if tau is None:
+        f = lambda p: collapse_quality(curves, logL, p[0], p[1])  # noqa: E731
+        if start is None:
+            grid = [(a, t) for a in np.linspace(*d_range, 38) for t in np.linspace(*tau_range, 23)]
+            start = min(grid, key=f)
+        r = minimize(f, np.asarray(start, float), method="Nelder-Mead",
+                     options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 2000})
+        d_f, tau_f = map(float, r.x)
+    else:
+        f = lambda p: collapse_quality(curves, logL, p[0], tau)  # noqa: E731
+        if start is None:
+            start = (min(np.linspace(*d_range, 75), key=lambda a: f((a,))),)
+        r = minimize(f, np.asarray(start[:1], float), method="Nelder-Mead",
+                     options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 2000})
+        d_f, tau_f = float(r.x[0]), float(tau)
+    q = float(r.fun)
+    if q >= _BAD:
+        raise AnalysisError(f"collapse of rho({what}, L): the curves of different L do not overlap for any "
+                            f"trial exponent (fewer than {MIN_OVERLAP} overlapping points)")
+    return {"exponent": d_f, "tau": tau_f, "quality": q,
+            "window": [window.lo, window.hi], "min_count": min_count}
+
+
+def collapse_estimate(hists: list[np.ndarray], edges, Ls, resampler: Resampler, keys: list[str],
+                      window: Window = Window(), min_count: int = MIN_COUNT, tau: float | None = None,
+                      what: str = "S", names: tuple = ("d_f", "tau_collapse")) -> list[Estimate]:
+    """Bootstrapped collapse of per-realisation histograms ``hists`` (list over L of (n_real, bins))."""
+    hists = [np.asarray(h, float) for h in hists]
+    point = fit_collapse([h.sum(axis=0) for h in hists], edges, Ls, window, min_count, tau, what=what)
+    start = (point["exponent"], point["tau"])
+
+    def stat(idx):
+        p = fit_collapse([h[i].sum(axis=0) for h, i in zip(hists, idx)], edges, Ls, window, min_count, tau,
+                         start=start, what=what)
+        return p["exponent"], p["tau"]
+
+    sym = "d_f" if what == "S" else "z"
+    ests = resampler.run(names, stat, list(zip(keys, [h.shape[0] for h in hists])),
+                         method=f"collapse L^({sym} tau) rho({what},L) vs {what}/L^{sym}, "
+                                f"min chi2/pt = {point['quality']:.3g}" + ("" if tau is None else ", tau fixed"),
+                         window={what: [window.lo, window.hi], "min_count": min_count},
+                         source="L = " + ",".join(str(int(v)) for v in Ls))
+    for e in ests:
+        e.extra["quality"] = point["quality"]
+    return ests
+
+
+# --- nu and Sigma_c from the extremal stress signal ------------------------------------------
+
+def fit_nu_sigma_c(Ls, sigma_mean, sigma_std) -> dict:
+    """nu from deltaSigma(L) ~ L^(-1/nu); Sigma_c as the intercept of <Sigma>(L) against deltaSigma(L)."""
+    Ls, m, s = (np.asarray(v, float) for v in (Ls, sigma_mean, sigma_std))
+    slope, icpt = fit_loglog(Ls, s)
+    if slope >= 0:
+        raise AnalysisError(f"nu: deltaSigma(L) does not decrease with L (log-log slope {slope:.3g})")
+    b, a = np.polyfit(s, m, 1)
+    return {"nu": -1.0 / slope, "sigma_c": float(a), "k": float(b), "amp": math.exp(icpt)}
+
+
+# --- beta from the flow curve -----------------------------------------------------------------
+
+def fit_herschel_bulkley(sigma, rate, sigma_c: float | None, window: Window = Window()) -> dict:
+    """gamma_dot = A (Sigma - Sigma_c)^beta by least squares in log-log.
+
+    ``sigma_c`` None: fitted too (3 parameters, needs >= 4 points). ``window`` on Sigma - Sigma_c."""
+    sigma, rate = np.asarray(sigma, float), np.asarray(rate, float)
+    if sigma_c is not None:
+        dx = sigma - sigma_c
+        ok = (dx > 0) & (rate > 0) & np.isfinite(rate)
+        if window.lo is not None:
+            ok &= dx >= window.lo
+        if window.hi is not None:
+            ok &= dx <= window.hi
+        if ok.sum() < 2:
+            raise AnalysisError(f"beta: {int(ok.sum())} flow-curve point(s) with Sigma - Sigma_c in "
+                                f"{window} and Sigma > Sigma_c = {sigma_c:.4g} (need 2); points at Sigma = "
+                                f"{np.round(sigma, 4).tolist()}")
+        beta, la = np.polyfit(np.log(dx[ok]), np.log(rate[ok]), 1)
+        return {"beta": float(beta), "A": math.exp(la), "sigma_c": float(sigma_c), "n": int(ok.sum())}
+    ok = (rate > 0) & np.isfinite(rate)
+    if ok.sum() < 4:
+        raise AnalysisError(f"beta with Sigma_c free: {int(ok.sum())} flowing points, need at least 4")
+    s, r = sigma[ok], rate[ok]
+
+    def cost(p):
+        sc, beta, la = p
+        dx = s - sc
+        if np.any(dx <= 0):
+            return 1e10 + float(np.sum(np.maximum(-dx, 0)))
+        return float(np.sum((np.log(r) - la - beta * np.log(dx)) ** 2))
+
+    best = None
+    for frac in (0.5, 0.9, 0.99):
+        sc0 = s.min() - (1 - frac) * (s.max() - s.min()) - 1e-3
+        b0, la0 = np.polyfit(np.log(s - sc0), np.log(r), 1)
+        res = minimize(cost, [sc0, b0, la0], method="Nelder-Mead", options={"xatol": 1e-8, "fatol": 1e-12,
+                                                                            "maxiter": 4000})
+        if best is None or res.fun < best.fun:
+            best = res
+    sc, beta, la = map(float, best.x)
+    return {"beta": beta, "A": math.exp(la), "sigma_c": sc, "n": int(ok.sum())}
+
+
+# --- scaling relations ------------------------------------------------------------------------
+
+def tau_prediction(theta, d_f, d):
+    """tau = 2 - theta/(theta+1) d/d_f."""
+    return 2.0 - theta / (theta + 1.0) * d / d_f
+
+
+def beta_prediction(z, d_f, d):
+    """beta = 1 + z/(d - d_f)."""
+    return 1.0 + z / (d - d_f)
+
+
+def nu_prediction(d_f, d):
+    """nu = 1/(d - d_f)."""
+    return 1.0 / (d - d_f)

@@ -1,0 +1,145 @@
+"""Argument handling of ``python -m epm_mpi fit`` and ``python -m epm_mpi plot``."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .common import MIN_REALISATIONS, AnalysisError, parse_window
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # raise instead of exiting, so *_main return an exit code
+        raise AnalysisError(f"{self.prog}: {message}")
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    from .pipeline import WINDOW_NAMES
+    p.add_argument("files", nargs="+", metavar="FILE.h5", help="result files (several L and protocols)")
+    p.add_argument("--window", action="append", default=[], metavar="NAME=LO:HI",
+                   help="fit window, repeatable; either bound may be empty. NAME is one of: " +
+                   "; ".join(f"{k}: {v}" for k, v in WINDOW_NAMES.items()))
+    p.add_argument("--n-resamples", type=int, default=500, help="bootstrap replicates (default 500)")
+    p.add_argument("--confidence", type=float, default=0.95, help="confidence level of the intervals (default 0.95)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap resampling (default 0)")
+    p.add_argument("--min-realisations", type=int, default=MIN_REALISATIONS,
+                   help=f"fewest realisations per file to bootstrap over (default {MIN_REALISATIONS})")
+    p.add_argument("--sigma-c", type=float, default=None,
+                   help="Sigma_c for the Herschel-Bulkley fit (default: the extremal extrapolation if "
+                        "extremal files are given, else fitted with beta)")
+    p.add_argument("--px-form", choices=("power", "offset", "both"), default="both",
+                   help="P(x) model: x^theta, P0 + c x^theta, or both (default)")
+    p.add_argument("--theta-from", choices=("auto", "px", "increment"), default="auto",
+                   help="theta used in the tau scaling relation (auto: P(x) at the largest L, else <DeltaSigma>(L))")
+    p.add_argument("--z-max", type=float, default=3.0,
+                   help="stationarity: warn when a trend across strain blocks exceeds this many errors (default 3)")
+
+
+def _setup(args):
+    from .bootstrap import Resampler
+    from .pipeline import WINDOW_NAMES, Options
+    windows = {}
+    for w in args.window:
+        name, win = parse_window(w)
+        if name not in WINDOW_NAMES:
+            raise AnalysisError(f"--window {w!r}: unknown window {name!r}; windows are {', '.join(WINDOW_NAMES)}")
+        windows[name] = win
+    forms = ("offset", "power") if args.px_form == "both" else (args.px_form,)
+    opt = Options(windows=windows, px_forms=forms, sigma_c=args.sigma_c, theta_from=args.theta_from,
+                  z_max=args.z_max)
+    rs = Resampler(args.n_resamples, args.confidence, args.seed, args.min_realisations)
+    return opt, rs
+
+
+def _read(paths):
+    from .. import store  # lazily: the analysis does not need the store to be importable
+    out = []
+    for p in paths:
+        try:
+            out.append(store.read_results(p))
+        except store.ResultsError as exc:
+            raise AnalysisError(f"{p}: {exc}") from None
+    return out
+
+
+def _write(text: str, dest: str) -> None:
+    if dest == "-":
+        sys.stdout.write(text)
+    else:
+        with open(dest, "w") as fh:
+            fh.write(text)
+
+
+def fit_main(argv: list[str]) -> int:
+    """``fit FILE.h5 [...] [--json [PATH]] [--markdown [PATH]] [--window NAME=LO:HI ...]``.
+
+    Prints the table (stdout); ``--json`` / ``--markdown`` print (or write to
+    PATH) those formats instead of / besides the text table. Exit status: 0 if
+    every applicable estimate was computed, 1 if some failed (reasons printed),
+    2 for bad arguments or unreadable files."""
+    p = _Parser(prog="epm_mpi fit", description="Critical exponents with bootstrap intervals from result files.")
+    _common(p)
+    p.add_argument("--json", nargs="?", const="-", default=None, metavar="PATH",
+                   help="JSON output (to stdout, or to PATH)")
+    p.add_argument("--markdown", nargs="?", const="-", default=None, metavar="PATH",
+                   help="Markdown table (to stdout, or to PATH)")
+    try:
+        args = p.parse_args(argv)
+        opt, rs = _setup(args)
+        results = _read(args.files)
+    except AnalysisError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    from .pipeline import analyse
+    from .table import format_text, to_json, to_markdown
+    try:
+        report = analyse(results, opt, rs)
+    except AnalysisError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    to_stdout = [d for d in (args.json, args.markdown) if d == "-"]
+    if not to_stdout:
+        sys.stdout.write(format_text(report))
+    if args.json is not None:
+        _write(to_json(report) + "\n", args.json)
+    if args.markdown is not None:
+        _write(to_markdown(report), args.markdown)
+    for w in report.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    for e in report.errors:
+        print(f"error: {e}", file=sys.stderr)
+    if not report.rows:
+        return 1
+    return 1 if report.errors else 0
+
+
+def plot_main(argv: list[str]) -> int:
+    """``plot FILE.h5 [...] -o DIR``: PNG figures (names printed, one a line)."""
+    p = _Parser(prog="epm_mpi plot", description="Figures (PNG) from result files.")
+    _common(p)
+    p.add_argument("-o", "--output", required=True, metavar="DIR", help="directory for the PNG files")
+    try:
+        args = p.parse_args(argv)
+        opt, rs = _setup(args)
+        results = _read(args.files)
+    except AnalysisError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    from .pipeline import analyse
+    from .plots import plot_all
+    try:
+        report = analyse(results, opt, rs)
+        paths = plot_all(results, report, args.output)
+    except AnalysisError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"error: cannot write figures to {args.output}: {exc}", file=sys.stderr)
+        return 2
+    for w in report.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    for path in paths:
+        print(path)
+    if not paths:
+        print("error: nothing to plot in these files", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,337 @@
+"""From a list of results dicts to every estimate of the table (what ``fit`` and ``plot`` run).
+
+Files are classified by protocol and size:
+
+* extremal files (one per L and d): <Sigma>(L), deltaSigma(L), <DeltaSigma>(L)
+  per file; nu and Sigma_c; theta from <DeltaSigma>(L); d_f and z from the
+  collapses of S_counts and T_counts;
+* fixed-stress files: tau (raw ``aval_S`` samples if recorded, else the S
+  histogram) and theta from P(x), per file;
+* files with ``flow_windows``: one flow-curve point (Sigma, gamma_dot) each;
+  beta from the Herschel-Bulkley fit at the largest L, given Sigma_c.
+
+An estimator whose data are absent is *skipped* (listed, not an error); one
+whose data are present but unusable (window outside the data, too few
+realisations, ...) is listed under *errors* with the reason.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..observables import FLOW_FIELDS, signal_stats
+from . import collapse as col
+from . import fits
+from .bootstrap import Estimate, Resampler
+from .common import AnalysisError, NotApplicable, Window, label, n_realisations, need, need_ragged
+from .stationarity import stationarity_warnings
+
+WINDOW_NAMES = {
+    "S": "avalanche sizes [S_min, S_max] of the tau fit (default [1, L])",
+    "x": "x range of the P(x) fits (default [1/N, 0.1])",
+    "Scollapse": "S range used in the rho(S, L) collapse (default [1, inf))",
+    "Tcollapse": "T range used in the rho(T, L) collapse (default [1, inf))",
+    "L": "sizes used in the fits against L (nu, Sigma_c, theta from <DeltaSigma>) (default all)",
+    "flow": "Sigma - Sigma_c range of the Herschel-Bulkley fit (default all Sigma > Sigma_c)",
+}
+_FT = FLOW_FIELDS.index("time")
+_FG = FLOW_FIELDS.index("dgamma")
+_FI = FLOW_FIELDS.index("int_sigma_dt")
+
+
+@dataclass
+class Options:
+    windows: dict = field(default_factory=dict)       # name -> Window
+    px_forms: tuple = ("offset", "power")
+    sigma_c: float | None = None                     # given Sigma_c for beta (None: from extremal, else free)
+    theta_from: str = "auto"                         # auto | px | increment (for the tau prediction)
+    z_max: float = 3.0                               # stationarity threshold (sigma)
+
+    def window(self, name: str) -> Window:
+        return self.windows.get(name, Window())
+
+
+@dataclass
+class Report:
+    rows: list = field(default_factory=list)          # Estimate
+    predictions: list = field(default_factory=list)   # (relation, predicted Estimate, measured Estimate | None)
+    warnings: list = field(default_factory=list)
+    skipped: list = field(default_factory=list)
+    errors: list = field(default_factory=list)
+    files: list = field(default_factory=list)
+    data: dict = field(default_factory=dict)          # what the plots need
+
+    def get(self, name: str, source_contains: str = "") -> Estimate | None:
+        for e in self.rows:
+            if e.name == name and source_contains in e.source:
+                return e
+        return None
+
+
+def _describe(res: dict) -> dict:
+    sc = res["scene"]
+    return {"path": label(res), "kind": sc.protocol.kind, "d": sc.lattice.d, "L": sc.lattice.L,
+            "sigma": sc.protocol.sigma if sc.protocol.kind == "fixed_stress" else None,
+            "n_real": n_realisations(res), "record": list(sc.record), "kernel": sc.model.kernel}
+
+
+def _try(report: Report, what: str, fn):
+    try:
+        return fn()
+    except NotApplicable as exc:
+        report.skipped.append(f"{what}: {exc}")
+    except AnalysisError as exc:
+        report.errors.append(f"{what}: {exc}")
+    return None
+
+
+def _sig_stats(sb: np.ndarray, idx) -> dict:
+    blocks = sb[idx].reshape(-1, sb.shape[-1])
+    st = signal_stats(blocks)
+    if not math.isfinite(st["sigma_mean"]):
+        raise AnalysisError("no avalanche in the recorded stress signal")
+    return st
+
+
+def _flow_point(fw: np.ndarray, idx) -> tuple[float, float]:
+    t = fw[idx].reshape(-1, fw.shape[-1]).sum(axis=0)
+    if t[_FT] <= 0:
+        raise AnalysisError("no recorded time in the flow windows")
+    return t[_FI] / t[_FT], t[_FG] / t[_FT]
+
+
+def analyse(results: list[dict], options: Options | None = None, resampler: Resampler | None = None) -> Report:
+    opt = options or Options()
+    rs = resampler or Resampler()
+    rep = Report()
+    if not results:
+        raise AnalysisError("no result files given")
+    for res in results:
+        rep.files.append(_describe(res))
+        rep.warnings.extend(stationarity_warnings(res, opt.z_max))
+
+    ext = [r for r in results if r["scene"].protocol.kind == "extremal"]
+    fxs = [r for r in results if r["scene"].protocol.kind == "fixed_stress"]
+    flows = [r for r in results if "flow_windows" in r.get("realisations", {})]
+    # --- extremal: per-L signal statistics ---
+    dims = sorted({r["scene"].lattice.d for r in ext})
+    if len(dims) > 1:
+        rep.errors.append(f"extremal files mix d = {dims}: pass files of one dimension per fit")
+        ext = [r for r in ext if r["scene"].lattice.d == dims[0]]
+    seen = {}
+    for r in ext:
+        L = r["scene"].lattice.L
+        if L in seen:
+            rep.errors.append(f"two extremal files at L = {L} ({seen[L]} and {label(r)}): the second is ignored")
+        else:
+            seen[L] = label(r)
+    ext = sorted([r for r in ext if seen.get(r["scene"].lattice.L) == label(r)], key=lambda r: r["scene"].lattice.L)
+    Lwin = opt.window("L")
+    ext_fit = [r for r in ext if (Lwin.lo is None or r["scene"].lattice.L >= Lwin.lo)
+               and (Lwin.hi is None or r["scene"].lattice.L <= Lwin.hi)]
+    sig = {}
+    for r in ext:
+        L = r["scene"].lattice.L
+
+        def per_file(r=r, L=L):
+            sb = need(r, "signal_blocks", "the extremal stress signal")
+            sig[label(r)] = sb
+            return rs.run(("<Sigma>", "deltaSigma", "<DeltaSigma>"),
+                          lambda idx: [_sig_stats(sb, idx[0])[k] for k in
+                                       ("sigma_mean", "sigma_std", "mean_increment")],
+                          [(label(r), sb.shape[0])], method="extremal stress signal, strain-weighted",
+                          source=f"extremal L={L}")
+        out = _try(rep, f"stress signal of {label(r)}", per_file)
+        if out:
+            for e in out:
+                e.extra["L"] = L
+            rep.rows.extend(out)
+    d = dims[0] if dims else None
+    est = {}
+    fit_files = [r for r in ext_fit if label(r) in sig]
+    if len(fit_files) >= 1 and d is not None:
+        Ls = np.array([r["scene"].lattice.L for r in fit_files], float)
+        sbs = [sig[label(r)] for r in fit_files]
+        keys = [label(r) for r in fit_files]
+        groups = list(zip(keys, [s.shape[0] for s in sbs]))
+
+        def nu_sc(idx):
+            st = [_sig_stats(s, i) for s, i in zip(sbs, idx)]
+            f = col.fit_nu_sigma_c(Ls, [x["sigma_mean"] for x in st], [x["sigma_std"] for x in st])
+            return f["nu"], f["sigma_c"]
+
+        def run_nu():
+            if np.unique(Ls).size < 2:
+                raise NotApplicable(f"extremal files at one size only (L = {sorted(set(Ls.astype(int).tolist()))}); "
+                                    f"nu and Sigma_c need at least 2")
+            return rs.run(("nu", "Sigma_c"), nu_sc, groups,
+                          method="deltaSigma ~ L^(-1/nu); <Sigma> = Sigma_c + k deltaSigma (linear extrapolation)",
+                          window={"L": [float(Ls.min()), float(Ls.max())]},
+                          source="extremal, L = " + ",".join(str(int(v)) for v in Ls))
+        out = _try(rep, "nu and Sigma_c", run_nu)
+        if out:
+            est["nu"], est["Sigma_c"] = out
+            rep.rows.extend(out)
+
+        def run_theta_inc():
+            if np.unique(Ls).size < 2:
+                raise NotApplicable("theta from <DeltaSigma>(L) needs extremal files at 2 or more sizes")
+            return fits.theta_increment_estimate(list(Ls), [fits.increment_sums(s) for s in sbs], d, rs, keys)
+        e = _try(rep, "theta from <DeltaSigma>(L)", run_theta_inc)
+        if e:
+            e.name = "theta"
+            e.extra["from"] = "increment"
+            est["theta_inc"] = e
+            rep.rows.append(e)
+        rep.data["extremal"] = {"L": Ls, "files": keys}
+
+    # --- collapses ---
+    for what, key, names, wname in (("S", "S_counts", ("d_f", "tau (collapse)"), "Scollapse"),
+                                    ("T", "T_counts", ("z", "tau_T (collapse)"), "Tcollapse")):
+        def run_col(what=what, key=key, names=names, wname=wname):
+            hs = [need(r, key, f"the rho({what}, L) collapse") for r in ext]
+            Ls_ = [r["scene"].lattice.L for r in ext]
+            if len(set(Ls_)) < 2:
+                raise NotApplicable(f"rho({what}, L) collapse needs extremal files at 2 or more sizes, got L = {Ls_}")
+            w = opt.window(wname).resolve(1.0, None) if opt.window(wname).lo is None else opt.window(wname)
+            return col.collapse_estimate(hs, [r["edges"][what] for r in ext], Ls_, rs, [label(r) for r in ext], window=w,
+                                         what=what, names=names)
+        out = _try(rep, f"collapse of rho({what}, L)", run_col)
+        if out:
+            est[names[0]] = out[0]
+            est[names[0] + "_tau"] = out[1]
+            rep.rows.extend(out)
+
+    # --- fixed stress: tau, theta from P(x) ---
+    for r in sorted(fxs, key=lambda r: (r["scene"].lattice.L, r["scene"].protocol.sigma)):
+        sc = r["scene"]
+        src = f"fixed_stress L={sc.lattice.L} Sigma={sc.protocol.sigma:g}"
+        key = label(r)
+        wS = opt.window("S").resolve(1.0, float(sc.lattice.L))
+
+        def run_tau(r=r, src=src, key=key, wS=wS):
+            if "aval_S" in r.get("ragged", {}):
+                return fits.tau_samples_estimate(need_ragged(r, "aval_S", "tau"), wS, rs, key, source=src)
+            return fits.tau_binned_estimate(need(r, "S_counts", "tau"), r["edges"]["S"], wS, rs, key, source=src)
+        has = set(r.get("realisations", {})) | set(r.get("ragged", {}))
+        e = _try(rep, f"tau from {key}", run_tau) if has & {"S_counts", "aval_S"} else None
+        if e:
+            e.extra["L"] = sc.lattice.L
+            rep.rows.append(e)
+            est.setdefault("tau_list", []).append(e)
+        wx = opt.window("x").resolve(1.0 / sc.N, 0.1)
+        for form in (opt.px_forms if "px_counts" in has else ()):
+            def run_px(r=r, src=src, key=key, form=form, wx=wx):
+                return fits.theta_px_estimate(need(r, "px_counts", "theta from P(x)"), r["edges"]["x"], wx, rs, key,
+                                              form=form, source=src)
+            e = _try(rep, f"theta ({form}) from P(x) of {key}", run_px)
+            if e:
+                e.extra["L"] = sc.lattice.L
+                e.extra["from"] = "px"
+                e.extra["path"] = key
+                rep.rows.append(e)
+                est.setdefault("theta_px", []).append(e)
+
+    # --- flow curve: beta ---
+    if flows:
+        pts = []
+        for r in flows:
+            fw = need(r, "flow_windows", "the flow curve")
+            pts.append((label(r), r["scene"].lattice.L, fw))
+        Lmax = max(p[1] for p in pts)
+        use = [p for p in pts if p[1] == Lmax]
+        wf = opt.window("flow")
+        ext_groups = [(label(r), sig[label(r)].shape[0]) for r in fit_files] if fit_files else []
+
+        def flow_pts(idx):
+            return np.array([_flow_point(fw, i) for (_, _, fw), i in zip(use, idx)])
+
+        if opt.sigma_c is not None:
+            sc_mode = "given"
+        elif "Sigma_c" in est:
+            sc_mode = "extremal"
+        else:
+            sc_mode = "free"
+
+        def beta_stat(idx):
+            if sc_mode == "extremal":
+                n_e = len(ext_groups)
+                _, sc_ = nu_sc(idx[:n_e])
+                p = flow_pts(idx[n_e:])
+            else:
+                sc_ = opt.sigma_c if sc_mode == "given" else None
+                p = flow_pts(idx)
+            return col.fit_herschel_bulkley(p[:, 0], p[:, 1], sc_, wf)["beta"]
+
+        def run_beta():
+            groups = (ext_groups if sc_mode == "extremal" else []) + [(k, fw.shape[0]) for k, _, fw in use]
+            e = rs.run("beta", beta_stat, groups,
+                       method=f"Herschel-Bulkley gamma_dot = A (Sigma - Sigma_c)^beta, log-log LSQ, Sigma_c {sc_mode}",
+                       window={"Sigma-Sigma_c": [wf.lo, wf.hi]}, source=f"flow curve L={Lmax}, {len(use)} points")
+            p = flow_pts([np.arange(fw.shape[0]) for _, _, fw in use])
+            scv = opt.sigma_c if sc_mode == "given" else (est["Sigma_c"].value if sc_mode == "extremal" else None)
+            e.extra.update(col.fit_herschel_bulkley(p[:, 0], p[:, 1], scv, wf))
+            return e
+        e = _try(rep, "beta", run_beta)
+        if e:
+            est["beta"] = e
+            rep.rows.append(e)
+        allp = []
+        for k, L, fw in pts:
+            try:
+                s_, g_ = _flow_point(fw, np.arange(fw.shape[0]))
+                allp.append((L, s_, g_))
+            except AnalysisError as exc:
+                rep.errors.append(f"flow point of {k}: {exc}")
+        rep.data["flow"] = np.array(allp, float).reshape(-1, 3)
+
+    # --- scaling relations ---
+    _predictions(rep, rs, est, d, opt)
+    return rep
+
+
+def _pick_theta(est: dict, opt: Options):
+    px = est.get("theta_px", [])
+    if opt.theta_from in ("auto", "px") and px:
+        Lmax = max(e.extra["L"] for e in px)
+        best = [e for e in px if e.extra["L"] == Lmax]
+        for form in ("offset", "power"):
+            for e in best:
+                if e.extra.get("form") == form:
+                    return e
+    if opt.theta_from in ("auto", "increment"):
+        return est.get("theta_inc")
+    return None
+
+
+def _predictions(rep: Report, rs: Resampler, est: dict, d, opt: Options) -> None:
+    if d is None:
+        d_all = sorted({f["d"] for f in rep.files})
+        d = d_all[0] if d_all else None
+    if d is None:
+        return
+    theta = _pick_theta(est, opt)
+    d_f, z = est.get("d_f"), est.get("z")
+    taus = est.get("tau_list", [])
+    tau_meas = max(taus, key=lambda e: e.extra["L"]) if taus else est.get("d_f_tau")
+    todo = [
+        ("tau = 2 - theta/(theta+1) d/d_f", "tau", (theta, d_f),
+         lambda t, f: col.tau_prediction(t, f, d), tau_meas),
+        ("beta = 1 + z/(d-d_f)", "beta", (z, d_f), lambda zz, f: col.beta_prediction(zz, f, d), est.get("beta")),
+        ("nu = 1/(d-d_f)", "nu", (d_f,), lambda f: col.nu_prediction(f, d), est.get("nu")),
+    ]
+    for rel, name, inputs, func, meas in todo:
+        if any(i is None for i in inputs):
+            missing = [n for n, i in zip(("theta", "d_f") if len(inputs) == 2 and name == "tau" else
+                                         (("z", "d_f") if name == "beta" else ("d_f",)), inputs) if i is None]
+            rep.skipped.append(f"prediction {rel}: no estimate of {', '.join(missing)}")
+            continue
+        try:
+            p = rs.derived(name + " (predicted)", func, inputs, method=rel)
+        except AnalysisError as exc:
+            rep.errors.append(f"prediction {rel}: {exc}")
+            continue
+        p.source = ", ".join(f"{i.name} [{i.source}]" for i in inputs)
+        rep.predictions.append((rel, p, meas))

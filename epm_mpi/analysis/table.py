@@ -1,0 +1,125 @@
+"""The exponent table as text, JSON and Markdown.
+
+Every number is printed with its bootstrap interval (confidence level and
+number of replicates in the header) and the window it was fitted in."""
+from __future__ import annotations
+
+import json
+
+from .bootstrap import Estimate
+
+_HEAD = ("quantity", "value", "CI", "window", "method", "data", "n_real")
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    v = float(v)
+    if v != v:
+        return "nan"
+    return f"{v:.4g}"
+
+
+def _window(e: Estimate) -> str:
+    parts = []
+    for k, w in e.window.items():
+        if isinstance(w, (list, tuple)) and len(w) == 2:
+            parts.append(f"{k} in [{_fmt(w[0]) if w[0] is not None else ''}, {_fmt(w[1]) if w[1] is not None else ''}]")
+        else:
+            parts.append(f"{k}={w}")
+    return "; ".join(parts) or "-"
+
+
+def _row(e: Estimate) -> tuple:
+    failed = f" ({e.n_failed} failed)" if e.n_failed else ""
+    return (e.name, _fmt(e.value), f"[{_fmt(e.lo)}, {_fmt(e.hi)}]{failed}", _window(e), e.method, e.source,
+            e.n_real or "-")
+
+
+def _pred_rows(report) -> list[tuple]:
+    out = []
+    for rel, p, m in report.predictions:
+        out.append((rel, f"{_fmt(p.value)} [{_fmt(p.lo)}, {_fmt(p.hi)}]",
+                    f"{_fmt(m.value)} [{_fmt(m.lo)}, {_fmt(m.hi)}]" if m is not None else "not measured",
+                    p.source, m.source if m is not None else "-"))
+    return out
+
+
+def _conf(report) -> str:
+    es = report.rows + [p for _, p, _ in report.predictions]
+    if not es:
+        return ""
+    e = es[0]
+    return f"{100 * e.confidence:g}% bootstrap intervals over realisations, {e.n_resamples} resamples"
+
+
+def _grid(head, rows) -> list[str]:
+    w = [max(len(str(x)) for x in col) for col in zip(head, *rows)]
+    line = lambda r: "  ".join(str(x).ljust(n) for x, n in zip(r, w)).rstrip()  # noqa: E731
+    return [line(head), "  ".join("-" * n for n in w)] + [line(r) for r in rows]
+
+
+def format_text(report) -> str:
+    out = []
+    out.append("files:")
+    for f in report.files:
+        extra = f" Sigma={f['sigma']:g}" if f.get("sigma") is not None else ""
+        out.append(f"  {f['path']}: {f['kind']} d={f['d']} L={f['L']}{extra}, {f['n_real']} realisations")
+    out.append("")
+    if report.rows:
+        out.append("estimates (" + _conf(report) + "):")
+        out.extend("  " + s for s in _grid(_HEAD, [_row(e) for e in report.rows]))
+    else:
+        out.append("no estimates")
+    if report.predictions:
+        out.append("")
+        out.append("scaling relations (prediction from the independent exponents vs measured):")
+        out.extend("  " + s for s in _grid(("relation", "predicted [CI]", "measured [CI]", "from", "measured in"),
+                                           _pred_rows(report)))
+    for title, items in (("warnings", report.warnings), ("errors", report.errors), ("skipped", report.skipped)):
+        if items:
+            out.append("")
+            out.append(f"{title}:")
+            out.extend(f"  - {s}" for s in items)
+    return "\n".join(out) + "\n"
+
+
+def to_dict(report) -> dict:
+    return {
+        "files": report.files,
+        "estimates": [e.to_dict() for e in report.rows],
+        "scaling_relations": [{"relation": rel, "predicted": p.to_dict(),
+                               "measured": m.to_dict() if m is not None else None}
+                              for rel, p, m in report.predictions],
+        "warnings": report.warnings, "errors": report.errors, "skipped": report.skipped,
+    }
+
+
+def to_json(report) -> str:
+    return json.dumps(to_dict(report), indent=2, allow_nan=False)
+
+
+def _md(rows, head) -> list[str]:
+    esc = lambda s: str(s).replace("|", "\\|")  # noqa: E731
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + [
+        "| " + " | ".join(esc(x) for x in r) + " |" for r in rows]
+
+
+def to_markdown(report) -> str:
+    out = []
+    if report.rows:
+        out.append(f"**Estimates** ({_conf(report)})")
+        out.append("")
+        out.extend(_md([_row(e) for e in report.rows], _HEAD))
+    if report.predictions:
+        out.append("")
+        out.append("**Scaling relations**")
+        out.append("")
+        out.extend(_md(_pred_rows(report), ("relation", "predicted [CI]", "measured [CI]", "from", "measured in")))
+    for title, items in (("Warnings", report.warnings), ("Errors", report.errors), ("Skipped", report.skipped)):
+        if items:
+            out.append("")
+            out.append(f"**{title}**")
+            out.append("")
+            out.extend(f"- {s}" for s in items)
+    return "\n".join(out) + "\n"

@@ -38,7 +38,7 @@ import time as _time
 import numpy as np
 
 from . import kernels
-from .engine import core
+from .engine import core, fft
 from .observables import Observables
 from .scene import Scene
 
@@ -77,6 +77,18 @@ class Realisation:
         self.fixed_strain = scene.protocol.kind in ("extremal", "fixed_rate")
         self.n_target = max(1, round(scene.protocol.fraction * self.N))
         self.buf = np.zeros((BUFFER_ROWS, core.N_B))
+        self.dynamics = scene.engine.dynamics
+        self.annealed = scene.model.kernel == "meanfield"
+        if self.dynamics != "exact":
+            self.ysite = np.zeros(self.N, np.int64)
+            self.ydg = np.zeros(self.N)
+            self.ycentre = np.zeros(self.N, np.int64)
+            self.field = np.zeros(self.N)
+            K = kernels.meanfield_noise(d, L, scene.model.meanfield_std, scene.run.seed) if self.annealed \
+                else kernels.scene_propagator(scene)
+            self.conv = fft.Convolver(K, scene.engine.threads)
+            self.fft_threshold = self._fft_threshold()
+        self.cmask = kernels.conserved_modes(d, L, scene.model.kernel, scene.model.discretisation)
         self.trace = np.zeros(trace, np.int64)
         self.obs = Observables(scene)
         if _state is None:
@@ -99,6 +111,13 @@ class Realisation:
         self.sc[core.THR] = 1.0
         self.sc[core.SBASE] = math.fsum(self.s.astype(np.float64)) / self.N
         self.ic[core.NUNST] = core.rebuild_unstable(self.s, self.unst, self.tree, self.rowc, 1.0)
+        if self.ic[core.NUNST] > 0:
+            # the initial relaxation is an avalanche like any other (it is never recorded, but a
+            # system above Sigma_c that never stops is then reported as flowing)
+            self.ic[core.PHASE] = 1
+            self.sc[core.AV_SIGMA0] = self.sigma()
+        self.cmodes = self._modes()[self.cmask]
+        self.next_resync = s.engine.resync_events
         self.stage = "warmup"
         self.gamma_start = 0.0  # total plastic strain (sum units) when recording starts
         self.next_px = 0.0
@@ -142,8 +161,9 @@ class Realisation:
                                                "sigma_ref", "wall", "mark0")}
         meta["rng"] = self.rng.bit_generator.state
         meta["ragged_lengths"] = {k: [len(p) for p in v] for k, v in self.obs.ragged.items()}
+        meta["next_resync"] = self.next_resync
         st = {"s": self.s, "gpl": self.gpl, "unst": self.unst, "tree": self.tree, "rowc": self.rowc,
-              "sc": self.sc, "ic": self.ic, "meta": np.array(json.dumps(meta))}
+              "sc": self.sc, "ic": self.ic, "cmodes": self.cmodes, "meta": np.array(json.dumps(meta))}
         for k, v in self.obs.to_dict().items():
             st["obs/" + k] = v
         return {k: np.array(v, copy=True) for k, v in st.items()}
@@ -161,6 +181,7 @@ class Realisation:
         self.rowc = np.array(st["rowc"], dtype=np.int32)
         self.sc = np.array(st["sc"], dtype=np.float64)
         self.ic = np.array(st["ic"], dtype=np.int64)
+        self.cmodes = np.array(st["cmodes"], dtype=np.complex128)
         bg = np.random.PCG64()
         bg.state = meta.pop("rng")
         self.rng = np.random.Generator(bg)
@@ -177,12 +198,26 @@ class Realisation:
     def _chunk(self, rest_target: float, hard_target: float, max_events: int) -> int:
         p = self.scene.protocol
         self.ic[core.NBUF] = 0
-        reason = core.run_chunk(
-            self.s, self.gpl, self.unst, self.tree, self.rowc, self.Gd, *self.shape3, self.sc, self.ic, self.rng,
-            self.kind, _KICK[p.kick], float(p.A), float(self.scene.model.eps), self.fixed_strain,
-            self.scene.model.kernel == "meanfield", self.n_target,
-            int(self.scene.engine.max_kicks), self.buf, float(rest_target), float(hard_target), int(max_events),
-            self.trace)
+        if self.precision_resync and self.ic[core.EVENTS] >= self.next_resync:
+            self.resync()
+        if self.precision_resync:
+            max_events = max(1, min(max_events, self.next_resync - self.ic[core.EVENTS]))
+        args = (self.s, self.gpl, self.unst, self.tree, self.rowc, self.Gd, *self.shape3, self.sc, self.ic, self.rng,
+                self.kind, _KICK[p.kick], float(p.A), float(self.scene.model.eps), self.fixed_strain,
+                self.annealed, self.n_target, int(self.scene.engine.max_kicks), self.buf,
+                float(rest_target), float(hard_target))
+        if self.dynamics == "exact":
+            reason = core.run_chunk(*args, int(max_events), self.trace)
+        else:
+            dt = float(self.scene.engine.dt)
+            ev0 = self.ic[core.EVENTS]
+            while True:
+                left = max(1, int(max_events - (self.ic[core.EVENTS] - ev0)))
+                reason = core.run_steps(*args, left, self.trace, dt, self.fft_threshold,
+                                        self.ysite, self.ydg, self.ycentre)
+                if reason != core.FFT_STEP:
+                    break
+                self._fft_step(dt)
         rows = self.buf[: self.ic[core.NBUF]]
         if self.stage == "record":
             self.obs.add_avalanches(rows[rows[:, core.B_GAMMA0] >= self.gamma_start], self.gamma_start)
@@ -190,6 +225,64 @@ class Realisation:
             raise EngineError(f"realisation {self.index}: no avalanche after engine.max_kicks = "
                               f"{self.scene.engine.max_kicks} kicks of amplitude protocol.A = {p.A}")
         return reason
+
+    def _fft_step(self, dt: float) -> None:
+        ny = int(self.ic[core.NY])
+        core.scatter_sources(self.field, self.ycentre, self.ydg, ny)
+        conv = self.conv(self.field)
+        core.finish_fft_step(self.s, self.gpl, self.unst, self.tree, self.rowc, self.sc, self.ic, conv,
+                             self.ysite, self.ydg, dt, self.kind, self.fixed_strain, self.annealed, self.n_target)
+
+    def _fft_threshold(self) -> int:
+        e = self.scene.engine
+        if e.dynamics == "stepped":
+            return 1
+        if e.fft_threshold > 0:
+            return int(e.fft_threshold)
+        # Cost model, measured once per lattice and process on scratch copies.
+        s = np.zeros(self.N, self.dtype)
+        unst = np.zeros(self.N, np.uint8)
+        tree = np.zeros(self.N + 1, np.int32)
+        rowc = np.zeros(self.N // self.shape3[2], np.int32)
+        sc = np.zeros(core.N_SC)
+        ic = np.zeros(core.N_IC, np.int64)
+        sc[core.THR] = 1.0
+        field = np.zeros(self.N)
+        field[0] = 1e-12
+
+        def direct():
+            core.apply_kernel(s, unst, tree, rowc, self.Gd, *self.shape3, 0, 1e-12, 1.0, 0)
+
+        def batch():
+            conv = self.conv(field)
+            core.finish_fft_step(s, np.zeros(self.N), unst, tree, rowc, sc, ic, conv, self.ysite, self.ydg, 0.0,
+                                 core.EXTREMAL, False, False, 0)
+
+        direct(), batch()  # compile and plan before timing
+        return fft.measured_fft_threshold((self.shape3, self.dtype.str, e.threads), direct, batch)
+
+    @property
+    def precision_resync(self) -> bool:
+        return self.dtype == np.float32 and self.scene.engine.resync_events > 0
+
+    def _modes(self) -> np.ndarray:
+        L, d = self.scene.lattice.L, self.scene.lattice.d
+        return np.fft.rfftn(self.s.astype(np.float64).reshape((L,) * d), axes=tuple(range(d)))
+
+    def resync(self) -> None:
+        """Restore the conserved modes of the stored field (float32 rounding drifts them).
+
+        They are exactly invariant in stored units for every protocol (the
+        uniform shifts live in ``thr``), so their initial content is the truth;
+        the mean is SBASE (which the meanfield kernel moves on purpose).
+        """
+        L, d = self.scene.lattice.L, self.scene.lattice.d
+        F = self._modes()
+        F[self.cmask] = self.cmodes
+        F.flat[0] = self.sc[core.SBASE] * self.N
+        self.s[:] = np.fft.irfftn(F, s=(L,) * d, axes=tuple(range(d))).ravel()
+        self.ic[core.NUNST] = core.rebuild_unstable(self.s, self.unst, self.tree, self.rowc, self.sc[core.THR])
+        self.next_resync = int(self.ic[core.EVENTS]) + self.scene.engine.resync_events
 
     def _slack(self, span: float) -> float:
         # How far past a rest target a run may go inside one avalanche before it counts as flowing.

@@ -21,7 +21,7 @@ KERNELS = ("eshelby", "laplacian", "meanfield")
 DISCRETISATIONS = ("continuum", "lattice")
 PROTOCOLS = ("extremal", "fixed_stress", "fixed_rate")
 KICKS = ("propagator", "weakest")
-DYNAMICS = ("exact",)
+DYNAMICS = ("exact", "stepped", "auto")
 PRECISIONS = ("float64", "float32")
 INITS = ("uniform",)
 OBSERVABLES = ("S", "T", "px", "signal", "flow", "avalanches")
@@ -108,9 +108,16 @@ class Observables:
 
 @dataclass
 class Engine:
-    dynamics: str = _f("exact", "exact: event-driven Gillespie over the unstable set", choices=DYNAMICS)
-    dt: float = _f(0.1, "time step of stepped dynamics (unused by exact)")
+    dynamics: str = _f("exact", "exact: event-driven Gillespie over the unstable set | stepped: every unstable "
+                       "site yields with probability dt per step, each step one FFT batch | auto: stepped, "
+                       "choosing per step between direct updates and the FFT batch", choices=DYNAMICS)
+    dt: float = _f(0.1, "time step of stepped and auto dynamics (unused by exact)")
+    fft_threshold: int = _f(0, "auto: yields per step from which the FFT batch is used; 0 = measured once per "
+                            "lattice (then results are reproducible only to rounding across machines)")
+    threads: int = _f(1, "FFTW threads of the FFT batch update")
     precision: str = _f("float64", "float64 | float32 stress field", choices=PRECISIONS)
+    resync_events: int = _f(100_000, "float32: events between re-synchronisations of the conserved modes "
+                            "(mean stress included) from their exact values, one FFT each; 0 = never")
     max_kicks: int = _f(10_000_000, "fixed_stress: kicks allowed to restart one avalanche before giving up")
     chunk_events: int = _f(2_000_000, "events per engine call between returns to Python (checkpoints, progress)")
 
@@ -346,6 +353,12 @@ def validate(s: Scene) -> None:
         raise SceneError("observables.flow_windows", o.flow_windows, "an integer >= 1")
     e = s.engine
     _finite("engine.dt", e.dt, lo=0.0, hi=1.0, lo_open=True, what="a time step in (0, 1]")
+    if e.fft_threshold < 0:
+        raise SceneError("engine.fft_threshold", e.fft_threshold, "an integer >= 0 (0 = measured)")
+    if not 1 <= e.threads <= 256:
+        raise SceneError("engine.threads", e.threads, "an integer in [1, 256]")
+    if e.resync_events < 0:
+        raise SceneError("engine.resync_events", e.resync_events, "an integer >= 0 (0 = never)")
     if e.max_kicks < 1:
         raise SceneError("engine.max_kicks", e.max_kicks, "an integer >= 1")
     if e.chunk_events < 1:

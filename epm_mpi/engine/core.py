@@ -33,8 +33,8 @@ import numpy as np
 THR, TIME, GAMMA, SBASE, INT_SIGMA_DT, AV_S, AV_T0, AV_T1, AV_SIGMA0, AV_DRIVE, AV_GAMMA0, AV_TIME0 = range(12)
 N_SC = 12
 # integer scalars
-NUNST, PHASE, EVENTS, AVALANCHES, KICKS, AV_EVENTS, NBUF, REASON, LOADS, NTRACE = range(10)
-N_IC = 10
+NUNST, PHASE, EVENTS, AVALANCHES, KICKS, AV_EVENTS, NBUF, REASON, LOADS, NTRACE, NY = range(11)
+N_IC = 11
 
 # protocol kinds and kicks
 EXTREMAL, FIXED_STRESS, FIXED_RATE = 0, 1, 2
@@ -170,6 +170,19 @@ def _mark_unstable(unst, tree, rowc, j, ic):
 
 
 @nb.njit(**_opts)
+def _annealed_self(s, sc, site, amp):
+    """The deterministic part of the meanfield event: -amp at ``site``, +amp/(N-1) at every other site.
+
+    The uniform part is a threshold shift; the stored mean then moves by
+    -amp/(N-1), which SBASE follows so that Sigma = SBASE + 1 - thr holds.
+    """
+    N = s.size
+    s[site] -= s.dtype.type(amp * (1.0 + 1.0 / (N - 1)))
+    sc[THR] -= amp / (N - 1)
+    sc[SBASE] -= amp / (N - 1)
+
+
+@nb.njit(**_opts)
 def _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, amp, fixed_strain, annealed):
     """Apply the propagator of an event of amplitude ``amp`` at ``site`` (a yield or a kick).
 
@@ -178,14 +191,12 @@ def _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, amp, fi
     eta(r - R) for a centre R drawn per event, so each event kicks every site
     by a fresh, spatially unstructured random amount (Hebraud-Lequeux).
     """
-    N = s.size
     if annealed:
-        R = int(rng.random() * N)
-        s[site] -= s.dtype.type(amp * (1.0 + 1.0 / (N - 1)))
-        sc[THR] -= amp / (N - 1)
+        R = int(rng.random() * s.size)
+        _annealed_self(s, sc, site, amp)
         site = R
     if fixed_strain:
-        sc[THR] += amp / N
+        sc[THR] += amp / s.size
     ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, sc[THR], ic[NUNST])
 
 
@@ -226,93 +237,129 @@ def _start_avalanche(sc, ic, drive):
 
 @nb.njit(**_opts)
 def _top_up(s, unst, tree, rowc, sc, ic, n_target):
-    """fixed_rate: raise Sigma until n_target sites are unstable (never lowers it)."""
-    while ic[NUNST] < n_target:
+    """fixed_rate: raise Sigma until n_target sites are unstable (never lowers it).
+
+    One missing site: the weakest stable site is brought to threshold. k > 1
+    missing (after a time step): the threshold goes to the k-th weakest stable
+    site, which is the same as k single loads.
+    """
+    k = n_target - ic[NUNST]
+    if k <= 0:
+        return
+    if k == 1:
         j = argmax_stable(s, unst)
-        if j < 0:
-            break
+        if j >= 0:
+            sc[THR] = s[j]
+            _mark_unstable(unst, tree, rowc, j, ic)
+            ic[LOADS] += 1
+        return
+    vals = np.empty(s.size - ic[NUNST], s.dtype)
+    m = 0
+    for j in range(s.size):
+        if unst[j] == 0:
+            vals[m] = s[j]
+            m += 1
+    if m == 0:
+        return
+    k = min(k, m)
+    t = np.partition(vals[:m], m - k)[m - k]
+    sc[THR] = t
+    for j in range(s.size):
+        if unst[j] == 0 and s[j] >= t:
+            _mark_unstable(unst, tree, rowc, j, ic)
+    ic[LOADS] += k
+
+
+@nb.njit(**_opts)
+def _at_rest(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain, annealed,
+             n_target, max_kicks, buf, rest_target, hard_target, trace):
+    """Nothing is unstable: close the avalanche, check the stop conditions, restart the dynamics.
+
+    Returns 0 when the dynamics goes on, else the stop code.
+    """
+    N = s.size
+    if kind == FIXED_RATE:
+        # the driven steady state never rests: load until the target fraction is unstable
+        if ic[PHASE] == 0:
+            _start_avalanche(sc, ic, 0.0)
+        _top_up(s, unst, tree, rowc, sc, ic, n_target)
+        if ic[NUNST] == 0:
+            ic[REASON] = HARD
+            return HARD
+        return 0
+    if ic[PHASE] == 1:
+        r = ic[NBUF]
+        buf[r, B_S] = sc[AV_S]
+        buf[r, B_T] = sc[AV_T1] - sc[AV_T0]
+        buf[r, B_SIGMA0] = sc[AV_SIGMA0]
+        buf[r, B_DRIVE] = sc[AV_DRIVE]
+        buf[r, B_EVENTS] = ic[AV_EVENTS]
+        buf[r, B_GAMMA0] = sc[AV_GAMMA0]
+        buf[r, B_TIME0] = sc[AV_TIME0]
+        ic[NBUF] += 1
+        ic[AVALANCHES] += 1
+        ic[PHASE] = 0
+    if sc[GAMMA] >= rest_target:
+        ic[REASON] = REST
+        return REST
+    if sc[GAMMA] >= hard_target:
+        ic[REASON] = HARD
+        return HARD
+    if ic[NBUF] >= buf.shape[0]:
+        ic[REASON] = BUFFER_FULL
+        return BUFFER_FULL
+    if kind == EXTREMAL:
+        j = argmax_stable(s, unst)
+        xmin = sc[THR] - s[j]
         sc[THR] = s[j]
-        _mark_unstable(unst, tree, rowc, j, ic)
         ic[LOADS] += 1
+        _start_avalanche(sc, ic, xmin)
+        _mark_unstable(unst, tree, rowc, j, ic)
+    elif kick == KICK_WEAKEST:
+        j = argmax_stable(s, unst)
+        _start_avalanche(sc, ic, sc[THR] - s[j])
+        e = eps * (2.0 * rng.random() - 1.0)
+        dg = (s[j] + 1.0 - sc[THR]) + e
+        _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, j, dg, fixed_strain, annealed, trace)
+        ic[KICKS] += 1
+    else:
+        nk = 0
+        while ic[NUNST] == 0:
+            if nk >= max_kicks:
+                ic[REASON] = KICK_LIMIT
+                return KICK_LIMIT
+            i = int(rng.random() * N)
+            _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, i, A, False, annealed)
+            nk += 1
+        ic[KICKS] += nk
+        _start_avalanche(sc, ic, nk)
+    return 0
 
 
 @nb.njit(**_opts)
 def run_chunk(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
               kind, kick, A, eps, fixed_strain, annealed, n_target, max_kicks,
               buf, rest_target, hard_target, max_events, trace):
-    """Advance until a stop condition; return its code (REST, HARD, ...).
+    """Exact dynamics: advance until a stop condition; return its code (REST, HARD, ...).
 
     Targets are in units of total plastic strain sum_i gamma_pl_i (= N gamma).
     REST: at rest with GAMMA >= rest_target. HARD: GAMMA >= hard_target even
     mid-avalanche (flowing states never rest).
     """
-    N = s.size
     ev0 = ic[EVENTS]
     while True:
         if ic[EVENTS] - ev0 >= max_events:
             ic[REASON] = MAX_EVENTS
             return MAX_EVENTS
-        if ic[NUNST] == 0 and kind != FIXED_RATE:
-            if ic[PHASE] == 1:
-                r = ic[NBUF]
-                buf[r, B_S] = sc[AV_S]
-                buf[r, B_T] = sc[AV_T1] - sc[AV_T0]
-                buf[r, B_SIGMA0] = sc[AV_SIGMA0]
-                buf[r, B_DRIVE] = sc[AV_DRIVE]
-                buf[r, B_EVENTS] = ic[AV_EVENTS]
-                buf[r, B_GAMMA0] = sc[AV_GAMMA0]
-                buf[r, B_TIME0] = sc[AV_TIME0]
-                ic[NBUF] += 1
-                ic[AVALANCHES] += 1
-                ic[PHASE] = 0
-            if sc[GAMMA] >= rest_target:
-                ic[REASON] = REST
-                return REST
-            if sc[GAMMA] >= hard_target:
-                ic[REASON] = HARD
-                return HARD
-            if ic[NBUF] >= buf.shape[0]:
-                ic[REASON] = BUFFER_FULL
-                return BUFFER_FULL
-            # --- restart the dynamics ---
-            if kind == EXTREMAL:
-                j = argmax_stable(s, unst)
-                xmin = sc[THR] - s[j]
-                sc[THR] = s[j]
-                ic[LOADS] += 1
-                _start_avalanche(sc, ic, xmin)
-                _mark_unstable(unst, tree, rowc, j, ic)
-            elif kick == KICK_WEAKEST:
-                j = argmax_stable(s, unst)
-                _start_avalanche(sc, ic, sc[THR] - s[j])
-                e = eps * (2.0 * rng.random() - 1.0)
-                dg = (s[j] + 1.0 - sc[THR]) + e
-                _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, j, dg, fixed_strain, annealed, trace)
-                ic[KICKS] += 1
-            else:
-                nk = 0
-                while ic[NUNST] == 0:
-                    if nk >= max_kicks:
-                        ic[REASON] = KICK_LIMIT
-                        return KICK_LIMIT
-                    i = int(rng.random() * N)
-                    _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, i, A, False, annealed)
-                    nk += 1
-                ic[KICKS] += nk
-                _start_avalanche(sc, ic, nk)
+        if ic[NUNST] == 0:
+            code = _at_rest(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, kind, kick, A, eps,
+                            fixed_strain, annealed, n_target, max_kicks, buf, rest_target, hard_target, trace)
+            if code:
+                return code
             continue
         if sc[GAMMA] >= hard_target:
             ic[REASON] = HARD
             return HARD
-        if ic[NUNST] == 0:
-            # fixed_rate with nothing unstable (start, or a lattice with no stable site left)
-            if ic[PHASE] == 0:
-                _start_avalanche(sc, ic, 0.0)
-            _top_up(s, unst, tree, rowc, sc, ic, n_target)
-            if ic[NUNST] == 0:
-                ic[REASON] = HARD
-                return HARD
-            continue
         # --- one Gillespie event: every unstable site yields at rate 1 ---
         n = ic[NUNST]
         wait = -math.log1p(-rng.random()) / n
@@ -324,6 +371,120 @@ def run_chunk(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
         _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed, trace)
         if kind == FIXED_RATE:
             _top_up(s, unst, tree, rowc, sc, ic, n_target)
+
+
+# --- time-stepped dynamics -------------------------------------------------
+# Every unstable site yields with probability dt per step, all with the
+# dgamma of the stress at the start of the step. A step with at least
+# ``fft_threshold`` yields is handed back to Python (FFT_STEP) to be applied
+# as one convolution (engine/fft.py), then finished by ``finish_fft_step``.
+
+FFT_STEP = 6
+REASONS[FFT_STEP] = "a time step is waiting for its FFT batch update"
+
+
+@nb.njit(**_opts)
+def _select_yields(s, tree, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre):
+    """Draw the yields of one step; ``ycentre`` is the noise centre of each (annealed meanfield)."""
+    n = ic[NUNST]
+    N = s.size
+    ny = 0
+    thr = sc[THR]
+    for k in range(n):
+        j = fenwick_select(tree, k)
+        if rng.random() < dt:
+            e = eps * (2.0 * rng.random() - 1.0)
+            ysite[ny] = j
+            ydg[ny] = (s[j] + 1.0 - thr) + e
+            ycentre[ny] = int(rng.random() * N) if annealed else j
+            ny += 1
+    return ny
+
+
+@nb.njit(**_opts)
+def _step_bookkeeping(sc, ic, dt, ny, total):
+    """Time and avalanche counters of a step whose ny yields (sum ``total``) are applied."""
+    if ic[PHASE] == 1 and ny > 0:
+        if ic[AV_EVENTS] == 0:
+            sc[AV_T0] = sc[TIME]
+        sc[AV_T1] = sc[TIME]
+        sc[AV_S] += total
+        ic[AV_EVENTS] += ny
+    sc[GAMMA] += total
+    ic[EVENTS] += ny
+
+
+@nb.njit(**_opts)
+def run_steps(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
+              kind, kick, A, eps, fixed_strain, annealed, n_target, max_kicks,
+              buf, rest_target, hard_target, max_events, trace,
+              dt, fft_threshold, ysite, ydg, ycentre):
+    """Time-stepped dynamics; returns a stop code, or FFT_STEP with ic[NY] yields drawn into ysite/ydg."""
+    ev0 = ic[EVENTS]
+    while True:
+        if ic[EVENTS] - ev0 >= max_events:
+            ic[REASON] = MAX_EVENTS
+            return MAX_EVENTS
+        if ic[NUNST] == 0:
+            code = _at_rest(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, kind, kick, A, eps,
+                            fixed_strain, annealed, n_target, max_kicks, buf, rest_target, hard_target, trace)
+            if code:
+                return code
+            continue
+        if sc[GAMMA] >= hard_target:
+            ic[REASON] = HARD
+            return HARD
+        ny = _select_yields(s, tree, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre)
+        sc[INT_SIGMA_DT] += _sigma(sc) * dt
+        if ny >= fft_threshold:
+            ic[NY] = ny
+            ic[REASON] = FFT_STEP
+            return FFT_STEP
+        total = 0.0
+        for k in range(ny):
+            j = ysite[k]
+            gpl[j] += ydg[k]
+            total += ydg[k]
+            if annealed:
+                _annealed_self(s, sc, j, ydg[k])
+            if fixed_strain:
+                sc[THR] += ydg[k] / s.size
+            ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, ycentre[k], ydg[k], sc[THR], ic[NUNST])
+        _step_bookkeeping(sc, ic, dt, ny, total)
+        sc[TIME] += dt
+        if kind == FIXED_RATE:
+            _top_up(s, unst, tree, rowc, sc, ic, n_target)
+
+
+@nb.njit(**_opts)
+def scatter_sources(field, ycentre, ydg, ny):
+    """The source field of an FFT batch: sum of dgamma at each event's centre."""
+    field[:] = 0.0
+    for k in range(ny):
+        field[ycentre[k]] += ydg[k]
+
+
+@nb.njit(**_opts)
+def finish_fft_step(s, gpl, unst, tree, rowc, sc, ic, conv, ysite, ydg, dt, kind, fixed_strain, annealed, n_target):
+    """Apply a step's convolution ``conv`` (= K * sources) and finish the step."""
+    ny = ic[NY]
+    total = 0.0
+    for k in range(ny):
+        j = ysite[k]
+        gpl[j] += ydg[k]
+        total += ydg[k]
+        if annealed:
+            _annealed_self(s, sc, j, ydg[k])
+    if fixed_strain:
+        sc[THR] += total / s.size
+    for j in range(s.size):
+        s[j] += conv[j]
+    ic[NUNST] = rebuild_unstable(s, unst, tree, rowc, sc[THR])
+    _step_bookkeeping(sc, ic, dt, ny, total)
+    sc[TIME] += dt
+    ic[NY] = 0
+    if kind == FIXED_RATE:
+        _top_up(s, unst, tree, rowc, sc, ic, n_target)
 
 
 @nb.njit(**_opts)

@@ -1,0 +1,108 @@
+"""FFT batch updates: all yields of a time step applied as one convolution.
+
+Plans are made once per (shape, threads) per process with planned pyfftw real
+transforms and shared by every realisation; FFTW wisdom is kept in
+``$EPM_MPI_CACHE`` (default ``~/.cache/epm_mpi``) so later runs skip the
+measuring.
+"""
+from __future__ import annotations
+
+import math
+import os
+import pickle
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import pyfftw
+
+_PLANS: dict = {}
+_COST: dict = {}
+
+
+def _wisdom_file() -> Path:
+    return Path(os.environ.get("EPM_MPI_CACHE", Path.home() / ".cache" / "epm_mpi")) / "fftw_wisdom.pickle"
+
+
+def _load_wisdom() -> None:
+    try:
+        with open(_wisdom_file(), "rb") as f:
+            pyfftw.import_wisdom(pickle.load(f))
+    except (OSError, pickle.PickleError, EOFError, ValueError, TypeError):
+        pass  # no wisdom yet, or unreadable: plan from scratch
+
+
+def _save_wisdom() -> None:
+    try:
+        p = _wisdom_file()
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp = p.with_suffix(f".{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            pickle.dump(pyfftw.export_wisdom(), f)
+        os.replace(tmp, p)
+    except OSError:
+        pass  # a read-only home only costs planning time
+
+
+class _Plans:
+    def __init__(self, shape: tuple, threads: int):
+        _load_wisdom()
+        axes = tuple(range(len(shape)))
+        self.real = pyfftw.empty_aligned(shape, dtype="float64")
+        self.fwd = pyfftw.builders.rfftn(self.real, axes=axes, threads=threads, planner_effort="FFTW_MEASURE",
+                                         avoid_copy=True)
+        self.spec = pyfftw.empty_aligned(self.fwd.output_shape, dtype="complex128")
+        self.inv = pyfftw.builders.irfftn(self.spec, s=shape, axes=axes, threads=threads,
+                                          planner_effort="FFTW_MEASURE", avoid_copy=True)
+        _save_wisdom()
+
+
+def plans(shape: tuple, threads: int = 1) -> _Plans:
+    key = (tuple(shape), int(threads))
+    if key not in _PLANS:
+        _PLANS[key] = _Plans(*key)
+    return _PLANS[key]
+
+
+class Convolver:
+    """field -> K * field (periodic convolution) for one kernel K, with shared plans."""
+
+    def __init__(self, K: np.ndarray, threads: int = 1):
+        self.shape = K.shape
+        self.p = plans(K.shape, threads)
+        self.p.real[...] = K
+        self.Khat = np.array(self.p.fwd(), copy=True)
+
+    def __call__(self, field: np.ndarray) -> np.ndarray:
+        p = self.p
+        p.real[...] = field.reshape(self.shape)
+        spec = p.fwd()
+        np.multiply(spec, self.Khat, out=p.spec)
+        return p.inv().reshape(-1)
+
+
+def measured_fft_threshold(key, time_direct, time_fft, repeats: int = 5) -> int:
+    """Yields per step above which one FFT batch beats direct updates, measured once per lattice.
+
+    ``time_direct()`` applies one direct update, ``time_fft()`` one FFT batch
+    (transform, product, inverse, add and unstable-set rebuild); the medians of
+    ``repeats`` calls give the cost model cost_direct * n = cost_fft.
+    """
+    if key not in _COST:
+        td, tf = [], []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            time_direct()
+            td.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            time_fft()
+            tf.append(time.perf_counter() - t)
+        cd, cf = statistics.median(td), statistics.median(tf)
+        _COST[key] = (max(1, math.ceil(cf / max(cd, 1e-12))), cd, cf)
+    return _COST[key][0]
+
+
+def cost_model(key):
+    """(threshold, seconds per direct update, seconds per FFT batch) if measured, else None."""
+    return _COST.get(key)

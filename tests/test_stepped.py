@@ -1,0 +1,115 @@
+"""Time-stepped dynamics, FFT batch updates and float32 re-synchronisation (the fast paths)."""
+import math
+
+import numpy as np
+import pytest
+
+from epm_mpi import kernels
+from epm_mpi.engine import core, fft
+from epm_mpi.observables import signal_stats
+from epm_mpi.protocols import Realisation, run_realisation
+from epm_mpi.scene import scene_from_dict
+
+
+def scene(*over):
+    return scene_from_dict({}, list(over))
+
+
+@pytest.mark.parametrize("over", [("lattice.L=16",), ("lattice.d=3", "lattice.L=8"),
+                                  ("lattice.L=16", "model.kernel=meanfield")])
+def test_fft_batch_equals_sum_of_direct_updates(over):
+    sc = scene(*over, "engine.dynamics=stepped")
+    r = Realisation(sc, 0)
+    N = sc.N
+    rng = np.random.default_rng(5)
+    ny = 40
+    r.ysite[:ny] = rng.choice(N, ny, replace=False)
+    r.ydg[:ny] = rng.uniform(0.9, 1.1, ny)
+    r.ycentre[:ny] = rng.integers(0, N, ny) if sc.model.kernel == "meanfield" else r.ysite[:ny]
+    a = Realisation(sc, 0)
+    b = Realisation(sc, 0)
+    # direct: one shifted propagator per yield
+    for k in range(ny):
+        if a.annealed:
+            core._annealed_self(a.s, a.sc, r.ysite[k], r.ydg[k])
+        if a.fixed_strain:
+            a.sc[core.THR] += r.ydg[k] / N
+        a.ic[core.NUNST] = core.apply_kernel(a.s, a.unst, a.tree, a.rowc, a.Gd, *a.shape3, r.ycentre[k], r.ydg[k],
+                                             a.sc[core.THR], a.ic[core.NUNST])
+    # batch: one convolution
+    b.ysite[:], b.ydg[:], b.ycentre[:] = r.ysite, r.ydg, r.ycentre
+    b.ic[core.NY] = ny
+    b._fft_step(0.1)
+    np.testing.assert_allclose(b.s, a.s, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(b.unst, a.unst)
+    assert b.ic[core.NUNST] == a.ic[core.NUNST] == a.unst.sum()
+    assert abs(b.sigma() - a.sigma()) < 1e-14
+
+
+def test_auto_and_stepped_paths_agree_to_rounding():
+    base = ("lattice.L=16", "run.warmup_strain=2", "run.strain=4", "engine.dt=0.2")
+    st = run_realisation(scene(*base, "engine.dynamics=stepped"), 1)
+    au = run_realisation(scene(*base, "engine.dynamics=auto", "engine.fft_threshold=1000000"), 1)
+    # same random stream, same rule; only FFT vs direct rounding differs
+    np.testing.assert_array_equal(st["counts"], au["counts"])
+    np.testing.assert_array_equal(st["S_counts"], au["S_counts"])
+
+
+def _extremal_stats(dyn, dt, n_real=4):
+    out = []
+    for i in range(n_real):
+        o = run_realisation(scene("lattice.L=16", "run.warmup_strain=20", "run.strain=60", f"engine.dynamics={dyn}",
+                                  f"engine.dt={dt}", "engine.fft_threshold=8"), i)
+        st = signal_stats(o["signal_blocks"])
+        b = o["signal_blocks"]
+        S = b[:, 8] / b[:, 0] * 256  # mean S per block
+        out.append((st["sigma_mean"], st["sigma_std"], S.mean()))
+    return np.array(out)
+
+
+@pytest.mark.slow
+def test_stepped_converges_to_exact_as_dt_vanishes():
+    ref = _extremal_stats("exact", 0.1)
+    small = _extremal_stats("auto", 0.02)
+    for k, name in enumerate(["sigma_mean", "sigma_std", "mean_S"]):
+        diff = small[:, k].mean() - ref[:, k].mean()
+        err = math.sqrt(small[:, k].var(ddof=1) / len(small) + ref[:, k].var(ddof=1) / len(ref))
+        assert abs(diff) < 4 * err + 1e-3 * abs(ref[:, k].mean()), (name, diff, err)
+
+
+def test_float32_resync_bounds_mean_stress_drift():
+    over = ("lattice.L=32", "protocol.kind=fixed_stress", "protocol.sigma=0.55", "engine.precision=float32",
+            "run.warmup_strain=0", "run.strain=1e6", "observables.record=S")
+    drift = {}
+    for resync in (0, 20000):
+        r = Realisation(scene(*over, f"engine.resync_events={resync}"), 0)
+        S0 = r.mean_stress()
+        worst = 0.0
+        while r.ic[core.EVENTS] < 1_000_000:
+            r.advance(max_events=50_000)
+            worst = max(worst, abs(r.mean_stress() - S0) / S0)
+        drift[resync] = worst
+    # Measured (docs/performance.md): without re-synchronisation float32 rounding drifts the mean by
+    # ~6e-11 relative per event (6e-5 after 1e6 events); the drift then grows linearly between
+    # re-synchronisations. Stated bound: 1e-10 x resync_events, here 2e-6.
+    assert drift[20000] < 2e-6
+    assert drift[0] > 10 * drift[20000]
+
+
+def test_stepped_fixed_rate_holds_target_and_flows():
+    sc = scene("lattice.L=32", "protocol.kind=fixed_rate", "protocol.fraction=0.05", "engine.dynamics=auto",
+               "engine.dt=0.2", "run.strain=5")
+    o = run_realisation(sc, 0)
+    w = o["flow_windows"]
+    assert np.all(w[:, 1] > 0) and np.all(w[:, 0] > 0)
+    assert o["flowing"][0] == 1
+
+
+def test_plans_are_shared_between_realisations():
+    a = Realisation(scene("lattice.L=16", "engine.dynamics=stepped"), 0)
+    b = Realisation(scene("lattice.L=16", "engine.dynamics=stepped"), 1)
+    assert a.conv.p is b.conv.p
+    x = np.random.default_rng(0).random(256)
+    G = kernels.propagator(2, 16)
+    ref = np.real(np.fft.ifft2(np.fft.fft2(G) * np.fft.fft2(x.reshape(16, 16)))).ravel()
+    np.testing.assert_allclose(a.conv(x), ref, atol=1e-12)

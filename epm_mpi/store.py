@@ -19,7 +19,6 @@ import datetime as _dt
 import json
 import math
 import os
-from importlib import metadata as _metadata
 from pathlib import Path
 
 import numpy as np
@@ -59,15 +58,8 @@ class ResultsError(ValueError):
 
 
 def package_version() -> str:
-    try:
-        return _metadata.version("epm-mpi")
-    except _metadata.PackageNotFoundError:
-        try:
-            import tomllib
-            pp = Path(__file__).resolve().parent.parent / "pyproject.toml"
-            return tomllib.loads(pp.read_text())["project"]["version"] + "+src"
-        except Exception:  # noqa: BLE001 - best effort only
-            return "unknown"
+    from . import __version__
+    return __version__
 
 
 def has_mpio() -> bool:
@@ -413,6 +405,8 @@ def summarize(res: dict) -> dict:
             s_rw = s_rw[np.isfinite(s_rw)]
             out["sigma_std"] = _num(np.std(s_rw)) if s_rw.size > 1 else None
         out["strain_rate"] = _num(dg.sum() / t.sum()) if t.sum() > 0 else None
+    if out["sigma_mean"] is None and scene.protocol.kind == "fixed_stress":
+        out["sigma_mean"] = float(scene.protocol.sigma)  # imposed and conserved (see sigma_drift)
     for name, key, ek in (("S_hist", "S_counts", "S"), ("T_hist", "T_counts", "T"), ("px", "px_counts", "x")):
         if key in m:
             out[name] = {"edges": [float(v) for v in e[ek]],

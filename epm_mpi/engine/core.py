@@ -246,9 +246,12 @@ def _top_up(s, unst, tree, rowc, sc, ic, n_target):
     k = n_target - ic[NUNST]
     if k <= 0:
         return
-    if k == 1:
-        j = argmax_stable(s, unst)
-        if j >= 0:
+    if k <= 16:
+        # a few single loads: each one pass, cheaper than a selection over the whole lattice
+        for _ in range(k):
+            j = argmax_stable(s, unst)
+            if j < 0:
+                return
             sc[THR] = s[j]
             _mark_unstable(unst, tree, rowc, j, ic)
             ic[LOADS] += 1

@@ -19,7 +19,7 @@ from . import scene as _scene
 
 DEFAULT_OUTPUT = "epm_results.h5"
 EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 3
-COMMANDS = ("run", "summary", "scene")
+COMMANDS = ("run", "summary", "scene", "fit", "plot")
 
 log = logging.getLogger("epm_mpi")
 
@@ -65,7 +65,9 @@ def _parser() -> argparse.ArgumentParser:
                     "  python -m epm_mpi                      run the default scene -> epm_results.h5\n"
                     "  mpirun -n 2 python -m epm_mpi run SCENE.toml --set run.realisations=8 -o out.h5\n"
                     "  python -m epm_mpi summary out.h5 [--json]\n"
-                    "  python -m epm_mpi scene [SCENE.toml] [--set ...]   print the resolved scene as TOML\n\n"
+                    "  python -m epm_mpi scene [SCENE.toml] [--set ...]   print the resolved scene as TOML\n"
+                    "  python -m epm_mpi fit L32.h5 L64.h5 ... | plot ... -o DIR   exponents, figures "
+                    "(`fit --help`)\n\n"
                     "exit codes: 0 ok, 1 run failed, 2 bad input, 3 stopped by a signal (checkpointed)",
         epilog=settings_help())
     sub = p.add_subparsers(dest="command")
@@ -82,11 +84,14 @@ def _parser() -> argparse.ArgumentParser:
                    help="wall-clock seconds between checkpoints of unfinished realisations (0: only on "
                         "SIGTERM/SIGINT/SIGUSR1; default 300)")
     r.add_argument("--checkpoint-dir", default=None, metavar="DIR",
-                   help="checkpoint directory (default OUTPUT.ckpt next to the output)")
+                   help="checkpoint directory (default OUTPUT.checkpoint next to the output)")
     r.add_argument("--distribute", choices=("round_robin", "block"), default="round_robin",
                    help="how realisation indices are dealt to ranks (results do not depend on it)")
     r.add_argument("--no-mpio", action="store_true",
                    help="always gather to the root rank for writing, even if h5py has MPI")
+    for name, what in (("fit", "critical exponents with bootstrap errors (see `fit --help`)"),
+                       ("plot", "figures from results files (see `plot --help`)")):
+        sub.add_parser(name, help=what, add_help=False)
     s = sub.add_parser("summary", help="summarise a results file", formatter_class=fmt)
     s.add_argument("results", help="results file written by `run`")
     s.add_argument("--json", action="store_true", help="print one JSON object")
@@ -127,6 +132,9 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
         argv = ["run"] + argv
+    if argv[0] in ("fit", "plot"):
+        from .analysis import main as amain
+        return (amain.fit_main if argv[0] == "fit" else amain.plot_main)(argv[1:])
     try:
         args = _parser().parse_args(argv)
     except SystemExit as exc:
@@ -195,10 +203,13 @@ def _summary(args) -> int:
         print(f"epm_mpi: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
     summ = store.summarize(res)
-    if args.json:
-        print(json.dumps(summ, allow_nan=False))
-    else:
-        print(format_summary(summ))
+    text = json.dumps(summ, allow_nan=False) if args.json else format_summary(summ)
+    try:
+        print(text)
+        sys.stdout.flush()
+    except BrokenPipeError:  # e.g. `summary out.h5 --json | head`
+        import os
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return EXIT_OK
 
 

@@ -1,6 +1,6 @@
 """Checkpoints: the unfinished and finished realisations of one run, on disk.
 
-A checkpoint is a directory (by default ``<output>.ckpt/`` next to the
+A checkpoint is a directory (by default ``<output>.checkpoint/`` next to the
 results file) holding
 
 * ``scene.toml`` -- the scene the run was started with; a restart with a
@@ -41,7 +41,7 @@ class CheckpointError(RuntimeError):
 def default_dir(output: str | os.PathLike) -> Path:
     """The checkpoint directory that belongs to results file ``output``."""
     p = Path(output)
-    return p.with_name(p.name + ".ckpt")
+    return p.with_name(p.name + ".checkpoint")
 
 
 def _atomic_savez(path: Path, arrays: dict) -> None:

@@ -1,0 +1,230 @@
+"""The HDF5 results file: layout, round trip, errors on bad files, summary."""
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+
+import h5py
+import numpy as np
+import pytest
+
+from epm_mpi import observables as obs
+from epm_mpi import store
+from epm_mpi.protocols import run_realisation
+from epm_mpi.scene import scene_from_dict
+
+from mpi_helpers import PY, REPO, env, needs_mpirun, run
+
+TINY = """
+[lattice]
+d = 2
+L = 10
+[run]
+realisations = 3
+seed = 3
+warmup_strain = 1.0
+strain = 10.0
+blocks = 5
+[observables]
+record = ["S", "T", "signal", "avalanches"]
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    sc = scene_from_dict(tomllib.loads(TINY))
+    dicts = [run_realisation(sc, i) for i in range(sc.run.realisations)]
+    return sc, dicts
+
+
+@pytest.fixture
+def written(tmp_path, tiny):
+    sc, dicts = tiny
+    p = tmp_path / "r.h5"
+    # deliberately out of order: rows must come out sorted by index
+    store.write_results(p, sc, [dicts[2], dicts[0], dicts[1]], [2, 0, 1], {"n_ranks": 3})
+    return p
+
+
+def test_layout_follows_the_contract(written, tiny):
+    sc, dicts = tiny
+    with h5py.File(written, "r") as f:
+        a = f.attrs
+        assert a["format"] == "epm_mpi-results" and a["format_version"] == 1
+        assert a["n_ranks"] == 3 and a["epm_mpi_version"] and a["created"]
+        assert tomllib.loads(a["scene_toml"])["lattice"]["L"] == 10
+        assert set(f["scene"]) == {"lattice", "model", "protocol", "run", "observables", "engine"}
+        assert f["scene/lattice"].attrs["L"] == 10
+        assert [s.decode() if isinstance(s, bytes) else s for s in f["scene/observables"].attrs["record"]] == \
+            ["S", "T", "signal", "avalanches"]
+        r = f["realisations"]
+        assert r["index"][()].tolist() == [0, 1, 2]
+        assert r["seed_entropy"][()].tolist() == [3, 3, 3]
+        assert r["seed_state"].shape == (3, 4)
+        ss = np.random.SeedSequence(3, spawn_key=(1,)).generate_state(4)
+        assert np.array_equal(r["seed_state"][1], ss)
+        assert r["wall_time"].shape == (3,) and r["events"].shape == (3,)
+        assert r["events"][()].tolist() == [int(d["counts"][0]) for d in dicts]
+        for k, v in dicts[0].items():
+            if k in obs.RAGGED:
+                off = r[k + "_offsets"][()]
+                assert off.shape == (4,) and off[0] == 0 and off[-1] == r[k].shape[0]
+                assert np.array_equal(r[k][off[1]:off[2]], dicts[1][k])
+            else:
+                assert r[k].shape == (3,) + np.shape(v)
+                assert np.array_equal(r[k][1], dicts[1][k], equal_nan=True)
+        m = obs.merge(dicts)
+        for k, v in m.items():
+            assert np.array_equal(f["merged"][k][()], v, equal_nan=True), k
+        for k, v in obs.scene_edges(sc).items():
+            assert np.array_equal(f["edges"][k][()], v)
+
+
+def test_read_results_round_trip(written, tiny):
+    sc, dicts = tiny
+    res = store.read_results(written)
+    assert set(res) == {"path", "scene", "scene_dict", "attrs", "realisations", "ragged", "merged", "edges"}
+    assert res["scene"].to_toml() == sc.to_toml()  # (nan != nan: compare the text)
+    assert res["scene_dict"]["run"] == sc.to_dict()["run"]
+    assert res["attrs"]["n_ranks"] == 3
+    for j, d in enumerate(dicts):
+        for k, v in d.items():
+            got = res["ragged"][k][j] if k in obs.RAGGED else res["realisations"][k][j]
+            assert np.array_equal(got, v, equal_nan=True), k
+    assert len(res["ragged"]["aval_S"]) == 3
+    assert set(res["edges"]) == {"S", "T", "x"}
+
+
+def _assert_results_error(path, *words):
+    with pytest.raises(store.ResultsError) as ei:
+        store.read_results(path)
+    msg = str(ei.value)
+    assert str(path) in msg, msg
+    for w in words:
+        assert w in msg, msg
+    return msg
+
+
+def test_missing_file(tmp_path):
+    _assert_results_error(tmp_path / "nope.h5", "no such file")
+
+
+def test_empty_and_garbage_files(tmp_path):
+    e = tmp_path / "empty.h5"
+    e.write_bytes(b"")
+    _assert_results_error(e, "not a readable HDF5 file")
+    g = tmp_path / "garbage.h5"
+    g.write_bytes(np.random.default_rng(0).bytes(5000))
+    _assert_results_error(g, "not a readable HDF5 file")
+    _assert_results_error(tmp_path, "directory")
+
+
+def test_truncated_file(written, tmp_path):
+    data = written.read_bytes()
+    for frac in (0.5, 0.9):
+        t = tmp_path / f"trunc{frac}.h5"
+        t.write_bytes(data[: int(len(data) * frac)])
+        _assert_results_error(t)
+
+
+def test_foreign_hdf5_file(tmp_path):
+    p = tmp_path / "foreign.h5"
+    with h5py.File(p, "w") as f:
+        f["x"] = np.arange(3)
+    _assert_results_error(p, "not an epm_mpi results file")
+    with h5py.File(p, "a") as f:
+        f.attrs["format"] = "epm_mpi-results"
+        f.attrs["format_version"] = 99
+    _assert_results_error(p, "format_version")
+
+
+def test_incomplete_file(written):
+    with h5py.File(written, "a") as f:
+        del f["merged"]
+    _assert_results_error(written, "/merged", "missing")
+
+
+def test_inconsistent_rows(written):
+    with h5py.File(written, "a") as f:
+        del f["realisations/counts"]
+        f["realisations/counts"] = np.zeros((2, 4))
+    _assert_results_error(written, "/realisations/counts")
+
+
+def test_bad_scene_text(written):
+    with h5py.File(written, "a") as f:
+        f.attrs["scene_toml"] = "[lattice]\nL = 1\n"
+    _assert_results_error(written, "scene_toml", "lattice.L")
+
+
+def test_summary_keys_and_values(written, tiny):
+    sc, dicts = tiny
+    s = store.summarize(store.read_results(written))
+    json.dumps(s, allow_nan=False)  # nan must have become null
+    for k in ("scene", "n_realisations", "events", "avalanches", "sigma_mean", "sigma_std", "mean_increment",
+              "sigma_onset_mean", "mean_S", "sigma_drift", "S_hist", "T_hist"):
+        assert k in s, k
+    m = obs.merge(dicts)
+    st = obs.signal_stats(m["signal_blocks"])
+    assert s["n_realisations"] == 3
+    assert s["events"] == int(m["counts"][0]) and s["avalanches"] == int(m["counts"][1])
+    assert s["sigma_mean"] == pytest.approx(st["sigma_mean"], rel=0, abs=0)
+    assert s["sigma_std"] == st["sigma_std"] and s["mean_increment"] == st["mean_increment"]
+    assert s["mean_S"] == pytest.approx(np.mean(m["aval_S"]), rel=1e-9)
+    assert s["sigma_drift"] is None  # extremal: not applicable
+    assert s["scene"]["model"]["init_sigma"] is None  # nan -> null
+    assert len(s["S_hist"]["edges"]) == len(s["S_hist"]["density"]) + 1
+    e = np.array(s["S_hist"]["edges"])
+    assert np.sum(np.array(s["S_hist"]["density"]) * np.diff(e)) == pytest.approx(1.0)
+    assert "px" not in s and "flow" not in s
+
+
+def test_summary_of_fixed_stress_and_fixed_rate(tmp_path):
+    for proto, rec in (("fixed_stress", '["S", "px", "flow"]'), ("fixed_rate", '["flow"]')):
+        sc = scene_from_dict(tomllib.loads(TINY.replace('record = ["S", "T", "signal", "avalanches"]',
+                                                        f"record = {rec}") + f'[protocol]\nkind = "{proto}"\n'))
+        dicts = [run_realisation(sc, i) for i in range(2)]
+        p = tmp_path / f"{proto}.h5"
+        store.write_results(p, sc, dicts, [0, 1])
+        s = store.summarize(store.read_results(p))
+        json.dumps(s, allow_nan=False)
+        assert s["mean_increment"] is None
+        assert len(s["flow"]["sigma"]) == sc.observables.flow_windows == len(s["flow"]["rate"])
+        if proto == "fixed_stress":
+            assert s["sigma_drift"] is not None and s["sigma_drift"] < 1e-10
+            assert s["sigma_mean"] == sc.protocol.sigma
+            assert set(s["px"]) >= {"edges", "density"}
+        else:
+            assert s["sigma_drift"] is None and math.isfinite(s["sigma_mean"])
+
+
+def test_has_mpio_matches_h5py():
+    assert store.has_mpio() == bool(h5py.get_config().mpi)
+
+
+@needs_mpirun
+@pytest.mark.skipif(not h5py.get_config().mpi,
+                    reason="h5py is built without MPI (the PyPI wheel is serial): the collective mpio writer "
+                           "cannot run here; the gather-to-root path is what this install uses")
+def test_collective_and_gathered_files_are_identical(tmp_path):
+    sc = tmp_path / "s.toml"
+    sc.write_text(TINY)
+    a, b = tmp_path / "mpio.h5", tmp_path / "gather.h5"
+    p = run(["run", sc, "-o", a, "-q"], n=2, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    p = run(["run", sc, "-o", b, "-q", "--no-mpio"], n=2, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    from mpi_helpers import compare_results
+    ra, rb = store.read_results(a), store.read_results(b)
+    assert ra["attrs"]["writer"] == "mpio" and rb["attrs"]["writer"] == "serial"
+    assert not compare_results(ra, rb)
+
+
+def test_writer_choice_is_recorded(tmp_path):
+    """Without parallel h5py the serial writer is used and says so in the file."""
+    sc = tmp_path / "s.toml"
+    sc.write_text(TINY)
+    p = run(["run", sc, "-o", tmp_path / "o.h5", "-q"], cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert store.read_results(tmp_path / "o.h5")["attrs"]["writer"] == "serial"

@@ -18,6 +18,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.stats import norm
+from scipy.stats import t as t_dist
 
 from ..observables import FLOW_FIELDS, SIGNAL_FIELDS
 from .common import label
@@ -27,15 +29,15 @@ _S = {k: i for i, k in enumerate(SIGNAL_FIELDS)}
 _F = {k: i for i, k in enumerate(FLOW_FIELDS)}
 
 
-def block_trend(values: np.ndarray) -> tuple[float, float]:
-    """(slope per block, its standard error) of a (n_real, blocks) series (nan = empty block)."""
+def block_trend(values: np.ndarray) -> tuple[float, float, int]:
+    """(slope per block, its standard error, degrees of freedom) of a (n_real, blocks) series."""
     v = np.asarray(values, float)
     if v.ndim == 1:
         v = v[None, :]
     n_real, nb = v.shape
     b = np.arange(nb, dtype=float)
     if nb < 3:
-        return math.nan, math.nan
+        return math.nan, math.nan, 0
     if n_real >= 3:
         slopes = []
         for row in v:
@@ -44,17 +46,17 @@ def block_trend(values: np.ndarray) -> tuple[float, float]:
                 slopes.append(np.polyfit(b[ok], row[ok], 1)[0])
         if len(slopes) >= 3:
             s = np.asarray(slopes)
-            return float(s.mean()), float(s.std(ddof=1) / math.sqrt(s.size))
+            return float(s.mean()), float(s.std(ddof=1) / math.sqrt(s.size)), s.size - 1
     m = np.nanmean(v, axis=0)
     ok = np.isfinite(m)
     if ok.sum() < 3:
-        return math.nan, math.nan
+        return math.nan, math.nan, 0
     x, y = b[ok], m[ok]
     coef = np.polyfit(x, y, 1)
     resid = y - np.polyval(coef, x)
     sxx = float(np.sum((x - x.mean()) ** 2))
     se = math.sqrt(float(np.sum(resid ** 2)) / (x.size - 2) / sxx)
-    return float(coef[0]), se
+    return float(coef[0]), se, x.size - 2
 
 
 def _ratio(num, den):
@@ -84,12 +86,21 @@ def check(res: dict, z_max: float = Z_MAX) -> list[dict]:
     """Per series: {'series', 'slope', 'err', 'z', 'change', 'blocks', 'trend'}."""
     rows = []
     for name, v in block_series(res).items():
-        slope, err = block_trend(v)
+        slope, err, dof = block_trend(v)
         nb = v.shape[1]
-        z = abs(slope) / err if err and math.isfinite(err) and err > 0 else (math.inf if slope else 0.0)
+        scale = float(np.nanmax(np.abs(v))) if np.isfinite(v).any() else 0.0
+        if math.isfinite(slope) and abs(slope) <= 1e-9 * max(scale, 1e-300):
+            z = 0.0  # no trend at all (e.g. a constant series, whose error is 0 too)
+        elif err and math.isfinite(err) and err > 0:
+            z = abs(slope) / err
+        else:
+            z = math.inf if math.isfinite(slope) else math.nan
+        # the error comes from few realisations (or blocks): compare with the Student-t quantile
+        # that has the same tail probability as z_max standard deviations of a normal.
+        thr = float(t_dist.ppf(norm.cdf(z_max), dof)) if dof >= 1 else math.inf
         rows.append({"series": name, "slope": slope, "err": err, "z": z, "change": slope * (nb - 1),
-                     "change_err": err * (nb - 1), "blocks": nb,
-                     "trend": bool(math.isfinite(slope) and z > z_max)})
+                     "change_err": err * (nb - 1), "blocks": nb, "threshold": thr,
+                     "trend": bool(math.isfinite(slope) and z > thr)})
     return rows
 
 

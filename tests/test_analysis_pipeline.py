@@ -1,0 +1,121 @@
+"""Integration: tiny real scenes through run_realisation -> results dicts -> analyse / fit / plot."""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from epm_mpi.analysis import AnalysisError, Resampler, fit_main, plot_main, results_from_realisations
+from epm_mpi.analysis import stationarity_warnings
+from epm_mpi.analysis.pipeline import Options, analyse
+from epm_mpi.analysis.table import format_text, to_json, to_markdown
+from epm_mpi.protocols import run_realisation
+from epm_mpi.scene import scene_from_dict
+
+
+def _scene(**sections):
+    return scene_from_dict(sections)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    out = {}
+    for L in (8, 16):
+        s = _scene(lattice={"L": L}, protocol={"kind": "extremal"},
+                   run={"warmup_strain": 2, "strain": 3, "realisations": 4},
+                   observables={"record": ["S", "T", "signal", "avalanches"]})
+        out[f"ext{L}"] = (s, [run_realisation(s, i) for i in range(4)])
+    s = _scene(lattice={"L": 16}, protocol={"kind": "fixed_stress", "sigma": 0.45},
+               run={"warmup_strain": 2, "strain": 2, "realisations": 4},
+               observables={"record": ["S", "T", "px", "avalanches"]})
+    out["fs16"] = (s, [run_realisation(s, i) for i in range(4)])
+    for sig in (0.6, 0.7, 0.8):
+        s = _scene(lattice={"L": 16}, protocol={"kind": "fixed_stress", "sigma": sig},
+                   run={"warmup_strain": 1, "strain": 1, "realisations": 3}, observables={"record": ["flow"]})
+        out[f"flow{sig}"] = (s, [run_realisation(s, i) for i in range(3)])
+    return out
+
+
+def test_analyse_real_tiny_scenes(tiny):
+    res = [results_from_realisations(s, d, name) for name, (s, d) in tiny.items()]
+    rep = analyse(res, Options(), Resampler(30, 0.9, 0))
+    names = {e.name for e in rep.rows}
+    assert {"<Sigma>", "deltaSigma", "<DeltaSigma>", "nu", "Sigma_c", "tau", "beta", "d_f", "z"} <= names
+    for e in rep.rows:
+        assert np.isfinite(e.value) and e.lo <= e.hi
+    tau = rep.get("tau", "fixed_stress")
+    assert tau.window == {"S": [1.0, 16.0]}
+    assert len(rep.predictions) == 3
+    d = json.loads(to_json(rep))
+    assert d["estimates"] and d["scaling_relations"]
+    assert "| tau |" in to_markdown(rep)
+    assert "scaling relations" in format_text(rep)
+    for r in res:
+        assert isinstance(stationarity_warnings(r), list)
+
+
+def test_binned_tau_when_no_raw_samples(tiny):
+    s, d = tiny["fs16"]
+    dd = [{k: v for k, v in x.items() if not k.startswith("aval_")} for x in d]
+    r = results_from_realisations(s, dd, "fs16-hist")
+    rep = analyse([r], Options(), Resampler(30))
+    e = rep.get("tau")
+    assert e is not None and "histogram" in e.method
+
+
+def test_too_few_realisations_is_an_error_not_a_number(tiny):
+    s, d = tiny["ext8"]
+    r = results_from_realisations(s, d[:2], "two")
+    rep = analyse([r], Options(), Resampler(30))
+    assert not rep.rows
+    assert any("2 realisation" in m for m in rep.errors)
+
+
+def test_fit_window_outside_data_reported(tiny):
+    from epm_mpi.analysis.common import Window
+    s, d = tiny["fs16"]
+    r = results_from_realisations(s, d, "fs")
+    rep = analyse([r], Options(windows={"S": Window(1e6, 1e7)}), Resampler(30))
+    assert any("[1e+06, 1e+07]" in m for m in rep.errors)
+
+
+def test_no_files_raises():
+    with pytest.raises(AnalysisError):
+        analyse([], Options(), Resampler(30))
+
+
+def _write(tmp_path, tiny, names):
+    from epm_mpi import store
+    paths = []
+    for n in names:
+        s, d = tiny[n]
+        p = tmp_path / f"{n}.h5"
+        store.write_results(p, s, d, np.arange(len(d)))
+        paths.append(str(p))
+    return paths
+
+
+def test_fit_main_and_plot_main_on_files(tiny, tmp_path, capsys):
+    paths = _write(tmp_path, tiny, ["ext8", "ext16", "fs16", "flow0.6", "flow0.7", "flow0.8"])
+    rc = fit_main(paths + ["--n-resamples", "20", "--window", "S=1:10"])
+    out = capsys.readouterr().out
+    assert rc in (0, 1) and "deltaSigma" in out and "S in [1, 10]" in out
+    rc = fit_main(paths[:2] + ["--n-resamples", "20", "--json"])
+    d = json.loads(capsys.readouterr().out)
+    assert any(e["name"] == "nu" for e in d["estimates"])
+    md = tmp_path / "t.md"
+    fit_main(paths[:2] + ["--n-resamples", "20", "--markdown", str(md)])
+    assert md.read_text().startswith("**Estimates**")
+    outdir = tmp_path / "figs"
+    assert plot_main(paths + ["--n-resamples", "20", "-o", str(outdir)]) == 0
+    figs = sorted(os.listdir(outdir))
+    for f in ("signal.png", "rho_S.png", "rho_T.png", "px.png", "sigma_L.png", "flow.png", "tau_fit.png"):
+        assert f in figs
+
+
+def test_fit_main_bad_input(tmp_path, capsys):
+    assert fit_main([str(tmp_path / "missing.h5")]) == 2
+    assert "missing.h5" in capsys.readouterr().err
+    assert fit_main([str(tmp_path / "x.h5"), "--window", "bogus"]) == 2
+    assert "NAME=LO:HI" in capsys.readouterr().err
+    assert fit_main([str(tmp_path / "x.h5"), "--window", "nope=1:2"]) == 2

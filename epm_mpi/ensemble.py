@@ -242,7 +242,13 @@ class _Progress:
         self.bar = None
         if show:
             from tqdm import tqdm
-            self.bar = tqdm(total=self.n, unit="real", desc="realisations", dynamic_ncols=True,
+            try:
+                cols = os.get_terminal_size(sys.stderr.fileno()).columns
+            except OSError:
+                cols = 0
+            # a pty may report a 0 x 0 window, in which tqdm draws nothing
+            width = {"dynamic_ncols": True} if cols > 0 else {"ncols": 100, "nrows": 24}
+            self.bar = tqdm(total=self.n, unit="real", desc="realisations", file=sys.stderr, **width,
                             bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix} [{elapsed}<{remaining}]")
 
     def update(self, rank, done, frac):

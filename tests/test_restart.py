@@ -1,0 +1,183 @@
+"""Checkpoints: a run killed (SIGKILL) or stopped (SIGTERM) and restarted gives the results of one never interrupted."""
+from __future__ import annotations
+
+import signal
+import tomllib
+
+import numpy as np
+import pytest
+
+from epm_mpi import restart, store
+from epm_mpi.protocols import Realisation, run_realisation
+from epm_mpi.scene import scene_from_dict
+
+from mpi_helpers import compare_results, kill_group, needs_mpirun, run, start, wait_for
+
+# About 1.5 s per realisation, engine chunks of ~10 ms: many checkpoint opportunities.
+LONG = """
+[lattice]
+d = 2
+L = 16
+[protocol]
+kind = "extremal"
+[run]
+realisations = 4
+seed = 11
+warmup_strain = 5.0
+strain = 10000.0
+blocks = 5
+[observables]
+record = ["S", "T", "signal", "px"]
+px_interval = 50.0
+[engine]
+chunk_events = 20000
+"""
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted run."""
+    d = tmp_path_factory.mktemp("ref")
+    (d / "long.toml").write_text(LONG)
+    p = run(["run", d / "long.toml", "-o", d / "ref.h5", "-q"], cwd=d)
+    assert p.returncode == 0, p.stderr
+    return store.read_results(d / "ref.h5")
+
+
+def _scene_file(tmp_path):
+    f = tmp_path / "long.toml"
+    f.write_text(LONG)
+    return f
+
+
+def _files(ck, pattern):
+    return sorted(ck.glob(pattern)) if ck.exists() else []
+
+
+def test_state_round_trip_through_a_checkpoint_file(tmp_path):
+    sc = scene_from_dict(tomllib.loads(LONG), ["run.strain=200", "engine.chunk_events=5000",
+                                               "observables.record=S,T,signal,px,avalanches"])
+    ref = run_realisation(sc, 2)
+    ck = restart.Checkpoint.create(tmp_path / "ck", sc)
+    r = Realisation(sc, 2)
+    for _ in range(7):
+        r.advance()
+    ck.save_state(2, r.get_state())
+    r2 = Realisation.from_state(sc, 2, ck.load_state(2))
+    got = r2.run().to_dict()
+    for k in ref:
+        a, b = (ref[k][:2], got[k][:2]) if k == "totals" else (ref[k], got[k])
+        assert np.array_equal(a, b, equal_nan=True), k
+    ck.save_done(2, got)
+    assert ck.load_state(2) is None and ck.status() == {"done": [2], "partial": []}
+
+
+def test_resume_refuses_another_scene(tmp_path):
+    sc = scene_from_dict(tomllib.loads(LONG))
+    restart.Checkpoint.create(tmp_path / "ck", sc)
+    other = scene_from_dict(tomllib.loads(LONG), ["run.strain=5"])
+    with pytest.raises(restart.CheckpointError, match=r"run\.strain"):
+        restart.Checkpoint.resume(tmp_path / "ck", other)
+    restart.Checkpoint.resume(tmp_path / "ck", sc)  # the same scene is fine
+    (tmp_path / "notours").mkdir()
+    (tmp_path / "notours" / "x").write_text("x")
+    with pytest.raises(restart.CheckpointError, match="not an epm_mpi checkpoint"):
+        restart.Checkpoint.discard(tmp_path / "notours")
+
+
+def test_sigkill_then_restart_gives_identical_results(tmp_path, reference):
+    f = _scene_file(tmp_path)
+    out = tmp_path / "o.h5"
+    ck = restart.default_dir(out)
+    p = start(["run", f, "-o", out, "-q", "--checkpoint-interval", "0.2"], cwd=tmp_path)
+    try:
+        # killed in the middle: one realisation finished, the next one partly done
+        wait_for(lambda: _files(ck, "done-*.npz") and _files(ck, "state-*.npz"), 120,
+                 "a finished and a partial realisation in the checkpoint", p)
+    finally:
+        kill_group(p, signal.SIGKILL)
+        p.wait(timeout=30)
+    assert p.returncode == -signal.SIGKILL
+    assert not out.exists()
+    st = restart.Checkpoint(ck, None).status()
+    assert st["done"] and st["partial"] and len(st["done"]) < 4
+    # without --restart the leftover checkpoint is not silently discarded
+    q = run(["run", f, "-o", out, "-q"], cwd=tmp_path)
+    assert q.returncode == 2 and "--restart" in q.stderr
+    q = run(["run", f, "-o", out, "-q", "--restart"], cwd=tmp_path)
+    assert q.returncode == 0, q.stderr
+    assert not ck.exists()
+    res = store.read_results(out)
+    assert not compare_results(reference, res), compare_results(reference, res)
+
+
+def test_sigterm_checkpoints_exits_3_and_resumes(tmp_path, reference):
+    f = _scene_file(tmp_path)
+    out = tmp_path / "o.h5"
+    ck = restart.default_dir(out)
+    p = start(["run", f, "-o", out, "-q", "--checkpoint-interval", "0"], cwd=tmp_path)
+    wait_for(lambda: _files(ck, "done-*.npz"), 120, "a finished realisation", p)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 3, err
+    assert "SIGTERM" in err and "--restart" in err
+    assert _files(ck, "state-*.npz"), "the unfinished realisation was not saved on SIGTERM"
+    assert not out.exists()
+    # a restart with another scene is refused, naming the setting
+    q = run(["run", f, "-o", out, "-q", "--restart", "--set", "run.seed=12"], cwd=tmp_path)
+    assert q.returncode == 2 and "run.seed" in q.stderr
+    q = run(["run", f, "-o", out, "-q", "--restart"], cwd=tmp_path)
+    assert q.returncode == 0, q.stderr
+    assert not compare_results(reference, store.read_results(out))
+
+
+def test_sigusr1_checkpoints_and_goes_on(tmp_path, reference):
+    f = _scene_file(tmp_path)
+    out = tmp_path / "o.h5"
+    ck = restart.default_dir(out)
+    p = start(["run", f, "-o", out, "-q", "--checkpoint-interval", "0"], cwd=tmp_path)
+    wait_for(lambda: _files(ck, "done-*.npz"), 120, "a finished realisation", p)
+    assert not _files(ck, "state-*.npz")
+    p.send_signal(signal.SIGUSR1)
+    wait_for(lambda: _files(ck, "state-*.npz") or out.exists(), 60, "a checkpoint after SIGUSR1", p)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    assert not compare_results(reference, store.read_results(out))
+
+
+@needs_mpirun
+def test_two_ranks_killed_then_resumed_on_one(tmp_path, reference):
+    """SIGKILL of mpirun and both ranks; the checkpoint is by realisation, so one rank can resume it."""
+    f = _scene_file(tmp_path)
+    out = tmp_path / "o.h5"
+    ck = restart.default_dir(out)
+    p = start(["run", f, "-o", out, "-q", "--checkpoint-interval", "0.2"], n=2, cwd=tmp_path)
+    try:
+        wait_for(lambda: len(_files(ck, "state-*.npz")) == 2, 120, "both ranks' partial realisations", p)
+    finally:
+        kill_group(p, signal.SIGKILL)
+        p.wait(timeout=30)
+    assert not out.exists()
+    q = run(["run", f, "-o", out, "-q", "--restart"], cwd=tmp_path)
+    assert q.returncode == 0, q.stderr
+    res = store.read_results(out)
+    assert res["attrs"]["n_ranks"] == 1
+    assert not compare_results(reference, res)
+
+
+@needs_mpirun
+def test_sigterm_to_mpirun_stops_every_rank_then_resume_on_two(tmp_path, reference):
+    f = _scene_file(tmp_path)
+    out = tmp_path / "o.h5"
+    ck = restart.default_dir(out)
+    p = start(["run", f, "-o", out, "-q", "--checkpoint-interval", "0"], n=2, cwd=tmp_path)
+    wait_for(lambda: ck.exists() and (ck / "info.json").exists(), 120, "the checkpoint directory", p)
+    import time
+    time.sleep(1.0)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode != 0 and "SIGTERM" in err, err
+    assert not out.exists()
+    q = run(["run", f, "-o", out, "-q", "--restart"], n=2, cwd=tmp_path)
+    assert q.returncode == 0, q.stderr
+    assert not compare_results(reference, store.read_results(out))

@@ -183,7 +183,8 @@ def fit_herschel_bulkley(sigma, rate, sigma_c: float | None, window: Window = Wi
                                 f"{window} and Sigma > Sigma_c = {sigma_c:.4g} (need 2); points at Sigma = "
                                 f"{np.round(sigma, 4).tolist()}")
         beta, la = np.polyfit(np.log(dx[ok]), np.log(rate[ok]), 1)
-        return {"beta": float(beta), "A": math.exp(la), "sigma_c": float(sigma_c), "n": int(ok.sum())}
+        return {"beta": float(beta), "A": math.exp(la), "sigma_c": float(sigma_c), "n": int(ok.sum()),
+                "used": [float(dx[ok].min()), float(dx[ok].max())]}
     ok = (rate > 0) & np.isfinite(rate)
     if ok.sum() < 4:
         raise AnalysisError(f"beta with Sigma_c free: {int(ok.sum())} flowing points, need at least 4")
@@ -205,7 +206,8 @@ def fit_herschel_bulkley(sigma, rate, sigma_c: float | None, window: Window = Wi
         if best is None or res.fun < best.fun:
             best = res
     sc, beta, la = map(float, best.x)
-    return {"beta": beta, "A": math.exp(la), "sigma_c": sc, "n": int(ok.sum())}
+    return {"beta": beta, "A": math.exp(la), "sigma_c": sc, "n": int(ok.sum()),
+            "used": [float(s.min() - sc), float(s.max() - sc)]}
 
 
 # --- scaling relations ------------------------------------------------------------------------

@@ -36,6 +36,7 @@ WINDOW_NAMES = {
     "L": "sizes used in the fits against L (nu, Sigma_c, theta from <DeltaSigma>) (default all)",
     "flow": "Sigma - Sigma_c range of the Herschel-Bulkley fit (default all Sigma > Sigma_c)",
 }
+POOR_COLLAPSE = 5.0   # chi2 per overlapping point above which a collapse is flagged
 _FT = FLOW_FIELDS.index("time")
 _FG = FLOW_FIELDS.index("dgamma")
 _FI = FLOW_FIELDS.index("int_sigma_dt")
@@ -199,6 +200,10 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
             return col.collapse_estimate(hs, [r["edges"][what] for r in ext], Ls_, rs, [label(r) for r in ext], window=w,
                                          what=what, names=names)
         out = _try(rep, f"collapse of rho({what}, L)", run_col)
+        if out and out[0].extra.get("quality", 0) > POOR_COLLAPSE:
+            rep.warnings.append(f"the rho({what}, L) collapse is poor (chi2 per overlapping point = "
+                                f"{out[0].extra['quality']:.3g} > {POOR_COLLAPSE:g}): its interval understates the "
+                                f"error; raise the lower end of --window {wname}=LO: or drop the smallest L")
         if out:
             est[names[0]] = out[0]
             est[names[0] + "_tau"] = out[1]
@@ -273,6 +278,7 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
             p = flow_pts([np.arange(fw.shape[0]) for _, _, fw in use])
             scv = opt.sigma_c if sc_mode == "given" else (est["Sigma_c"].value if sc_mode == "extremal" else None)
             e.extra.update(col.fit_herschel_bulkley(p[:, 0], p[:, 1], scv, wf))
+            e.window = {"Sigma-Sigma_c": [wf.lo, wf.hi], "points used": e.extra["used"]}
             return e
         e = _try(rep, "beta", run_beta)
         if e:

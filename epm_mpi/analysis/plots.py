@@ -40,8 +40,11 @@ def _by_kind(results, kind):
     return sorted([r for r in results if r["scene"].protocol.kind == kind], key=lambda r: r["scene"].lattice.L)
 
 
-def plot_signal(results, outdir, paths):
-    ext = [r for r in _by_kind(results, "extremal") if "signal_blocks" in r["realisations"]]
+SIGNAL_STRAIN = 5.0  # recorded strain shown by signal.png (the first units of the recorded part)
+
+
+def plot_signal(results, outdir, paths, strain=SIGNAL_STRAIN):
+    ext = [r for r in _by_kind(results, "extremal") if "signal_blocks" in r["realisations"]][::-1]
     if not ext:
         return
     plt = _plt()
@@ -53,6 +56,8 @@ def plot_signal(results, outdir, paths):
             dg = np.asarray(rag["aval_S"][0]) / N
             s0 = np.asarray(rag["aval_sigma0"][0])
             g0 = np.concatenate([[0.0], np.cumsum(dg)[:-1]])
+            keep = g0 <= strain
+            dg, s0, g0 = dg[keep], s0[keep], g0[keep]
             g = np.stack([g0, g0 + dg], axis=1).ravel()
             s = np.stack([s0, s0 - dg], axis=1).ravel()
             ax.plot(g, s, lw=0.6, label=f"L={L} (realisation 0)")
@@ -66,7 +71,7 @@ def plot_signal(results, outdir, paths):
             ax.step((np.arange(sb.shape[0]) + 0.5) * width, m, where="mid", label=f"L={L} (block means)")
     ax.set_xlabel(r"recorded plastic strain $\gamma$ (per site)")
     ax.set_ylabel(r"mean stress $\Sigma$ [$\sigma_{th}$]")
-    ax.set_title("extremal dynamics: stress-strain signal")
+    ax.set_title(f"extremal dynamics: stress-strain signal (first {strain:g} of recorded strain)")
     ax.legend(fontsize=8)
     _save(fig, outdir, "signal.png", paths)
 

@@ -24,7 +24,8 @@ def _window(e: Estimate) -> str:
     parts = []
     for k, w in e.window.items():
         if isinstance(w, (list, tuple)) and len(w) == 2:
-            parts.append(f"{k} in [{_fmt(w[0]) if w[0] is not None else ''}, {_fmt(w[1]) if w[1] is not None else ''}]")
+            parts.append(f"{k} in [{_fmt(w[0]) if w[0] is not None else '-inf'}, "
+                         f"{_fmt(w[1]) if w[1] is not None else 'inf'}]")
         else:
             parts.append(f"{k}={w}")
     return "; ".join(parts) or "-"

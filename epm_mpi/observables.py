@@ -23,6 +23,10 @@ Arrays, by recorded observable (``scene.record``):
 * ``flow``: ``flow_windows`` (windows x FLOW_FIELDS).
 * ``avalanches``: ragged per-avalanche columns ``aval_S``, ``aval_T``,
   ``aval_sigma0``, ``aval_drive`` (kept in recording order).
+* ``cycle_period`` (when ``model.eps = 0``): the period, in avalanches, of a
+  repeating sequence of (S, drive) detected in the recorded part, 0 if none.
+  With eps = 0 the automaton can lock into periodic dynamics (SPEC §1); with
+  eps > 0 exact repetition is not expected and the check is skipped.
 """
 from __future__ import annotations
 
@@ -81,6 +85,11 @@ class Observables:
             a["signal_blocks"] = np.zeros((scene.run.blocks, len(SIGNAL_FIELDS)))
         if "flow" in self.record:
             a["flow_windows"] = np.zeros((scene.observables.flow_windows, len(FLOW_FIELDS)))
+        if scene.model.eps == 0:
+            a["cycle_period"] = np.zeros(1, np.int64)
+            self.cycles = CycleDetector(max_period=min(4 * scene.N, 20000))
+        else:
+            self.cycles = None
         self.arrays = a
         self.ragged = {k: [] for k in RAGGED} if "avalanches" in self.record else {}
         self._N = scene.N
@@ -109,6 +118,10 @@ class Observables:
         if self.ragged:
             for k, col in zip(RAGGED, (S, T, s0, drive)):
                 self.ragged[k].append(col.copy())
+        if self.cycles is not None:
+            p = self.cycles.add(S, drive)
+            if p:
+                a["cycle_period"][0] = p
 
     def add_px(self, x: np.ndarray) -> None:
         self.arrays["px_counts"] += bin_counts(x, self.edges["x"])
@@ -125,12 +138,44 @@ class Observables:
         return out
 
 
+class CycleDetector:
+    """Detects a sequence of avalanches that repeats exactly (three periods in a row)."""
+
+    def __init__(self, max_period: int):
+        self.max_period = max_period
+        self.recent = np.zeros(0, np.int64)
+
+    @staticmethod
+    def _hash(S, drive):
+        # values quantised well above rounding noise, well below any physical difference
+        a = np.round(np.asarray(S) * 1e9).astype(np.int64)
+        b = np.round(np.asarray(drive) * 1e12).astype(np.int64)
+        return a * np.int64(1_000_003) ^ b
+
+    def add(self, S, drive) -> int:
+        h = np.concatenate([self.recent, self._hash(S, drive)])[-3 * self.max_period:]
+        self.recent = h
+        n = h.size
+        if n < 3:
+            return 0
+        last = h[-1]
+        cand = n - 1 - np.flatnonzero(h[:-1] == last)[::-1]  # periods, smallest first
+        for p in cand[: 64]:
+            if 3 * p > n:
+                break
+            if np.array_equal(h[-p:], h[-2 * p:-p]) and np.array_equal(h[-p:], h[-3 * p:-2 * p]):
+                return int(p)
+        return 0
+
+
 def merge(dicts: list[dict]) -> dict:
     """Merge per-realisation observables: histograms and sums add, ragged columns concatenate."""
     out = {}
     for k in dicts[0]:
         if k in RAGGED:
             out[k] = np.concatenate([d[k] for d in dicts])
+        elif k == "cycle_period":
+            out[k] = np.array([max(int(d[k][0]) for d in dicts)])
         elif k == "sigma_drift":
             out[k] = np.array([np.nanmax([d[k][0] for d in dicts])]) if not all(
                 np.isnan(d[k][0]) for d in dicts) else np.full(1, np.nan)

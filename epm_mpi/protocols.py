@@ -32,6 +32,7 @@ means no realisation carries a quenched bias in them.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time as _time
 
@@ -42,6 +43,7 @@ from .engine import core, fft
 from .observables import Observables
 from .scene import Scene
 
+log = logging.getLogger(__name__)
 _KIND = {"extremal": core.EXTREMAL, "fixed_stress": core.FIXED_STRESS, "fixed_rate": core.FIXED_RATE}
 _KICK = {"propagator": core.KICK_PROPAGATOR, "weakest": core.KICK_WEAKEST}
 BUFFER_ROWS = 4096
@@ -166,6 +168,8 @@ class Realisation:
               "sc": self.sc, "ic": self.ic, "cmodes": self.cmodes, "meta": np.array(json.dumps(meta))}
         for k, v in self.obs.to_dict().items():
             st["obs/" + k] = v
+        if self.obs.cycles is not None:
+            st["cycles_recent"] = self.obs.cycles.recent
         return {k: np.array(v, copy=True) for k, v in st.items()}
 
     @classmethod
@@ -190,6 +194,8 @@ class Realisation:
             setattr(self, k, v)
         for k in self.obs.arrays:
             self.obs.arrays[k][...] = st["obs/" + k]
+        if self.obs.cycles is not None:
+            self.obs.cycles.recent = np.array(st["cycles_recent"], dtype=np.int64)
         for k in self.obs.ragged:
             flat = np.asarray(st["obs/" + k])
             self.obs.ragged[k] = list(np.split(flat, np.cumsum(lengths[k])[:-1])) if lengths[k] else []
@@ -372,6 +378,9 @@ class Realisation:
         in_avalanche = self.ic[core.PHASE] == 1 and reason != core.REST
         a["flowing"][0] = int(self.kind == core.FIXED_RATE or
                               (in_avalanche and self.sc[core.GAMMA] - self.sc[core.AV_GAMMA0] >= self.N))
+        if a.get("cycle_period", [0])[0]:
+            log.warning("realisation %d: periodic dynamics, the avalanche sequence repeats with period %d "
+                        "(model.eps = 0 allows it; eps > 0 breaks it)", self.index, a["cycle_period"][0])
         self.stage = "done"
 
 

@@ -118,7 +118,8 @@ class Engine:
     precision: str = _f("float64", "float64 | float32 stress field", choices=PRECISIONS)
     resync_events: int = _f(100_000, "float32: events between re-synchronisations of the conserved modes "
                             "(mean stress included) from their exact values, one FFT each; 0 = never")
-    max_kicks: int = _f(10_000_000, "fixed_stress: kicks allowed to restart one avalanche before giving up")
+    max_kicks: int = _f(1_000_000, "fixed_stress: kick passes allowed to restart one avalanche before giving up "
+                        "(a pass applies at once every repeat needed on its site; meanfield: one kick a pass)")
     chunk_events: int = _f(2_000_000, "events per engine call between returns to Python (checkpoints, progress)")
 
 

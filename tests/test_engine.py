@@ -226,7 +226,7 @@ def test_float32_engine_runs_and_agrees_roughly():
 
 def test_kick_limit_is_reported():
     from epm_mpi.protocols import EngineError
-    sc = scene("lattice.L=8", "protocol.kind=fixed_stress", "protocol.sigma=0.1", "protocol.A=1e-6",
-               "engine.max_kicks=50", "run.warmup_strain=0")
+    sc = scene("lattice.L=8", "model.kernel=meanfield", "protocol.kind=fixed_stress", "protocol.sigma=0.1",
+               "protocol.A=1e-6", "engine.max_kicks=50", "run.warmup_strain=0")
     with pytest.raises(EngineError, match="max_kicks"):
         run_realisation(sc, 0)

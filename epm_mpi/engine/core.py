@@ -326,17 +326,55 @@ def _at_rest(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, kind, kick, 
         _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, j, dg, fixed_strain, annealed, trace)
         ic[KICKS] += 1
     else:
+        # Kick a random site with amplitude A, repeated on that site until a site is unstable.
+        # The number of repeats is computed in one pass, so a tiny A costs no more than A = 1.
+        # (Annealed meanfield draws a new noise centre per kick: one kick at a time there.)
+        i = int(rng.random() * N)
         nk = 0
+        passes = 0
         while ic[NUNST] == 0:
-            if nk >= max_kicks:
+            n = 1 if annealed else kicks_needed(s, Gd, n0, n1, n2, i, A, sc[THR])
+            if n < 0 or passes >= max_kicks:
                 ic[REASON] = KICK_LIMIT
                 return KICK_LIMIT
-            i = int(rng.random() * N)
-            _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, i, A, False, annealed)
-            nk += 1
+            _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, i, n * A, False, annealed)
+            nk += n
+            passes += 1
+            if annealed and ic[NUNST] == 0:
+                i = int(rng.random() * N)
         ic[KICKS] += nk
         _start_avalanche(sc, ic, nk)
     return 0
+
+
+@nb.njit(**_opts)
+def kicks_needed(s, Gd, n0, n1, n2, site, A, thr):
+    """Smallest n such that n kicks of amplitude A at ``site`` bring some site to threshold (-1: never)."""
+    i0 = site // (n1 * n2)
+    rem = site - i0 * n1 * n2
+    i1 = rem // n2
+    i2 = rem - i1 * n2
+    W = 2 * n2
+    best = np.inf
+    for j0 in range(n0):
+        r0 = j0 - i0
+        if r0 < 0:
+            r0 += n0
+        for j1 in range(n1):
+            r1 = j1 - i1
+            if r1 < 0:
+                r1 += n1
+            g = (r0 * n1 + r1) * W + n2 - i2
+            o = (j0 * n1 + j1) * n2
+            for k in range(n2):
+                G = Gd[g + k]
+                if G > 0:
+                    v = (thr - s[o + k]) / (A * G)
+                    if v < best:
+                        best = v
+    if not best < 9.0e15:
+        return -1
+    return max(1, int(math.ceil(best)))
 
 
 @nb.njit(**_opts)

@@ -1,0 +1,118 @@
+"""Numerical stability at the extremes of every parameter (issue: reliability), each asserting an invariant."""
+import math
+
+import numpy as np
+import pytest
+
+from epm_mpi import kernels
+from epm_mpi.engine import core
+from epm_mpi.observables import bin_counts, scene_edges
+from epm_mpi.protocols import Realisation, run_realisation
+from epm_mpi.scene import scene_from_dict
+
+
+def scene(*over):
+    return scene_from_dict({}, list(over))
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("L", [2, 3, 4])
+def test_smallest_lattices_conserve_stress(d, L):
+    G = kernels.propagator(d, L)
+    assert G.flat[0] == -1.0 and abs(math.fsum(G.ravel())) < 1e-15
+    sc = scene(f"lattice.d={d}", f"lattice.L={L}", "protocol.kind=fixed_stress", "protocol.sigma=0.4",
+               "run.warmup_strain=0", "run.strain=200")
+    r = Realisation(sc, 0)
+    S0 = r.mean_stress()
+    r.run()
+    assert r.ic[core.EVENTS] > 100
+    assert abs(r.mean_stress() - S0) < 1e-12 * max(1.0, abs(S0))
+    # extremal on the same lattice: every load increment and every avalanche drop is accounted for,
+    # sum(increments) - sum(drops) = Sigma(end) - Sigma(start) exactly
+    o = run_realisation(scene(f"lattice.d={d}", f"lattice.L={L}", "run.warmup_strain=5", "run.strain=200",
+                              "observables.record=S,signal,avalanches"), 0)
+    b = o["signal_blocks"].sum(axis=0)
+    s0, S, inc = o["aval_sigma0"], o["aval_S"], o["aval_drive"]
+    start, end = s0[0] - inc[0], s0[-1] - S[-1] / L ** d
+    assert abs((b[4] - b[8]) - (end - start)) < 1e-9
+    np.testing.assert_allclose(s0[1:], s0[:-1] - S[:-1] / L ** d + inc[1:], atol=1e-12)
+
+
+@pytest.mark.parametrize("over", [("lattice.L=8",), ("lattice.L=8", "protocol.kind=fixed_stress",
+                                                      "protocol.kick=weakest", "protocol.sigma=0.4")])
+def test_eps_zero_terminates_and_reports_cycles(over):
+    o = run_realisation(scene(*over, "model.eps=0", "run.warmup_strain=20", "run.strain=40"), 0)
+    assert o["totals"][0] >= 40
+    assert o["cycle_period"][0] > 0  # the locked, periodic state is detected
+    o2 = run_realisation(scene(*over, "model.eps=0.1", "run.warmup_strain=20", "run.strain=40"), 0)
+    assert "cycle_period" not in o2
+
+
+def test_cycle_detector_finds_the_period_and_not_noise():
+    from epm_mpi.observables import CycleDetector
+    det = CycleDetector(100)
+    seq = np.tile([1.0, 2.5, 1.0, 3.0, 7.0], 5)
+    assert det.add(seq, seq * 0) == 5
+    det2 = CycleDetector(100)
+    assert det2.add(np.random.default_rng(0).random(300), np.zeros(300)) == 0
+
+
+@pytest.mark.parametrize("A", [1.0, 1e-2, 1e-4, 1e-6, 1e-8])
+def test_tiny_kicks_still_trigger_avalanches_in_bounded_reported_kicks(A):
+    sc = scene("lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=0.5", f"protocol.A={A}",
+               "run.warmup_strain=2", "run.strain=4", "observables.record=S,avalanches")
+    o = run_realisation(sc, 0)
+    n_av, kicks = o["counts"][1], o["counts"][2]
+    assert n_av > 10
+    # kicks needed scale like 1/A (closed form per restart): reported, and bounded by x_max / (A G_min)
+    per = kicks / n_av
+    assert 0.1 / A < per * 10 and per < 10.0 / A + 10
+    assert np.all(o["aval_drive"] >= 1)
+
+
+def test_stress_far_above_threshold_flows_bounded():
+    sc = scene("lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=5", "run.warmup_strain=1",
+               "run.strain=5", "observables.record=S,flow")
+    r = Realisation(sc, 0)
+    assert r.ic[core.NUNST] == sc.N  # every site starts unstable
+    o = r.run().to_dict()
+    assert o["flowing"][0] == 1
+    assert o["counts"][1] == 0  # no avalanche ever ended
+    assert 5 <= o["totals"][0] < 5 + 2 * sc.N  # stopped at the strain budget
+    assert abs(r.mean_stress() - 5) < 1e-11
+    w = o["flow_windows"]
+    assert np.all(w[:, 1] / w[:, 0] > 1)  # fast flow: gamma_dot ~ Sigma
+
+
+@pytest.mark.parametrize("sigma", [0.0, -0.5])
+def test_zero_and_negative_stress_follow_the_rules(sigma):
+    sc = scene("lattice.L=16", "protocol.kind=fixed_stress", f"protocol.sigma={sigma}", "run.warmup_strain=1",
+               "run.strain=3", "observables.record=S,px,avalanches")
+    r = Realisation(sc, 0)
+    o = r.run().to_dict()
+    assert abs(r.mean_stress() - sigma) < 1e-12
+    assert o["counts"][1] > 0 and np.all(o["aval_S"] > 0)  # yields still relax: dgamma = sigma_i + eps > 0
+
+
+@pytest.mark.slow
+def test_mean_stress_drift_after_1e7_events_float64():
+    sc = scene("lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=0.55", "run.warmup_strain=0",
+               "run.strain=1e9", "observables.record=S")
+    r = Realisation(sc, 0)
+    S0 = r.mean_stress()
+    while r.ic[core.EVENTS] < 10_000_000:
+        r.advance(max_events=1_000_000)
+    assert abs(r.mean_stress() - S0) / S0 < 1e-9
+
+
+def test_histograms_at_the_extremes():
+    sc = scene("lattice.L=16")
+    e = scene_edges(sc)
+    # S: one site (dgamma ~ 1) and the whole lattice many times over stay inside the bins
+    c = bin_counts(np.array([0.9, 1.0, 1.1 * sc.N, 50.0 * sc.N]), e["S"])
+    assert c[0] == 0 and c[-1] == 0 and c.sum() == 4
+    # x: x = 0 exactly and x below px_xmin go to the underflow bin, x > 2 is binned, x > 10 overflows
+    c = bin_counts(np.array([0.0, 1e-9, 2.5, 3.0, 11.0]), e["x"])
+    assert c[0] == 2 and c[-1] == 1 and c[1:-1].sum() == 2
+    # T = 0 (one-event avalanche) is underflow
+    assert bin_counts(np.array([0.0]), e["T"])[0] == 1

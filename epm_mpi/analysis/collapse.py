@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.interpolate import CubicSpline, PchipInterpolator
 from scipy.optimize import minimize
 
 from .bootstrap import Estimate, Resampler
@@ -24,6 +25,21 @@ from .fits import fit_loglog
 MIN_COUNT = 5          # bins with fewer counts are left out of a collapse
 MIN_OVERLAP = 5        # overlapping points needed for a quality value
 _BAD = 1e6
+#: Interpolation of one curve at another's points, in (log S, log rho): "linear" (default), "pchip"
+#: or "cubic". Linear interpolation of the curved cut-off region biases d_f low by ~1% at 10 bins
+#: per decade (synthetic test: 1.283 +- 0.007 for 1.300); pchip / cubic reduce the bias only
+#: partly (1.285 / 1.292) and double the scatter (0.014), noisy points being interpolated too.
+INTERP = "linear"
+
+
+def _interpolant(x, y, kind):
+    if kind == "linear" or x.size < 3:
+        return None
+    if kind == "pchip":
+        return PchipInterpolator(x, y, extrapolate=False)
+    if kind == "cubic":
+        return CubicSpline(x, y, extrapolate=False)
+    raise AnalysisError(f"collapse interpolation {kind!r} is not one of linear, pchip, cubic")
 
 
 # --- collapse of size distributions ----------------------------------------------------------
@@ -38,8 +54,8 @@ def _edges_list(edges, n: int, what: str) -> list[np.ndarray]:
     return edges
 
 
-def _curves(hists: list[np.ndarray], edges, window: Window, min_count: int):
-    """Per L: (log centre, log density, variance of log density) over usable bins."""
+def _curves(hists: list[np.ndarray], edges, window: Window, min_count: int, interp: str = INTERP):
+    """Per L: (log centre, log density, variance of log density, interpolant of log density)."""
     lo = -np.inf if window.lo is None else window.lo
     hi = np.inf if window.hi is None else window.hi
     out = []
@@ -56,26 +72,30 @@ def _curves(hists: list[np.ndarray], edges, window: Window, min_count: int):
             continue
         c = h[1:-1]
         ok = (c >= min_count) & (centres >= lo) & (centres <= hi)
-        out.append((np.log(centres[ok]), np.log(c[ok] / (tot * widths[ok])), 1.0 / c[ok]))
+        x, y = np.log(centres[ok]), np.log(c[ok] / (tot * widths[ok]))
+        out.append((x, y, 1.0 / c[ok], _interpolant(x, y, interp)))
     return out
 
 
 def collapse_quality(curves, logL: np.ndarray, d_f: float, tau: float) -> float:
     """Mean chi^2 per overlapping point of the collapse at (d_f, tau) (see module doc)."""
     sc = []
-    for (x, y, v), lL in zip(curves, logL):
-        sc.append((x - d_f * lL, y + d_f * tau * lL, v))
+    for c, lL in zip(curves, logL):
+        x, y, v = c[:3]
+        sc.append((x - d_f * lL, y + d_f * tau * lL, v, d_f * lL, d_f * tau * lL, c[3] if len(c) > 3 else None))
     total, npts = 0.0, 0
-    for i, (xi, yi, vi) in enumerate(sc):
+    for i, (xi, yi, vi, dxi, dyi, fi) in enumerate(sc):
         if xi.size < 2:
             continue
-        for j, (xj, yj, vj) in enumerate(sc):
+        for j, (xj, yj, vj, _, _, _) in enumerate(sc):
             if i == j:
                 continue
             m = (xj >= xi[0]) & (xj <= xi[-1])
             if not m.any():
                 continue
-            yint = np.interp(xj[m], xi, yi)
+            # curve i at the scaled positions of j's points: the interpolant is built once on the
+            # unscaled curve (scaling only shifts X and Y).
+            yint = fi(xj[m] + dxi) + dyi if fi is not None else np.interp(xj[m], xi, yi)
             vint = np.interp(xj[m], xi, vi)
             total += float(np.sum((yj[m] - yint) ** 2 / (vj[m] + vint)))
             npts += int(m.sum())
@@ -86,7 +106,8 @@ def collapse_quality(curves, logL: np.ndarray, d_f: float, tau: float) -> float:
 
 def fit_collapse(hists: list[np.ndarray], edges, Ls, window: Window = Window(),
                  min_count: int = MIN_COUNT, tau: float | None = None, start: tuple | None = None,
-                 d_range: tuple = (0.3, 4.0), tau_range: tuple = (0.8, 3.0), what: str = "S") -> dict:
+                 d_range: tuple = (0.3, 4.0), tau_range: tuple = (0.8, 3.0), what: str = "S",
+                 interp: str = INTERP) -> dict:
     """Best (d_f, tau) collapsing the summed histograms ``hists`` (one per L, with under/overflow).
 
     ``edges``: one array shared by all L, or a list with one array per L.
@@ -97,7 +118,7 @@ def fit_collapse(hists: list[np.ndarray], edges, Ls, window: Window = Window(),
     if np.unique(Ls).size < 2:
         raise AnalysisError(f"collapse of rho({what}, L) needs at least 2 distinct L, got L = "
                             f"{sorted(set(int(v) for v in Ls))}")
-    curves = _curves(hists, edges, window, min_count)
+    curves = _curves(hists, edges, window, min_count, interp)
     for c, L in zip(curves, Ls):
         if c is None:
             raise AnalysisError(f"collapse of rho({what}, L): the histogram at L = {int(L)} is empty")
@@ -105,20 +126,25 @@ def fit_collapse(hists: list[np.ndarray], edges, Ls, window: Window = Window(),
             raise AnalysisError(f"collapse of rho({what}, L): at L = {int(L)} fewer than 2 bins have >= "
                                 f"{min_count} counts inside the window {window}")
     logL = np.log(Ls)
+    nm = {"xatol": 1e-4, "fatol": 1e-6, "maxiter": 2000}
     if tau is None:
         f = lambda p: collapse_quality(curves, logL, p[0], p[1])  # noqa: E731
         if start is None:
+            # The quality is piecewise smooth (points enter and leave the overlaps): start
+            # Nelder-Mead from the best few grid points and keep the best end point.
             grid = [(a, t) for a in np.linspace(*d_range, 38) for t in np.linspace(*tau_range, 23)]
-            start = min(grid, key=f)
-        r = minimize(f, np.asarray(start, float), method="Nelder-Mead",
-                     options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 2000})
+            vals = np.array([f(g) for g in grid])
+            starts = [grid[i] for i in np.argsort(vals)[:4]]
+        else:
+            starts = [start]
+        r = min((minimize(f, np.asarray(s0, float), method="Nelder-Mead", options=nm) for s0 in starts),
+                key=lambda res: res.fun)
         d_f, tau_f = map(float, r.x)
     else:
         f = lambda p: collapse_quality(curves, logL, p[0], tau)  # noqa: E731
         if start is None:
             start = (min(np.linspace(*d_range, 75), key=lambda a: f((a,))),)
-        r = minimize(f, np.asarray(start[:1], float), method="Nelder-Mead",
-                     options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 2000})
+        r = minimize(f, np.asarray(start[:1], float), method="Nelder-Mead", options=nm)
         d_f, tau_f = float(r.x[0]), float(tau)
     q = float(r.fun)
     if q >= _BAD:

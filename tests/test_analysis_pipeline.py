@@ -119,3 +119,14 @@ def test_fit_main_bad_input(tmp_path, capsys):
     assert fit_main([str(tmp_path / "x.h5"), "--window", "bogus"]) == 2
     assert "NAME=LO:HI" in capsys.readouterr().err
     assert fit_main([str(tmp_path / "x.h5"), "--window", "nope=1:2"]) == 2
+
+
+def test_stationarity_on_real_runs_flags_missing_warmup():
+    out = {}
+    for w in (0.0, 10.0):
+        s = _scene(lattice={"L": 16}, protocol={"kind": "extremal"},
+                   run={"warmup_strain": w, "strain": 5, "realisations": 6, "blocks": 10})
+        out[w] = stationarity_warnings(results_from_realisations(s, [run_realisation(s, i) for i in range(6)],
+                                                                 f"runs/warm{w:g}.h5"))
+    assert out[0.0] and "runs/warm0.h5" in out[0.0][0] and "warm-up" in out[0.0][0]
+    assert out[10.0] == []

@@ -323,15 +323,15 @@ def _predictions(rep: Report, rs: Resampler, est: dict, d, opt: Options) -> None
     taus = est.get("tau_list", [])
     tau_meas = max(taus, key=lambda e: e.extra["L"]) if taus else est.get("d_f_tau")
     todo = [
-        ("tau = 2 - theta/(theta+1) d/d_f", "tau", (theta, d_f),
+        ("tau = 2 - theta/(theta+1) d/d_f", "tau", ("theta", "d_f"), (theta, d_f),
          lambda t, f: col.tau_prediction(t, f, d), tau_meas),
-        ("beta = 1 + z/(d-d_f)", "beta", (z, d_f), lambda zz, f: col.beta_prediction(zz, f, d), est.get("beta")),
-        ("nu = 1/(d-d_f)", "nu", (d_f,), lambda f: col.nu_prediction(f, d), est.get("nu")),
+        ("beta = 1 + z/(d-d_f)", "beta", ("z", "d_f"), (z, d_f),
+         lambda zz, f: col.beta_prediction(zz, f, d), est.get("beta")),
+        ("nu = 1/(d-d_f)", "nu", ("d_f",), (d_f,), lambda f: col.nu_prediction(f, d), est.get("nu")),
     ]
-    for rel, name, inputs, func, meas in todo:
-        if any(i is None for i in inputs):
-            missing = [n for n, i in zip(("theta", "d_f") if len(inputs) == 2 and name == "tau" else
-                                         (("z", "d_f") if name == "beta" else ("d_f",)), inputs) if i is None]
+    for rel, name, in_names, inputs, func, meas in todo:
+        missing = [n for n, i in zip(in_names, inputs) if i is None]
+        if missing:
             rep.skipped.append(f"prediction {rel}: no estimate of {', '.join(missing)}")
             continue
         try:

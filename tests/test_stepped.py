@@ -35,13 +35,14 @@ def test_fft_batch_equals_sum_of_direct_updates(over):
         if a.fixed_strain:
             a.sc[core.THR] += r.ydg[k] / N
         a.ic[core.NUNST] = core.apply_kernel(a.s, a.unst, a.tree, a.rowc, a.Gd, *a.shape3, r.ycentre[k], r.ydg[k],
-                                             a.sc[core.THR], a.ic[core.NUNST])
+                                             a.sc[core.THR], a.sc[core.THR], a.ic[core.NUNST])
     # batch: one convolution
     b.ysite[:], b.ydg[:], b.ycentre[:] = r.ysite, r.ydg, r.ycentre
     b.ic[core.NY] = ny
     b._fft_step(0.1)
     np.testing.assert_allclose(b.s, a.s, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(b.unst, a.unst)
+    np.testing.assert_array_equal(b.rowc[0], a.rowc[0])
     assert b.ic[core.NUNST] == a.ic[core.NUNST] == a.unst.sum()
     assert abs(b.sigma() - a.sigma()) < 1e-14
 

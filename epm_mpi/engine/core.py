@@ -16,6 +16,12 @@ State (all flat, site j = (j0*n1 + j1)*n2 + j2; 2D uses n0 = 1):
   over ``unst``: the k-th unstable site *in site order* is found in O(log N),
   so which site yields depends only on the random stream and the physics, not
   on a data-structure ordering (the numpy reference in tests relies on this).
+* ``rowc``   shape (2, rows): per row of the lattice, [0] the number of
+  unstable sites, [1] the number of sites at or above the watch level
+  w = thr - sc[DELTA] as of the last pass over that row (sc[WCOUNT] = the w
+  of the last full pass). The weakest site is then searched only in rows
+  with candidates; sc[DELTA] adapts so that there are a few. This replaces
+  a full argmax per avalanche, which cost several update passes.
 * ``sc``/``ic`` float and integer scalars, indexed by the constants below.
 
 Random stream: only ``rng.random()`` is drawn, in a fixed order per step
@@ -30,8 +36,8 @@ import numba as nb
 import numpy as np
 
 # float scalars
-THR, TIME, GAMMA, SBASE, INT_SIGMA_DT, AV_S, AV_T0, AV_T1, AV_SIGMA0, AV_DRIVE, AV_GAMMA0, AV_TIME0 = range(12)
-N_SC = 12
+THR, TIME, GAMMA, SBASE, INT_SIGMA_DT, AV_S, AV_T0, AV_T1, AV_SIGMA0, AV_DRIVE, AV_GAMMA0, AV_TIME0, DELTA, WCOUNT = range(14)
+N_SC = 14
 # integer scalars
 NUNST, PHASE, EVENTS, AVALANCHES, KICKS, AV_EVENTS, NBUF, REASON, LOADS, NTRACE, NY = range(11)
 N_IC = 11
@@ -82,10 +88,14 @@ def fenwick_select(tree, k):
 
 @nb.njit(**_opts)
 def rebuild_unstable(s, unst, tree, rowc, thr):
-    """Recompute the unstable set from scratch (initial state, restarts)."""
+    """Recompute the unstable set from scratch (initial state, FFT steps, re-synchronisation).
+
+    The watch counts are not recomputed: the caller sets sc[WCOUNT] = inf,
+    which makes the next weakest-site search a full scan.
+    """
     tree[:] = 0
-    rowc[:] = 0
-    n2 = s.size // rowc.size
+    rowc[:, :] = 0
+    n2 = s.size // rowc.shape[1]
     n = 0
     t = s.dtype.type(thr)
     for j in range(s.size):
@@ -94,20 +104,21 @@ def rebuild_unstable(s, unst, tree, rowc, thr):
         if u:
             n += 1
             fenwick_add(tree, j, 1)
-            rowc[j // n2] += 1
+            rowc[0, j // n2] += 1
     return n
 
 
 @nb.njit(**_opts)
-def apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, thr, nunst):
+def apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, thr, w, nunst):
     """s_j += amp * G(j - site) for every j, in one pass that also updates the unstable set.
 
-    ``thr`` is the threshold after the update. Each target row takes one
-    contiguous slice of the doubled propagator; the inner loop only counts
-    sites at or past threshold (a vectorisable reduction), and a row is
-    rescanned for set changes only if that count or its previous number of
-    unstable sites (``rowc``) is non-zero, so the bookkeeping stays out of
-    the hot loop while the set stays exact.
+    ``thr`` is the threshold after the update, ``w <= thr`` the watch level.
+    Each target row takes one contiguous slice of the doubled propagator; the
+    inner loop only counts sites at or past the watch level (a vectorisable
+    reduction, stored as the row's candidate count), and a row is rescanned
+    for set changes only if that count or its number of unstable sites is
+    non-zero, so the bookkeeping stays out of the hot loop while the set
+    stays exact.
     """
     i0 = site // (n1 * n2)
     rem = site - i0 * n1 * n2
@@ -116,6 +127,7 @@ def apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, thr, nunst):
     W = 2 * n2
     a = s.dtype.type(amp)
     tn = s.dtype.type(thr)
+    tw = s.dtype.type(w)
     for j0 in range(n0):
         r0 = j0 - i0
         if r0 < 0:
@@ -131,26 +143,27 @@ def apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, thr, nunst):
             for k in range(n2):
                 new = s[o + k] + a * Gd[g + k]
                 s[o + k] = new
-                c += np.int32(new >= tn)
-            if c > 0 or rowc[row] > 0:
+                c += np.int32(new >= tw)
+            rowc[1, row] = c
+            if c > 0 or rowc[0, row] > 0:
                 for k in range(n2):
                     now = 1 if s[o + k] >= tn else 0
                     if now != unst[o + k]:
                         unst[o + k] = now
                         if now:
                             fenwick_add(tree, o + k, 1)
-                            rowc[row] += 1
+                            rowc[0, row] += 1
                             nunst += 1
                         else:
                             fenwick_add(tree, o + k, -1)
-                            rowc[row] -= 1
+                            rowc[0, row] -= 1
                             nunst -= 1
     return nunst
 
 
 @nb.njit(**_opts)
 def argmax_stable(s, unst):
-    """Index of the largest stored stress among stable sites (-1 if none)."""
+    """Index of the largest stored stress among stable sites (-1 if none): a full scan."""
     best = -1
     bv = -np.inf
     for j in range(s.size):
@@ -161,11 +174,43 @@ def argmax_stable(s, unst):
 
 
 @nb.njit(**_opts)
+def weakest_stable(s, unst, rowc, sc):
+    """argmax_stable, searching first the rows with sites at or above the last watch level.
+
+    Every stable site with s >= sc[WCOUNT] lies in such a row, so a maximum
+    found there at or above it is the global one (same index as a full scan);
+    otherwise fall back to the full scan. sc[DELTA] is adapted towards a few
+    candidate rows.
+    """
+    nrows = rowc.shape[1]
+    n2 = s.size // nrows
+    wc = sc[WCOUNT]
+    best = -1
+    bv = -np.inf
+    ncand = 0
+    for row in range(nrows):
+        if rowc[1, row] > 0:
+            ncand += 1
+            o = row * n2
+            for k in range(n2):
+                j = o + k
+                if unst[j] == 0 and s[j] > bv:
+                    bv = s[j]
+                    best = j
+    if best >= 0 and bv >= wc:
+        if ncand > 4:
+            sc[DELTA] = max(sc[DELTA] * 0.7, 1e-12)
+        return best
+    sc[DELTA] = min(sc[DELTA] * 2.0, 4.0)
+    return argmax_stable(s, unst)
+
+
+@nb.njit(**_opts)
 def _mark_unstable(unst, tree, rowc, j, ic):
     if unst[j] == 0:
         unst[j] = 1
         fenwick_add(tree, j, 1)
-        rowc[j // (unst.size // rowc.size)] += 1
+        rowc[0, j // (unst.size // rowc.shape[1])] += 1
         ic[NUNST] += 1
 
 
@@ -197,7 +242,9 @@ def _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, amp, fi
         site = R
     if fixed_strain:
         sc[THR] += amp / s.size
-    ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, sc[THR], ic[NUNST])
+    w = sc[THR] - sc[DELTA]
+    ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, sc[THR], w, ic[NUNST])
+    sc[WCOUNT] = w
 
 
 @nb.njit(**_opts)
@@ -249,7 +296,7 @@ def _top_up(s, unst, tree, rowc, sc, ic, n_target):
     if k <= 16:
         # a few single loads: each one pass, cheaper than a selection over the whole lattice
         for _ in range(k):
-            j = argmax_stable(s, unst)
+            j = weakest_stable(s, unst, rowc, sc)
             if j < 0:
                 return
             sc[THR] = s[j]
@@ -312,14 +359,14 @@ def _at_rest(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, kind, kick, 
         ic[REASON] = BUFFER_FULL
         return BUFFER_FULL
     if kind == EXTREMAL:
-        j = argmax_stable(s, unst)
+        j = weakest_stable(s, unst, rowc, sc)
         xmin = sc[THR] - s[j]
         sc[THR] = s[j]
         ic[LOADS] += 1
         _start_avalanche(sc, ic, xmin)
         _mark_unstable(unst, tree, rowc, j, ic)
     elif kick == KICK_WEAKEST:
-        j = argmax_stable(s, unst)
+        j = weakest_stable(s, unst, rowc, sc)
         _start_avalanche(sc, ic, sc[THR] - s[j])
         e = eps * (2.0 * rng.random() - 1.0)
         dg = (s[j] + 1.0 - sc[THR]) + e
@@ -490,7 +537,10 @@ def run_steps(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
                 _annealed_self(s, sc, j, ydg[k])
             if fixed_strain:
                 sc[THR] += ydg[k] / s.size
-            ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, ycentre[k], ydg[k], sc[THR], ic[NUNST])
+            w = sc[THR] - sc[DELTA]
+            ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, ycentre[k], ydg[k], sc[THR], w,
+                                     ic[NUNST])
+            sc[WCOUNT] = w
         _step_bookkeeping(sc, ic, dt, ny, total)
         sc[TIME] += dt
         if kind == FIXED_RATE:
@@ -521,6 +571,7 @@ def finish_fft_step(s, gpl, unst, tree, rowc, sc, ic, conv, ysite, ydg, dt, kind
     for j in range(s.size):
         s[j] += conv[j]
     ic[NUNST] = rebuild_unstable(s, unst, tree, rowc, sc[THR])
+    sc[WCOUNT] = np.inf
     _step_bookkeeping(sc, ic, dt, ny, total)
     sc[TIME] += dt
     ic[NY] = 0

@@ -203,22 +203,63 @@ def test_has_mpio_matches_h5py():
     assert store.has_mpio() == bool(h5py.get_config().mpi)
 
 
-@needs_mpirun
-@pytest.mark.skipif(not h5py.get_config().mpi,
-                    reason="h5py is built without MPI (the PyPI wheel is serial): the collective mpio writer "
-                           "cannot run here; the gather-to-root path is what this install uses")
+def _parallel_h5py():
+    """(python, mpirun argv prefix, extra env) of an interpreter whose h5py has MPI, or None.
+
+    This venv's h5py (PyPI) is serial. Debian's python3-h5py-mpi + python3-mpi4py (Open MPI, for
+    /usr/bin/python3; its h5py switches to the MPI build under mpirun) is the known working
+    alternative on these machines; it is used when installed together with the engine's
+    dependencies (python3-numba, python3-pyfftw, python3-scipy, python3-tomli-w, python3-tqdm)."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+    from mpi_helpers import MPIRUN
+    if h5py.get_config().mpi and MPIRUN:
+        return sys.executable, [MPIRUN, "-n", "2"], {}
+    py, orun = "/usr/bin/python3", shutil.which("mpirun.openmpi")
+    if not (orun and os.path.exists(py)):
+        return None
+    probe = ("import h5py, mpi4py, numba, pyfftw, scipy, tomli_w, tqdm; "
+             "assert h5py.get_config().mpi; print('ok')")
+    try:
+        p = subprocess.run([py, "-c", probe], env=env(H5PY_ALWAYS_USE_MPI=1), capture_output=True, text=True,
+                           timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    if p.returncode != 0 or "ok" not in p.stdout:
+        return None
+    return py, [orun, "--allow-run-as-root", "--oversubscribe", "-n", "2"], {}
+
+
+@pytest.mark.mpi
 def test_collective_and_gathered_files_are_identical(tmp_path):
+    """Two ranks write collectively (driver='mpio') and by gather-to-root: same datasets, same values."""
+    import subprocess
+    from mpi_helpers import compare_results
+    par = _parallel_h5py()
+    if par is None:
+        pytest.skip("no h5py built with MPI here (the PyPI wheel is serial; Debian's python3-h5py-mpi with "
+                    "python3-mpi4py, python3-numba, python3-pyfftw, python3-scipy, python3-tomli-w, python3-tqdm "
+                    "is not installed): the collective mpio writer cannot run")
+    py, launcher, extra = par
     sc = tmp_path / "s.toml"
     sc.write_text(TINY)
-    a, b = tmp_path / "mpio.h5", tmp_path / "gather.h5"
-    p = run(["run", sc, "-o", a, "-q"], n=2, cwd=tmp_path)
-    assert p.returncode == 0, p.stderr
-    p = run(["run", sc, "-o", b, "-q", "--no-mpio"], n=2, cwd=tmp_path)
-    assert p.returncode == 0, p.stderr
-    from mpi_helpers import compare_results
-    ra, rb = store.read_results(a), store.read_results(b)
-    assert ra["attrs"]["writer"] == "mpio" and rb["attrs"]["writer"] == "serial"
-    assert not compare_results(ra, rb)
+    # a separate, persistent numba cache: another numba version must not rewrite the venv's cache index
+    import tempfile
+    from pathlib import Path
+    e = env(NUMBA_CACHE_DIR=Path(tempfile.gettempdir()) / "epm_mpi-test-numba-parallel-h5py", **extra)
+    outs = {}
+    for label, flags in (("mpio", []), ("gather", ["--no-mpio"])):
+        out = tmp_path / f"{label}.h5"
+        p = subprocess.run(launcher + [py, "-m", "epm_mpi", "run", str(sc), "-o", str(out), "-q"] + flags,
+                           cwd=tmp_path, env=e, capture_output=True, text=True, timeout=600)
+        assert p.returncode == 0, p.stderr
+        outs[label] = store.read_results(out)
+    assert outs["mpio"]["attrs"]["writer"] == "mpio" and outs["gather"]["attrs"]["writer"] == "serial"
+    assert outs["mpio"]["attrs"]["n_ranks"] == 2
+    assert not compare_results(outs["mpio"], outs["gather"]), compare_results(outs["mpio"], outs["gather"])
+    assert len(outs["mpio"]["ragged"]["aval_S"]) == 3
 
 
 def test_writer_choice_is_recorded(tmp_path):

@@ -24,6 +24,9 @@ KICKS = ("propagator", "weakest")
 DYNAMICS = ("exact", "stepped", "auto")
 PRECISIONS = ("float64", "float32")
 INITS = ("uniform",)
+BOUNDARIES = ("auto", "fixed_strain", "fixed_stress")
+#: The kernel boundary condition each protocol's rules need (SPEC §2).
+PROTOCOL_BOUNDARY = {"extremal": "fixed_strain", "fixed_stress": "fixed_stress", "fixed_rate": "fixed_strain"}
 OBSERVABLES = ("S", "T", "px", "signal", "flow", "avalanches")
 
 #: What each protocol records when ``observables.record`` is left empty.
@@ -68,6 +71,8 @@ class Model:
                      choices=KERNELS)
     discretisation: str = _f("continuum", "k on the FFT grid: continuum (k^2 = kx^2+..) | lattice (k^2 -> 2-2cos k)",
                              choices=DISCRETISATIONS)
+    boundary: str = _f("auto", "kernel boundary: auto (the protocol's) | fixed_strain (G - 1/N) | fixed_stress (G); "
+                       "only the protocol's own is accepted", choices=BOUNDARIES)
     eps: float = _f(0.1, "half-width of the uniform noise added to dgamma = sigma_i + eps per yield")
     init: str = _f("uniform", "initial stress field: uniform (sigma_i uniform around the mean, "
                    "conserved modes other than the mean projected out)", choices=INITS)
@@ -322,6 +327,12 @@ def validate(s: Scene) -> None:
         _finite("model.init_sigma", m.init_sigma, lo=-10, hi=10)
     _finite("model.meanfield_std", m.meanfield_std, lo=0.0, lo_open=True)
     p = s.protocol
+    need = PROTOCOL_BOUNDARY[p.kind]
+    if m.boundary not in ("auto", need):
+        raise SceneError("model.boundary", m.boundary,
+                         f"protocol.kind = {p.kind} needs the {need} kernel (or auto): with {m.boundary} "
+                         + ("the imposed Sigma would not stay fixed" if p.kind == "fixed_stress"
+                            else "Sigma could only rise"))
     _finite("protocol.sigma", p.sigma, lo=-10.0, hi=10.0)
     _finite("protocol.A", p.A, lo=0.0, lo_open=True)
     _finite("protocol.fraction", p.fraction, lo=0.0, hi=1.0, lo_open=True)

@@ -58,6 +58,9 @@ def test_bad_values_are_refused_with_field_value_and_rule(item, field, allowed):
     (["observables.record=flow"], "observables.record"),
     (["protocol.kind=fixed_rate", "protocol.fraction=0.001", "lattice.L=8"], "protocol.fraction"),
     (["observables.record=S,S"], "observables.record"),
+    (["protocol.kind=fixed_stress", "model.boundary=fixed_strain"], "model.boundary"),
+    (["model.boundary=fixed_stress"], "model.boundary"),
+    (["protocol.kind=fixed_rate", "model.boundary=fixed_stress"], "model.boundary"),
 ])
 def test_meaningless_combinations_are_refused(over, field):
     with pytest.raises(SceneError) as ei:

@@ -1,6 +1,4 @@
 """d_f from collapses, nu and Sigma_c, beta, scaling relations, stationarity: synthetic known answers."""
-import math
-
 import numpy as np
 import pytest
 

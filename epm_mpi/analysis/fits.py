@@ -114,7 +114,8 @@ def fit_px_offset(counts: np.ndarray, edges: np.ndarray, window: Window, start: 
         starts = (start,)
     best = None
     for st in starts:
-        r = minimize(f, np.array(st, float), method="L-BFGS-B", bounds=[(-0.95, 6.0), (-30.0, 10.0)])
+        r = minimize(f, np.array(st, float), method="Nelder-Mead", bounds=[(-0.95, 6.0), (-30.0, 10.0)],
+                     options={"xatol": 1e-6, "fatol": 1e-9, "maxiter": 4000})
         if best is None or r.fun < best.fun:
             best = r
     theta, s = map(float, best.x)
@@ -191,17 +192,52 @@ def fit_tau_binned(counts: np.ndarray, edges: np.ndarray, window: Window) -> dic
     return {"tau": float(res.x), "window": [float(e[0]), float(e[-1])], "n": float(c.sum())}
 
 
+def tau_mle_from_stats(n: float, sum_log: float, s_min: float, s_max: float) -> float:
+    """The same truncated-power-law MLE from its sufficient statistics (count, sum of log S in the window)."""
+    if n < MIN_SAMPLES:
+        raise AnalysisError(f"tau: {int(n)} samples inside [{s_min:g}, {s_max:g}] (need {MIN_SAMPLES})")
+    la, lb = math.log(s_min), math.log(s_max)
+    mean_log = sum_log / n
+
+    def nll(t):
+        u = 1.0 - t
+        if abs(u) < 1e-9:
+            norm = lb - la
+        else:  # log of (s_max^u - s_min^u) / u, computed stably
+            hi, lo = max(u * lb, u * la), min(u * lb, u * la)
+            norm = hi + math.log1p(-math.exp(lo - hi)) - math.log(abs(u))
+        return norm + t * mean_log
+
+    return float(minimize_scalar(nll, bounds=(0.0, 5.0), method="bounded", options={"xatol": 1e-9}).x)
+
+
 def tau_samples_estimate(samples: list[np.ndarray], window: Window, resampler: Resampler, key: str,
                          source: str = "", name: str = "tau") -> Estimate:
-    """tau from raw per-realisation samples (list of arrays), bootstrapped over realisations."""
+    """tau from raw per-realisation samples (list of arrays), bootstrapped over realisations.
+
+    The point estimate is the ``powerlaw`` fit of all samples. Replicates use the
+    identical likelihood through its sufficient statistics (per realisation: number
+    of samples and sum of log S in the window), so a replicate costs microseconds
+    however many avalanches were recorded; the two are checked to agree on the full
+    sample."""
     if window.lo is None or window.hi is None:
         raise AnalysisError(f"{name}: the ML window needs explicit S_min and S_max, got {window}")
+    a, b = window.lo, window.hi
     arrs = [np.asarray(s, dtype=float) for s in samples]
-    fit_tau_samples(np.concatenate(arrs) if arrs else np.zeros(0), window.lo, window.hi)  # fail early
-    return resampler.run(name, lambda idx: fit_tau_samples(np.concatenate([arrs[i] for i in idx[0]]),
-                                                            window.lo, window.hi),
-                         [(key, len(arrs))], method="ML, truncated continuous power law (powerlaw package)",
-                         window={"S": [window.lo, window.hi]}, source=source)
+    tau = fit_tau_samples(np.concatenate(arrs) if arrs else np.zeros(0), a, b)
+    stats = np.array([[np.count_nonzero(m := (x >= a) & (x <= b)), np.log(x[m]).sum()] for x in arrs]).reshape(-1, 2)
+    own = tau_mle_from_stats(*stats.sum(axis=0), a, b)
+    if abs(own - tau) > 1e-3 * max(1.0, abs(tau)):
+        raise AnalysisError(f"{name}: the powerlaw fit ({tau:.6g}) and the sufficient-statistic likelihood "
+                            f"({own:.6g}) disagree; the likelihood maximisation did not converge")
+
+    def stat(idx):
+        if idx[0] is None or len(idx[0]) == len(arrs) and np.array_equal(idx[0], np.arange(len(arrs))):
+            return tau
+        return tau_mle_from_stats(*stats[idx[0]].sum(axis=0), a, b)
+    return resampler.run(name, stat, [(key, len(arrs))],
+                         method="ML, truncated continuous power law (powerlaw package)",
+                         window={"S": [a, b]}, source=source)
 
 
 def tau_binned_estimate(counts: np.ndarray, edges: np.ndarray, window: Window, resampler: Resampler,

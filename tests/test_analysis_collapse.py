@@ -174,3 +174,11 @@ def test_stationarity_with_one_block_says_not_checked():
     sb = _extremal_blocks(rng, 32, 1.4, 0.57, 0.0, 4, n=500, blocks=1)
     w = stationarity_warnings(_res(sb))
     assert w and "not checked" in w[0]
+
+
+def test_collapse_without_size_dependence_is_an_error():
+    # the same cut-off at both sizes: d_f -> 0, outside the search range -> no number
+    rng = np.random.default_rng(46)
+    H = [collapsing_histograms(rng, [100], 1.0, 1.25, n_real=1, n_per_real=20000)[0] for _ in range(2)]
+    with pytest.raises(AnalysisError, match="edge of the search range"):
+        col.fit_collapse([h.sum(axis=0) for h in H], S_EDGES, [16, 32], Window(1.0, None))

@@ -151,3 +151,13 @@ def test_bad_window_and_resampler_options():
         Resampler(5)
     with pytest.raises(AnalysisError):
         Resampler(100, confidence=1.5)
+
+
+@pytest.mark.parametrize("tau", [1.05, 1.5, 2.4])
+def test_sufficient_statistic_likelihood_equals_powerlaw(tau):
+    rng = np.random.default_rng([16, int(100 * tau)])
+    x = power_samples(rng, 5000, tau)
+    a, b = 1.0, 300.0
+    m = (x >= a) & (x <= b)
+    own = fits.tau_mle_from_stats(m.sum(), np.log(x[m]).sum(), a, b)
+    assert abs(own - fits.fit_tau_samples(x, a, b)) < 1e-4

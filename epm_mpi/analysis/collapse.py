@@ -104,6 +104,14 @@ def collapse_quality(curves, logL: np.ndarray, d_f: float, tau: float) -> float:
     return total / npts
 
 
+def _check_inside(what, name, value, rng):
+    span = rng[1] - rng[0]
+    if value <= rng[0] + 1e-3 * span or value >= rng[1] - 1e-3 * span:
+        raise AnalysisError(f"collapse of rho({what}, L): the best {name} = {value:.3g} lies on the edge of the "
+                            f"search range [{rng[0]:g}, {rng[1]:g}]; the data do not constrain the collapse "
+                            f"(too few sizes or avalanches, or a window without the cut-off)")
+
+
 def fit_collapse(hists: list[np.ndarray], edges, Ls, window: Window = Window(),
                  min_count: int = MIN_COUNT, tau: float | None = None, start: tuple | None = None,
                  d_range: tuple = (0.3, 4.0), tau_range: tuple = (0.8, 3.0), what: str = "S",
@@ -137,15 +145,17 @@ def fit_collapse(hists: list[np.ndarray], edges, Ls, window: Window = Window(),
             starts = [grid[i] for i in np.argsort(vals)[:4]]
         else:
             starts = [start]
-        r = min((minimize(f, np.asarray(s0, float), method="Nelder-Mead", options=nm) for s0 in starts),
-                key=lambda res: res.fun)
+        r = min((minimize(f, np.asarray(s0, float), method="Nelder-Mead", options=nm,
+                          bounds=[d_range, tau_range]) for s0 in starts), key=lambda res: res.fun)
         d_f, tau_f = map(float, r.x)
+        _check_inside(what, "tau", tau_f, tau_range)
     else:
         f = lambda p: collapse_quality(curves, logL, p[0], tau)  # noqa: E731
         if start is None:
             start = (min(np.linspace(*d_range, 75), key=lambda a: f((a,))),)
-        r = minimize(f, np.asarray(start[:1], float), method="Nelder-Mead", options=nm)
+        r = minimize(f, np.asarray(start[:1], float), method="Nelder-Mead", options=nm, bounds=[d_range])
         d_f, tau_f = float(r.x[0]), float(tau)
+    _check_inside(what, "d_f" if what == "S" else "z", d_f, d_range)
     q = float(r.fun)
     if q >= _BAD:
         raise AnalysisError(f"collapse of rho({what}, L): the curves of different L do not overlap for any "

@@ -33,7 +33,8 @@ WINDOW_NAMES = {
     "x": "x range of the P(x) fits (default [1/N, 0.1])",
     "Scollapse": "S range used in the rho(S, L) collapse (default [1, inf))",
     "Tcollapse": "T range used in the rho(T, L) collapse (default [1, inf))",
-    "L": "sizes used in the fits against L (nu, Sigma_c, theta from <DeltaSigma>) (default all)",
+    "L": "extremal sizes used in the fits against L (nu, Sigma_c, theta from <DeltaSigma>) and in the "
+         "collapses (default all)",
     "flow": "Sigma - Sigma_c range of the Herschel-Bulkley fit (default all Sigma > Sigma_c)",
 }
 POOR_COLLAPSE = 5.0   # chi2 per overlapping point above which a collapse is flagged
@@ -191,13 +192,17 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
     # --- collapses ---
     for what, key, names, wname in (("S", "S_counts", ("d_f", "tau (collapse)"), "Scollapse"),
                                     ("T", "T_counts", ("z", "tau_T (collapse)"), "Tcollapse")):
+        if not ext_fit:
+            break
+
         def run_col(what=what, key=key, names=names, wname=wname):
-            hs = [need(r, key, f"the rho({what}, L) collapse") for r in ext]
-            Ls_ = [r["scene"].lattice.L for r in ext]
+            hs = [need(r, key, f"the rho({what}, L) collapse") for r in ext_fit]
+            Ls_ = [r["scene"].lattice.L for r in ext_fit]
             if len(set(Ls_)) < 2:
                 raise NotApplicable(f"rho({what}, L) collapse needs extremal files at 2 or more sizes, got L = {Ls_}")
             w = opt.window(wname).resolve(1.0, None) if opt.window(wname).lo is None else opt.window(wname)
-            return col.collapse_estimate(hs, [r["edges"][what] for r in ext], Ls_, rs, [label(r) for r in ext], window=w,
+            return col.collapse_estimate(hs, [r["edges"][what] for r in ext_fit], Ls_, rs, [label(r) for r in ext_fit],
+                                         window=w,
                                          what=what, names=names)
         out = _try(rep, f"collapse of rho({what}, L)", run_col)
         if out and out[0].extra.get("quality", 0) > POOR_COLLAPSE:

@@ -81,6 +81,9 @@ class Realisation:
         self.buf = np.zeros((BUFFER_ROWS, core.N_B))
         self.dynamics = scene.engine.dynamics
         self.annealed = scene.model.kernel == "meanfield"
+        self.fft_threshold = 0
+        self.ysite = self.ycentre = np.zeros(self.N if self.dynamics != "exact" else 1, np.int64)
+        self.ydg = np.zeros(self.ysite.size)
         if self.dynamics != "exact":
             self.ysite = np.zeros(self.N, np.int64)
             self.ydg = np.zeros(self.N)
@@ -214,18 +217,16 @@ class Realisation:
                 self.kind, _KICK[p.kick], float(p.A), float(self.scene.model.eps), self.fixed_strain,
                 self.annealed, self.n_target, int(self.scene.engine.max_kicks), self.buf,
                 float(rest_target), float(hard_target))
-        if self.dynamics == "exact":
-            reason = core.run_chunk(*args, int(max_events), self.trace)
-        else:
-            dt = float(self.scene.engine.dt)
-            ev0 = self.ic[core.EVENTS]
-            while True:
-                left = max(1, int(max_events - (self.ic[core.EVENTS] - ev0)))
-                reason = core.run_steps(*args, left, self.trace, dt, self.fft_threshold,
-                                        self.ysite, self.ydg, self.ycentre)
-                if reason != core.FFT_STEP:
-                    break
-                self._fft_step(dt)
+        stepped = self.dynamics != "exact"
+        dt = float(self.scene.engine.dt)
+        ev0 = self.ic[core.EVENTS]
+        while True:
+            left = max(1, int(max_events - (self.ic[core.EVENTS] - ev0)))
+            reason = core.run_chunk(*args, left, self.trace, stepped, dt, self.fft_threshold,
+                                    self.ysite, self.ydg, self.ycentre)
+            if reason != core.FFT_STEP:
+                break
+            self._fft_step(dt)
         rows = self.buf[: self.ic[core.NBUF]]
         if self.stage == "record":
             self.obs.add_avalanches(rows[rows[:, core.B_GAMMA0] >= self.gamma_start], self.gamma_start)

@@ -86,6 +86,27 @@ def fenwick_select(tree, k):
     return pos
 
 
+@nb.njit(inline="always")
+def _coords(site, n1, n2):
+    i0 = site // (n1 * n2)
+    rem = site - i0 * n1 * n2
+    i1 = rem // n2
+    return i0, i1, rem - i1 * n2
+
+
+@nb.njit(inline="always")
+def _kernel_row(row, i0, i1, i2, n0, n1, n2):
+    """Offset in the doubled propagator of the slice that target row ``row`` takes from a source at (i0, i1, i2)."""
+    j0 = row // n1
+    r0 = j0 - i0
+    if r0 < 0:
+        r0 += n0
+    r1 = row - j0 * n1 - i1
+    if r1 < 0:
+        r1 += n1
+    return (r0 * n1 + r1) * 2 * n2 + n2 - i2
+
+
 @nb.njit(**_opts)
 def rebuild_unstable(s, unst, tree, rowc, thr):
     """Recompute the unstable set from scratch (initial state, FFT steps, re-synchronisation).
@@ -120,44 +141,32 @@ def apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, thr, w, nunst):
     non-zero, so the bookkeeping stays out of the hot loop while the set
     stays exact.
     """
-    i0 = site // (n1 * n2)
-    rem = site - i0 * n1 * n2
-    i1 = rem // n2
-    i2 = rem - i1 * n2
-    W = 2 * n2
+    i0, i1, i2 = _coords(site, n1, n2)
     a = s.dtype.type(amp)
     tn = s.dtype.type(thr)
     tw = s.dtype.type(w)
-    for j0 in range(n0):
-        r0 = j0 - i0
-        if r0 < 0:
-            r0 += n0
-        for j1 in range(n1):
-            r1 = j1 - i1
-            if r1 < 0:
-                r1 += n1
-            g = (r0 * n1 + r1) * W + n2 - i2
-            row = j0 * n1 + j1
-            o = row * n2
-            c = np.int32(0)
+    for row in range(n0 * n1):
+        g = _kernel_row(row, i0, i1, i2, n0, n1, n2)
+        o = row * n2
+        c = np.int32(0)
+        for k in range(n2):
+            new = s[o + k] + a * Gd[g + k]
+            s[o + k] = new
+            c += np.int32(new >= tw)
+        rowc[1, row] = c
+        if c > 0 or rowc[0, row] > 0:
             for k in range(n2):
-                new = s[o + k] + a * Gd[g + k]
-                s[o + k] = new
-                c += np.int32(new >= tw)
-            rowc[1, row] = c
-            if c > 0 or rowc[0, row] > 0:
-                for k in range(n2):
-                    now = 1 if s[o + k] >= tn else 0
-                    if now != unst[o + k]:
-                        unst[o + k] = now
-                        if now:
-                            fenwick_add(tree, o + k, 1)
-                            rowc[0, row] += 1
-                            nunst += 1
-                        else:
-                            fenwick_add(tree, o + k, -1)
-                            rowc[0, row] -= 1
-                            nunst -= 1
+                now = 1 if s[o + k] >= tn else 0
+                if now != unst[o + k]:
+                    unst[o + k] = now
+                    if now:
+                        fenwick_add(tree, o + k, 1)
+                        rowc[0, row] += 1
+                        nunst += 1
+                    else:
+                        fenwick_add(tree, o + k, -1)
+                        rowc[0, row] -= 1
+                        nunst -= 1
     return nunst
 
 
@@ -397,68 +406,20 @@ def _at_rest(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, kind, kick, 
 @nb.njit(**_opts)
 def kicks_needed(s, Gd, n0, n1, n2, site, A, thr):
     """Smallest n such that n kicks of amplitude A at ``site`` bring some site to threshold (-1: never)."""
-    i0 = site // (n1 * n2)
-    rem = site - i0 * n1 * n2
-    i1 = rem // n2
-    i2 = rem - i1 * n2
-    W = 2 * n2
+    i0, i1, i2 = _coords(site, n1, n2)
     best = np.inf
-    for j0 in range(n0):
-        r0 = j0 - i0
-        if r0 < 0:
-            r0 += n0
-        for j1 in range(n1):
-            r1 = j1 - i1
-            if r1 < 0:
-                r1 += n1
-            g = (r0 * n1 + r1) * W + n2 - i2
-            o = (j0 * n1 + j1) * n2
-            for k in range(n2):
-                G = Gd[g + k]
-                if G > 0:
-                    v = (thr - s[o + k]) / (A * G)
-                    if v < best:
-                        best = v
+    for row in range(n0 * n1):
+        g = _kernel_row(row, i0, i1, i2, n0, n1, n2)
+        o = row * n2
+        for k in range(n2):
+            G = Gd[g + k]
+            if G > 0:
+                v = (thr - s[o + k]) / (A * G)
+                if v < best:
+                    best = v
     if not best < 9.0e15:
         return -1
     return max(1, int(math.ceil(best)))
-
-
-@nb.njit(**_opts)
-def run_chunk(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
-              kind, kick, A, eps, fixed_strain, annealed, n_target, max_kicks,
-              buf, rest_target, hard_target, max_events, trace):
-    """Exact dynamics: advance until a stop condition; return its code (REST, HARD, ...).
-
-    Targets are in units of total plastic strain sum_i gamma_pl_i (= N gamma).
-    REST: at rest with GAMMA >= rest_target. HARD: GAMMA >= hard_target even
-    mid-avalanche (flowing states never rest).
-    """
-    ev0 = ic[EVENTS]
-    while True:
-        if ic[EVENTS] - ev0 >= max_events:
-            ic[REASON] = MAX_EVENTS
-            return MAX_EVENTS
-        if ic[NUNST] == 0:
-            code = _at_rest(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, kind, kick, A, eps,
-                            fixed_strain, annealed, n_target, max_kicks, buf, rest_target, hard_target, trace)
-            if code:
-                return code
-            continue
-        if sc[GAMMA] >= hard_target:
-            ic[REASON] = HARD
-            return HARD
-        # --- one Gillespie event: every unstable site yields at rate 1 ---
-        n = ic[NUNST]
-        wait = -math.log1p(-rng.random()) / n
-        sc[INT_SIGMA_DT] += _sigma(sc) * wait
-        sc[TIME] += wait
-        site = fenwick_select(tree, int(rng.random() * n))
-        e = eps * (2.0 * rng.random() - 1.0)
-        dg = (s[site] + 1.0 - sc[THR]) + e
-        _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed, trace)
-        if kind == FIXED_RATE:
-            _top_up(s, unst, tree, rowc, sc, ic, n_target)
 
 
 # --- time-stepped dynamics -------------------------------------------------
@@ -503,11 +464,47 @@ def _step_bookkeeping(sc, ic, dt, ny, total):
 
 
 @nb.njit(**_opts)
-def run_steps(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
+def _time_step(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
+               dt, fft_threshold, ysite, ydg, ycentre):
+    """One time step; returns True (nothing applied yet) when it is left to the FFT batch."""
+    ny = _select_yields(s, tree, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre)
+    sc[INT_SIGMA_DT] += _sigma(sc) * dt
+    if ny >= fft_threshold:
+        ic[NY] = ny
+        return True
+    total = 0.0
+    for k in range(ny):
+        j = ysite[k]
+        gpl[j] += ydg[k]
+        total += ydg[k]
+        if annealed:
+            _annealed_self(s, sc, j, ydg[k])
+        if fixed_strain:
+            sc[THR] += ydg[k] / s.size
+        w = sc[THR] - sc[DELTA]
+        ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, ycentre[k], ydg[k], sc[THR], w, ic[NUNST])
+        sc[WCOUNT] = w
+    _step_bookkeeping(sc, ic, dt, ny, total)
+    sc[TIME] += dt
+    return False
+
+
+@nb.njit(**_opts)
+def run_chunk(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
               kind, kick, A, eps, fixed_strain, annealed, n_target, max_kicks,
               buf, rest_target, hard_target, max_events, trace,
-              dt, fft_threshold, ysite, ydg, ycentre):
-    """Time-stepped dynamics; returns a stop code, or FFT_STEP with ic[NY] yields drawn into ysite/ydg."""
+              stepped, dt, fft_threshold, ysite, ydg, ycentre):
+    """Advance until a stop condition; return its code (REST, HARD, ...).
+
+    Targets are in units of total plastic strain sum_i gamma_pl_i (= N gamma).
+    REST: at rest with GAMMA >= rest_target. HARD: GAMMA >= hard_target even
+    mid-avalanche (flowing states never rest).
+
+    ``stepped`` False: exact Gillespie dynamics (the stepped arguments are
+    unused). True: time steps of ``dt`` (see below); returns FFT_STEP with
+    ic[NY] yields drawn into ysite/ydg/ycentre when a step has at least
+    ``fft_threshold`` yields.
+    """
     ev0 = ic[EVENTS]
     while True:
         if ic[EVENTS] - ev0 >= max_events:
@@ -522,27 +519,22 @@ def run_steps(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
         if sc[GAMMA] >= hard_target:
             ic[REASON] = HARD
             return HARD
-        ny = _select_yields(s, tree, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre)
-        sc[INT_SIGMA_DT] += _sigma(sc) * dt
-        if ny >= fft_threshold:
-            ic[NY] = ny
-            ic[REASON] = FFT_STEP
-            return FFT_STEP
-        total = 0.0
-        for k in range(ny):
-            j = ysite[k]
-            gpl[j] += ydg[k]
-            total += ydg[k]
-            if annealed:
-                _annealed_self(s, sc, j, ydg[k])
-            if fixed_strain:
-                sc[THR] += ydg[k] / s.size
-            w = sc[THR] - sc[DELTA]
-            ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, ycentre[k], ydg[k], sc[THR], w,
-                                     ic[NUNST])
-            sc[WCOUNT] = w
-        _step_bookkeeping(sc, ic, dt, ny, total)
-        sc[TIME] += dt
+        if stepped:
+            if _time_step(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
+                          dt, fft_threshold, ysite, ydg, ycentre):
+                ic[REASON] = FFT_STEP
+                return FFT_STEP
+        else:
+            # --- one Gillespie event: every unstable site yields at rate 1 ---
+            n = ic[NUNST]
+            wait = -math.log1p(-rng.random()) / n
+            sc[INT_SIGMA_DT] += _sigma(sc) * wait
+            sc[TIME] += wait
+            site = fenwick_select(tree, int(rng.random() * n))
+            e = eps * (2.0 * rng.random() - 1.0)
+            dg = (s[site] + 1.0 - sc[THR]) + e
+            _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed,
+                           trace)
         if kind == FIXED_RATE:
             _top_up(s, unst, tree, rowc, sc, ic, n_target)
 
@@ -582,22 +574,11 @@ def finish_fft_step(s, gpl, unst, tree, rowc, sc, ic, conv, ysite, ydg, dt, kind
 @nb.njit(**_opts)
 def bare_loop(s, Gd, n0, n1, n2, sites, amp):
     """Yardstick for benchmarks: only add the shifted propagator, no dynamics or bookkeeping."""
-    W = 2 * n2
     a = s.dtype.type(amp)
     for site in sites:
-        i0 = site // (n1 * n2)
-        rem = site - i0 * n1 * n2
-        i1 = rem // n2
-        i2 = rem - i1 * n2
-        for j0 in range(n0):
-            r0 = j0 - i0
-            if r0 < 0:
-                r0 += n0
-            for j1 in range(n1):
-                r1 = j1 - i1
-                if r1 < 0:
-                    r1 += n1
-                g = (r0 * n1 + r1) * W + n2 - i2
-                o = (j0 * n1 + j1) * n2
-                for k in range(n2):
-                    s[o + k] += a * Gd[g + k]
+        i0, i1, i2 = _coords(site, n1, n2)
+        for row in range(n0 * n1):
+            g = _kernel_row(row, i0, i1, i2, n0, n1, n2)
+            o = row * n2
+            for k in range(n2):
+                s[o + k] += a * Gd[g + k]

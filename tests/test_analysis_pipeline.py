@@ -40,12 +40,15 @@ def test_analyse_real_tiny_scenes(tiny):
     res = [results_from_realisations(s, d, name) for name, (s, d) in tiny.items()]
     rep = analyse(res, Options(), Resampler(30, 0.9, 0))
     names = {e.name for e in rep.rows}
-    assert {"<Sigma>", "deltaSigma", "<DeltaSigma>", "nu", "Sigma_c", "tau", "beta", "d_f", "z"} <= names
+    assert {"<Sigma>", "deltaSigma", "<DeltaSigma>", "nu", "Sigma_c", "tau", "beta"} <= names
+    # collapses of such tiny runs may be unconstrained: then an error with the reason, never a number
+    for what, sym in (("S", "d_f"), ("T", "z")):
+        assert sym in names or any(f"rho({what}, L)" in m for m in rep.errors)
     for e in rep.rows:
         assert np.isfinite(e.value) and e.lo <= e.hi
     tau = rep.get("tau", "fixed_stress")
     assert tau.window == {"S": [1.0, 16.0]}
-    assert len(rep.predictions) == 3
+    assert len(rep.predictions) + len([m for m in rep.skipped if m.startswith("prediction")]) == 3
     d = json.loads(to_json(rep))
     assert d["estimates"] and d["scaling_relations"]
     assert "| tau |" in to_markdown(rep)

@@ -80,6 +80,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--restart", action="store_true",
                    help="resume from the checkpoint of an interrupted run of the same scene")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress bar, warnings only")
+    r.add_argument("--progress", action="store_true",
+                   help="draw the progress bar even when stderr is not a terminal (under mpirun the ranks' "
+                        "output goes through pipes, so a terminal cannot be detected)")
+    r.add_argument("--log-interval", type=_nonneg, default=30.0, metavar="SECONDS",
+                   help="without a progress bar, log a progress line every SECONDS (0: never; default 30)")
     r.add_argument("--checkpoint-interval", type=_nonneg, default=300.0, metavar="SECONDS",
                    help="wall-clock seconds between checkpoints of unfinished realisations (0: only on "
                         "SIGTERM/SIGINT/SIGUSR1; default 300)")
@@ -172,7 +177,7 @@ def _run(args) -> int:
         scene = load(args.scene, args.overrides)
     except _scene.SceneError as exc:
         return fail(exc, EXIT_INPUT)
-    show = root and not args.quiet and sys.stderr.isatty()
+    show = root and not args.quiet and (args.progress or sys.stderr.isatty())
     if root:
         log.info("scene %s: %dD %s, %s, L=%d, %d realisations on %d rank%s -> %s",
                  args.scene or "(default)", scene.lattice.d, scene.model.kernel, scene.protocol.kind,
@@ -181,7 +186,8 @@ def _run(args) -> int:
         out = ensemble.run_to_file(scene, args.output, comm, overwrite=args.overwrite, restart=args.restart,
                                    checkpoint_interval=args.checkpoint_interval,
                                    checkpoint_dir=args.checkpoint_dir, distribute=args.distribute,
-                                   progress=show, collective="never" if args.no_mpio else "auto",
+                                   progress=show, log_interval=0.0 if args.quiet else args.log_interval,
+                                   collective="never" if args.no_mpio else "auto",
                                    meta={"scene_source": args.scene or "default"})
     except (FileExistsError, CheckpointError, OSError) as exc:
         return fail(exc, EXIT_INPUT)

@@ -235,11 +235,13 @@ class _Signals:
 class _Progress:
     """Root-side view of every rank's progress, shown with tqdm when wanted."""
 
-    def __init__(self, scene: Scene, comm, show: bool):
+    def __init__(self, scene: Scene, comm, show: bool, log_every: float = 0.0):
         self.n = scene.run.realisations
         self.per = scene.run.warmup_strain + scene.run.strain
         self.ranks = {r: (0, 0.0) for r in range(comm.size)}
         self.bar = None
+        self.log_every = log_every
+        self.t0 = self.last_log = time.monotonic()
         if show:
             from tqdm import tqdm
             try:
@@ -253,9 +255,16 @@ class _Progress:
 
     def update(self, rank, done, frac):
         self.ranks[rank] = (done, frac)
+        d = sum(v[0] for v in self.ranks.values())
+        f = sum(v[1] for v in self.ranks.values())
+        now = time.monotonic()
+        if self.bar is None and self.log_every > 0 and now - self.last_log >= self.log_every:
+            self.last_log = now
+            el = now - self.t0
+            eta = f" (about {el * (self.n - f) / f:.0f} s left)" if f > 0 else ""
+            log.info("progress: %d/%d realisations done, strain %.4g/%.4g, %.0f s%s", d, self.n,
+                     f * self.per, self.n * self.per, el, eta)
         if self.bar is not None:
-            d = sum(v[0] for v in self.ranks.values())
-            f = sum(v[1] for v in self.ranks.values())
             self.bar.n = round(f, 3)
             self.bar.set_postfix_str(f"{d}/{self.n} done, strain {f * self.per:.4g}/{self.n * self.per:.4g}",
                                      refresh=False)
@@ -268,19 +277,21 @@ class _Progress:
 
 def run_ensemble(scene: Scene, comm=None, *, distribute: str = "round_robin", checkpoint=None,
                  checkpoint_interval: float = 0.0, progress: bool = False, abort_on_error: bool = True,
-                 report_interval: float = 0.5) -> dict:
+                 report_interval: float = 0.5, log_interval: float = 0.0) -> dict:
     """Run this rank's share of the realisations; return ``{index: observables dict}`` for them.
 
     ``checkpoint``: a :class:`epm_mpi.restart.Checkpoint` (or None). Finished
     realisations found in it are loaded, unfinished ones resumed from their
     saved state. ``checkpoint_interval`` (seconds, 0 = only on signals).
-    ``progress``: show a tqdm bar on the root rank. Raises
+    ``progress``: show a tqdm bar on the root rank; otherwise, with ``log_interval`` > 0,
+    the root logs a progress line (INFO) every ``log_interval`` seconds. Raises
     :class:`Interrupted` on every rank after a SIGTERM/SIGINT on any rank.
     """
     comm = comm or SerialComm()
     sig = _Signals().install()
     try:
-        return _run(scene, comm, distribute, checkpoint, checkpoint_interval, progress, report_interval, sig)
+        return _run(scene, comm, distribute, checkpoint, checkpoint_interval, progress, report_interval, sig,
+                    log_interval)
     except Interrupted:
         raise
     except BaseException as exc:
@@ -293,10 +304,10 @@ def run_ensemble(scene: Scene, comm=None, *, distribute: str = "round_robin", ch
         sig.restore()
 
 
-def _run(scene, comm, distribute, ckpt, interval, show, report_interval, sig):
+def _run(scene, comm, distribute, ckpt, interval, show, report_interval, sig, log_interval):
     mine = assign(scene.run.realisations, comm.size, comm.rank, distribute)
     root = comm.rank == 0
-    bar = _Progress(scene, comm, show) if root else None
+    bar = _Progress(scene, comm, show, log_interval) if root else None
     results: dict = {}
     state = {"frac_done": 0.0, "current": None, "last_save": time.monotonic(), "last_report": 0.0,
              "stopped": 0}
@@ -421,7 +432,8 @@ def gather_results(comm, local: dict):
 
 def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, restart: bool = False,
                 checkpoint_interval: float = 300.0, checkpoint_dir=None, distribute: str = "round_robin",
-                progress: bool = False, collective: str = "auto", meta: dict | None = None) -> Path | None:
+                progress: bool = False, log_interval: float = 0.0, collective: str = "auto",
+                meta: dict | None = None) -> Path | None:
     """Run the ensemble and write ``output`` atomically (temporary name, then rename).
 
     Every rank calls this. The pre-flight checks (output exists without
@@ -455,7 +467,7 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
         log.info("resuming from %s: %s", ckdir, verdict[1])
 
     local = run_ensemble(scene, comm, distribute=distribute, checkpoint=ckpt,
-                         checkpoint_interval=checkpoint_interval, progress=progress)
+                         checkpoint_interval=checkpoint_interval, progress=progress, log_interval=log_interval)
     meta = dict(meta or {})
     meta.update(n_ranks=comm.size, distribute=distribute, run_wall_time=None)
     tmp = comm.bcast(str(out.with_name(f".{out.name}.tmp-{os.getpid()}")) if comm.rank == 0 else None, root=0)
@@ -471,23 +483,26 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
                 meta["run_wall_time"] = time.time() - t0
                 meta["writer"] = "serial"
                 store.write_results(tmp, scene, gathered[1], gathered[0], meta)
+        clash = None
         if comm.rank == 0:
             if out.exists() and not overwrite:
-                raise FileExistsError(f"{out} appeared during the run; results left in {tmp}")
-            os.replace(tmp, out)
-            rs.Checkpoint.discard(ckdir)
+                clash = f"{out} appeared during the run; results left in {tmp}, checkpoint kept in {ckdir}"
+            else:
+                os.replace(tmp, out)
+                rs.Checkpoint.discard(ckdir)
     except BaseException as exc:
-        if comm.size > 1 and not isinstance(exc, FileExistsError):
+        if comm.size > 1:
             log.critical("rank %d: writing %s failed: %s: %s\n%s", comm.rank, out, type(exc).__name__, exc,
                          traceback.format_exc())
             comm.abort(1)
-        if comm.rank == 0 and not isinstance(exc, FileExistsError):
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
         raise
-    comm.barrier()
+    clash = comm.bcast(clash, root=0)  # also keeps every rank until the file is in place
+    if clash:
+        raise FileExistsError(clash)
     return out if comm.rank == 0 else None
 
 

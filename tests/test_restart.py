@@ -13,7 +13,7 @@ from epm_mpi.scene import scene_from_dict
 
 from mpi_helpers import compare_results, kill_group, needs_mpirun, run, start, wait_for
 
-# About 1.5 s per realisation, engine chunks of ~10 ms: many checkpoint opportunities.
+# About 1 s per realisation, engine chunks of ~10 ms: many checkpoint opportunities.
 LONG = """
 [lattice]
 d = 2
@@ -24,7 +24,7 @@ kind = "extremal"
 realisations = 4
 seed = 11
 warmup_strain = 5.0
-strain = 10000.0
+strain = 6000.0
 blocks = 5
 [observables]
 record = ["S", "T", "signal", "px"]

@@ -106,14 +106,25 @@ def test_fit_main_and_plot_main_on_files(tiny, tmp_path, capsys):
     rc = fit_main(paths[:2] + ["--n-resamples", "20", "--json"])
     d = json.loads(capsys.readouterr().out)
     assert any(e["name"] == "nu" for e in d["estimates"])
-    md = tmp_path / "t.md"
-    fit_main(paths[:2] + ["--n-resamples", "20", "--markdown", str(md)])
-    assert md.read_text().startswith("**Estimates**")
+    md, js = tmp_path / "t.md", tmp_path / "t.json"
+    fit_main(paths[:2] + ["--n-resamples", "20", "--markdown-file", str(md), "--json-file", str(js)])
+    assert md.read_text().startswith("**Estimates**") and json.loads(js.read_text())["estimates"]
+    assert "deltaSigma" in capsys.readouterr().out
+    # a flag before the files must not swallow a result file as an output path
+    assert fit_main(["--json"] + paths[:2] + ["--n-resamples", "20"]) in (0, 1)
+    json.loads(capsys.readouterr().out)
+    assert fit_main(paths[:2] + ["--json-file", paths[0]]) == 2
+    assert os.path.getsize(paths[0]) > 1000
     outdir = tmp_path / "figs"
     assert plot_main(paths + ["--n-resamples", "20", "-o", str(outdir)]) == 0
     figs = sorted(os.listdir(outdir))
     for f in ("signal.png", "rho_S.png", "rho_T.png", "px.png", "sigma_L.png", "flow.png", "tau_fit.png"):
         assert f in figs
+
+
+def test_fit_main_help_returns_zero(capsys):
+    assert fit_main(["--help"]) == 0
+    assert "--window" in capsys.readouterr().out
 
 
 def test_fit_main_bad_input(tmp_path, capsys):

@@ -70,25 +70,31 @@ def _write(text: str, dest: str) -> None:
 
 
 def fit_main(argv: list[str]) -> int:
-    """``fit FILE.h5 [...] [--json [PATH]] [--markdown [PATH]] [--window NAME=LO:HI ...]``.
+    """``fit FILE.h5 [...] [--json] [--markdown] [--json-file P] [--markdown-file P] [--window NAME=LO:HI ...]``.
 
-    Prints the table (stdout); ``--json`` / ``--markdown`` print (or write to
-    PATH) those formats instead of / besides the text table. Exit status: 0 if
+    Prints the text table (stdout); ``--json`` / ``--markdown`` print those
+    formats instead; ``--json-file`` / ``--markdown-file`` also write them to a
+    file. Exit status: 0 if
     every applicable estimate was computed, 1 if some failed (reasons printed),
     2 for bad arguments or unreadable files."""
     p = _Parser(prog="epm_mpi fit", description="Critical exponents with bootstrap intervals from result files.")
     _common(p)
-    p.add_argument("--json", nargs="?", const="-", default=None, metavar="PATH",
-                   help="JSON output (to stdout, or to PATH)")
-    p.add_argument("--markdown", nargs="?", const="-", default=None, metavar="PATH",
-                   help="Markdown table (to stdout, or to PATH)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of the text table")
+    p.add_argument("--markdown", action="store_true", help="print a Markdown table instead of the text table")
+    p.add_argument("--json-file", metavar="PATH", help="also write the JSON to PATH")
+    p.add_argument("--markdown-file", metavar="PATH", help="also write the Markdown table to PATH")
     try:
         args = p.parse_args(argv)
+        for dest in (args.json_file, args.markdown_file):
+            if dest is not None and dest in args.files:
+                raise AnalysisError(f"refusing to overwrite the input file {dest} with a table")
         opt, rs = _setup(args)
         results = _read(args.files)
     except AnalysisError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
     from .pipeline import analyse
     from .table import format_text, to_json, to_markdown
     try:
@@ -96,13 +102,20 @@ def fit_main(argv: list[str]) -> int:
     except AnalysisError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    to_stdout = [d for d in (args.json, args.markdown) if d == "-"]
-    if not to_stdout:
+    if args.json:
+        sys.stdout.write(to_json(report) + "\n")
+    if args.markdown:
+        sys.stdout.write(to_markdown(report))
+    if not (args.json or args.markdown):
         sys.stdout.write(format_text(report))
-    if args.json is not None:
-        _write(to_json(report) + "\n", args.json)
-    if args.markdown is not None:
-        _write(to_markdown(report), args.markdown)
+    try:
+        if args.json_file:
+            _write(to_json(report) + "\n", args.json_file)
+        if args.markdown_file:
+            _write(to_markdown(report), args.markdown_file)
+    except OSError as exc:
+        print(f"error: cannot write {exc.filename}: {exc.strerror}", file=sys.stderr)
+        return 2
     for w in report.warnings:
         print(f"warning: {w}", file=sys.stderr)
     for e in report.errors:
@@ -124,6 +137,8 @@ def plot_main(argv: list[str]) -> int:
     except AnalysisError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
     from .pipeline import analyse
     from .plots import plot_all
     try:

@@ -115,7 +115,6 @@ class Realisation:
         self.ic = np.zeros(core.N_IC, np.int64)
         self.sc[core.THR] = 1.0
         self.sc[core.DELTA] = 1e-3
-        self.sc[core.WCOUNT] = np.inf
         self.sc[core.SBASE] = math.fsum(self.s.astype(np.float64)) / self.N
         self.ic[core.NUNST] = core.rebuild_unstable(self.s, self.unst, self.tree, self.rowc, 1.0)
         if self.ic[core.NUNST] > 0:
@@ -260,7 +259,7 @@ class Realisation:
         field[0] = 1e-12
 
         def direct():
-            core.apply_kernel(s, unst, tree, rowc, self.Gd, *self.shape3, 0, 1e-12, 1.0, 1.0, 0)
+            core.apply_kernel(s, unst, tree, rowc, self.Gd, *self.shape3, 0, 1e-12, 1.0, 0)
 
         def batch():
             conv = self.conv(field)
@@ -291,7 +290,6 @@ class Realisation:
         F.flat[0] = self.sc[core.SBASE] * self.N
         self.s[:] = np.fft.irfftn(F, s=(L,) * d, axes=tuple(range(d))).ravel()
         self.ic[core.NUNST] = core.rebuild_unstable(self.s, self.unst, self.tree, self.rowc, self.sc[core.THR])
-        self.sc[core.WCOUNT] = np.inf
         self.next_resync = int(self.ic[core.EVENTS]) + self.scene.engine.resync_events
 
     def _slack(self, span: float) -> float:

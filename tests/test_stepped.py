@@ -35,7 +35,7 @@ def test_fft_batch_equals_sum_of_direct_updates(over):
         if a.fixed_strain:
             a.sc[core.THR] += r.ydg[k] / N
         a.ic[core.NUNST] = core.apply_kernel(a.s, a.unst, a.tree, a.rowc, a.Gd, *a.shape3, r.ycentre[k], r.ydg[k],
-                                             a.sc[core.THR], a.sc[core.THR], a.ic[core.NUNST])
+                                             a.sc[core.THR], a.ic[core.NUNST])
     # batch: one convolution
     b.ysite[:], b.ydg[:], b.ycentre[:] = r.ysite, r.ydg, r.ycentre
     b.ic[core.NY] = ny

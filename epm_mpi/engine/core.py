@@ -17,11 +17,10 @@ State (all flat, site j = (j0*n1 + j1)*n2 + j2; 2D uses n0 = 1):
   so which site yields depends only on the random stream and the physics, not
   on a data-structure ordering (the numpy reference in tests relies on this).
 * ``rowc``   shape (2, rows): per row of the lattice, [0] the number of
-  unstable sites, [1] the number of sites at or above the watch level
-  w = thr - sc[DELTA] as of the last pass over that row (sc[WCOUNT] = the w
-  of the last full pass). The weakest site is then searched only in rows
-  with candidates; sc[DELTA] adapts so that there are a few. This replaces
-  a full argmax per avalanche, which cost several update passes.
+  unstable sites, [1] scratch for the weakest-site search (the number of
+  sites within sc[DELTA] of threshold). A branchy full argmax per avalanche
+  cost as much as several update passes; a vectorised count per row and a
+  scan of the few rows with candidates cost a fraction of one.
 * ``sc``/``ic`` float and integer scalars, indexed by the constants below.
 
 Random stream: only ``rng.random()`` is drawn, in a fixed order per step
@@ -36,8 +35,8 @@ import numba as nb
 import numpy as np
 
 # float scalars
-THR, TIME, GAMMA, SBASE, INT_SIGMA_DT, AV_S, AV_T0, AV_T1, AV_SIGMA0, AV_DRIVE, AV_GAMMA0, AV_TIME0, DELTA, WCOUNT = range(14)
-N_SC = 14
+THR, TIME, GAMMA, SBASE, INT_SIGMA_DT, AV_S, AV_T0, AV_T1, AV_SIGMA0, AV_DRIVE, AV_GAMMA0, AV_TIME0, DELTA = range(13)
+N_SC = 13
 # integer scalars
 NUNST, PHASE, EVENTS, AVALANCHES, KICKS, AV_EVENTS, NBUF, REASON, LOADS, NTRACE, NY = range(11)
 N_IC = 11
@@ -111,8 +110,6 @@ def _kernel_row(row, i0, i1, i2, n0, n1, n2):
 def rebuild_unstable(s, unst, tree, rowc, thr):
     """Recompute the unstable set from scratch (initial state, FFT steps, re-synchronisation).
 
-    The watch counts are not recomputed: the caller sets sc[WCOUNT] = inf,
-    which makes the next weakest-site search a full scan.
     """
     tree[:] = 0
     rowc[:, :] = 0
@@ -130,21 +127,19 @@ def rebuild_unstable(s, unst, tree, rowc, thr):
 
 
 @nb.njit(**_opts)
-def apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, thr, w, nunst):
+def apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, thr, nunst):
     """s_j += amp * G(j - site) for every j, in one pass that also updates the unstable set.
 
-    ``thr`` is the threshold after the update, ``w <= thr`` the watch level.
-    Each target row takes one contiguous slice of the doubled propagator; the
-    inner loop only counts sites at or past the watch level (a vectorisable
-    reduction, stored as the row's candidate count), and a row is rescanned
-    for set changes only if that count or its number of unstable sites is
-    non-zero, so the bookkeeping stays out of the hot loop while the set
-    stays exact.
+    ``thr`` is the threshold after the update. Each target row takes one
+    contiguous slice of the doubled propagator; the inner loop only counts
+    sites at or past threshold (a vectorisable reduction), and a row is
+    rescanned for set changes only if that count or its previous number of
+    unstable sites is non-zero, so the bookkeeping stays out of the hot loop
+    while the set stays exact.
     """
     i0, i1, i2 = _coords(site, n1, n2)
     a = s.dtype.type(amp)
     tn = s.dtype.type(thr)
-    tw = s.dtype.type(w)
     for row in range(n0 * n1):
         g = _kernel_row(row, i0, i1, i2, n0, n1, n2)
         o = row * n2
@@ -152,8 +147,7 @@ def apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, thr, w, nunst):
         for k in range(n2):
             new = s[o + k] + a * Gd[g + k]
             s[o + k] = new
-            c += np.int32(new >= tw)
-        rowc[1, row] = c
+            c += np.int32(new >= tn)
         if c > 0 or rowc[0, row] > 0:
             for k in range(n2):
                 now = 1 if s[o + k] >= tn else 0
@@ -184,34 +178,45 @@ def argmax_stable(s, unst):
 
 @nb.njit(**_opts)
 def weakest_stable(s, unst, rowc, sc):
-    """argmax_stable, searching first the rows with sites at or above the last watch level.
+    """argmax_stable, searching only the rows with a site within sc[DELTA] of threshold.
 
-    Every stable site with s >= sc[WCOUNT] lies in such a row, so a maximum
-    found there at or above it is the global one (same index as a full scan);
-    otherwise fall back to the full scan. sc[DELTA] is adapted towards a few
-    candidate rows.
+    A vectorised count per row finds those rows; every stable site with
+    s >= thr - DELTA lies in them, so a maximum found there at or above that
+    level is the global one (the same index as a full scan). DELTA doubles
+    until some row qualifies and shrinks when many do.
     """
     nrows = rowc.shape[1]
     n2 = s.size // nrows
-    wc = sc[WCOUNT]
+    thr = sc[THR]
+    while True:
+        w = s.dtype.type(thr - sc[DELTA])
+        ncand = 0
+        for row in range(nrows):
+            o = row * n2
+            c = np.int32(0)
+            for k in range(n2):
+                c += np.int32(s[o + k] >= w)
+            rowc[1, row] = c
+            if c > rowc[0, row]:  # a stable candidate (unstable sites are above w too)
+                ncand += 1
+        if ncand > 0:
+            break
+        if sc[DELTA] > 4.0:
+            return argmax_stable(s, unst)
+        sc[DELTA] *= 4.0
     best = -1
     bv = -np.inf
-    ncand = 0
     for row in range(nrows):
-        if rowc[1, row] > 0:
-            ncand += 1
+        if rowc[1, row] > rowc[0, row]:
             o = row * n2
             for k in range(n2):
                 j = o + k
                 if unst[j] == 0 and s[j] > bv:
                     bv = s[j]
                     best = j
-    if best >= 0 and bv >= wc:
-        if ncand > 4:
-            sc[DELTA] = max(sc[DELTA] * 0.7, 1e-12)
-        return best
-    sc[DELTA] = min(sc[DELTA] * 2.0, 4.0)
-    return argmax_stable(s, unst)
+    if ncand > 4:
+        sc[DELTA] = max(sc[DELTA] * 0.5, 1e-13)
+    return best
 
 
 @nb.njit(**_opts)
@@ -251,9 +256,7 @@ def _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, amp, fi
         site = R
     if fixed_strain:
         sc[THR] += amp / s.size
-    w = sc[THR] - sc[DELTA]
-    ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, sc[THR], w, ic[NUNST])
-    sc[WCOUNT] = w
+    ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, sc[THR], ic[NUNST])
 
 
 @nb.njit(**_opts)
@@ -481,9 +484,7 @@ def _time_step(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, eps, fixed
             _annealed_self(s, sc, j, ydg[k])
         if fixed_strain:
             sc[THR] += ydg[k] / s.size
-        w = sc[THR] - sc[DELTA]
-        ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, ycentre[k], ydg[k], sc[THR], w, ic[NUNST])
-        sc[WCOUNT] = w
+        ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, ycentre[k], ydg[k], sc[THR], ic[NUNST])
     _step_bookkeeping(sc, ic, dt, ny, total)
     sc[TIME] += dt
     return False
@@ -563,7 +564,6 @@ def finish_fft_step(s, gpl, unst, tree, rowc, sc, ic, conv, ysite, ydg, dt, kind
     for j in range(s.size):
         s[j] += conv[j]
     ic[NUNST] = rebuild_unstable(s, unst, tree, rowc, sc[THR])
-    sc[WCOUNT] = np.inf
     _step_bookkeeping(sc, ic, dt, ny, total)
     sc[TIME] += dt
     ic[NY] = 0

@@ -161,3 +161,15 @@ def test_sufficient_statistic_likelihood_equals_powerlaw(tau):
     m = (x >= a) & (x <= b)
     own = fits.tau_mle_from_stats(m.sum(), np.log(x[m]).sum(), a, b)
     assert abs(own - fits.fit_tau_samples(x, a, b)) < 1e-4
+
+
+def test_small_sample_widening():
+    rng = np.random.default_rng(33)
+    S = [power_samples(rng, 2000, 1.3) for _ in range(4)]
+    plain = fits.tau_samples_estimate(S, Window(1.0, 100.0), Resampler(100, 0.95, 1), "s")
+    wide = fits.tau_samples_estimate(S, Window(1.0, 100.0), Resampler(100, 0.95, 1, small_sample=True), "s")
+    f = Resampler(100, 0.95, small_sample=True).widening(4)
+    assert f == pytest.approx(np.sqrt(4 / 3) * 3.182446 / 1.959964, rel=1e-5)
+    assert wide.value == plain.value
+    assert wide.hi - wide.value == pytest.approx(f * (plain.hi - plain.value))
+    assert Resampler(100).widening(4) == 1.0

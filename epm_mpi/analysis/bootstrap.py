@@ -85,7 +85,8 @@ class Resampler:
     reproducible. Indices for a file depend only on (seed, file key, n)."""
 
     def __init__(self, n_resamples: int = 500, confidence: float = 0.95, seed: int = 0,
-                 min_realisations: int = MIN_REALISATIONS, max_failed: float = 0.2):
+                 min_realisations: int = MIN_REALISATIONS, max_failed: float = 0.2,
+                 small_sample: bool = False):
         if int(n_resamples) < 10:
             raise AnalysisError(f"n_resamples = {n_resamples}: need at least 10 bootstrap replicates")
         if not 0 < confidence < 1:
@@ -95,7 +96,23 @@ class Resampler:
         self.seed = int(seed)
         self.min_realisations = int(min_realisations)
         self.max_failed = float(max_failed)
+        self.small_sample = bool(small_sample)
         self._cache: dict = {}
+
+    def widening(self, n: int) -> float:
+        """Factor applied to both arms of the interval when ``small_sample`` is set.
+
+        sqrt(n/(n-1)) (the bootstrap variance is biased low by (n-1)/n) times the
+        ratio of the Student-t quantile with n-1 degrees of freedom to the normal
+        one, n being the smallest number of realisations of the files used. The
+        percentile interval of a bootstrap over n realisations undercovers
+        (measured for tau: 95% intervals cover 78% at n = 4, 91% at n = 8, 97%
+        at n = 32); widened, 90% and 94% at n = 4 and 8."""
+        if not self.small_sample or n < 2:
+            return 1.0
+        from scipy.stats import norm, t
+        q = 1 - (1 - self.confidence) / 2
+        return math.sqrt(n / (n - 1)) * float(t.ppf(q, n - 1) / norm.ppf(q))
 
     def indices(self, key: str, n: int) -> np.ndarray:
         """(n_resamples, n) realisation indices for file ``key`` with ``n`` realisations."""
@@ -144,6 +161,10 @@ class Resampler:
                 raise AnalysisError(f"{nm}: the fit failed on {n_failed} of {self.n_resamples} bootstrap "
                                     f"replicates (too few data in the window for a stable estimate)")
             lo, hi = self.interval(rj[ok])
+            f = self.widening(min(n for _, n in groups))
+            if f != 1.0:
+                v = float(value[j])
+                lo, hi = v - f * (v - lo), v + f * (hi - v)
             out.append(Estimate(name=nm, value=float(value[j]), lo=lo, hi=hi, confidence=self.confidence,
                                 n_resamples=self.n_resamples, n_failed=n_failed,
                                 n_real=",".join(str(n) for _, n in groups), replicates=rj, **info))

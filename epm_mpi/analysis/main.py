@@ -23,6 +23,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap resampling (default 0)")
     p.add_argument("--min-realisations", type=int, default=MIN_REALISATIONS,
                    help=f"fewest realisations per file to bootstrap over (default {MIN_REALISATIONS})")
+    p.add_argument("--small-sample-correction", action="store_true",
+                   help="widen intervals by sqrt(n/(n-1)) t_(n-1)/z for n realisations per file "
+                        "(percentile intervals from few realisations undercover; see docs/analysis.md)")
     p.add_argument("--sigma-c", type=float, default=None,
                    help="Sigma_c for the Herschel-Bulkley fit (default: the extremal extrapolation if "
                         "extremal files are given, else fitted with beta)")
@@ -46,7 +49,8 @@ def _setup(args):
     forms = ("offset", "power") if args.px_form == "both" else (args.px_form,)
     opt = Options(windows=windows, px_forms=forms, sigma_c=args.sigma_c, theta_from=args.theta_from,
                   z_max=args.z_max)
-    rs = Resampler(args.n_resamples, args.confidence, args.seed, args.min_realisations)
+    rs = Resampler(args.n_resamples, args.confidence, args.seed, args.min_realisations,
+                   small_sample=args.small_sample_correction)
     return opt, rs
 
 

@@ -37,6 +37,7 @@ WINDOW_NAMES = {
          "collapses (default all)",
     "flow": "Sigma - Sigma_c range of the Herschel-Bulkley fit (default all Sigma > Sigma_c)",
 }
+FEW_REALISATIONS = 10  # below this, a warning that bootstrap intervals undercover
 POOR_COLLAPSE = 5.0   # chi2 per overlapping point above which a collapse is flagged
 _FT = FLOW_FIELDS.index("time")
 _FG = FLOW_FIELDS.index("dgamma")
@@ -113,6 +114,12 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
     for res in results:
         rep.files.append(_describe(res))
         rep.warnings.extend(stationarity_warnings(res, opt.z_max))
+    few = [f for f in rep.files if 0 < f["n_real"] < FEW_REALISATIONS]
+    if few and not rs.small_sample:
+        rep.warnings.append(f"{len(few)} file(s) have fewer than {FEW_REALISATIONS} realisations (e.g. "
+                            f"{few[0]['path']}: {few[0]['n_real']}): bootstrap intervals over so few realisations "
+                            f"undercover (95% intervals cover ~78% at 4, ~91% at 8); run more realisations or "
+                            f"pass --small-sample-correction")
 
     ext = [r for r in results if r["scene"].protocol.kind == "extremal"]
     fxs = [r for r in results if r["scene"].protocol.kind == "fixed_stress"]

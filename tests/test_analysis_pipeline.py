@@ -144,3 +144,29 @@ def test_stationarity_on_real_runs_flags_missing_warmup():
                                                                  f"runs/warm{w:g}.h5"))
     assert out[0.0] and "runs/warm0.h5" in out[0.0][0] and "warm-up" in out[0.0][0]
     assert out[10.0] == []
+
+
+def _synthetic_extremal(Ls, nu, sigma_c, k, n_real, curvature=0.0, seed=0):
+    from analysis_synth import signal_blocks_from_samples
+    rng = np.random.default_rng(seed)
+    out = []
+    for L in Ls:
+        std = 0.2 * L ** (-1 / nu) * (1 + curvature * 8.0 / L)
+        mean = sigma_c + k * std
+        sb = np.stack([signal_blocks_from_samples([rng.normal(mean, std, 2000) for _ in range(5)],
+                                                  [rng.exponential(0.3 * L ** -1.25, 2000) for _ in range(5)])
+                       for _ in range(n_real)])
+        s = _scene(lattice={"L": L}, protocol={"kind": "extremal"}, run={"blocks": 5})
+        out.append({"path": f"syn_L{L}.h5", "scene": s, "realisations": {"signal_blocks": sb}, "ragged": {},
+                    "edges": {}})
+    return out
+
+
+def test_fits_against_L_flag_corrections_to_scaling():
+    Ls = [8, 16, 32, 64]
+    clean = analyse(_synthetic_extremal(Ls, 1.4, 0.57, -1.5, 12), Options(), Resampler(50))
+    nu = clean.get("nu")
+    assert nu.lo <= 1.4 <= nu.hi
+    assert not any("chi2/dof" in w for w in clean.warnings)
+    bent = analyse(_synthetic_extremal(Ls, 1.4, 0.57, -1.5, 12, curvature=1.0), Options(), Resampler(50))
+    assert any(w.startswith("nu:") and "chi2/dof" in w for w in bent.warnings)

@@ -38,7 +38,8 @@ WINDOW_NAMES = {
     "flow": "Sigma - Sigma_c range of the Herschel-Bulkley fit (default all Sigma > Sigma_c)",
 }
 FEW_REALISATIONS = 10  # below this, a warning that bootstrap intervals undercover
-POOR_COLLAPSE = 5.0   # chi2 per overlapping point above which a collapse is flagged
+POOR_COLLAPSE = 5.0
+POOR_FIT = 4.0         # chi2/dof of a fit against L above which it is flagged   # chi2 per overlapping point above which a collapse is flagged
 _FT = FLOW_FIELDS.index("time")
 _FG = FLOW_FIELDS.index("dgamma")
 _FI = FLOW_FIELDS.index("int_sigma_dt")
@@ -195,6 +196,7 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
             est["theta_inc"] = e
             rep.rows.append(e)
         rep.data["extremal"] = {"L": Ls, "files": keys}
+        _goodness_of_L_fits(rep, Ls, d)
 
     # --- collapses ---
     for what, key, names, wname in (("S", "S_counts", ("d_f", "tau (collapse)"), "Scollapse"),
@@ -308,6 +310,41 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
     # --- scaling relations ---
     _predictions(rep, rs, est, d, opt)
     return rep
+
+
+def _chi2_dof(x, y, sy, log: bool) -> float:
+    """chi^2 per degree of freedom of a straight-line least-squares fit (log-log if ``log``)."""
+    x, y, sy = (np.asarray(v, float) for v in (x, y, sy))
+    if x.size < 3 or np.any(~np.isfinite(sy)) or np.any(sy <= 0):
+        return math.nan
+    if log:
+        sy = sy / y
+        x, y = np.log(x), np.log(y)
+    coef = np.polyfit(x, y, 1)
+    return float(np.sum(((y - np.polyval(coef, x)) / sy) ** 2) / (x.size - 2))
+
+
+def _goodness_of_L_fits(rep: Report, Ls: np.ndarray, d) -> None:
+    """Warn when a fit against L misses its points by more than their bootstrap errors."""
+    per = {}
+    for e in rep.rows:
+        if e.name in ("<Sigma>", "deltaSigma", "<DeltaSigma>") and e.replicates is not None:
+            per.setdefault(e.name, {})[e.extra.get("L")] = (e.value, float(np.nanstd(e.replicates, ddof=1)))
+    need_ = [per.get(k, {}) for k in ("<Sigma>", "deltaSigma", "<DeltaSigma>")]
+    if any(set(int(v) for v in Ls) - set(m) for m in need_):
+        return
+    val = lambda k, i: np.array([per[k][int(L)][i] for L in Ls])  # noqa: E731
+    checks = (("nu: deltaSigma(L) ~ L^(-1/nu)", Ls, val("deltaSigma", 0), val("deltaSigma", 1), True),
+              ("Sigma_c: <Sigma> linear in deltaSigma", val("deltaSigma", 0), val("<Sigma>", 0), val("<Sigma>", 1),
+               False),
+              ("theta: <DeltaSigma>(L) ~ L^(-d/(1+theta))", Ls, val("<DeltaSigma>", 0), val("<DeltaSigma>", 1), True))
+    for what, x, y, sy, log in checks:
+        c = _chi2_dof(x, y, sy, log)
+        rep.data.setdefault("chi2_dof", {})[what.split(":")[0]] = c
+        if math.isfinite(c) and c > POOR_FIT:
+            rep.warnings.append(f"{what} misses the points by more than their errors over L = "
+                                f"{','.join(str(int(v)) for v in Ls)} (chi2/dof = {c:.3g}): corrections to scaling; "
+                                f"the interval understates the error: drop the smallest L (--window L=LO:)")
 
 
 def _pick_theta(est: dict, opt: Options):

@@ -400,16 +400,24 @@ def _run(scene, comm, distribute, ckpt, interval, show, report_interval, sig, lo
                 comm.post(r, _TAG_GO, None)
             comm.flush()
         else:
+            # Everything of this rank is saved: a signal now only asks the root to stop the job; the
+            # root decides (it may already have sent GO, and then everybody goes on to write the file).
             report(final=True)
-            go = False
-            while not go:
+            go, asked = False, False
+            while True:
                 for src, tag, obj in comm.poll():
                     if tag == _TAG_STOP:
                         state["stopped"] = state["stopped"] or obj or -1
                     elif tag == _TAG_GO:
                         go = True
-                if not go and (sig.stop or state["stopped"]):
-                    stop_everyone(sig.stop or state["stopped"])
+                if go:
+                    break
+                if state["stopped"]:
+                    comm.flush()
+                    raise Interrupted(max(state["stopped"], 0), str(ckpt.dir) if ckpt is not None else None)
+                if sig.stop and not asked:
+                    comm.post(0, _TAG_STOP, sig.stop)
+                    asked = True
                 time.sleep(0.02)
             comm.flush()
     if bar is not None:
@@ -458,10 +466,13 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
             verdict = ("ok", _preflight(scene, out, ckdir, overwrite, restart))
         except (FileExistsError, rs.CheckpointError, OSError) as exc:
             verdict = (type(exc).__name__, str(exc))
+        except Exception as exc:  # noqa: BLE001 - every rank must learn of it, or they would wait for ever
+            verdict = ("RuntimeError", f"{type(exc).__name__}: {exc}")
     verdict = comm.bcast(verdict, root=0)
     if verdict[0] != "ok":
-        raise (FileExistsError if verdict[0] == "FileExistsError" else
-               rs.CheckpointError if verdict[0] == "CheckpointError" else OSError)(verdict[1])
+        kind = {"FileExistsError": FileExistsError, "CheckpointError": rs.CheckpointError,
+                "RuntimeError": RuntimeError}.get(verdict[0], OSError)
+        raise kind(verdict[1])
     ckpt = rs.Checkpoint(ckdir, scene)
     if comm.rank == 0 and verdict[1]:
         log.info("resuming from %s: %s", ckdir, verdict[1])

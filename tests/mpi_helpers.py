@@ -78,10 +78,17 @@ def start(args, n: int | None = None, cwd=None, **envx) -> subprocess.Popen:
 
 
 def kill_group(p: subprocess.Popen, sig=signal.SIGKILL) -> None:
+    """Signal the launcher's process group and every MPI rank below it (ranks may sit in sessions of their own)."""
+    ranks = list(rank_pids(p.pid).values()) if p.poll() is None else []
     try:
         os.killpg(p.pid, sig)
     except ProcessLookupError:
         pass
+    for pid in ranks:
+        try:
+            os.kill(pid, sig)
+        except ProcessLookupError:
+            pass
 
 
 def wait_for(pred, timeout: float, what: str, proc: subprocess.Popen | None = None, poll: float = 0.02):
@@ -121,3 +128,37 @@ def compare_results(a: dict, b: dict, ignore_wall: bool = True) -> list[str]:
         if ra is None or rb is None or len(ra) != len(rb) or not all(np.array_equal(x, y) for x, y in zip(ra, rb)):
             bad.append(f"ragged/{k}")
     return bad
+
+
+def _children() -> dict:
+    kids = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            ppid = int(stat.rsplit(")", 1)[1].split()[1])
+            kids.setdefault(ppid, []).append(int(d.name))
+    return kids
+
+
+def rank_pids(launcher_pid: int) -> dict:
+    """{MPI rank: pid} of the epm_mpi processes descending from ``launcher_pid`` (Linux /proc).
+
+    (The hydra proxy puts every rank in a session of its own, so process groups do not find them.)"""
+    kids, out, todo = _children(), {}, [launcher_pid]
+    while todo:
+        pid = todo.pop()
+        todo.extend(kids.get(pid, []))
+        d = Path("/proc") / str(pid)
+        try:
+            if b"epm_mpi" not in (d / "cmdline").read_bytes():
+                continue
+            envs = dict(kv.split(b"=", 1) for kv in (d / "environ").read_bytes().split(b"\0") if b"=" in kv)
+        except (OSError, ValueError):
+            continue
+        rank = envs.get(b"PMI_RANK") or envs.get(b"OMPI_COMM_WORLD_RANK")
+        if rank is not None:
+            out[int(rank)] = pid
+    return out

@@ -181,3 +181,42 @@ def test_sigterm_to_mpirun_stops_every_rank_then_resume_on_two(tmp_path, referen
     q = run(["run", f, "-o", out, "-q", "--restart"], n=2, cwd=tmp_path)
     assert q.returncode == 0, q.stderr
     assert not compare_results(reference, store.read_results(out))
+
+
+@needs_mpirun
+@pytest.mark.parametrize("when", ["working", "finished"])
+def test_signal_to_one_rank_stops_the_whole_job(tmp_path, reference, when):
+    """SIGTERM reaches rank 1 only (while it works, or after its share is done and it waits):
+    the job still stops as a whole, checkpointed, without hanging; the restart completes it."""
+    import os
+    from mpi_helpers import rank_pids
+    f = _scene_file(tmp_path)
+    out = tmp_path / "o.h5"
+    ck = restart.default_dir(out)
+    extra = ["--set", "run.realisations=3"] if when == "finished" else []
+    p = start(["run", f, "-o", out, "-q", "--checkpoint-interval", "0"] + extra, n=2, cwd=tmp_path)
+    try:
+        wait_for(lambda: len(rank_pids(p.pid)) == 2, 60, "two ranks", p)
+        if when == "working":
+            wait_for(lambda: ck.exists() and (ck / "info.json").exists(), 60, "the checkpoint directory", p)
+            import time
+            time.sleep(1.0)
+        else:  # rank 1 owns realisation 1 only; rank 0 still has realisation 2 to do
+            wait_for(lambda: (ck / "done-000001.npz").exists() and (ck / "done-000000.npz").exists(), 120,
+                     "rank 1 finished", p)
+        os.kill(rank_pids(p.pid)[1], signal.SIGTERM)
+        _, err = p.communicate(timeout=60)
+    finally:
+        kill_group(p, signal.SIGKILL)
+    assert p.returncode != 0, err
+    assert "stopped by SIGTERM" in err, err
+    assert not out.exists()
+    st = restart.Checkpoint(ck, None).status()
+    assert st["partial"], st  # rank 0's unfinished realisation was saved
+    q = run(["run", f, "-o", out, "-q", "--restart"] + extra, n=2, cwd=tmp_path)
+    assert q.returncode == 0, q.stderr
+    res = store.read_results(out)
+    if when == "working":
+        assert not compare_results(reference, res)
+    else:
+        assert res["realisations"]["index"].tolist() == [0, 1, 2]

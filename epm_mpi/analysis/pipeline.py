@@ -299,16 +299,25 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
             est["beta"] = e
             rep.rows.append(e)
         allp = []
-        for k, L, fw in pts:
+        flow_rows = []
+        for k, L, fw in sorted(pts, key=lambda p: (p[1], p[0])):
             try:
                 s_, g_ = _flow_point(fw, np.arange(fw.shape[0]))
                 allp.append((L, s_, g_))
+                out = rs.run(("Sigma (flow)", "gamma_dot"), lambda idx, fw=fw: _flow_point(fw, idx[0]),
+                             [(k, fw.shape[0])], method="flow windows: integral Sigma dt / time, strain / time",
+                             source=f"flow L={L} {k}")
+                for e in out:
+                    e.extra["L"] = L
+                flow_rows.extend(out)
             except AnalysisError as exc:
                 rep.errors.append(f"flow point of {k}: {exc}")
         rep.data["flow"] = np.array(allp, float).reshape(-1, 3)
+        rep.data["flow_rows"] = flow_rows
 
     # --- scaling relations ---
     _predictions(rep, rs, est, d, opt)
+    rep.rows.extend(rep.data.get("flow_rows", []))
     return rep
 
 

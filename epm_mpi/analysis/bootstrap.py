@@ -26,7 +26,7 @@ import numpy as np
 from .common import MIN_REALISATIONS, AnalysisError, check_realisations
 
 #: Exceptions that make one replicate fail (the replicate is dropped and counted) rather than the estimate.
-_REPLICATE_ERRORS = (AnalysisError, FloatingPointError, ZeroDivisionError, RuntimeError, np.linalg.LinAlgError)
+_REPLICATE_ERRORS = (AnalysisError, ValueError, ArithmeticError, RuntimeError, np.linalg.LinAlgError)
 
 
 @dataclass

@@ -88,6 +88,8 @@ def _try(report: Report, what: str, fn):
         report.skipped.append(f"{what}: {exc}")
     except AnalysisError as exc:
         report.errors.append(f"{what}: {exc}")
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:  # numerical failure: say so, go on
+        report.errors.append(f"{what}: numerical failure ({type(exc).__name__}: {exc})")
     return None
 
 

@@ -289,14 +289,16 @@ def run_ensemble(scene: Scene, comm=None, *, distribute: str = "round_robin", ch
     """
     comm = comm or SerialComm()
     sig = _Signals().install()
+    where: dict = {}
     try:
         return _run(scene, comm, distribute, checkpoint, checkpoint_interval, progress, report_interval, sig,
-                    log_interval)
+                    log_interval, where)
     except Interrupted:
         raise
     except BaseException as exc:
         if abort_on_error and comm.size > 1:
-            log.critical("rank %d of %d failed, aborting the whole job: %s: %s\n%s", comm.rank, comm.size,
+            at = f" in realisation {where['index']}" if "index" in where else ""
+            log.critical("rank %d of %d failed%s, aborting the whole job: %s: %s\n%s", comm.rank, comm.size, at,
                          type(exc).__name__, exc, traceback.format_exc())
             comm.abort(1)
         raise
@@ -304,7 +306,7 @@ def run_ensemble(scene: Scene, comm=None, *, distribute: str = "round_robin", ch
         sig.restore()
 
 
-def _run(scene, comm, distribute, ckpt, interval, show, report_interval, sig, log_interval):
+def _run(scene, comm, distribute, ckpt, interval, show, report_interval, sig, log_interval, where):
     mine = assign(scene.run.realisations, comm.size, comm.rank, distribute)
     root = comm.rank == 0
     bar = _Progress(scene, comm, show, log_interval) if root else None
@@ -366,6 +368,7 @@ def _run(scene, comm, distribute, ckpt, interval, show, report_interval, sig, lo
 
     finals: set = set()
     for i in mine:
+        where["index"] = i
         done = ckpt.load_done(i) if ckpt is not None else None
         if done is not None:
             results[i] = done
@@ -388,6 +391,7 @@ def _run(scene, comm, distribute, ckpt, interval, show, report_interval, sig, lo
             ckpt.save_done(i, results[i])
         tick()
 
+    where.pop("index", None)
     # this rank's work is done: report it and wait for the others (still answering stop requests)
     if comm.size > 1:
         if root:

@@ -135,7 +135,7 @@ def test_exception_on_one_rank_aborts_the_job(tmp_path):
     helper = REPO / "tests" / "mpi_fail.py"
     p = run([helper, "run", sc, "-o", tmp_path / "x.h5", "-q"], n=2, cwd=tmp_path, module=False, timeout=120)
     assert p.returncode != 0
-    assert "rank 1 of 2 failed" in p.stderr, p.stderr
+    assert "rank 1 of 2 failed in realisation 1" in p.stderr, p.stderr
     assert "injected failure in realisation 1" in p.stderr, p.stderr
     assert not (tmp_path / "x.h5").exists()
 

@@ -128,6 +128,9 @@ def _write_merged(f, dicts: list[dict]) -> None:
         ds = m.create_dataset(k, data=np.asarray(v))
         if k in DESCRIPTIONS:
             ds.attrs["description"] = DESCRIPTIONS[k]
+        if k == "signal_blocks":  # the stress-signal statistics, for browsing (recomputable from the sums)
+            for name, val in _obs.signal_stats(np.asarray(v)).items():
+                ds.attrs[name] = float(val)
 
 
 def write_results(path, scene: Scene, per_realisation_dicts: list[dict], indices, meta: dict | None = None) -> Path:

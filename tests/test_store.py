@@ -269,3 +269,12 @@ def test_writer_choice_is_recorded(tmp_path):
     p = run(["run", sc, "-o", tmp_path / "o.h5", "-q"], cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     assert store.read_results(tmp_path / "o.h5")["attrs"]["writer"] == "serial"
+
+
+def test_merged_signal_statistics_are_attributes(written, tiny):
+    sc, dicts = tiny
+    st = obs.signal_stats(obs.merge(dicts)["signal_blocks"])
+    with h5py.File(written, "r") as f:
+        a = f["merged/signal_blocks"].attrs
+        for k, v in st.items():
+            assert a[k] == v, k

@@ -70,6 +70,8 @@ def _parser() -> argparse.ArgumentParser:
                     "(`fit --help`)\n\n"
                     "exit codes: 0 ok, 1 run failed, 2 bad input, 3 stopped by a signal (checkpointed)",
         epilog=settings_help())
+    from . import __version__
+    p.add_argument("--version", action="version", version=f"epm_mpi {__version__}")
     sub = p.add_subparsers(dest="command")
     r = sub.add_parser("run", help="run a scene and write an HDF5 results file", formatter_class=fmt,
                        epilog=settings_help())
@@ -135,7 +137,7 @@ def _setup_logging(rank: int, size: int, quiet: bool):
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
+    if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help", "--version")):
         argv = ["run"] + argv
     if argv[0] in ("fit", "plot"):
         from .analysis import main as amain

@@ -191,7 +191,7 @@ def _run(args) -> int:
                                    progress=show, log_interval=0.0 if args.quiet else args.log_interval,
                                    collective="never" if args.no_mpio else "auto",
                                    meta={"scene_source": args.scene or "default"})
-    except (FileExistsError, CheckpointError, OSError) as exc:
+    except (FileExistsError, CheckpointError, ensemble.SetupError) as exc:
         return fail(exc, EXIT_INPUT)
     except ensemble.Interrupted as exc:
         return fail(exc, EXIT_INTERRUPTED)

@@ -64,6 +64,10 @@ class Interrupted(Exception):
         super().__init__(f"stopped by {name}{where}")
 
 
+class SetupError(ValueError):
+    """The output or checkpoint location cannot be used (found before any work starts)."""
+
+
 # ---------------------------------------------------------------- communicators
 class SerialComm:
     """One process, no MPI: the same interface as :class:`MPIComm`."""
@@ -468,14 +472,16 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
     if comm.rank == 0:
         try:
             verdict = ("ok", _preflight(scene, out, ckdir, overwrite, restart))
-        except (FileExistsError, rs.CheckpointError, OSError) as exc:
+        except (FileExistsError, rs.CheckpointError) as exc:
             verdict = (type(exc).__name__, str(exc))
+        except OSError as exc:
+            verdict = ("SetupError", str(exc))
         except Exception as exc:  # noqa: BLE001 - every rank must learn of it, or they would wait for ever
             verdict = ("RuntimeError", f"{type(exc).__name__}: {exc}")
     verdict = comm.bcast(verdict, root=0)
     if verdict[0] != "ok":
         kind = {"FileExistsError": FileExistsError, "CheckpointError": rs.CheckpointError,
-                "RuntimeError": RuntimeError}.get(verdict[0], OSError)
+                "SetupError": SetupError}.get(verdict[0], RuntimeError)
         raise kind(verdict[1])
     ckpt = rs.Checkpoint(ckdir, scene)
     if comm.rank == 0 and verdict[1]:

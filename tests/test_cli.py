@@ -220,3 +220,16 @@ def test_default_scene_on_two_ranks(tmp_path):
     assert s["n_ranks"] == 2 and s["n_realisations"] == 16
     assert 0.51 < s["sigma_mean"] < 0.535 and 0.005 < s["sigma_std"] < 0.03
     assert s["avalanches"] > 1e6
+
+
+@needs_mpirun
+def test_bad_input_on_two_ranks_exits_2_once(tmp_path):
+    p = run(["--set", "lattice.L=1"], n=2, cwd=tmp_path, timeout=120)
+    assert p.returncode == 2
+    assert p.stderr.count("lattice.L = 1 is not allowed") == 1, p.stderr  # the root says it, once
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "epm_results.h5").write_bytes(b"precious")
+    p = run(["--set", "run.strain=1", "-q"], n=2, cwd=tmp_path, timeout=120)
+    assert p.returncode == 2 and "--overwrite" in p.stderr
+    assert (tmp_path / "epm_results.h5").read_bytes() == b"precious"
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["epm_results.h5"]

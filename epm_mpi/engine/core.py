@@ -33,6 +33,7 @@ import math
 
 import numba as nb
 import numpy as np
+from numba.extending import overload
 
 # float scalars
 THR, TIME, GAMMA, SBASE, INT_SIGMA_DT, AV_S, AV_T0, AV_T1, AV_SIGMA0, AV_DRIVE, AV_GAMMA0, AV_TIME0, DELTA = range(13)
@@ -56,6 +57,9 @@ B_S, B_T, B_SIGMA0, B_DRIVE, B_EVENTS, B_GAMMA0, B_TIME0 = range(7)
 N_B = 7
 
 _opts = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
+# Reassociation only: it lets the float32 threshold count vectorise; no contraction (FMA) and no
+# finite-math assumptions, so every stress update is rounded exactly as without it.
+_opts_reassoc = dict(_opts, fastmath={"reassoc"})
 
 
 @nb.njit(**_opts)
@@ -106,6 +110,32 @@ def _kernel_row(row, i0, i1, i2, n0, n1, n2):
     return (r0 * n1 + r1) * 2 * n2 + n2 - i2
 
 
+def _count_zero(s):
+    """The zero of the per-row threshold counter, typed for the stress dtype (numba only)."""
+    raise NotImplementedError
+
+
+def _count_one(s, b):
+    raise NotImplementedError
+
+
+# The count is a reduction that must vectorise: with an int32 accumulator in float64, and
+# with a float32 accumulator (under reassociation; a sum of 0/1 values is exact) in float32.
+# Measured here: 0.90 and 0.85 of the bare axpy, against 0.65 for int32 in float32.
+@overload(_count_zero, inline="always")
+def _count_zero_impl(s):
+    if s.dtype == nb.types.float32:
+        return lambda s: np.float32(0)
+    return lambda s: np.int32(0)
+
+
+@overload(_count_one, inline="always")
+def _count_one_impl(s, b):
+    if s.dtype == nb.types.float32:
+        return lambda s, b: np.float32(b)
+    return lambda s, b: np.int32(b)
+
+
 @nb.njit(**_opts)
 def rebuild_unstable(s, unst, tree, rowc, thr):
     """Recompute the unstable set from scratch (initial state, FFT steps, re-synchronisation).
@@ -126,7 +156,7 @@ def rebuild_unstable(s, unst, tree, rowc, thr):
     return n
 
 
-@nb.njit(**_opts)
+@nb.njit(**_opts_reassoc)
 def apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, thr, nunst):
     """s_j += amp * G(j - site) for every j, in one pass that also updates the unstable set.
 
@@ -143,12 +173,19 @@ def apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, thr, nunst):
     for row in range(n0 * n1):
         g = _kernel_row(row, i0, i1, i2, n0, n1, n2)
         o = row * n2
-        c = np.int32(0)
+        c = _count_zero(s)
         for k in range(n2):
             new = s[o + k] + a * Gd[g + k]
             s[o + k] = new
-            c += np.int32(new >= tn)
+            c += _count_one(s, new >= tn)
         if c > 0 or rowc[0, row] > 0:
+            # most such rows hold an unstable site that stays unstable: a vectorised
+            # comparison with the flags skips them before the branchy update
+            mm = np.int32(0)
+            for k in range(n2):
+                mm += np.int32((s[o + k] >= tn) != (unst[o + k] != 0))
+            if mm == 0:
+                continue
             for k in range(n2):
                 now = 1 if s[o + k] >= tn else 0
                 if now != unst[o + k]:

@@ -1,0 +1,288 @@
+"""Benchmarks: every fast path with its measured cost, and what it changes.
+
+    python -m epm_mpi bench [--engine] [--flow] [--tradeoff] [--ensemble] [options]
+
+(no section flag: --engine --flow). Every table starts with the machine it ran
+on. Absolute rates on shared machines drift by up to 2x between runs, so the
+engine section also times, side by side in the same run, a bare loop that only
+adds the shifted propagator to the stress field: the engine/bare ratio is the
+figure to compare. Nothing here is asserted by a test.
+
+* --engine   exact engine, extremal dynamics in the stationary state: events/s
+             and site updates/s (events x N), 2D L = 64..256, 3D L = 16..64.
+* --flow     flowing fixed-rate scene: wall time per unit strain of the exact
+             engine, of time-stepped direct updates, FFT batches, and auto.
+* --tradeoff the speed/accuracy table: each fast path against the exact
+             float64 reference on the same scenes, deviations with errors.
+* --ensemble weak scaling of `mpirun -n NP` against 1 rank.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .engine import core
+from .observables import density, scene_edges, signal_stats
+from .protocols import Realisation, run_realisation
+from .scene import scene_from_dict
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, Python {platform.python_version()}"
+
+
+def bench(d: int, L: int, precision: str, repeats: int, events: int | None, warmup: float) -> dict:
+    sc = scene_from_dict({}, [f"lattice.d={d}", f"lattice.L={L}", f"engine.precision={precision}",
+                              f"run.warmup_strain={warmup}", "run.strain=1e9", "observables.record=S"])
+    r = Realisation(sc, 0)
+    N = sc.N
+    while r.stage == "warmup":
+        r.advance()
+    n_ev = events or max(2000, int(4e8 / N))
+    rng = np.random.default_rng(1)
+    sites = rng.integers(0, N, n_ev)
+    s_bare = r.s.copy()
+    core.bare_loop(s_bare, r.Gd, *r.shape3, sites[:2], 1e-9)
+    eng, bare = [], []
+    for _ in range(repeats):
+        e0 = r.ic[core.EVENTS]
+        t = time.perf_counter()
+        r.advance(max_events=n_ev)
+        dt = time.perf_counter() - t
+        eng.append((r.ic[core.EVENTS] - e0) / dt)
+        t = time.perf_counter()
+        core.bare_loop(s_bare, r.Gd, *r.shape3, sites, 1e-9)
+        bare.append(n_ev / (time.perf_counter() - t))
+    ev = statistics.median(eng)
+    bv = statistics.median(bare)
+    return {"d": d, "L": L, "N": N, "precision": precision, "events_per_s": ev, "updates_per_s": ev * N,
+            "bare_updates_per_s": bv * N, "ratio": ev / bv}
+
+
+def bench_flow(L: int, d: int, fraction: float, dt: float, strain: float, repeats: int) -> list:
+    """Wall time per unit strain in a flowing fixed-rate scene: exact vs time-stepped paths."""
+    rows = []
+    variants = [("exact", ["engine.dynamics=exact"]),
+                (f"stepped dt={dt}, direct updates", ["engine.dynamics=auto", f"engine.dt={dt}",
+                                                      "engine.fft_threshold=100000000"]),
+                (f"stepped dt={dt}, FFT batch", ["engine.dynamics=stepped", f"engine.dt={dt}"]),
+                (f"auto dt={dt}", ["engine.dynamics=auto", f"engine.dt={dt}"])]
+    for name, extra in variants:
+        sc = scene_from_dict({}, [f"lattice.d={d}", f"lattice.L={L}", "protocol.kind=fixed_rate",
+                                  f"protocol.fraction={fraction}", "run.warmup_strain=0.2",
+                                  f"run.strain={strain}", "observables.record=flow"] + extra)
+        times = []
+        for rep in range(repeats):
+            r = Realisation(sc, rep)
+            while r.stage == "warmup":
+                r.advance()
+            g0, t = r.strain, time.perf_counter()
+            r.run()
+            times.append((time.perf_counter() - t) / (r.strain - g0))
+        rows.append((name, statistics.median(times), r.fft_threshold if r.dynamics != "exact" else None))
+    return rows
+
+
+VARIANTS = [
+    ("exact float64 (reference)", ["engine.dynamics=exact"]),
+    ("exact float32", ["engine.dynamics=exact", "engine.precision=float32"]),
+    ("stepped dt=0.5 (FFT)", ["engine.dynamics=stepped", "engine.dt=0.5"]),
+    ("stepped dt=0.1 (FFT)", ["engine.dynamics=stepped", "engine.dt=0.1"]),
+    ("stepped dt=0.02 (FFT)", ["engine.dynamics=stepped", "engine.dt=0.02"]),
+    ("auto dt=0.1", ["engine.dynamics=auto", "engine.dt=0.1"]),
+    ("auto dt=0.02", ["engine.dynamics=auto", "engine.dt=0.02"]),
+]
+
+
+def px_slope(o, sc, lo=3e-3, hi=0.1):
+    e = scene_edges(sc)["x"]
+    p = density(o["px_counts"], e)
+    x = np.sqrt(e[1:] * e[:-1])
+    sel = (x > lo) & (x < hi) & (p > 0)
+    return np.polyfit(np.log(x[sel]), np.log(p[sel]), 1)[0] if sel.sum() > 2 else math.nan
+
+
+def measure_variant(base, extra, n, kind):
+    sc = scene_from_dict({}, base + extra)
+    vals, wall, strain = [], 0.0, 0.0
+    for i in range(n):
+        t = time.perf_counter()
+        o = run_realisation(sc, i)
+        wall += time.perf_counter() - t
+        strain += o["totals"][0]
+        if kind == "extremal":
+            st = signal_stats(o["signal_blocks"])
+            b = o["signal_blocks"].sum(axis=0)
+            vals.append([st["sigma_mean"], st["sigma_std"], b[8] / b[0] * sc.N, px_slope(o, sc)])
+        else:
+            w = o["flow_windows"]
+            vals.append([w[:, 1].sum() / w[:, 0].sum()])
+    return np.array(vals), wall / strain
+
+
+def fmt(ref, v, k):
+    d = v[:, k].mean() - ref[:, k].mean()
+    err = math.sqrt(v[:, k].var(ddof=1) / len(v) + ref[:, k].var(ddof=1) / len(ref))
+    flag = " **" if abs(d) > 3 * err else ""
+    return f"{d:+.2e} ± {err:.1e}{flag}"
+
+
+def mpirun() -> str:
+    here = Path(sys.executable).parent / "mpirun"
+    return str(here) if here.exists() else (shutil.which("mpirun") or "mpirun")
+
+
+def run_cli(np_: int, realisations: int, extra: list[str], workdir: str) -> float:
+    out = Path(workdir) / f"bench_{np_}_{time.time_ns()}.h5"
+    cmd = [mpirun(), "-n", str(np_), sys.executable, "-m", "epm_mpi", "run", "--quiet", "-o", str(out),
+           "--set", f"run.realisations={realisations}"]
+    for item in extra:
+        cmd += ["--set", item]
+    t = time.perf_counter()
+    subprocess.run(cmd, check=True, cwd=workdir, env=dict(os.environ))
+    dt = time.perf_counter() - t
+    out.unlink(missing_ok=True)
+    return dt
+
+
+def section_engine(a):
+    print(f"\n## exact engine: extremal dynamics, eshelby kernel, stationary state after warm-up strain "
+          f"{a.warmup}; median of {a.repeats} repeats")
+    print("| d | L | N | precision | events/s | site updates/s | bare loop updates/s | engine/bare |")
+    print("|---|---|---|---|---|---|---|---|")
+    for item in filter(None, a.sizes.split(",")):
+        d, L = map(int, item.split(":"))
+        for prec in a.precision.split(","):
+            b = bench(d, L, prec, a.repeats, a.events, a.warmup)
+            print(f"| {d} | {L} | {b['N']} | {prec} | {b['events_per_s']:.3g} | {b['updates_per_s']:.3g} | "
+                  f"{b['bare_updates_per_s']:.3g} | {b['ratio']:.2f} |", flush=True)
+
+
+def section_flow(a):
+    for item in filter(None, a.flow.split(",")):
+        d, L = map(int, item.split(":"))
+        print(f"\n## flowing fixed-rate scene, d={d}, L={L}, {a.flow_fraction:.0%} of sites held unstable, "
+              f"float64; median of {a.repeats} realisations, {a.flow_strain} strain each")
+        print("| path | wall s per unit strain | speed-up vs exact | FFT threshold (yields/step) |")
+        print("|---|---|---|---|")
+        rows = bench_flow(L, d, a.flow_fraction, a.dt, a.flow_strain, a.repeats)
+        t_exact = rows[0][1]
+        for name, t, thr in rows:
+            print(f"| {name} | {t:.3g} | {t_exact / t:.1f}x | {thr if thr is not None else '-'} |", flush=True)
+
+
+def section_tradeoff(a):
+    common = [f"lattice.L={a.tradeoff_L}", f"run.warmup_strain={a.tradeoff_warmup}",
+              f"run.strain={a.tradeoff_strain}"]
+    ext = common + ["observables.record=S,signal,px"]
+    flow = common + ["protocol.kind=fixed_stress", f"protocol.sigma={a.flow_sigma}", "observables.record=flow"]
+    print(f"\n## speed/accuracy trade: 2D eshelby L={a.tradeoff_L}, {a.realisations} realisations, warm-up "
+          f"{a.tradeoff_warmup}, recorded strain {a.tradeoff_strain}; extremal scene and fixed stress "
+          f"Sigma={a.flow_sigma} (flowing); deviation from the reference ± its 1-sigma error "
+          f"(** beyond 3 sigma)")
+    print("| variant | s / strain (extremal) | d<Sigma> | d deltaSigma | d<S> | d theta_loglog | "
+          "s / strain (flow) | d gamma_dot |")
+    print("|---|---|---|---|---|---|---|---|")
+    ref_e = ref_f = None
+    for name, extra in VARIANTS:
+        ve, te = measure_variant(ext, extra, a.realisations, "extremal")
+        vf, tf = measure_variant(flow, extra, a.realisations, "flow")
+        if ref_e is None:
+            ref_e, ref_f = ve, vf
+            print(f"| {name} | {te:.3g} | {ve[:, 0].mean():.4f} | {ve[:, 1].mean():.4f} | {ve[:, 2].mean():.3g} | "
+                  f"{ve[:, 3].mean():.3f} | {tf:.3g} | {vf[:, 0].mean():.4f} |", flush=True)
+            continue
+        print(f"| {name} | {te:.3g} | {fmt(ref_e, ve, 0)} | {fmt(ref_e, ve, 1)} | {fmt(ref_e, ve, 2)} | "
+              f"{fmt(ref_e, ve, 3)} | {tf:.3g} | {fmt(ref_f, vf, 0)} |", flush=True)
+    print("(reference row: absolute values; s / strain: wall seconds per unit strain per realisation; "
+          "theta_loglog: log-log slope of P(x) on [3e-3, 0.1])")
+
+
+def section_ensemble(a):
+    extra = a.set or ["lattice.L=64", "run.warmup_strain=20", "run.strain=60"]
+    print(f"\n## ensemble weak scaling: {' '.join(extra)}; {a.per_rank} realisations per rank; "
+          f"median of {a.repeats}")
+    with tempfile.TemporaryDirectory() as wd:
+        run_cli(1, 1, extra[:1] + ["run.strain=0.1", "run.warmup_strain=0"], wd)  # numba cache warm
+        t1, tn = [], []
+        for _ in range(a.repeats):
+            t1.append(run_cli(1, a.per_rank, extra, wd))
+            tn.append(run_cli(a.np, a.np * a.per_rank, extra, wd))
+    m1, mn = statistics.median(t1), statistics.median(tn)
+    r1, rn = a.per_rank / m1 * 3600, a.np * a.per_rank / mn * 3600
+    print("| ranks | realisations | wall s (median) | realisations per hour |")
+    print("|---|---|---|---|")
+    print(f"| 1 | {a.per_rank} | {m1:.2f} | {r1:.0f} |")
+    print(f"| {a.np} | {a.np * a.per_rank} | {mn:.2f} | {rn:.0f} |")
+    print(f"weak-scaling throughput ratio {a.np} ranks / 1 rank: {rn / r1:.2f} (ideal {a.np})")
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m epm_mpi bench", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = ap.add_argument_group("sections (none given: --engine --fft)")
+    for name in ("engine", "fft", "tradeoff", "ensemble"):
+        g.add_argument(f"--{name}", action="store_true")
+    ap.add_argument("--repeats", type=int, default=5)
+    e = ap.add_argument_group("--engine")
+    e.add_argument("--sizes", default="2:64,2:128,2:256,3:16,3:32,3:64", help="d:L,... lattices")
+    e.add_argument("--precision", default="float64,float32")
+    e.add_argument("--events", type=int, default=None, help="events per timed repeat (default ~4e8/N)")
+    e.add_argument("--warmup", type=float, default=5.0, help="warm-up strain before timing")
+    f = ap.add_argument_group("--fft")
+    f.add_argument("--fft-lattices", default="2:256", help="d:L,... flowing lattices")
+    f.add_argument("--flow-fraction", type=float, default=0.01)
+    f.add_argument("--flow-strain", type=float, default=0.05)
+    f.add_argument("--dt", type=float, default=0.1)
+    t = ap.add_argument_group("--tradeoff")
+    t.add_argument("--tradeoff-L", type=int, default=64)
+    t.add_argument("--realisations", type=int, default=8)
+    t.add_argument("--tradeoff-strain", type=float, default=60.0)
+    t.add_argument("--tradeoff-warmup", type=float, default=30.0)
+    t.add_argument("--flow-sigma", type=float, default=0.6)
+    m = ap.add_argument_group("--ensemble")
+    m.add_argument("--np", type=int, default=2)
+    m.add_argument("--per-rank", type=int, default=2)
+    m.add_argument("--set", action="append", default=None, help="scene overrides of the ensemble scene")
+    return ap
+
+
+def main(argv=None) -> int:
+    a = parser().parse_args(argv)
+    if not (a.engine or a.fft or a.tradeoff or a.ensemble):
+        a.engine = a.fft = True
+    a.flow = a.fft_lattices
+    print(f"machine: {machine()}")
+    if a.engine:
+        section_engine(a)
+    if a.fft:
+        section_flow(a)
+    if a.tradeoff:
+        section_tradeoff(a)
+    if a.ensemble:
+        section_ensemble(a)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

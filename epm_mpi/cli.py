@@ -19,7 +19,7 @@ from . import scene as _scene
 
 DEFAULT_OUTPUT = "epm_results.h5"
 EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 3
-COMMANDS = ("run", "summary", "scene", "fit", "plot")
+COMMANDS = ("run", "summary", "scene", "fit", "plot", "bench")
 
 log = logging.getLogger("epm_mpi")
 
@@ -67,7 +67,8 @@ def _parser() -> argparse.ArgumentParser:
                     "  python -m epm_mpi summary out.h5 [--json]\n"
                     "  python -m epm_mpi scene [SCENE.toml] [--set ...]   print the resolved scene as TOML\n"
                     "  python -m epm_mpi fit L32.h5 L64.h5 ... | plot ... -o DIR   exponents, figures "
-                    "(`fit --help`)\n\n"
+                    "(`fit --help`)\n"
+                    "  python -m epm_mpi bench [...]          engine benchmarks (`bench --help`)\n\n"
                     "exit codes: 0 ok, 1 run failed, 2 bad input, 3 stopped by a signal (checkpointed)",
         epilog=settings_help())
     from . import __version__
@@ -97,7 +98,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--no-mpio", action="store_true",
                    help="always gather to the root rank for writing, even if h5py has MPI")
     for name, what in (("fit", "critical exponents with bootstrap errors (see `fit --help`)"),
-                       ("plot", "figures from results files (see `plot --help`)")):
+                       ("plot", "figures from results files (see `plot --help`)"),
+                       ("bench", "engine benchmarks (see `bench --help`)")):
         sub.add_parser(name, help=what, add_help=False)
     s = sub.add_parser("summary", help="summarise a results file", formatter_class=fmt)
     s.add_argument("results", help="results file written by `run`")
@@ -142,6 +144,8 @@ def main(argv=None) -> int:
     if argv[0] in ("fit", "plot"):
         from .analysis import main as amain
         return (amain.fit_main if argv[0] == "fit" else amain.plot_main)(argv[1:])
+    if argv[0] == "bench":
+        return _bench(argv[1:])
     try:
         args = _parser().parse_args(argv)
     except SystemExit as exc:
@@ -195,12 +199,38 @@ def _run(args) -> int:
         return fail(exc, EXIT_INPUT)
     except ensemble.Interrupted as exc:
         return fail(exc, EXIT_INTERRUPTED)
+    except ensemble.WriteError as exc:  # disk full / I/O error while writing: the checkpoint is kept
+        return fail(exc, EXIT_FAIL)
     except Exception as exc:  # noqa: BLE001 - serial run: one clear line, traceback at debug level
         log.debug("traceback", exc_info=True)
         return fail(f"{type(exc).__name__}: {exc}", EXIT_FAIL)
     if root:
         log.info("wrote %s", out)
     return EXIT_OK
+
+
+def _bench(argv) -> int:
+    """``bench [args...]`` -> ``epm_mpi.bench.main(argv)``, imported only now (it may pull in heavy modules)."""
+    import importlib
+    try:
+        bench = importlib.import_module(f"{__package__}.bench")
+    except ModuleNotFoundError as exc:
+        if exc.name != f"{__package__}.bench":
+            raise
+        print("epm_mpi: error: the bench command is not available in this installation (no epm_mpi.bench)",
+              file=sys.stderr)
+        return EXIT_FAIL
+    return int(bench.main(list(argv)) or 0)
+
+
+def stationarity_warnings(res: dict) -> list[str]:
+    """The stationarity warnings of a results dict (epm_mpi.analysis.stationarity), never fatal for summary."""
+    try:
+        from .analysis.stationarity import stationarity_warnings as check
+        return [str(w) for w in check(res)]
+    except Exception as exc:  # noqa: BLE001 - a summary must still be printed
+        log.debug("stationarity check failed", exc_info=True)
+        return [f"{res.get('path', '?')}: stationarity not checked ({type(exc).__name__}: {exc})"]
 
 
 def _summary(args) -> int:
@@ -211,6 +241,7 @@ def _summary(args) -> int:
         print(f"epm_mpi: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
     summ = store.summarize(res)
+    summ["warnings"] = stationarity_warnings(res)
     text = json.dumps(summ, allow_nan=False) if args.json else format_summary(summ)
     try:
         print(text)
@@ -251,4 +282,6 @@ def format_summary(s: dict) -> str:
         lines.append("  flow (window: sigma, rate)")
         for w, (a, b) in enumerate(zip(s["flow"]["sigma"], s["flow"]["rate"])):
             lines.append(f"    {w:3d}: {a if a is None else f'{a:.6g}'}  {b if b is None else f'{b:.6g}'}")
+    for w in s.get("warnings", ()):
+        lines.append(f"warning: {w}")
     return "\n".join(lines)

@@ -68,6 +68,17 @@ class SetupError(ValueError):
     """The output or checkpoint location cannot be used (found before any work starts)."""
 
 
+class WriteError(OSError):
+    """Writing the results file failed (disk full, I/O error) after the run; the checkpoint is kept."""
+
+    def __init__(self, message: str, errno_: int | None = None):
+        super().__init__(message)
+        self.errno_ = errno_
+
+    def __str__(self):
+        return self.args[0]
+
+
 # ---------------------------------------------------------------- communicators
 class SerialComm:
     """One process, no MPI: the same interface as :class:`MPIComm`."""
@@ -381,7 +392,12 @@ def _run(scene, comm, distribute, ckpt, interval, show, report_interval, sig, lo
             continue
         saved = ckpt.load_state(i) if ckpt is not None else None
         if saved is not None:
-            real = Realisation.from_state(scene, i, saved)
+            try:
+                real = Realisation.from_state(scene, i, saved)
+            except (KeyError, ValueError, TypeError, IndexError) as exc:
+                from .restart import CheckpointError
+                raise CheckpointError(f"{ckpt.dir}: the saved state of realisation {i} cannot be restored "
+                                      f"(damaged or foreign: {type(exc).__name__}: {exc})") from None
             log.info("rank %d: resuming realisation %d at strain %.4g", comm.rank, i, real.strain)
         else:
             real = Realisation(scene, i)
@@ -472,7 +488,7 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
     if comm.rank == 0:
         try:
             verdict = ("ok", _preflight(scene, out, ckdir, overwrite, restart))
-        except (FileExistsError, rs.CheckpointError) as exc:
+        except (FileExistsError, rs.CheckpointError, SetupError) as exc:
             verdict = (type(exc).__name__, str(exc))
         except OSError as exc:
             verdict = ("SetupError", str(exc))
@@ -492,6 +508,7 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
     meta = dict(meta or {})
     meta.update(n_ranks=comm.size, distribute=distribute, run_wall_time=None)
     tmp = comm.bcast(str(out.with_name(f".{out.name}.tmp-{os.getpid()}")) if comm.rank == 0 else None, root=0)
+    replaced = False
     try:
         use_mpio = (collective == "auto" and comm.is_mpi and comm.size > 1 and store.has_mpio())
         if use_mpio:
@@ -510,16 +527,28 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
                 clash = f"{out} appeared during the run; results left in {tmp}, checkpoint kept in {ckdir}"
             else:
                 os.replace(tmp, out)
+                replaced = True
                 rs.Checkpoint.discard(ckdir)
     except BaseException as exc:
-        if comm.size > 1:
-            log.critical("rank %d: writing %s failed: %s: %s\n%s", comm.rank, out, type(exc).__name__, exc,
-                         traceback.format_exc())
-            comm.abort(1)
+        if replaced:  # the results file is complete; only the clean-up of the checkpoint failed
+            raise
         try:
-            os.unlink(tmp)
+            os.unlink(tmp)  # never leave a half-written file behind (the final name was never touched)
         except OSError:
             pass
+        if isinstance(exc, OSError):
+            why = exc.strerror or str(exc)
+            exc = WriteError(f"writing {out} failed: {why}"
+                             + (f" ({exc.filename})" if getattr(exc, "filename", None) else "")
+                             + f"; nothing was written under {out} (a previous file of that name is untouched); "
+                               f"the finished realisations are kept in the checkpoint {ckdir}: free space (or fix "
+                               f"the location) and run again with --restart to write the file without recomputing",
+                             exc.errno)
+        if comm.size > 1:
+            log.critical("rank %d: %s: %s\n%s", comm.rank, type(exc).__name__, exc, traceback.format_exc())
+            comm.abort(1)
+        if isinstance(exc, WriteError):
+            raise exc from None
         raise
     clash = comm.bcast(clash, root=0)  # also keeps every rank until the file is in place
     if clash:
@@ -527,16 +556,28 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
     return out if comm.rank == 0 else None
 
 
+def _usable_dir(d: Path, what: str) -> None:
+    """SetupError unless ``d`` is an existing, writable directory."""
+    if not d.exists():
+        raise SetupError(f"{d}: directory does not exist ({what})")
+    if not d.is_dir():
+        raise SetupError(f"{d}: is not a directory ({what})")
+    if not os.access(d, os.W_OK | os.X_OK):
+        raise SetupError(f"{d}: directory is not writable ({what})")
+
+
 def _preflight(scene, out: Path, ckdir: Path, overwrite: bool, restart: bool) -> str:
     from . import restart as rs
+    if out.is_dir():
+        raise FileExistsError(f"{out} is a directory, not a results file name")
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass --overwrite to replace it (it is left untouched)")
-    if out.is_dir():
-        raise FileExistsError(f"{out} is a directory")
-    if not out.parent.exists():
-        raise OSError(f"{out.parent}: directory does not exist")
-    if not os.access(out.parent, os.W_OK):
-        raise OSError(f"{out.parent}: directory is not writable")
+    _usable_dir(out.parent, f"output directory of {out}")
+    if not ckdir.exists():  # it will be created with its parents: the nearest existing ancestor must do
+        anc = ckdir.parent
+        while not anc.exists() and anc != anc.parent:
+            anc = anc.parent
+        _usable_dir(anc, f"checkpoint location of {ckdir}")
     if rs.Checkpoint.exists(ckdir):
         if restart:
             ck = rs.Checkpoint.resume(ckdir, scene)
@@ -545,6 +586,10 @@ def _preflight(scene, out: Path, ckdir: Path, overwrite: bool, restart: bool) ->
         if not overwrite:
             raise FileExistsError(f"checkpoint {ckdir} exists from an unfinished run: resume it with --restart, "
                                   f"or discard it with --overwrite")
+    elif ckdir.exists() and not (ckdir.is_dir() and not any(ckdir.iterdir())):
+        raise rs.CheckpointError(f"{ckdir}: exists but is not an epm_mpi checkpoint (no info.json); "
+                                 + ("cannot resume from it; " if restart else "")
+                                 + "it is left untouched: move it away or give --checkpoint-dir")
     elif restart:
         log.warning("--restart: no checkpoint in %s, starting from scratch", ckdir)
     rs.Checkpoint.create(ckdir, scene)

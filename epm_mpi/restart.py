@@ -24,6 +24,8 @@ import json
 import os
 import shutil
 import tempfile
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +34,11 @@ from .scene import Scene, SceneError, scene_from_toml
 
 FORMAT = "epm_mpi-checkpoint"
 FORMAT_VERSION = 1
+
+#: What a damaged .npz raises inside numpy/zipfile (empty, truncated, garbage, bad CRC).
+_DAMAGED = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error)
+#: Arrays every saved realisation state carries (``Realisation.get_state``).
+STATE_KEYS = ("s", "gpl", "unst", "ic", "meta")
 
 
 class CheckpointError(RuntimeError):
@@ -52,19 +59,28 @@ def _atomic_savez(path: Path, arrays: dict) -> None:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
+    except BaseException as exc:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        if isinstance(exc, OSError) and not exc.filename:  # name the checkpoint file in the message
+            raise OSError(exc.errno, f"{exc.strerror or exc} (writing checkpoint file)", str(path)) from exc
+        raise
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
     except BaseException:
         try:
             os.unlink(tmp)
         except OSError:
             pass
         raise
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
 
 
 def scene_differences(a: Scene, b: Scene) -> list[str]:
@@ -104,16 +120,23 @@ class Checkpoint:
     def resume(cls, directory, scene: Scene) -> "Checkpoint":
         """Open an existing checkpoint for ``scene``; CheckpointError if it belongs to another scene."""
         d = Path(directory)
+        if not d.is_dir():
+            raise CheckpointError(f"{d}: not a checkpoint directory")
         try:
             info = json.loads((d / "info.json").read_text())
             saved = (d / "scene.toml").read_text()
         except (OSError, ValueError) as exc:
             raise CheckpointError(f"{d}: not a usable epm_mpi checkpoint ({exc})") from None
+        if not isinstance(info, dict):
+            raise CheckpointError(f"{d}/info.json: not an epm_mpi checkpoint description (a JSON "
+                                  f"{type(info).__name__}, expected an object)")
         if info.get("format") != FORMAT:
-            raise CheckpointError(f"{d}: not an epm_mpi checkpoint (format {info.get('format')!r})")
-        if info.get("format_version", 0) > FORMAT_VERSION:
-            raise CheckpointError(f"{d}: checkpoint format version {info['format_version']} is newer than "
-                                  f"this epm_mpi understands ({FORMAT_VERSION})")
+            raise CheckpointError(f"{d}: not an epm_mpi checkpoint (format {info.get('format')!r}, "
+                                  f"expected {FORMAT!r})")
+        ver = info.get("format_version")
+        if not isinstance(ver, int) or isinstance(ver, bool) or not 1 <= ver <= FORMAT_VERSION:
+            raise CheckpointError(f"{d}: checkpoint format_version {ver!r} not supported (this epm_mpi "
+                                  f"reads 1..{FORMAT_VERSION})")
         try:
             old = scene_from_toml(saved)
         except (SceneError, ValueError) as exc:
@@ -122,7 +145,33 @@ class Checkpoint:
         if diff:
             raise CheckpointError(f"{d}: checkpoint was written for a different scene; "
                                   + "; ".join(diff))
-        return cls(d, scene)
+        ck = cls(d, scene)
+        ck.check_files()
+        return ck
+
+    def check_files(self) -> None:
+        """Open every saved file (cheap: the zip directory and the array names, not the data).
+
+        CheckpointError naming the first file that is empty, truncated, not an .npz, lacks the arrays of
+        a realisation state, or belongs to a realisation index the scene does not have."""
+        n = self.scene.run.realisations if self.scene is not None else None
+        for kind in ("state", "done"):
+            for path in sorted(self.dir.glob(f"{kind}-*.npz")):
+                try:
+                    index = int(path.stem.split("-", 1)[1])
+                except ValueError:
+                    raise CheckpointError(f"{path}: not a checkpoint file name ({kind}-<index>.npz)") from None
+                if n is not None and not 0 <= index < n:
+                    raise CheckpointError(f"{path}: realisation {index} is outside this scene's 0..{n - 1}")
+                try:
+                    with np.load(path, allow_pickle=False) as z:
+                        names = set(z.files)
+                except _DAMAGED as exc:
+                    raise CheckpointError(f"{path}: damaged checkpoint file (empty, truncated or not "
+                                          f"an .npz archive: {type(exc).__name__}: {exc})") from None
+                if kind == "state" and not set(STATE_KEYS) <= names:
+                    raise CheckpointError(f"{path}: not a realisation state (missing "
+                                          f"{', '.join(sorted(set(STATE_KEYS) - names))})")
 
     @staticmethod
     def exists(directory) -> bool:
@@ -167,8 +216,8 @@ class Checkpoint:
         try:
             with np.load(path, allow_pickle=False) as z:
                 return {k: z[k] for k in z.files}
-        except (OSError, ValueError, KeyError) as exc:
-            raise CheckpointError(f"{path}: damaged checkpoint file ({exc})") from None
+        except _DAMAGED as exc:
+            raise CheckpointError(f"{path}: damaged checkpoint file ({type(exc).__name__}: {exc})") from None
 
     def status(self) -> dict:
         """{'done': [indices], 'partial': [indices]} found on disk."""

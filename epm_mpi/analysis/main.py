@@ -61,7 +61,7 @@ def _read(paths):
         try:
             out.append(store.read_results(p))
         except store.ResultsError as exc:
-            raise AnalysisError(f"{p}: {exc}") from None
+            raise AnalysisError(str(exc)) from None  # the message names the file
     return out
 
 

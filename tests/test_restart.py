@@ -220,3 +220,43 @@ def test_signal_to_one_rank_stops_the_whole_job(tmp_path, reference, when):
         assert not compare_results(reference, res)
     else:
         assert res["realisations"]["index"].tolist() == [0, 1, 2]
+
+
+@needs_mpirun
+def test_sigkill_of_one_rank_ends_the_job_then_restart_is_identical(tmp_path, reference):
+    """SIGKILL of rank 1 only, mid-run: the launcher ends the job (rank 0 too) within a bounded time with a
+    non-zero exit and a message naming the killed process; no hang, no results file; --restart from the last
+    checkpoint (one realisation finished, others partly done) gives the uninterrupted run's results."""
+    import os
+    import time
+    from mpi_helpers import rank_pids
+    f = _scene_file(tmp_path)
+    out = tmp_path / "o.h5"
+    ck = restart.default_dir(out)
+    p = start(["run", f, "-o", out, "-q", "--checkpoint-interval", "0.2"], n=2, cwd=tmp_path)
+    try:
+        wait_for(lambda: len(rank_pids(p.pid)) == 2, 60, "two ranks", p)
+        wait_for(lambda: _files(ck, "done-*.npz") and _files(ck, "state-*.npz"), 120,
+                 "a finished and a partial realisation in the checkpoint", p)
+        pids = rank_pids(p.pid)
+        t0 = time.monotonic()
+        os.kill(pids[1], signal.SIGKILL)
+        out_text, err = p.communicate(timeout=60)  # bounded: a hang fails here
+        elapsed = time.monotonic() - t0
+    finally:
+        kill_group(p, signal.SIGKILL)
+    assert elapsed < 60
+    assert p.returncode != 0
+    both = out_text + err
+    # MPICH's hydra: "BAD TERMINATION ... KILLED BY SIGNAL: 9"/"Killed (signal 9)"; Open MPI: "... signal 9 (Killed)"
+    assert "signal 9" in both.lower() or "killed" in both.lower(), both
+    for pid in pids.values():  # rank 0 did not survive its partner
+        assert not os.path.exists(f"/proc/{pid}") or "zombie" in open(f"/proc/{pid}/status").read().lower()
+    assert not out.exists() and not list(tmp_path.glob(".o.h5.tmp*"))
+    st = restart.Checkpoint(ck, None).status()
+    assert st["done"] and st["partial"] and len(st["done"]) < 4, st
+    q = run(["run", f, "-o", out, "-q", "--restart"], n=2, cwd=tmp_path, timeout=300)
+    assert q.returncode == 0, q.stderr
+    assert not ck.exists()
+    res = store.read_results(out)
+    assert not compare_results(reference, res), compare_results(reference, res)

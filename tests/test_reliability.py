@@ -624,3 +624,48 @@ def test_bench_without_the_module_is_a_clear_error(monkeypatch, capsys):
     monkeypatch.setattr(importlib, "import_module", missing)
     assert cli.main(["bench"]) == 1
     assert "bench" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- fit windows outside the data
+@pytest.mark.parametrize("window,rc,words", [
+    ("S=1e12:1e14", 1, ["tau", "fit window [1e+12, 1e+14] contains no whole bin", "edges span [0.01,"]),
+    ("x=1e3:1e4", 1, ["theta", "fit window [1000, 1e+04] contains no whole bin", "edges span [1e-07, 10]"]),
+    ("S=5:2", 2, ["fit window [5, 2] is empty", "lo < hi"]),
+    ("bogus=1:2", 2, ["unknown window 'bogus'", "windows are S, x"]),
+    ("S=a:b", 2, ["'S=a:b'", "bounds must be numbers"]),
+])
+def test_fit_window_outside_the_data_is_reported(tmp_path_factory, capsys, window, rc, words):
+    d = tmp_path_factory.getbasetemp() / "fixed_stress_window"
+    out = d / "fs.h5"
+    if not out.exists():
+        d.mkdir(exist_ok=True)
+        (d / "s.toml").write_text(TINY.replace("[run]", '[protocol]\nkind = "fixed_stress"\n[run]'))
+        assert cli.main(["run", str(d / "s.toml"), "-o", str(out), "-q"]) == 0
+        capsys.readouterr()
+    got = cli.main(["fit", str(out), "--window", window])
+    err = capsys.readouterr().err
+    assert got == rc, err
+    assert "Traceback" not in err
+    for w in words:
+        assert w in err, (w, err)
+
+
+def test_output_appearing_during_the_run_is_not_overwritten(tmp_path, capsys, monkeypatch):
+    """Another job writes the same output name while this one runs: it is left alone, ours is kept aside."""
+    f = tmp_path / "s.toml"
+    f.write_text(TINY)
+    out = tmp_path / "o.h5"
+    real = store.write_results
+
+    def write(path, *a, **k):
+        out.write_bytes(b"the other job's results")
+        return real(path, *a, **k)
+    monkeypatch.setattr(store, "write_results", write)
+    rc = cli.main(["run", str(f), "-o", str(out), "-q"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "appeared during the run" in err and "Traceback" not in err, err
+    assert out.read_bytes() == b"the other job's results"
+    kept = list(tmp_path.glob(".o.h5.tmp*"))
+    assert len(kept) == 1 and str(kept[0]) in err
+    assert store.read_results(kept[0])["realisations"]["index"].tolist() == [0, 1]
+    assert restart.Checkpoint.exists(restart.default_dir(out))

@@ -1,4 +1,4 @@
-"""Command line: ``python -m epm_mpi [run|summary|scene] ...`` (also ``mpirun -n N python -m epm_mpi ...``).
+"""Command line: ``python -m epm_mpi [run|summary|scene|fit|plot|bench] ...`` (also ``mpirun -n N python -m epm_mpi ...``).
 
 Exit codes: 0 success; 1 the run failed (an engine error, a crashed rank);
 2 bad input (scene, options, existing output, unreadable results file);

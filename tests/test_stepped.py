@@ -114,3 +114,33 @@ def test_plans_are_shared_between_realisations():
     G = kernels.propagator(2, 16)
     ref = np.real(np.fft.ifft2(np.fft.fft2(G) * np.fft.fft2(x.reshape(16, 16)))).ravel()
     np.testing.assert_allclose(a.conv(x), ref, atol=1e-12)
+
+
+@pytest.mark.parametrize("k", [1, 5, 17, 200])
+def test_fixed_rate_top_up_loads_exactly_the_k_weakest(k):
+    rng = np.random.default_rng(k)
+    N, L = 1024, 32
+    s = rng.uniform(-1, 1, N)
+    unst = np.zeros(N, np.uint8)
+    tree = np.zeros(N + 1, np.int32)
+    rowc = np.zeros((2, L), np.int32)
+    sc = np.zeros(core.N_SC)
+    ic = np.zeros(core.N_IC, np.int64)
+    sc[core.THR] = 0.95
+    sc[core.DELTA] = 1e-3
+    ic[core.NUNST] = core.rebuild_unstable(s, unst, tree, rowc, 0.95)
+    n0 = ic[core.NUNST]
+    stable = np.sort(s[s < 0.95])
+    core._top_up(s, unst, tree, rowc, sc, ic, n0 + k)
+    assert ic[core.NUNST] == n0 + k == unst.sum() == tree_total(tree)
+    assert sc[core.THR] == stable[-k]  # every stress rose until the k-th weakest stable site reached threshold
+    np.testing.assert_array_equal(unst.astype(bool), s >= stable[-k])
+
+
+def tree_total(tree):
+    """Prefix sum of the whole Fenwick tree (the number of sites it holds)."""
+    i, total = tree.size - 1, 0
+    while i > 0:
+        total += int(tree[i])
+        i -= i & (-i)
+    return total

@@ -352,10 +352,24 @@ def _top_up(s, unst, tree, rowc, sc, ic, n_target):
             _mark_unstable(unst, tree, rowc, j, ic)
             ic[LOADS] += 1
         return
-    vals = np.empty(s.size - ic[NUNST], s.dtype)
+    # k-th weakest stable site: gather the stable stresses within DELTA of threshold (a vectorised
+    # count first sizes the gathering; DELTA grows until there are at least k), then partition
+    # only those, instead of the whole lattice.
+    thr = sc[THR]
+    delta = max(sc[DELTA], 1e-12)
+    while True:
+        w = s.dtype.type(thr - delta)
+        m = 0
+        for j in range(s.size):
+            m += np.int32(s[j] >= w)
+        m -= ic[NUNST]
+        if m >= k or delta > 8.0:
+            break
+        delta *= 4.0
+    vals = np.empty(max(m, 1), s.dtype)
     m = 0
     for j in range(s.size):
-        if unst[j] == 0:
+        if unst[j] == 0 and s[j] >= w:
             vals[m] = s[j]
             m += 1
     if m == 0:

@@ -298,7 +298,9 @@ def _finite(name, value, lo=-math.inf, hi=math.inf, lo_open=False, what=None):
     bad = not math.isfinite(value) or value < lo or value > hi or (lo_open and value <= lo)
     if bad:
         if what is None:
-            if lo_open:
+            if lo_open and hi < math.inf:
+                what = f"a finite number in ({lo}, {hi}]"
+            elif lo_open:
                 what = f"a finite number > {lo}"
             elif lo > -math.inf and hi < math.inf:
                 what = f"a finite number in [{lo}, {hi}]"

@@ -181,9 +181,6 @@ def test_a_good_scene_file_with_a_bad_override_is_refused(tmp_path, capsys):
                                       "observables.record=signal"], ["observables.record", "signal"])
 
 
-@pytest.mark.xfail(strict=True, reason="scene.validate words a value above the upper bound of protocol.fraction "
-                                       "as 'a finite number > 0' (scene.py _finite: lo_open ignores hi); "
-                                       "reported to the engine engineer")
 def test_fraction_above_one_names_the_upper_bound(tmp_path, capsys):
     _bad_scene_run(tmp_path, capsys, ["--set", "protocol.kind=fixed_rate", "--set", "protocol.fraction=1.5"],
                    ["protocol.fraction", "1.5", "1]"])

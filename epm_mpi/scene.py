@@ -299,13 +299,13 @@ def _finite(name, value, lo=-math.inf, hi=math.inf, lo_open=False, what=None):
     if bad:
         if what is None:
             if lo_open and hi < math.inf:
-                what = f"a finite number in ({lo}, {hi}]"
+                what = f"a finite number in ({lo:g}, {hi:g}]"
             elif lo_open:
-                what = f"a finite number > {lo}"
+                what = f"a finite number > {lo:g}"
             elif lo > -math.inf and hi < math.inf:
-                what = f"a finite number in [{lo}, {hi}]"
+                what = f"a finite number in [{lo:g}, {hi:g}]"
             elif lo > -math.inf:
-                what = f"a finite number >= {lo}"
+                what = f"a finite number >= {lo:g}"
             else:
                 what = "a finite number"
         raise SceneError(name, value, what)

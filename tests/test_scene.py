@@ -22,7 +22,7 @@ BAD = [
     ("protocol.A=0", "protocol.A", "> 0"),
     ("protocol.A=-1", "protocol.A", "> 0"),
     ("protocol.sigma=inf", "protocol.sigma", "finite"),
-    ("protocol.fraction=0", "protocol.fraction", "> 0"),
+    ("protocol.fraction=0", "protocol.fraction", "(0, 1]"),
     ("run.strain=-1", "run.strain", "> 0"),
     ("run.strain=0", "run.strain", "> 0"),
     ("run.warmup_strain=-5", "run.warmup_strain", ">= 0"),

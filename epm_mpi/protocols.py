@@ -294,7 +294,8 @@ class Realisation:
 
     def _slack(self, span: float) -> float:
         # How far past a rest target a run may go inside one avalanche before it counts as flowing.
-        return self.N * max(2.0, 0.1 * span)
+        # fixed_rate never rests: its targets are exact.
+        return 0.0 if self.kind == core.FIXED_RATE else self.N * max(2.0, 0.1 * span)
 
     def advance(self, max_events: int | None = None) -> bool:
         """Run one chunk (at most ``max_events`` events); return True when the realisation is done."""

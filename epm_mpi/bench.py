@@ -159,7 +159,11 @@ def run_cli(np_: int, realisations: int, extra: list[str], workdir: str) -> floa
     for item in extra:
         cmd += ["--set", item]
     t = time.perf_counter()
-    subprocess.run(cmd, check=True, cwd=workdir, env=dict(os.environ))
+    env = dict(os.environ)
+    # the child runs in a scratch folder: make this copy of epm_mpi importable there too
+    src = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [src, env.get("PYTHONPATH", "")]))
+    subprocess.run(cmd, check=True, cwd=workdir, env=env)
     dt = time.perf_counter() - t
     out.unlink(missing_ok=True)
     return dt

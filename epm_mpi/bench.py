@@ -223,7 +223,7 @@ def section_tradeoff(a):
 
 
 def section_ensemble(a):
-    extra = a.set or ["lattice.L=64", "run.warmup_strain=20", "run.strain=60"]
+    extra = a.set or ["lattice.L=64", "run.warmup_strain=20", "run.strain=400"]
     print(f"\n## ensemble weak scaling: {' '.join(extra)}; {a.per_rank} realisations per rank; "
           f"median of {a.repeats}")
     with tempfile.TemporaryDirectory() as wd:

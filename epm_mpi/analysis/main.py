@@ -73,6 +73,21 @@ def _write(text: str, dest: str) -> None:
             fh.write(text)
 
 
+def _prepare(p, argv, check=None):
+    """Parse, set up and read the files; an exit code (2 bad input, 0 --help) instead if that fails."""
+    try:
+        args = p.parse_args(argv)
+        if check is not None:
+            check(args)
+        opt, rs = _setup(args)
+        return args, opt, rs, _read(args.files)
+    except AnalysisError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
+
+
 def fit_main(argv: list[str]) -> int:
     """``fit FILE.h5 [...] [--json] [--markdown] [--json-file P] [--markdown-file P] [--window NAME=LO:HI ...]``.
 
@@ -87,18 +102,15 @@ def fit_main(argv: list[str]) -> int:
     p.add_argument("--markdown", action="store_true", help="print a Markdown table instead of the text table")
     p.add_argument("--json-file", metavar="PATH", help="also write the JSON to PATH")
     p.add_argument("--markdown-file", metavar="PATH", help="also write the Markdown table to PATH")
-    try:
-        args = p.parse_args(argv)
+    def refuse_inputs_as_outputs(args):
         for dest in (args.json_file, args.markdown_file):
             if dest is not None and dest in args.files:
                 raise AnalysisError(f"refusing to overwrite the input file {dest} with a table")
-        opt, rs = _setup(args)
-        results = _read(args.files)
-    except AnalysisError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except SystemExit as exc:  # --help
-        return int(exc.code or 0)
+
+    prepared = _prepare(p, argv, refuse_inputs_as_outputs)
+    if isinstance(prepared, int):
+        return prepared
+    args, opt, rs, results = prepared
     from .pipeline import analyse
     from .table import format_text, to_json, to_markdown
     try:
@@ -134,15 +146,10 @@ def plot_main(argv: list[str]) -> int:
     p = _Parser(prog="epm_mpi plot", description="Figures (PNG) from result files.")
     _common(p)
     p.add_argument("-o", "--output", required=True, metavar="DIR", help="directory for the PNG files")
-    try:
-        args = p.parse_args(argv)
-        opt, rs = _setup(args)
-        results = _read(args.files)
-    except AnalysisError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except SystemExit as exc:  # --help
-        return int(exc.code or 0)
+    prepared = _prepare(p, argv)
+    if isinstance(prepared, int):
+        return prepared
+    args, opt, rs, results = prepared
     from .pipeline import analyse
     from .plots import plot_all
     try:

@@ -518,6 +518,19 @@ def _step_bookkeeping(sc, ic, dt, ny, total):
 
 
 @nb.njit(**_opts)
+def _account_yields(s, gpl, sc, ysite, ydg, ny, annealed):
+    """Plastic strain of a step's yields (and the meanfield self terms); returns their sum of dgamma."""
+    total = 0.0
+    for k in range(ny):
+        j = ysite[k]
+        gpl[j] += ydg[k]
+        total += ydg[k]
+        if annealed:
+            _annealed_self(s, sc, j, ydg[k])
+    return total
+
+
+@nb.njit(**_opts)
 def _time_step(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
                dt, fft_threshold, ysite, ydg, ycentre):
     """One time step; returns True (nothing applied yet) when it is left to the FFT batch."""
@@ -526,13 +539,8 @@ def _time_step(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, eps, fixed
     if ny >= fft_threshold:
         ic[NY] = ny
         return True
-    total = 0.0
+    total = _account_yields(s, gpl, sc, ysite, ydg, ny, annealed)
     for k in range(ny):
-        j = ysite[k]
-        gpl[j] += ydg[k]
-        total += ydg[k]
-        if annealed:
-            _annealed_self(s, sc, j, ydg[k])
         if fixed_strain:
             sc[THR] += ydg[k] / s.size
         ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, ycentre[k], ydg[k], sc[THR], ic[NUNST])
@@ -603,13 +611,7 @@ def scatter_sources(field, ycentre, ydg, ny):
 def finish_fft_step(s, gpl, unst, tree, rowc, sc, ic, conv, ysite, ydg, dt, kind, fixed_strain, annealed, n_target):
     """Apply a step's convolution ``conv`` (= K * sources) and finish the step."""
     ny = ic[NY]
-    total = 0.0
-    for k in range(ny):
-        j = ysite[k]
-        gpl[j] += ydg[k]
-        total += ydg[k]
-        if annealed:
-            _annealed_self(s, sc, j, ydg[k])
+    total = _account_yields(s, gpl, sc, ysite, ydg, ny, annealed)
     if fixed_strain:
         sc[THR] += total / s.size
     for j in range(s.size):

@@ -181,9 +181,9 @@ def apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, thr, nunst):
         if c > 0 or rowc[0, row] > 0:
             # most such rows hold an unstable site that stays unstable: a vectorised
             # comparison with the flags skips them before the branchy update
-            mm = np.int32(0)
+            mm = _count_zero(s)
             for k in range(n2):
-                mm += np.int32((s[o + k] >= tn) != (unst[o + k] != 0))
+                mm += _count_one(s, (s[o + k] >= tn) != (unst[o + k] != 0))
             if mm == 0:
                 continue
             for k in range(n2):
@@ -213,7 +213,7 @@ def argmax_stable(s, unst):
     return best
 
 
-@nb.njit(**_opts)
+@nb.njit(**_opts_reassoc)
 def weakest_stable(s, unst, rowc, sc):
     """argmax_stable, searching only the rows with a site within sc[DELTA] of threshold.
 
@@ -230,10 +230,10 @@ def weakest_stable(s, unst, rowc, sc):
         ncand = 0
         for row in range(nrows):
             o = row * n2
-            c = np.int32(0)
+            c = _count_zero(s)
             for k in range(n2):
-                c += np.int32(s[o + k] >= w)
-            rowc[1, row] = c
+                c += _count_one(s, s[o + k] >= w)
+            rowc[1, row] = np.int32(c)
             if c > rowc[0, row]:  # a stable candidate (unstable sites are above w too)
                 ncand += 1
         if ncand > 0:

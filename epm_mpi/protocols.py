@@ -81,13 +81,11 @@ class Realisation:
         self.buf = np.zeros((BUFFER_ROWS, core.N_B))
         self.dynamics = scene.engine.dynamics
         self.annealed = scene.model.kernel == "meanfield"
+        # per-step yield buffers of the time-stepped dynamics (placeholders for exact)
+        n_y = self.N if self.dynamics != "exact" else 1
+        self.ysite, self.ycentre, self.ydg = np.zeros(n_y, np.int64), np.zeros(n_y, np.int64), np.zeros(n_y)
         self.fft_threshold = 0
-        self.ysite = self.ycentre = np.zeros(self.N if self.dynamics != "exact" else 1, np.int64)
-        self.ydg = np.zeros(self.ysite.size)
         if self.dynamics != "exact":
-            self.ysite = np.zeros(self.N, np.int64)
-            self.ydg = np.zeros(self.N)
-            self.ycentre = np.zeros(self.N, np.int64)
             self.field = np.zeros(self.N)
             K = kernels.meanfield_noise(d, L, scene.model.meanfield_std, scene.run.seed) if self.annealed \
                 else kernels.scene_propagator(scene)

@@ -102,7 +102,3 @@ def measured_fft_threshold(key, time_direct, time_fft, repeats: int = 5) -> int:
         _COST[key] = (max(1, math.ceil(cf / max(cd, 1e-12))), cd, cf)
     return _COST[key][0]
 
-
-def cost_model(key):
-    """(threshold, seconds per direct update, seconds per FFT batch) if measured, else None."""
-    return _COST.get(key)

@@ -74,6 +74,8 @@ class Realisation:
         self.shape3 = (1, L, L) if d == 2 else (L, L, L)
         self.N = scene.N
         self.Gd = kernels.engine_propagator(scene).reshape(-1)
+        self.rowb = np.zeros((3, self.N // self.shape3[2]))
+        core.propagator_bounds(self.Gd, self.shape3[2], self.rowb)
         self.dtype = np.dtype(scene.engine.precision)
         self.kind = _KIND[scene.protocol.kind]
         self.fixed_strain = scene.protocol.kind in ("extremal", "fixed_rate")
@@ -86,7 +88,6 @@ class Realisation:
         self.ysite, self.ycentre, self.ydg = np.zeros(n_y, np.int64), np.zeros(n_y, np.int64), np.zeros(n_y)
         self.fft_threshold = 0
         if self.dynamics != "exact":
-            self.field = np.zeros(self.N)
             K = kernels.meanfield_noise(d, L, scene.model.meanfield_std, scene.run.seed) if self.annealed \
                 else kernels.scene_propagator(scene)
             self.conv = fft.Convolver(K, scene.engine.threads)
@@ -98,6 +99,7 @@ class Realisation:
             self._fresh()
         else:
             self._restore(_state)
+            core.row_bounds(self.s, self.rowb, self.sc[core.THR])
 
     # --- state ---
     def _fresh(self):
@@ -114,7 +116,7 @@ class Realisation:
         self.sc[core.THR] = 1.0
         self.sc[core.DELTA] = 1e-3
         self.sc[core.SBASE] = math.fsum(self.s.astype(np.float64)) / self.N
-        self.ic[core.NUNST] = core.rebuild_unstable(self.s, self.unst, self.tree, self.rowc, 1.0)
+        self.ic[core.NUNST] = self._rebuild(1.0)
         if self.ic[core.NUNST] > 0:
             # the initial relaxation is an avalanche like any other (it is never recorded, but a
             # system above Sigma_c that never stops is then reported as flowing)
@@ -130,6 +132,9 @@ class Realisation:
         self.sigma_ref = None
         self.wall = 0.0
         self.mark0 = [0, 0, 0, 0, 0.0]  # events, avalanches, kicks, loads, time when recording starts
+
+    def _rebuild(self, thr: float) -> int:
+        return core.rebuild_unstable(self.s, self.unst, self.tree, self.rowc, self.rowb, thr, self.s, False)
 
     def mean_stress(self) -> float:
         """Sigma from the field itself (not the bookkept value): what conservation tests check."""
@@ -210,8 +215,8 @@ class Realisation:
             self.resync()
         if self.precision_resync:
             max_events = max(1, min(max_events, self.next_resync - self.ic[core.EVENTS]))
-        args = (self.s, self.gpl, self.unst, self.tree, self.rowc, self.Gd, *self.shape3, self.sc, self.ic, self.rng,
-                self.kind, _KICK[p.kick], float(p.A), float(self.scene.model.eps), self.fixed_strain,
+        args = (self.s, self.gpl, self.unst, self.tree, self.rowc, self.rowb, self.Gd, *self.shape3, self.sc, self.ic,
+                self.rng, self.kind, _KICK[p.kick], float(p.A), float(self.scene.model.eps), self.fixed_strain,
                 self.annealed, self.n_target, int(self.scene.engine.max_kicks), self.buf,
                 float(rest_target), float(hard_target))
         stepped = self.dynamics != "exact"
@@ -234,9 +239,8 @@ class Realisation:
 
     def _fft_step(self, dt: float) -> None:
         ny = int(self.ic[core.NY])
-        core.scatter_sources(self.field, self.ycentre, self.ydg, ny)
-        conv = self.conv(self.field)
-        core.finish_fft_step(self.s, self.gpl, self.unst, self.tree, self.rowc, self.sc, self.ic, conv,
+        conv = self.conv.sources(core.scatter_sources, self.ycentre, self.ydg, ny)
+        core.finish_fft_step(self.s, self.gpl, self.unst, self.tree, self.rowc, self.rowb, self.sc, self.ic, conv,
                              self.ysite, self.ydg, dt, self.kind, self.fixed_strain, self.annealed, self.n_target)
 
     def _fft_threshold(self) -> int:
@@ -250,18 +254,18 @@ class Realisation:
         unst = np.zeros(self.N, np.uint8)
         tree = np.zeros(self.N + 1, np.int32)
         rowc = np.zeros((2, self.N // self.shape3[2]), np.int32)
+        rowb = self.rowb.copy()
         sc = np.zeros(core.N_SC)
         ic = np.zeros(core.N_IC, np.int64)
         sc[core.THR] = 1.0
-        field = np.zeros(self.N)
-        field[0] = 1e-12
+        centre, amp = np.zeros(1, np.int64), np.full(1, 1e-12)
 
         def direct():
-            core.apply_kernel(s, unst, tree, rowc, self.Gd, *self.shape3, 0, 1e-12, 1.0, 0)
+            core.apply_kernel(s, unst, tree, rowc, rowb, self.Gd, *self.shape3, 0, 1e-12, 1.0, 0)
 
         def batch():
-            conv = self.conv(field)
-            core.finish_fft_step(s, np.zeros(self.N), unst, tree, rowc, sc, ic, conv, self.ysite, self.ydg, 0.0,
+            conv = self.conv.sources(core.scatter_sources, centre, amp, 1)
+            core.finish_fft_step(s, np.zeros(self.N), unst, tree, rowc, rowb, sc, ic, conv, self.ysite, self.ydg, 0.0,
                                  core.EXTREMAL, False, False, 0)
 
         direct(), batch()  # compile and plan before timing
@@ -287,7 +291,7 @@ class Realisation:
         F[self.cmask] = self.cmodes
         F.flat[0] = self.sc[core.SBASE] * self.N
         self.s[:] = np.fft.irfftn(F, s=(L,) * d, axes=tuple(range(d))).ravel()
-        self.ic[core.NUNST] = core.rebuild_unstable(self.s, self.unst, self.tree, self.rowc, self.sc[core.THR])
+        self.ic[core.NUNST] = self._rebuild(self.sc[core.THR])
         self.next_resync = int(self.ic[core.EVENTS]) + self.scene.engine.resync_events
 
     def _slack(self, span: float) -> float:

@@ -230,3 +230,29 @@ def test_kick_limit_is_reported():
                "protocol.A=1e-6", "engine.max_kicks=50", "run.warmup_strain=0")
     with pytest.raises(EngineError, match="max_kicks"):
         run_realisation(sc, 0)
+
+
+@pytest.mark.parametrize("over", [
+    ("lattice.L=32",),
+    ("lattice.L=32", "engine.precision=float32"),
+    ("lattice.d=3", "lattice.L=8"),
+    ("lattice.L=32", "protocol.kind=fixed_stress", "protocol.sigma=0.5"),
+    ("lattice.L=32", "protocol.kind=fixed_rate", "protocol.fraction=0.02", "engine.dynamics=auto",
+     "engine.dt=0.1", "engine.fft_threshold=8"),
+    ("lattice.L=16", "model.kernel=meanfield"),
+])
+def test_row_bounds_hold_and_skipping_rows_changes_nothing(over):
+    """Rows skipped by their bound (rowb) give bitwise the run that reads every row, and the bounds hold."""
+    sc = scene(*over, "run.warmup_strain=0", "run.strain=1e9", "observables.record=S")
+    fast, full = Realisation(sc, 3), Realisation(sc, 3)
+    full.rowb[1:] = np.inf  # every bound is infinite after one update: every row is read every time
+    L = sc.lattice.L
+    for _ in range(6):
+        fast.advance(max_events=2000)
+        full.advance(max_events=2000)
+        rows = fast.s.reshape(-1, L).astype(np.float64)
+        assert np.all(fast.rowb[0] >= rows.max(axis=1))
+        np.testing.assert_array_equal(fast.unst, (fast.s >= fast.s.dtype.type(fast.sc[core.THR])).astype(np.uint8))
+    np.testing.assert_array_equal(fast.s, full.s)
+    np.testing.assert_array_equal(fast.gpl, full.gpl)
+    assert fast.ic[core.EVENTS] == full.ic[core.EVENTS] >= 6000

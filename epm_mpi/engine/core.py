@@ -21,6 +21,12 @@ State (all flat, site j = (j0*n1 + j1)*n2 + j2; 2D uses n0 = 1):
   sites within sc[DELTA] of threshold). A branchy full argmax per avalanche
   cost as much as several update passes; a vectorised count per row and a
   scan of the few rows with candidates cost a fraction of one.
+* ``rowb``   shape (3, rows), float64: [0] an upper bound on each row's
+  largest stored stress (grown by each update's largest kick, re-tightened
+  whenever a row is read anyway); [1] and [2] the largest value and the
+  largest magnitude of each propagator row. A row whose bound is
+  below threshold can hold no unstable site, so updates and searches skip
+  its bookkeeping. Derived data: never part of a checkpoint.
 * ``sc``/``ic`` float and integer scalars, indexed by the constants below.
 
 Random stream: only ``rng.random()`` is drawn, in a fixed order per step
@@ -33,7 +39,8 @@ import math
 
 import numba as nb
 import numpy as np
-from numba.extending import overload
+from llvmlite import ir
+from numba.extending import intrinsic, overload
 
 # float scalars
 THR, TIME, GAMMA, SBASE, INT_SIGMA_DT, AV_S, AV_T0, AV_T1, AV_SIGMA0, AV_DRIVE, AV_GAMMA0, AV_TIME0, DELTA = range(13)
@@ -98,8 +105,12 @@ def _coords(site, n1, n2):
 
 
 @nb.njit(inline="always")
-def _kernel_row(row, i0, i1, i2, n0, n1, n2):
-    """Offset in the doubled propagator of the slice that target row ``row`` takes from a source at (i0, i1, i2)."""
+def _kernel_index(row, i0, i1, n0, n1):
+    """Row of the propagator (index r0*n1 + r1) that target row ``row`` takes from a source in row (i0, i1).
+
+    In the doubled layout that row's slice for a source at column i2 starts at
+    d*2*n2 + n2 - i2: one contiguous run per target row.
+    """
     j0 = row // n1
     r0 = j0 - i0
     if r0 < 0:
@@ -107,8 +118,7 @@ def _kernel_row(row, i0, i1, i2, n0, n1, n2):
     r1 = row - j0 * n1 - i1
     if r1 < 0:
         r1 += n1
-    return (r0 * n1 + r1) * 2 * n2 + n2 - i2
-
+    return r0 * n1 + r1
 
 def _count_zero(s):
     """The zero of the per-row threshold counter, typed for the stress dtype (numba only)."""
@@ -136,49 +146,191 @@ def _count_one_impl(s, b):
     return lambda s, b: np.int32(b)
 
 
-@nb.njit(**_opts)
-def rebuild_unstable(s, unst, tree, rowc, thr):
-    """Recompute the unstable set from scratch (initial state, FFT steps, re-synchronisation).
+def _unit_roundoff(s):
+    raise NotImplementedError
 
+
+@overload(_unit_roundoff, inline="always")
+def _unit_roundoff_impl(s):
+    # twice the unit roundoff of round-to-nearest, to keep the row bounds conservative
+    if s.dtype == nb.types.float32:
+        return lambda s: 2.0 ** -23
+    return lambda s: 2.0 ** -52
+
+
+@intrinsic
+def _bits(typingctx, x):
+    """The IEEE bit pattern of a float as a signed integer of the same width.
+
+    For z >= +0 the integer order is the float order, and every z < 0 (and -0)
+    maps below +0: so an integer min of bits(thr - s) over a row is <= 0 iff
+    some s >= thr, and otherwise is the row's exact smallest slack. Unlike a
+    float min (which numba does not vectorise here), it is a vectorised
+    reduction, and as cheap as the threshold count it replaces.
     """
-    tree[:] = 0
-    rowc[:, :] = 0
-    n2 = s.size // rowc.shape[1]
+    w = {nb.types.float64: 64, nb.types.float32: 32}.get(x)
+    if w is None:
+        return None
+    sig = (nb.types.int64 if w == 64 else nb.types.int32)(x)
+    return sig, lambda context, builder, signature, args: builder.bitcast(args[0], ir.IntType(w))
+
+
+@intrinsic
+def _from_bits(typingctx, i):
+    w = {nb.types.int64: 64, nb.types.int32: 32}.get(i)
+    if w is None:
+        return None
+    sig = (nb.types.float64 if w == 64 else nb.types.float32)(i)
+    ft = ir.DoubleType() if w == 64 else ir.FloatType()
+    return sig, lambda context, builder, signature, args: builder.bitcast(args[0], ft)
+
+
+def _bits_top(s):
+    raise NotImplementedError
+
+
+@overload(_bits_top, inline="always")
+def _bits_top_impl(s):
+    if s.dtype == nb.types.float32:
+        return lambda s: np.int32(0x7FFFFFFF)
+    return lambda s: np.int64(0x7FFFFFFFFFFFFFFF)
+
+
+@nb.njit(inline="always")
+def _row_bound(zmin, tn, u2):
+    """rowb[0] from a row's min of bits(tn - s): an upper bound on its largest stress, inf if one is unstable."""
+    if zmin <= 0:
+        return np.inf
+    z = np.float64(_from_bits(zmin))
+    # s = tn - (tn - s) and fl(tn - s) >= z: s <= tn - z + u z; the float64 difference rounds too
+    return (np.float64(tn) - z) + u2 * (z + abs(np.float64(tn)))
+
+
+@nb.njit(**_opts)
+def propagator_bounds(Gd, n2, rowb):
+    """rowb[1], rowb[2]: the largest value and the largest magnitude of each propagator row."""
+    for d in range(rowb.shape[1]):
+        o = d * 2 * n2
+        hi = -np.inf
+        lo = np.inf
+        for k in range(n2):
+            v = Gd[o + k]
+            hi = max(hi, v)
+            lo = min(lo, v)
+        rowb[1, d] = hi
+        rowb[2, d] = max(hi, -lo)
+
+
+@nb.njit(**_opts)
+def row_bounds(s, rowb, thr):
+    """rowb[0] from scratch (a restored state's row bounds)."""
+    nrows = rowb.shape[1]
+    n2 = s.size // nrows
+    tn = s.dtype.type(thr)
+    u2 = 2.0 * _unit_roundoff(s)
+    for row in range(nrows):
+        zmin = _bits_top(s)
+        for k in range(row * n2, (row + 1) * n2):
+            zmin = min(zmin, _bits(tn - s[k]))
+        rowb[0, row] = _row_bound(zmin, tn, u2)
+
+
+@nb.njit(**_opts)
+def rebuild_unstable(s, unst, tree, rowc, rowb, thr, conv, add):
+    """Recompute the unstable set and the row bounds from scratch (initial state, FFT steps, resync).
+
+    With ``add`` the field first takes ``conv`` (an FFT step's convolution), in
+    the same pass. Rows with no unstable site (the vectorised slack says so)
+    are cleared without a per-site branch; the Fenwick tree is built in O(N).
+    """
+    nrows = rowc.shape[1]
+    n2 = s.size // nrows
+    tn = s.dtype.type(thr)
+    u2 = 2.0 * _unit_roundoff(s)
     n = 0
-    t = s.dtype.type(thr)
-    for j in range(s.size):
-        u = 1 if s[j] >= t else 0
-        unst[j] = u
-        if u:
-            n += 1
-            fenwick_add(tree, j, 1)
-            rowc[0, j // n2] += 1
+    tree[0] = 0
+    for row in range(nrows):
+        o = row * n2
+        zmin = _bits_top(s)
+        if add:
+            for k in range(n2):
+                v = s[o + k] + conv[o + k]
+                s[o + k] = v
+                zmin = min(zmin, _bits(tn - v))
+        else:
+            for k in range(n2):
+                zmin = min(zmin, _bits(tn - s[o + k]))
+        rowb[0, row] = _row_bound(zmin, tn, u2)
+        c = 0
+        if zmin > 0:
+            for k in range(n2):
+                unst[o + k] = 0
+                tree[o + k + 1] = 0
+        else:
+            for k in range(n2):
+                f = 1 if s[o + k] >= tn else 0
+                unst[o + k] = f
+                tree[o + k + 1] = f
+                c += f
+        rowc[0, row] = c
+        n += c
+    m = tree.size - 1
+    for i in range(1, m + 1):
+        p = i + (i & (-i))
+        if p <= m:
+            tree[p] += tree[i]
     return n
 
 
 @nb.njit(**_opts_reassoc)
-def apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, thr, nunst):
+def apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, thr, nunst):
     """s_j += amp * G(j - site) for every j, in one pass that also updates the unstable set.
 
     ``thr`` is the threshold after the update. Each target row takes one
-    contiguous slice of the doubled propagator; the inner loop only counts
-    sites at or past threshold (a vectorisable reduction), and a row is
-    rescanned for set changes only if that count or its previous number of
-    unstable sites is non-zero, so the bookkeeping stays out of the hot loop
-    while the set stays exact.
+    contiguous slice of the doubled propagator. rowb[0, row] bounds the row's
+    largest stress from above; it grows by the row's largest kick (plus the
+    rounding margin), and while it stays below threshold and the row holds no
+    unstable site the row is the bare update and nothing else (about 85% of
+    rows in the stationary state at L = 128). Other rows take, in the same
+    pass, the min of bits(thr - s) (see ``_bits``): it says whether a site is
+    at or past threshold and re-tightens the bound; they are rescanned for
+    set changes only if some site is unstable now or was before.
     """
     i0, i1, i2 = _coords(site, n1, n2)
     a = s.dtype.type(amp)
     tn = s.dtype.type(thr)
-    for row in range(n0 * n1):
-        g = _kernel_row(row, i0, i1, i2, n0, n1, n2)
-        o = row * n2
-        c = _count_zero(s)
-        for k in range(n2):
-            new = s[o + k] + a * Gd[g + k]
-            s[o + k] = new
-            c += _count_one(s, new >= tn)
-        if c > 0 or rowc[0, row] > 0:
+    u2 = 2.0 * _unit_roundoff(s)
+    aa = abs(amp)
+    for j0 in range(n0):
+        r0 = j0 - i0
+        if r0 < 0:
+            r0 += n0
+        for j1 in range(n1):
+            r1 = j1 - i1
+            if r1 < 0:
+                r1 += n1
+            d = r0 * n1 + r1
+            row = j0 * n1 + j1
+            g = d * 2 * n2 + n2 - i2
+            o = row * n2
+            # s_new = fl(s + fl(a G)) <= fl(B) <= B + u|B| + u|a G|, B = bound + largest kick (rounding is
+            # monotone); amp < 0 (never a yield) takes the looser |amp| max|G|
+            m = aa * rowb[2, d]
+            B = rowb[0, row] + (amp * rowb[1, d] if amp >= 0.0 else m)
+            b = B + u2 * (abs(B) + m)
+            if b < tn and rowc[0, row] == 0:
+                for k in range(n2):
+                    s[o + k] += a * Gd[g + k]
+                rowb[0, row] = b
+                continue
+            zmin = _bits_top(s)
+            for k in range(n2):
+                new = s[o + k] + a * Gd[g + k]
+                s[o + k] = new
+                zmin = min(zmin, _bits(tn - new))
+            rowb[0, row] = _row_bound(zmin, tn, u2)
+            if zmin > 0 and rowc[0, row] == 0:
+                continue
             # most such rows hold an unstable site that stays unstable: a vectorised
             # comparison with the flags skips them before the branchy update
             mm = _count_zero(s)
@@ -214,10 +366,11 @@ def argmax_stable(s, unst):
 
 
 @nb.njit(**_opts_reassoc)
-def weakest_stable(s, unst, rowc, sc):
+def weakest_stable(s, unst, rowc, rowb, sc):
     """argmax_stable, searching only the rows with a site within sc[DELTA] of threshold.
 
-    A vectorised count per row finds those rows; every stable site with
+    A vectorised count per row finds those rows (rows whose bound rowb[0] is
+    below the level are skipped unread); every stable site with
     s >= thr - DELTA lies in them, so a maximum found there at or above that
     level is the global one (the same index as a full scan). DELTA doubles
     until some row qualifies and shrinks when many do.
@@ -229,6 +382,9 @@ def weakest_stable(s, unst, rowc, sc):
         w = s.dtype.type(thr - sc[DELTA])
         ncand = 0
         for row in range(nrows):
+            if rowb[0, row] < w:
+                rowc[1, row] = 0
+                continue
             o = row * n2
             c = _count_zero(s)
             for k in range(n2):
@@ -246,11 +402,14 @@ def weakest_stable(s, unst, rowc, sc):
     for row in range(nrows):
         if rowc[1, row] > rowc[0, row]:
             o = row * n2
+            mx = -np.inf
             for k in range(n2):
                 j = o + k
+                mx = max(mx, s[j])
                 if unst[j] == 0 and s[j] > bv:
                     bv = s[j]
                     best = j
+            rowb[0, row] = mx
     if ncand > 4:
         sc[DELTA] = max(sc[DELTA] * 0.5, 1e-13)
     return best
@@ -279,7 +438,7 @@ def _annealed_self(s, sc, site, amp):
 
 
 @nb.njit(**_opts)
-def _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, amp, fixed_strain, annealed):
+def _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, amp, fixed_strain, annealed):
     """Apply the propagator of an event of amplitude ``amp`` at ``site`` (a yield or a kick).
 
     ``annealed`` (meanfield kernel): Gd holds a zero-sum random field eta; the
@@ -293,13 +452,13 @@ def _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, amp, fi
         site = R
     if fixed_strain:
         sc[THR] += amp / s.size
-    ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, site, amp, sc[THR], ic[NUNST])
+    ic[NUNST] = apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, sc[THR], ic[NUNST])
 
 
 @nb.njit(**_opts)
-def _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed, trace):
+def _plastic_event(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed, trace):
     gpl[site] += dg
-    _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed)
+    _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed)
     sc[GAMMA] += dg
     ic[EVENTS] += 1
     if ic[NTRACE] < trace.size:
@@ -332,7 +491,7 @@ def _start_avalanche(sc, ic, drive):
 
 
 @nb.njit(**_opts)
-def _top_up(s, unst, tree, rowc, sc, ic, n_target):
+def _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target):
     """fixed_rate: raise Sigma until n_target sites are unstable (never lowers it).
 
     One missing site: the weakest stable site is brought to threshold. k > 1
@@ -345,7 +504,7 @@ def _top_up(s, unst, tree, rowc, sc, ic, n_target):
     if k <= 16:
         # a few single loads: each one pass, cheaper than a selection over the whole lattice
         for _ in range(k):
-            j = weakest_stable(s, unst, rowc, sc)
+            j = weakest_stable(s, unst, rowc, rowb, sc)
             if j < 0:
                 return
             sc[THR] = s[j]
@@ -357,34 +516,43 @@ def _top_up(s, unst, tree, rowc, sc, ic, n_target):
     # only those, instead of the whole lattice.
     thr = sc[THR]
     delta = max(sc[DELTA], 1e-12)
+    nrows = rowc.shape[1]
+    n2 = s.size // nrows
     while True:
         w = s.dtype.type(thr - delta)
         m = 0
-        for j in range(s.size):
-            m += np.int32(s[j] >= w)
+        for row in range(nrows):
+            if rowb[0, row] >= w:
+                o = row * n2
+                for k2 in range(n2):
+                    m += np.int32(s[o + k2] >= w)
         m -= ic[NUNST]
         if m >= k or delta > 8.0:
             break
         delta *= 4.0
     vals = np.empty(max(m, 1), s.dtype)
     m = 0
-    for j in range(s.size):
-        if unst[j] == 0 and s[j] >= w:
-            vals[m] = s[j]
-            m += 1
+    for row in range(nrows):
+        if rowb[0, row] >= w:
+            for j in range(row * n2, (row + 1) * n2):
+                if unst[j] == 0 and s[j] >= w:
+                    vals[m] = s[j]
+                    m += 1
     if m == 0:
         return
     k = min(k, m)
     t = np.partition(vals[:m], m - k)[m - k]
     sc[THR] = t
-    for j in range(s.size):
-        if unst[j] == 0 and s[j] >= t:
-            _mark_unstable(unst, tree, rowc, j, ic)
+    for row in range(nrows):
+        if rowb[0, row] >= t:
+            for j in range(row * n2, (row + 1) * n2):
+                if unst[j] == 0 and s[j] >= t:
+                    _mark_unstable(unst, tree, rowc, j, ic)
     ic[LOADS] += k
 
 
 @nb.njit(**_opts)
-def _at_rest(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain, annealed,
+def _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain, annealed,
              n_target, max_kicks, buf, rest_target, hard_target, trace):
     """Nothing is unstable: close the avalanche, check the stop conditions, restart the dynamics.
 
@@ -395,7 +563,7 @@ def _at_rest(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, kind, kick, 
         # the driven steady state never rests: load until the target fraction is unstable
         if ic[PHASE] == 0:
             _start_avalanche(sc, ic, 0.0)
-        _top_up(s, unst, tree, rowc, sc, ic, n_target)
+        _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target)
         if ic[NUNST] == 0:
             ic[REASON] = HARD
             return HARD
@@ -422,18 +590,18 @@ def _at_rest(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, kind, kick, 
         ic[REASON] = BUFFER_FULL
         return BUFFER_FULL
     if kind == EXTREMAL:
-        j = weakest_stable(s, unst, rowc, sc)
+        j = weakest_stable(s, unst, rowc, rowb, sc)
         xmin = sc[THR] - s[j]
         sc[THR] = s[j]
         ic[LOADS] += 1
         _start_avalanche(sc, ic, xmin)
         _mark_unstable(unst, tree, rowc, j, ic)
     elif kick == KICK_WEAKEST:
-        j = weakest_stable(s, unst, rowc, sc)
+        j = weakest_stable(s, unst, rowc, rowb, sc)
         _start_avalanche(sc, ic, sc[THR] - s[j])
         e = eps * (2.0 * rng.random() - 1.0)
         dg = (s[j] + 1.0 - sc[THR]) + e
-        _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, j, dg, fixed_strain, annealed, trace)
+        _plastic_event(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, j, dg, fixed_strain, annealed, trace)
         ic[KICKS] += 1
     else:
         # Kick a random site with amplitude A, repeated on that site until a site is unstable.
@@ -447,7 +615,7 @@ def _at_rest(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, kind, kick, 
             if n < 0 or passes >= max_kicks:
                 ic[REASON] = KICK_LIMIT
                 return KICK_LIMIT
-            _apply_event(s, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, i, n * A, False, annealed)
+            _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, i, n * A, False, annealed)
             nk += n
             passes += 1
             if annealed and ic[NUNST] == 0:
@@ -463,7 +631,7 @@ def kicks_needed(s, Gd, n0, n1, n2, site, A, thr):
     i0, i1, i2 = _coords(site, n1, n2)
     best = np.inf
     for row in range(n0 * n1):
-        g = _kernel_row(row, i0, i1, i2, n0, n1, n2)
+        g = _kernel_index(row, i0, i1, n0, n1) * 2 * n2 + n2 - i2
         o = row * n2
         for k in range(n2):
             G = Gd[g + k]
@@ -531,7 +699,7 @@ def _account_yields(s, gpl, sc, ysite, ydg, ny, annealed):
 
 
 @nb.njit(**_opts)
-def _time_step(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
+def _time_step(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
                dt, fft_threshold, ysite, ydg, ycentre):
     """One time step; returns True (nothing applied yet) when it is left to the FFT batch."""
     ny = _select_yields(s, tree, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre)
@@ -543,14 +711,14 @@ def _time_step(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, eps, fixed
     for k in range(ny):
         if fixed_strain:
             sc[THR] += ydg[k] / s.size
-        ic[NUNST] = apply_kernel(s, unst, tree, rowc, Gd, n0, n1, n2, ycentre[k], ydg[k], sc[THR], ic[NUNST])
+        ic[NUNST] = apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, ycentre[k], ydg[k], sc[THR], ic[NUNST])
     _step_bookkeeping(sc, ic, dt, ny, total)
     sc[TIME] += dt
     return False
 
 
 @nb.njit(**_opts)
-def run_chunk(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
+def run_chunk(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng,
               kind, kick, A, eps, fixed_strain, annealed, n_target, max_kicks,
               buf, rest_target, hard_target, max_events, trace,
               stepped, dt, fft_threshold, ysite, ydg, ycentre):
@@ -571,7 +739,7 @@ def run_chunk(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
             ic[REASON] = MAX_EVENTS
             return MAX_EVENTS
         if ic[NUNST] == 0:
-            code = _at_rest(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, kind, kick, A, eps,
+            code = _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, kick, A, eps,
                             fixed_strain, annealed, n_target, max_kicks, buf, rest_target, hard_target, trace)
             if code:
                 return code
@@ -580,7 +748,7 @@ def run_chunk(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
             ic[REASON] = HARD
             return HARD
         if stepped:
-            if _time_step(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
+            if _time_step(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
                           dt, fft_threshold, ysite, ydg, ycentre):
                 ic[REASON] = FFT_STEP
                 return FFT_STEP
@@ -593,45 +761,49 @@ def run_chunk(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng,
             site = fenwick_select(tree, int(rng.random() * n))
             e = eps * (2.0 * rng.random() - 1.0)
             dg = (s[site] + 1.0 - sc[THR]) + e
-            _plastic_event(s, gpl, unst, tree, rowc, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed,
+            _plastic_event(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed,
                            trace)
         if kind == FIXED_RATE:
-            _top_up(s, unst, tree, rowc, sc, ic, n_target)
+            _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target)
 
 
 @nb.njit(**_opts)
 def scatter_sources(field, ycentre, ydg, ny):
-    """The source field of an FFT batch: sum of dgamma at each event's centre."""
-    field[:] = 0.0
+    """Add an FFT batch's sources to a zero field: dgamma at each event's centre."""
     for k in range(ny):
         field[ycentre[k]] += ydg[k]
 
 
 @nb.njit(**_opts)
-def finish_fft_step(s, gpl, unst, tree, rowc, sc, ic, conv, ysite, ydg, dt, kind, fixed_strain, annealed, n_target):
+def finish_fft_step(s, gpl, unst, tree, rowc, rowb, sc, ic, conv, ysite, ydg, dt, kind, fixed_strain, annealed, n_target):
     """Apply a step's convolution ``conv`` (= K * sources) and finish the step."""
     ny = ic[NY]
     total = _account_yields(s, gpl, sc, ysite, ydg, ny, annealed)
     if fixed_strain:
         sc[THR] += total / s.size
-    for j in range(s.size):
-        s[j] += conv[j]
-    ic[NUNST] = rebuild_unstable(s, unst, tree, rowc, sc[THR])
+    ic[NUNST] = rebuild_unstable(s, unst, tree, rowc, rowb, sc[THR], conv, True)
     _step_bookkeeping(sc, ic, dt, ny, total)
     sc[TIME] += dt
     ic[NY] = 0
     if kind == FIXED_RATE:
-        _top_up(s, unst, tree, rowc, sc, ic, n_target)
+        _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target)
 
 
 @nb.njit(**_opts)
 def bare_loop(s, Gd, n0, n1, n2, sites, amp):
-    """Yardstick for benchmarks: only add the shifted propagator, no dynamics or bookkeeping."""
+    """Yardstick for benchmarks: only add the shifted propagator (the engine's row walk), no dynamics or bookkeeping."""
     a = s.dtype.type(amp)
     for site in sites:
         i0, i1, i2 = _coords(site, n1, n2)
-        for row in range(n0 * n1):
-            g = _kernel_row(row, i0, i1, i2, n0, n1, n2)
-            o = row * n2
-            for k in range(n2):
-                s[o + k] += a * Gd[g + k]
+        for j0 in range(n0):
+            r0 = j0 - i0
+            if r0 < 0:
+                r0 += n0
+            for j1 in range(n1):
+                r1 = j1 - i1
+                if r1 < 0:
+                    r1 += n1
+                g = (r0 * n1 + r1) * 2 * n2 + n2 - i2
+                o = (j0 * n1 + j1) * n2
+                for k in range(n2):
+                    s[o + k] += a * Gd[g + k]

@@ -66,19 +66,42 @@ def plans(shape: tuple, threads: int = 1) -> _Plans:
 
 
 class Convolver:
-    """field -> K * field (periodic convolution) for one kernel K, with shared plans."""
+    """field -> K * field (periodic convolution) for one kernel K, with shared plans.
+
+    A real, even kernel (every propagator here except the meanfield noise)
+    has a real transform, and the product then is half the work. The sources
+    of a time step are scattered straight into the plan's input and cleared
+    again afterwards, so a step with a few hundred yields pays no full-lattice
+    copy or clearing pass: the input stays zero between calls.
+    """
 
     def __init__(self, K: np.ndarray, threads: int = 1):
         self.shape = K.shape
         self.p = plans(K.shape, threads)
         self.p.real[...] = K
-        self.Khat = np.array(self.p.fwd(), copy=True)
+        Khat = np.array(self.p.fwd(), copy=True)
+        self.p.real[...] = 0.0
+        scale = np.abs(Khat).max()
+        self.Khat = Khat.real.copy() if np.abs(Khat.imag).max() <= 1e-13 * scale else Khat
+        self._flat = self.p.real.reshape(-1)
 
     def __call__(self, field: np.ndarray) -> np.ndarray:
         p = self.p
         p.real[...] = field.reshape(self.shape)
-        spec = p.fwd()
-        np.multiply(spec, self.Khat, out=p.spec)
+        out = self._transform()
+        p.real[...] = 0.0
+        return out
+
+    def sources(self, scatter, centre: np.ndarray, amp: np.ndarray, n: int) -> np.ndarray:
+        """K * (sum_k amp_k delta(centre_k)) via ``scatter(flat_input, centre, amp, n)`` (numba)."""
+        scatter(self._flat, centre, amp, n)
+        out = self._transform()
+        self._flat[centre[:n]] = 0.0
+        return out
+
+    def _transform(self) -> np.ndarray:
+        p = self.p
+        np.multiply(p.fwd(), self.Khat, out=p.spec)
         return p.inv().reshape(-1)
 
 

@@ -229,6 +229,10 @@ class Realisation:
             if reason != core.FFT_STEP:
                 break
             self._fft_step(dt)
+            if self.ic[core.EVENTS] - ev0 >= max_events:
+                # the event budget holds for FFT steps too: chunks end, so checkpoints and signals are served
+                reason = self.ic[core.REASON] = core.MAX_EVENTS
+                break
         rows = self.buf[: self.ic[core.NBUF]]
         if self.stage == "record":
             self.obs.add_avalanches(rows[rows[:, core.B_GAMMA0] >= self.gamma_start], self.gamma_start)

@@ -106,6 +106,20 @@ def test_stepped_fixed_rate_holds_target_and_flows():
     assert o["flowing"][0] == 1
 
 
+def test_fft_steps_respect_the_event_budget_of_a_chunk():
+    """A chunk of FFT steps ends at its event budget (checkpoints and signals are served between chunks)."""
+    sc = scene("lattice.L=32", "protocol.kind=fixed_rate", "protocol.fraction=0.05", "engine.dynamics=stepped",
+               "engine.dt=0.2", "run.warmup_strain=0", "run.strain=1e9")
+    r = Realisation(sc, 0)
+    per_step = 0.05 * sc.N * 0.2
+    while r.stage == "warmup":
+        r.advance()
+    for _ in range(5):
+        e0 = r.ic[core.EVENTS]
+        r.advance(max_events=300)
+        assert 300 <= r.ic[core.EVENTS] - e0 < 300 + 10 * per_step
+
+
 def test_plans_are_shared_between_realisations():
     a = Realisation(scene("lattice.L=16", "engine.dynamics=stepped"), 0)
     b = Realisation(scene("lattice.L=16", "engine.dynamics=stepped"), 1)

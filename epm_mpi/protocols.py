@@ -87,10 +87,11 @@ class Realisation:
         n_y = self.N if self.dynamics != "exact" else 1
         self.ysite, self.ycentre, self.ydg = np.zeros(n_y, np.int64), np.zeros(n_y, np.int64), np.zeros(n_y)
         self.fft_threshold = 0
+        self.top_window = np.full(1, 0.01)  # fixed_rate FFT steps: width of the top-up's gathering (a speed hint)
         if self.dynamics != "exact":
             K = kernels.meanfield_noise(d, L, scene.model.meanfield_std, scene.run.seed) if self.annealed \
                 else kernels.scene_propagator(scene)
-            self.conv = fft.Convolver(K, scene.engine.threads)
+            self.conv = fft.Convolver(K, scene.engine.threads, scene.engine.fft_planning)
             self.fft_threshold = self._fft_threshold()
         self.cmask = kernels.conserved_modes(d, L, scene.model.kernel, scene.model.discretisation)
         self.trace = np.zeros(trace, np.int64)
@@ -245,7 +246,8 @@ class Realisation:
         ny = int(self.ic[core.NY])
         conv = self.conv.sources(core.scatter_sources, self.ycentre, self.ydg, ny)
         core.finish_fft_step(self.s, self.gpl, self.unst, self.tree, self.rowc, self.rowb, self.sc, self.ic, conv,
-                             self.ysite, self.ydg, dt, self.kind, self.fixed_strain, self.annealed, self.n_target)
+                             self.ysite, self.ydg, dt, self.kind, self.fixed_strain, self.annealed, self.n_target,
+                             self.top_window)
 
     def _fft_threshold(self) -> int:
         e = self.scene.engine
@@ -270,10 +272,11 @@ class Realisation:
         def batch():
             conv = self.conv.sources(core.scatter_sources, centre, amp, 1)
             core.finish_fft_step(s, np.zeros(self.N), unst, tree, rowc, rowb, sc, ic, conv, self.ysite, self.ydg, 0.0,
-                                 core.EXTREMAL, False, False, 0)
+                                 core.EXTREMAL, False, False, 0, self.top_window)
 
         direct(), batch()  # compile and plan before timing
-        return fft.measured_fft_threshold((self.shape3, self.dtype.str, e.threads), direct, batch)
+        return fft.measured_fft_threshold((self.shape3, self.dtype.str, e.threads, e.fft_planning), direct,
+                                         batch)
 
     @property
     def precision_resync(self) -> bool:

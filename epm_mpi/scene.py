@@ -23,6 +23,7 @@ PROTOCOLS = ("extremal", "fixed_stress", "fixed_rate")
 KICKS = ("propagator", "weakest")
 DYNAMICS = ("exact", "stepped", "auto")
 PRECISIONS = ("float64", "float32")
+FFT_PLANNING = ("estimate", "measure", "patient")
 INITS = ("uniform",)
 BOUNDARIES = ("auto", "fixed_strain", "fixed_stress")
 #: The kernel boundary condition each protocol's rules need (SPEC §2).
@@ -120,6 +121,9 @@ class Engine:
     fft_threshold: int = _f(0, "auto: yields per step from which the FFT batch is used; 0 = measured once per "
                             "lattice (then results are reproducible only to rounding across machines)")
     threads: int = _f(1, "FFTW threads of the FFT batch update")
+    fft_planning: str = _f("patient", "FFTW planner effort of the FFT batch: estimate | measure | patient (seconds "
+                           "to plan a 2D L = 256 pair, once per machine and shape thanks to the wisdom cache; "
+                           "its transforms were about 1.4x faster than measure's here)", choices=FFT_PLANNING)
     precision: str = _f("float64", "float64 | float32 stress field", choices=PRECISIONS)
     resync_events: int = _f(100_000, "float32: events between re-synchronisations of the conserved modes "
                             "(mean stress included) from their exact values, one FFT each; 0 = never")

@@ -120,6 +120,23 @@ def test_fft_steps_respect_the_event_budget_of_a_chunk():
         assert 300 <= r.ic[core.EVENTS] - e0 < 300 + 10 * per_step
 
 
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_top_up_gathered_by_the_fft_pass_equals_its_own_search(precision):
+    """fixed_rate FFT steps: the top-up from the candidates gathered in the rebuild pass is bitwise the search's."""
+    sc = scene("lattice.L=32", "protocol.kind=fixed_rate", "protocol.fraction=0.1", "engine.dynamics=stepped",
+               "engine.dt=0.3", f"engine.precision={precision}", "run.warmup_strain=0", "run.strain=1e9")
+    fast, slow = Realisation(sc, 1), Realisation(sc, 1)
+    fast.top_window[0] = 1.0  # wide: it only shrinks, and only after a gathered top-up
+    slow.top_window[0] = 0.0  # nothing is gathered: every top-up runs its own search
+    for _ in range(4):
+        fast.advance(max_events=3000)
+        slow.advance(max_events=3000)
+    np.testing.assert_array_equal(fast.s, slow.s)
+    np.testing.assert_array_equal(fast.unst, slow.unst)
+    assert fast.sc[core.THR] == slow.sc[core.THR]
+    assert fast.top_window[0] < 1.0 and slow.top_window[0] == 0.0  # the gathered path was taken
+
+
 def test_plans_are_shared_between_realisations():
     a = Realisation(scene("lattice.L=16", "engine.dynamics=stepped"), 0)
     b = Realisation(scene("lattice.L=16", "engine.dynamics=stepped"), 1)

@@ -239,15 +239,28 @@ def row_bounds(s, rowb, thr):
 def rebuild_unstable(s, unst, tree, rowc, rowb, thr, conv, add):
     """Recompute the unstable set and the row bounds from scratch (initial state, FFT steps, resync).
 
-    With ``add`` the field first takes ``conv`` (an FFT step's convolution), in
-    the same pass. Rows with no unstable site (the vectorised slack says so)
-    are cleared without a per-site branch; the Fenwick tree is built in O(N).
+    With ``add`` the field first takes ``conv`` (an FFT step's convolution), in the same pass.
+    """
+    none = np.zeros(0, np.int64)
+    return _rebuild(s, unst, tree, rowc, rowb, thr, conv, add, np.inf, none, s[:0])[0]
+
+
+@nb.njit(**_opts)
+def _rebuild(s, unst, tree, rowc, rowb, thr, conv, add, w, cidx, cval):
+    """rebuild_unstable that also gathers the stable sites with s >= w into cidx/cval; returns (nunst, gathered).
+
+    Rows with no unstable site (the vectorised slack says so) are cleared
+    without a per-site branch and read again only if their slack reaches w;
+    the Fenwick tree is built in O(N) from the flags.
     """
     nrows = rowc.shape[1]
     n2 = s.size // nrows
     tn = s.dtype.type(thr)
+    wn = s.dtype.type(w)
     u2 = 2.0 * _unit_roundoff(s)
     n = 0
+    m = 0
+    cap = cidx.size
     tree[0] = 0
     for row in range(nrows):
         o = row * n2
@@ -266,20 +279,31 @@ def rebuild_unstable(s, unst, tree, rowc, rowb, thr, conv, add):
             for k in range(n2):
                 unst[o + k] = 0
                 tree[o + k + 1] = 0
+            if rowb[0, row] >= wn:
+                for k in range(n2):
+                    if s[o + k] >= wn and m < cap:
+                        cidx[m] = o + k
+                        cval[m] = s[o + k]
+                        m += 1
         else:
             for k in range(n2):
-                f = 1 if s[o + k] >= tn else 0
+                v = s[o + k]
+                f = 1 if v >= tn else 0
                 unst[o + k] = f
                 tree[o + k + 1] = f
                 c += f
+                if f == 0 and v >= wn and m < cap:
+                    cidx[m] = o + k
+                    cval[m] = v
+                    m += 1
         rowc[0, row] = c
         n += c
-    m = tree.size - 1
-    for i in range(1, m + 1):
+    mt = tree.size - 1
+    for i in range(1, mt + 1):
         p = i + (i & (-i))
-        if p <= m:
+        if p <= mt:
             tree[p] += tree[i]
-    return n
+    return n, m
 
 
 @nb.njit(**_opts_reassoc)
@@ -775,18 +799,43 @@ def scatter_sources(field, ycentre, ydg, ny):
 
 
 @nb.njit(**_opts)
-def finish_fft_step(s, gpl, unst, tree, rowc, rowb, sc, ic, conv, ysite, ydg, dt, kind, fixed_strain, annealed, n_target):
-    """Apply a step's convolution ``conv`` (= K * sources) and finish the step."""
+def finish_fft_step(s, gpl, unst, tree, rowc, rowb, sc, ic, conv, ysite, ydg, dt, kind, fixed_strain, annealed,
+                    n_target, win):
+    """Apply a step's convolution ``conv`` (= K * sources) and finish the step.
+
+    fixed_rate: the top-up's candidates (stable sites within win[0] of
+    threshold) are gathered by the same pass into ysite/ydg, free once the
+    step's yields are accounted; win[0] adapts so that they hold the k sites
+    needed (else the top-up searches on its own). Same result either way.
+    """
     ny = ic[NY]
     total = _account_yields(s, gpl, sc, ysite, ydg, ny, annealed)
     if fixed_strain:
         sc[THR] += total / s.size
-    ic[NUNST] = rebuild_unstable(s, unst, tree, rowc, rowb, sc[THR], conv, True)
     _step_bookkeeping(sc, ic, dt, ny, total)
     sc[TIME] += dt
     ic[NY] = 0
-    if kind == FIXED_RATE:
-        _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target)
+    gather = kind == FIXED_RATE and ysite.size == s.size
+    w = sc[THR] - win[0] if gather else np.inf
+    n, m = _rebuild(s, unst, tree, rowc, rowb, sc[THR], conv, True, w, ysite, ydg)
+    ic[NUNST] = n
+    if kind != FIXED_RATE:
+        return
+    k = n_target - n
+    if k > 16 and gather:
+        if m >= k:
+            vals = ydg[:m]
+            t = np.partition(vals, m - k)[m - k]
+            sc[THR] = t
+            for i in range(m):
+                if vals[i] >= t:
+                    _mark_unstable(unst, tree, rowc, ysite[i], ic)
+            ic[LOADS] += k
+            if m > 16 * k:
+                win[0] *= 0.5
+            return
+        win[0] *= 4.0
+    _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target)
 
 
 @nb.njit(**_opts)

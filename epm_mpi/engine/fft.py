@@ -1,6 +1,6 @@
 """FFT batch updates: all yields of a time step applied as one convolution.
 
-Plans are made once per (shape, threads) per process with planned pyfftw real
+Plans are made once per (shape, threads, planner effort) per process with planned pyfftw real
 transforms and shared by every realisation; FFTW wisdom is kept in
 ``$EPM_MPI_CACHE`` (default ``~/.cache/epm_mpi``) so later runs skip the
 measuring.
@@ -46,20 +46,22 @@ def _save_wisdom() -> None:
 
 
 class _Plans:
-    def __init__(self, shape: tuple, threads: int):
+    def __init__(self, shape: tuple, threads: int, planning: str):
         _load_wisdom()
         axes = tuple(range(len(shape)))
+        effort = "FFTW_" + planning.upper()
         self.real = pyfftw.empty_aligned(shape, dtype="float64")
-        self.fwd = pyfftw.builders.rfftn(self.real, axes=axes, threads=threads, planner_effort="FFTW_MEASURE",
+        self.fwd = pyfftw.builders.rfftn(self.real, axes=axes, threads=threads, planner_effort=effort,
                                          avoid_copy=True)
         self.spec = pyfftw.empty_aligned(self.fwd.output_shape, dtype="complex128")
         self.inv = pyfftw.builders.irfftn(self.spec, s=shape, axes=axes, threads=threads,
-                                          planner_effort="FFTW_MEASURE", avoid_copy=True)
+                                          planner_effort=effort, avoid_copy=True)
+        self.n = int(np.prod(shape))
         _save_wisdom()
 
 
-def plans(shape: tuple, threads: int = 1) -> _Plans:
-    key = (tuple(shape), int(threads))
+def plans(shape: tuple, threads: int = 1, planning: str = "measure") -> _Plans:
+    key = (tuple(shape), int(threads), planning)
     if key not in _PLANS:
         _PLANS[key] = _Plans(*key)
     return _PLANS[key]
@@ -75,11 +77,13 @@ class Convolver:
     copy or clearing pass: the input stays zero between calls.
     """
 
-    def __init__(self, K: np.ndarray, threads: int = 1):
+    def __init__(self, K: np.ndarray, threads: int = 1, planning: str = "measure"):
         self.shape = K.shape
-        self.p = plans(K.shape, threads)
+        self.p = plans(K.shape, threads, planning)
         self.p.real[...] = K
-        Khat = np.array(self.p.fwd(), copy=True)
+        self.p.fwd.execute()
+        # the 1/N of the inverse transform is folded into the kernel: the raw execute() skips a pass
+        Khat = self.p.fwd.output_array / self.p.n
         self.p.real[...] = 0.0
         scale = np.abs(Khat).max()
         self.Khat = Khat.real.copy() if np.abs(Khat.imag).max() <= 1e-13 * scale else Khat
@@ -101,8 +105,10 @@ class Convolver:
 
     def _transform(self) -> np.ndarray:
         p = self.p
-        np.multiply(p.fwd(), self.Khat, out=p.spec)
-        return p.inv().reshape(-1)
+        p.fwd.execute()
+        np.multiply(p.fwd.output_array, self.Khat, out=p.spec)
+        p.inv.execute()
+        return p.inv.output_array.reshape(-1)
 
 
 def measured_fft_threshold(key, time_direct, time_fft, repeats: int = 5) -> int:

@@ -75,18 +75,22 @@ def bench(d: int, L: int, precision: str, repeats: int, events: int | None, warm
         bare.append(n_ev / (time.perf_counter() - t))
     ev = statistics.median(eng)
     bv = statistics.median(bare)
+    # the ratio of each engine repeat to the bare loop timed right after it: slow drifts of a shared
+    # machine cancel in the pair, so its median is steadier than the ratio of the two medians
+    ratio = statistics.median(e / b for e, b in zip(eng, bare))
     return {"d": d, "L": L, "N": N, "precision": precision, "events_per_s": ev, "updates_per_s": ev * N,
-            "bare_updates_per_s": bv * N, "ratio": ev / bv}
+            "bare_updates_per_s": bv * N, "ratio": ratio}
 
 
-def bench_flow(L: int, d: int, fraction: float, dt: float, strain: float, repeats: int) -> list:
-    """Wall time per unit strain in a flowing fixed-rate scene: exact vs time-stepped paths."""
+def bench_flow(L: int, d: int, fraction: float, dts: list, strain: float, repeats: int) -> list:
+    """Wall time per unit strain in a flowing fixed-rate scene: exact vs time-stepped paths at each dt."""
     rows = []
-    variants = [("exact", ["engine.dynamics=exact"]),
-                (f"stepped dt={dt}, direct updates", ["engine.dynamics=auto", f"engine.dt={dt}",
-                                                      "engine.fft_threshold=100000000"]),
-                (f"stepped dt={dt}, FFT batch", ["engine.dynamics=stepped", f"engine.dt={dt}"]),
-                (f"auto dt={dt}", ["engine.dynamics=auto", f"engine.dt={dt}"])]
+    variants = [("exact", ["engine.dynamics=exact"])]
+    for dt in dts:
+        variants += [(f"stepped dt={dt}, direct updates", ["engine.dynamics=auto", f"engine.dt={dt}",
+                                                           "engine.fft_threshold=100000000"]),
+                     (f"stepped dt={dt}, FFT batch", ["engine.dynamics=stepped", f"engine.dt={dt}"]),
+                     (f"auto dt={dt}", ["engine.dynamics=auto", f"engine.dt={dt}"])]
     for name, extra in variants:
         sc = scene_from_dict({}, [f"lattice.d={d}", f"lattice.L={L}", "protocol.kind=fixed_rate",
                                   f"protocol.fraction={fraction}", "run.warmup_strain=0.2",
@@ -189,7 +193,7 @@ def section_flow(a):
               f"float64; median of {a.repeats} realisations, {a.flow_strain} strain each")
         print("| path | wall s per unit strain | speed-up vs exact | FFT threshold (yields/step) |")
         print("|---|---|---|---|")
-        rows = bench_flow(L, d, a.flow_fraction, a.dt, a.flow_strain, a.repeats)
+        rows = bench_flow(L, d, a.flow_fraction, [float(x) for x in a.dt.split(",")], a.flow_strain, a.repeats)
         t_exact = rows[0][1]
         for name, t, thr in rows:
             print(f"| {name} | {t:.3g} | {t_exact / t:.1f}x | {thr if thr is not None else '-'} |", flush=True)
@@ -257,7 +261,7 @@ def parser() -> argparse.ArgumentParser:
     f.add_argument("--fft-lattices", default="2:256", help="d:L,... flowing lattices")
     f.add_argument("--flow-fraction", type=float, default=0.01)
     f.add_argument("--flow-strain", type=float, default=0.05)
-    f.add_argument("--dt", type=float, default=0.1)
+    f.add_argument("--dt", default="0.1,0.2,0.5", help="time steps dt,...")
     t = ap.add_argument_group("--tradeoff")
     t.add_argument("--tradeoff-L", type=int, default=64)
     t.add_argument("--realisations", type=int, default=8)

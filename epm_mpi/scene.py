@@ -121,9 +121,9 @@ class Engine:
     fft_threshold: int = _f(0, "auto: yields per step from which the FFT batch is used; 0 = measured once per "
                             "lattice (then results are reproducible only to rounding across machines)")
     threads: int = _f(1, "FFTW threads of the FFT batch update")
-    fft_planning: str = _f("patient", "FFTW planner effort of the FFT batch: estimate | measure | patient (seconds "
-                           "to plan a 2D L = 256 pair, once per machine and shape thanks to the wisdom cache; "
-                           "its transforms were about 1.4x faster than measure's here)", choices=FFT_PLANNING)
+    fft_planning: str = _f("measure", "FFTW planner effort of the FFT batch: estimate | measure | patient "
+                           "(patient plans for seconds per shape, once per machine with the wisdom cache; here its "
+                           "steps were not measurably faster, see docs/performance.md)", choices=FFT_PLANNING)
     precision: str = _f("float64", "float64 | float32 stress field", choices=PRECISIONS)
     resync_events: int = _f(100_000, "float32: events between re-synchronisations of the conserved modes "
                             "(mean stress included) from their exact values, one FFT each; 0 = never")

@@ -120,9 +120,17 @@ def _kernel_index(row, i0, i1, n0, n1):
         r1 += n1
     return r0 * n1 + r1
 
-def _count_zero(s):
-    """The zero of the per-row threshold counter, typed for the stress dtype (numba only)."""
-    raise NotImplementedError
+
+def _per_dtype(f32, f64):
+    """A numba-only function of the stress array returning a constant chosen by its dtype."""
+    def const(s):
+        raise NotImplementedError
+
+    @overload(const, inline="always")
+    def _impl(s):
+        v = f32 if s.dtype == nb.types.float32 else f64
+        return lambda s: v
+    return const
 
 
 def _count_one(s, b):
@@ -132,11 +140,7 @@ def _count_one(s, b):
 # The count is a reduction that must vectorise: with an int32 accumulator in float64, and
 # with a float32 accumulator (under reassociation; a sum of 0/1 values is exact) in float32.
 # Measured here: 0.90 and 0.85 of the bare axpy, against 0.65 for int32 in float32.
-@overload(_count_zero, inline="always")
-def _count_zero_impl(s):
-    if s.dtype == nb.types.float32:
-        return lambda s: np.float32(0)
-    return lambda s: np.int32(0)
+_count_zero = _per_dtype(np.float32(0), np.int32(0))
 
 
 @overload(_count_one, inline="always")
@@ -146,16 +150,8 @@ def _count_one_impl(s, b):
     return lambda s, b: np.int32(b)
 
 
-def _unit_roundoff(s):
-    raise NotImplementedError
-
-
-@overload(_unit_roundoff, inline="always")
-def _unit_roundoff_impl(s):
-    # twice the unit roundoff of round-to-nearest, to keep the row bounds conservative
-    if s.dtype == nb.types.float32:
-        return lambda s: 2.0 ** -23
-    return lambda s: 2.0 ** -52
+# twice the unit roundoff of round-to-nearest, to keep the row bounds conservative
+_unit_roundoff = _per_dtype(2.0 ** -23, 2.0 ** -52)
 
 
 @intrinsic
@@ -185,15 +181,8 @@ def _from_bits(typingctx, i):
     return sig, lambda context, builder, signature, args: builder.bitcast(args[0], ft)
 
 
-def _bits_top(s):
-    raise NotImplementedError
-
-
-@overload(_bits_top, inline="always")
-def _bits_top_impl(s):
-    if s.dtype == nb.types.float32:
-        return lambda s: np.int32(0x7FFFFFFF)
-    return lambda s: np.int64(0x7FFFFFFFFFFFFFFF)
+# the largest bit pattern of a positive float: the start of a min of _bits
+_bits_top = _per_dtype(np.int32(0x7FFFFFFF), np.int64(0x7FFFFFFFFFFFFFFF))
 
 
 @nb.njit(inline="always")

@@ -128,6 +128,8 @@ def px_slope(o, sc, lo=3e-3, hi=0.1):
 
 def measure_variant(base, extra, n, kind):
     sc = scene_from_dict({}, base + extra)
+    # compile (or load from numba's cache) every specialisation first: compiling is not the variant's cost
+    run_realisation(scene_from_dict({}, base + extra + ["run.warmup_strain=0.01", "run.strain=0.01"]), 0)
     vals, wall, strain = [], 0.0, 0.0
     for i in range(n):
         t = time.perf_counter()

@@ -100,7 +100,7 @@ class Realisation:
             self._fresh()
         else:
             self._restore(_state)
-            core.row_bounds(self.s, self.rowb, self.sc[core.THR])
+            self.rowb[0] = np.inf  # the row bounds are not stored: unknown until each row is next read
 
     # --- state ---
     def _fresh(self):

@@ -26,7 +26,9 @@ State (all flat, site j = (j0*n1 + j1)*n2 + j2; 2D uses n0 = 1):
   whenever a row is read anyway); [1] and [2] the largest value and the
   largest magnitude of each propagator row. A row whose bound is
   below threshold can hold no unstable site, so updates and searches skip
-  its bookkeeping. Derived data: never part of a checkpoint.
+  its bookkeeping. Derived data, never part of a checkpoint: a restored
+  state starts from +inf (unknown), which the first update of each row
+  tightens.
 * ``sc``/``ic`` float and integer scalars, indexed by the constants below.
 
 Random stream: only ``rng.random()`` is drawn, in a fixed order per step
@@ -105,17 +107,17 @@ def _coords(site, n1, n2):
 
 
 @nb.njit(inline="always")
-def _kernel_index(row, i0, i1, n0, n1):
-    """Row of the propagator (index r0*n1 + r1) that target row ``row`` takes from a source in row (i0, i1).
+def _source_row(j0, j1, i0, i1, n0, n1):
+    """Row of the propagator (index r0*n1 + r1) that target row (j0, j1) takes from a source in row (i0, i1).
 
     In the doubled layout that row's slice for a source at column i2 starts at
-    d*2*n2 + n2 - i2: one contiguous run per target row.
+    d*2*n2 + n2 - i2: one contiguous run per target row. Walking (j0, j1) in
+    nested loops keeps an integer division per row out of the update.
     """
-    j0 = row // n1
     r0 = j0 - i0
     if r0 < 0:
         r0 += n0
-    r1 = row - j0 * n1 - i1
+    r1 = j1 - i1
     if r1 < 0:
         r1 += n1
     return r0 * n1 + r1
@@ -211,20 +213,6 @@ def propagator_bounds(Gd, n2, rowb):
 
 
 @nb.njit(**_opts)
-def row_bounds(s, rowb, thr):
-    """rowb[0] from scratch (a restored state's row bounds)."""
-    nrows = rowb.shape[1]
-    n2 = s.size // nrows
-    tn = s.dtype.type(thr)
-    u2 = 2.0 * _unit_roundoff(s)
-    for row in range(nrows):
-        zmin = _bits_top(s)
-        for k in range(row * n2, (row + 1) * n2):
-            zmin = min(zmin, _bits(tn - s[k]))
-        rowb[0, row] = _row_bound(zmin, tn, u2)
-
-
-@nb.njit(**_opts)
 def rebuild_unstable(s, unst, tree, rowc, rowb, thr, conv, add):
     """Recompute the unstable set and the row bounds from scratch (initial state, FFT steps, resync).
 
@@ -315,14 +303,8 @@ def apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, thr, nuns
     u2 = 2.0 * _unit_roundoff(s)
     aa = abs(amp)
     for j0 in range(n0):
-        r0 = j0 - i0
-        if r0 < 0:
-            r0 += n0
         for j1 in range(n1):
-            r1 = j1 - i1
-            if r1 < 0:
-                r1 += n1
-            d = r0 * n1 + r1
+            d = _source_row(j0, j1, i0, i1, n0, n1)
             row = j0 * n1 + j1
             g = d * 2 * n2 + n2 - i2
             o = row * n2
@@ -543,24 +525,31 @@ def _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target):
         if m >= k or delta > 8.0:
             break
         delta *= 4.0
-    vals = np.empty(max(m, 1), s.dtype)
+    cidx = np.empty(max(m, 1), np.int64)
+    cval = np.empty(max(m, 1))
     m = 0
     for row in range(nrows):
         if rowb[0, row] >= w:
             for j in range(row * n2, (row + 1) * n2):
                 if unst[j] == 0 and s[j] >= w:
-                    vals[m] = s[j]
+                    cidx[m] = j
+                    cval[m] = s[j]
                     m += 1
-    if m == 0:
-        return
-    k = min(k, m)
-    t = np.partition(vals[:m], m - k)[m - k]
+    if m > 0:
+        _load_to_kth(unst, tree, rowc, sc, ic, cidx, cval, m, min(k, m))
+
+
+@nb.njit(**_opts)
+def _load_to_kth(unst, tree, rowc, sc, ic, cidx, cval, m, k):
+    """Raise Sigma until the k-th largest of m candidates (every stable site at or above it among them) is unstable.
+
+    The same as k single loads of the weakest stable site, in one selection.
+    """
+    t = np.partition(cval[:m], m - k)[m - k]
     sc[THR] = t
-    for row in range(nrows):
-        if rowb[0, row] >= t:
-            for j in range(row * n2, (row + 1) * n2):
-                if unst[j] == 0 and s[j] >= t:
-                    _mark_unstable(unst, tree, rowc, j, ic)
+    for i in range(m):
+        if cval[i] >= t:
+            _mark_unstable(unst, tree, rowc, cidx[i], ic)
     ic[LOADS] += k
 
 
@@ -643,15 +632,16 @@ def kicks_needed(s, Gd, n0, n1, n2, site, A, thr):
     """Smallest n such that n kicks of amplitude A at ``site`` bring some site to threshold (-1: never)."""
     i0, i1, i2 = _coords(site, n1, n2)
     best = np.inf
-    for row in range(n0 * n1):
-        g = _kernel_index(row, i0, i1, n0, n1) * 2 * n2 + n2 - i2
-        o = row * n2
-        for k in range(n2):
-            G = Gd[g + k]
-            if G > 0:
-                v = (thr - s[o + k]) / (A * G)
-                if v < best:
-                    best = v
+    for j0 in range(n0):
+        for j1 in range(n1):
+            g = _source_row(j0, j1, i0, i1, n0, n1) * 2 * n2 + n2 - i2
+            o = (j0 * n1 + j1) * n2
+            for k in range(n2):
+                G = Gd[g + k]
+                if G > 0:
+                    v = (thr - s[o + k]) / (A * G)
+                    if v < best:
+                        best = v
     if not best < 9.0e15:
         return -1
     return max(1, int(math.ceil(best)))
@@ -804,22 +794,15 @@ def finish_fft_step(s, gpl, unst, tree, rowc, rowb, sc, ic, conv, ysite, ydg, dt
     _step_bookkeeping(sc, ic, dt, ny, total)
     sc[TIME] += dt
     ic[NY] = 0
-    gather = kind == FIXED_RATE and ysite.size == s.size
-    w = sc[THR] - win[0] if gather else np.inf
+    w = sc[THR] - win[0] if kind == FIXED_RATE else np.inf
     n, m = _rebuild(s, unst, tree, rowc, rowb, sc[THR], conv, True, w, ysite, ydg)
     ic[NUNST] = n
     if kind != FIXED_RATE:
         return
     k = n_target - n
-    if k > 16 and gather:
-        if m >= k:
-            vals = ydg[:m]
-            t = np.partition(vals, m - k)[m - k]
-            sc[THR] = t
-            for i in range(m):
-                if vals[i] >= t:
-                    _mark_unstable(unst, tree, rowc, ysite[i], ic)
-            ic[LOADS] += k
+    if k > 16:
+        if k <= m < ysite.size:  # a full buffer may have left candidates out
+            _load_to_kth(unst, tree, rowc, sc, ic, ysite, ydg, m, k)
             if m > 16 * k:
                 win[0] *= 0.5
             return
@@ -834,14 +817,8 @@ def bare_loop(s, Gd, n0, n1, n2, sites, amp):
     for site in sites:
         i0, i1, i2 = _coords(site, n1, n2)
         for j0 in range(n0):
-            r0 = j0 - i0
-            if r0 < 0:
-                r0 += n0
             for j1 in range(n1):
-                r1 = j1 - i1
-                if r1 < 0:
-                    r1 += n1
-                g = (r0 * n1 + r1) * 2 * n2 + n2 - i2
+                g = _source_row(j0, j1, i0, i1, n0, n1) * 2 * n2 + n2 - i2
                 o = (j0 * n1 + j1) * n2
                 for k in range(n2):
                     s[o + k] += a * Gd[g + k]

@@ -36,15 +36,17 @@ def _save(fig, outdir, name, paths):
     paths.append(p)
 
 
-def _by_kind(results, kind):
-    return sorted([r for r in results if r["scene"].protocol.kind == kind], key=lambda r: r["scene"].lattice.L)
+def _by_kind(results, kind, recorded=None):
+    """Results of one protocol kind by increasing L; with ``recorded``, only those holding that observable."""
+    return sorted([r for r in results if r["scene"].protocol.kind == kind
+                   and (recorded is None or recorded in r["realisations"])], key=lambda r: r["scene"].lattice.L)
 
 
 SIGNAL_STRAIN = 5.0  # recorded strain shown by signal.png (the first units of the recorded part)
 
 
 def plot_signal(results, outdir, paths, strain=SIGNAL_STRAIN):
-    ext = [r for r in _by_kind(results, "extremal") if "signal_blocks" in r["realisations"]][::-1]
+    ext = _by_kind(results, "extremal", "signal_blocks")[::-1]
     if not ext:
         return
     plt = _plt()
@@ -119,7 +121,7 @@ def plot_rho(results, report, outdir, paths, what):
 
 
 def plot_tau(results, report, outdir, paths):
-    fx = [r for r in _by_kind(results, "fixed_stress") if "S_counts" in r["realisations"]]
+    fx = _by_kind(results, "fixed_stress", "S_counts")
     if not fx:
         return
     plt = _plt()
@@ -154,7 +156,7 @@ def plot_tau(results, report, outdir, paths):
 
 
 def plot_px(results, report, outdir, paths):
-    fx = [r for r in _by_kind(results, "fixed_stress") if "px_counts" in r["realisations"]]
+    fx = _by_kind(results, "fixed_stress", "px_counts")
     if not fx:
         return
     plt = _plt()

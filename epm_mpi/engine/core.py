@@ -65,6 +65,12 @@ REASONS = {REST: "at rest past the strain target", HARD: "strain target reached"
 B_S, B_T, B_SIGMA0, B_DRIVE, B_EVENTS, B_GAMMA0, B_TIME0 = range(7)
 N_B = 7
 
+# Numba maps a negative signed index i to i + size, element by element. For an index it cannot
+# prove non-negative (a row offset plus k) that select turned the contiguous propagator loads of
+# every row into gathers: 2.5x slower at 2D L = 128 float64, 4x in float32. An unsigned index
+# has no wraparound, so every row loop indexes with _u(offset + k).
+_u = np.uint64
+
 _opts = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
 # Reassociation only: it lets the float32 threshold count vectorise; no contraction (FMA) and no
 # finite-math assumptions, so every stress update is rounded exactly as without it.
@@ -205,7 +211,7 @@ def propagator_bounds(Gd, n2, rowb):
         hi = -np.inf
         lo = np.inf
         for k in range(n2):
-            v = Gd[o + k]
+            v = Gd[_u(o + k)]
             hi = max(hi, v)
             lo = min(lo, v)
         rowb[1, d] = hi
@@ -244,30 +250,30 @@ def _rebuild(s, unst, tree, rowc, rowb, thr, conv, add, w, cidx, cval):
         zmin = _bits_top(s)
         if add:
             for k in range(n2):
-                v = s[o + k] + conv[o + k]
-                s[o + k] = v
+                v = s[_u(o + k)] + conv[_u(o + k)]
+                s[_u(o + k)] = v
                 zmin = min(zmin, _bits(tn - v))
         else:
             for k in range(n2):
-                zmin = min(zmin, _bits(tn - s[o + k]))
+                zmin = min(zmin, _bits(tn - s[_u(o + k)]))
         rowb[0, row] = _row_bound(zmin, tn, u2)
         c = 0
         if zmin > 0:
             for k in range(n2):
-                unst[o + k] = 0
-                tree[o + k + 1] = 0
+                unst[_u(o + k)] = 0
+                tree[_u(o + k + 1)] = 0
             if rowb[0, row] >= wn:
                 for k in range(n2):
-                    if s[o + k] >= wn and m < cap:
+                    if s[_u(o + k)] >= wn and m < cap:
                         cidx[m] = o + k
-                        cval[m] = s[o + k]
+                        cval[m] = s[_u(o + k)]
                         m += 1
         else:
             for k in range(n2):
-                v = s[o + k]
+                v = s[_u(o + k)]
                 f = 1 if v >= tn else 0
-                unst[o + k] = f
-                tree[o + k + 1] = f
+                unst[_u(o + k)] = f
+                tree[_u(o + k + 1)] = f
                 c += f
                 if f == 0 and v >= wn and m < cap:
                     cidx[m] = o + k
@@ -315,13 +321,13 @@ def apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, thr, nuns
             b = B + u2 * (abs(B) + m)
             if b < tn and rowc[0, row] == 0:
                 for k in range(n2):
-                    s[o + k] += a * Gd[g + k]
+                    s[_u(o + k)] += a * Gd[_u(g + k)]
                 rowb[0, row] = b
                 continue
             zmin = _bits_top(s)
             for k in range(n2):
-                new = s[o + k] + a * Gd[g + k]
-                s[o + k] = new
+                new = s[_u(o + k)] + a * Gd[_u(g + k)]
+                s[_u(o + k)] = new
                 zmin = min(zmin, _bits(tn - new))
             rowb[0, row] = _row_bound(zmin, tn, u2)
             if zmin > 0 and rowc[0, row] == 0:
@@ -330,13 +336,13 @@ def apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, thr, nuns
             # comparison with the flags skips them before the branchy update
             mm = _count_zero(s)
             for k in range(n2):
-                mm += _count_one(s, (s[o + k] >= tn) != (unst[o + k] != 0))
+                mm += _count_one(s, (s[_u(o + k)] >= tn) != (unst[_u(o + k)] != 0))
             if mm == 0:
                 continue
             for k in range(n2):
-                now = 1 if s[o + k] >= tn else 0
-                if now != unst[o + k]:
-                    unst[o + k] = now
+                now = 1 if s[_u(o + k)] >= tn else 0
+                if now != unst[_u(o + k)]:
+                    unst[_u(o + k)] = now
                     if now:
                         fenwick_add(tree, o + k, 1)
                         rowc[0, row] += 1
@@ -383,7 +389,7 @@ def weakest_stable(s, unst, rowc, rowb, sc):
             o = row * n2
             c = _count_zero(s)
             for k in range(n2):
-                c += _count_one(s, s[o + k] >= w)
+                c += _count_one(s, s[_u(o + k)] >= w)
             rowc[1, row] = np.int32(c)
             if c > rowc[0, row]:  # a stable candidate (unstable sites are above w too)
                 ncand += 1
@@ -399,11 +405,11 @@ def weakest_stable(s, unst, rowc, rowb, sc):
             o = row * n2
             mx = -np.inf
             for k in range(n2):
-                j = o + k
+                j = _u(o + k)
                 mx = max(mx, s[j])
                 if unst[j] == 0 and s[j] > bv:
                     bv = s[j]
-                    best = j
+                    best = o + k
             rowb[0, row] = mx
     if ncand > 4:
         sc[DELTA] = max(sc[DELTA] * 0.5, 1e-13)
@@ -520,7 +526,7 @@ def _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target):
             if rowb[0, row] >= w:
                 o = row * n2
                 for k2 in range(n2):
-                    m += np.int32(s[o + k2] >= w)
+                    m += np.int32(s[_u(o + k2)] >= w)
         m -= ic[NUNST]
         if m >= k or delta > 8.0:
             break
@@ -530,9 +536,11 @@ def _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target):
     m = 0
     for row in range(nrows):
         if rowb[0, row] >= w:
-            for j in range(row * n2, (row + 1) * n2):
+            o = row * n2
+            for k2 in range(n2):
+                j = _u(o + k2)
                 if unst[j] == 0 and s[j] >= w:
-                    cidx[m] = j
+                    cidx[m] = o + k2
                     cval[m] = s[j]
                     m += 1
     if m > 0:
@@ -637,9 +645,9 @@ def kicks_needed(s, Gd, n0, n1, n2, site, A, thr):
             g = _source_row(j0, j1, i0, i1, n0, n1) * 2 * n2 + n2 - i2
             o = (j0 * n1 + j1) * n2
             for k in range(n2):
-                G = Gd[g + k]
+                G = Gd[_u(g + k)]
                 if G > 0:
-                    v = (thr - s[o + k]) / (A * G)
+                    v = (thr - s[_u(o + k)]) / (A * G)
                     if v < best:
                         best = v
     if not best < 9.0e15:
@@ -821,4 +829,4 @@ def bare_loop(s, Gd, n0, n1, n2, sites, amp):
                 g = _source_row(j0, j1, i0, i1, n0, n1) * 2 * n2 + n2 - i2
                 o = (j0 * n1 + j1) * n2
                 for k in range(n2):
-                    s[o + k] += a * Gd[g + k]
+                    s[_u(o + k)] += a * Gd[_u(g + k)]

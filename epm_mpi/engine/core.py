@@ -104,6 +104,38 @@ def fenwick_select(tree, k):
     return pos
 
 
+@nb.njit(**_opts)
+def unstable_sites(unst, rowc, out):
+    """The unstable sites in site order (fenwick_select(tree, k) for k = 0, 1, ...) into out; returns their number.
+
+    A flowing state holds hundreds of them: one select per site walks the
+    tree from its root (about 17 dependent loads at N = 65536), while this
+    skips empty rows by their count and empty runs of 8 flags by one word.
+    """
+    nrows = rowc.shape[1]
+    n2 = unst.size // nrows
+    n = 0
+    words = n2 % 8 == 0
+    w8 = unst.view(np.uint64) if words else np.zeros(0, np.uint64)
+    for row in range(nrows):
+        if rowc[0, row] == 0:
+            continue
+        o = row * n2
+        if words:
+            for q in range(o // 8, (o + n2) // 8):
+                if w8[_u(q)] != 0:
+                    for b in range(8 * q, 8 * q + 8):
+                        if unst[_u(b)]:
+                            out[n] = b
+                            n += 1
+        else:
+            for k in range(n2):
+                if unst[_u(o + k)]:
+                    out[n] = o + k
+                    n += 1
+    return n
+
+
 @nb.njit(inline="always")
 def _coords(site, n1, n2):
     i0 = site // (n1 * n2)
@@ -228,7 +260,7 @@ def rebuild_unstable(s, unst, tree, rowc, rowb, thr, conv, add):
     return _rebuild(s, unst, tree, rowc, rowb, thr, conv, add, np.inf, none, s[:0])[0]
 
 
-@nb.njit(**_opts)
+@nb.njit(**_opts_reassoc)
 def _rebuild(s, unst, tree, rowc, rowb, thr, conv, add, w, cidx, cval):
     """rebuild_unstable that also gathers the stable sites with s >= w into cidx/cval; returns (nunst, gathered).
 
@@ -262,30 +294,45 @@ def _rebuild(s, unst, tree, rowc, rowb, thr, conv, add, w, cidx, cval):
             for k in range(n2):
                 unst[_u(o + k)] = 0
                 tree[_u(o + k + 1)] = 0
-            if rowb[0, row] >= wn:
-                for k in range(n2):
-                    if s[_u(o + k)] >= wn and m < cap:
-                        cidx[m] = o + k
-                        cval[m] = s[_u(o + k)]
-                        m += 1
         else:
+            # branch-free, so that it vectorises: nearly every row of a flowing state holds unstable sites
             for k in range(n2):
-                v = s[_u(o + k)]
-                f = 1 if v >= tn else 0
+                f = np.int32(s[_u(o + k)] >= tn)
                 unst[_u(o + k)] = f
                 tree[_u(o + k + 1)] = f
                 c += f
-                if f == 0 and v >= wn and m < cap:
-                    cidx[m] = o + k
-                    cval[m] = v
-                    m += 1
+        if rowb[0, row] >= wn and m < cap:
+            # a vectorised count of the stable sites at or above w finds the few rows to gather from
+            q = _count_zero(s)
+            for k in range(n2):
+                v = s[_u(o + k)]
+                q += _count_one(s, (v >= wn) & (v < tn))
+            if q > 0:
+                for k in range(n2):
+                    v = s[_u(o + k)]
+                    if v >= wn and v < tn and m < cap:
+                        cidx[m] = o + k
+                        cval[m] = v
+                        m += 1
         rowc[0, row] = c
         n += c
     mt = tree.size - 1
-    for i in range(1, mt + 1):
-        p = i + (i & (-i))
-        if p <= mt:
-            tree[p] += tree[i]
+    if n * 32 < mt:
+        # sparse (a flowing state): tree[j + 1] holds site j's flag already, so each unstable
+        # site is added to the nodes above it only; cheaper than the O(N) pass's dependent chain
+        cells = cidx[m:] if cidx.size - m >= n else np.empty(n, np.int64)
+        unstable_sites(unst, rowc, cells)
+        for q in range(n):
+            i = cells[q] + 1
+            i += i & (-i)
+            while i <= mt:
+                tree[i] += 1
+                i += i & (-i)
+    else:
+        for i in range(1, mt + 1):
+            p = i + (i & (-i))
+            if p <= mt:
+                tree[p] += tree[i]
     return n, m
 
 
@@ -666,14 +713,14 @@ REASONS[FFT_STEP] = "a time step is waiting for its FFT batch update"
 
 
 @nb.njit(**_opts)
-def _select_yields(s, tree, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre):
+def _select_yields(s, unst, rowc, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre):
     """Draw the yields of one step; ``ycentre`` is the noise centre of each (annealed meanfield)."""
-    n = ic[NUNST]
+    n = unstable_sites(unst, rowc, ysite)
     N = s.size
     ny = 0
     thr = sc[THR]
     for k in range(n):
-        j = fenwick_select(tree, k)
+        j = ysite[k]  # ny <= k: the yields are compacted into the same buffer, in site order
         if rng.random() < dt:
             e = eps * (2.0 * rng.random() - 1.0)
             ysite[ny] = j
@@ -713,7 +760,7 @@ def _account_yields(s, gpl, sc, ysite, ydg, ny, annealed):
 def _time_step(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
                dt, fft_threshold, ysite, ydg, ycentre):
     """One time step; returns True (nothing applied yet) when it is left to the FFT batch."""
-    ny = _select_yields(s, tree, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre)
+    ny = _select_yields(s, unst, rowc, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre)
     sc[INT_SIGMA_DT] += _sigma(sc) * dt
     if ny >= fft_threshold:
         ic[NY] = ny

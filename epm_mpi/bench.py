@@ -1,8 +1,8 @@
 """Benchmarks: every fast path with its measured cost, and what it changes.
 
-    python -m epm_mpi bench [--engine] [--flow] [--tradeoff] [--ensemble] [options]
+    python -m epm_mpi bench [--engine] [--fft] [--tradeoff] [--ensemble] [options]
 
-(no section flag: --engine --flow). Every table starts with the machine it ran
+(no section flag: --engine --fft). Every table starts with the machine it ran
 on. Absolute rates on shared machines drift by up to 2x between runs, so the
 engine section also times, side by side in the same run, a bare loop that only
 adds the shifted propagator to the stress field: the engine/bare ratio is the
@@ -10,7 +10,7 @@ figure to compare. Nothing here is asserted by a test.
 
 * --engine   exact engine, extremal dynamics in the stationary state: events/s
              and site updates/s (events x N), 2D L = 64..256, 3D L = 16..64.
-* --flow     flowing fixed-rate scene: wall time per unit strain of the exact
+* --fft      flowing fixed-rate scene: wall time per unit strain of the exact
              engine, of time-stepped direct updates, FFT batches, and auto.
 * --tradeoff the speed/accuracy table: each fast path against the exact
              float64 reference on the same scenes, deviations with errors.
@@ -82,7 +82,8 @@ def bench(d: int, L: int, precision: str, repeats: int, events: int | None, warm
             "bare_updates_per_s": bv * N, "ratio": ratio}
 
 
-def bench_flow(L: int, d: int, fraction: float, dts: list, strain: float, repeats: int) -> list:
+def bench_flow(L: int, d: int, fraction: float, dts: list, strain: float, repeats: int,
+               precision: str = "float64") -> list:
     """Wall time per unit strain in a flowing fixed-rate scene: exact vs time-stepped paths at each dt."""
     rows = []
     variants = [("exact", ["engine.dynamics=exact"])]
@@ -94,7 +95,8 @@ def bench_flow(L: int, d: int, fraction: float, dts: list, strain: float, repeat
     for name, extra in variants:
         sc = scene_from_dict({}, [f"lattice.d={d}", f"lattice.L={L}", "protocol.kind=fixed_rate",
                                   f"protocol.fraction={fraction}", "run.warmup_strain=0.2",
-                                  f"run.strain={strain}", "observables.record=flow"] + extra)
+                                  f"run.strain={strain}", "observables.record=flow",
+                                  f"engine.precision={precision}"] + extra)
         times = []
         for rep in range(repeats):
             r = Realisation(sc, rep)
@@ -189,13 +191,14 @@ def section_engine(a):
 
 
 def section_flow(a):
-    for item in filter(None, a.flow.split(",")):
+    for item, prec in ((i, p) for i in filter(None, a.flow.split(",")) for p in a.fft_precision.split(",")):
         d, L = map(int, item.split(":"))
         print(f"\n## flowing fixed-rate scene, d={d}, L={L}, {a.flow_fraction:.0%} of sites held unstable, "
-              f"float64; median of {a.repeats} realisations, {a.flow_strain} strain each")
+              f"{prec} (every path); median of {a.repeats} realisations, {a.flow_strain} strain each")
         print("| path | wall s per unit strain | speed-up vs exact | FFT threshold (yields/step) |")
         print("|---|---|---|---|")
-        rows = bench_flow(L, d, a.flow_fraction, [float(x) for x in a.dt.split(",")], a.flow_strain, a.repeats)
+        rows = bench_flow(L, d, a.flow_fraction, [float(x) for x in a.dt.split(",")], a.flow_strain, a.repeats,
+                          prec)
         t_exact = rows[0][1]
         for name, t, thr in rows:
             print(f"| {name} | {t:.3g} | {t_exact / t:.1f}x | {thr if thr is not None else '-'} |", flush=True)
@@ -264,6 +267,7 @@ def parser() -> argparse.ArgumentParser:
     f.add_argument("--flow-fraction", type=float, default=0.01)
     f.add_argument("--flow-strain", type=float, default=0.05)
     f.add_argument("--dt", default="0.1,0.2,0.5", help="time steps dt,...")
+    f.add_argument("--fft-precision", default="float64", help="float64,float32: one table each")
     t = ap.add_argument_group("--tradeoff")
     t.add_argument("--tradeoff-L", type=int, default=64)
     t.add_argument("--realisations", type=int, default=8)

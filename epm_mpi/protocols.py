@@ -91,7 +91,7 @@ class Realisation:
         if self.dynamics != "exact":
             K = kernels.meanfield_noise(d, L, scene.model.meanfield_std, scene.run.seed) if self.annealed \
                 else kernels.scene_propagator(scene)
-            self.conv = fft.Convolver(K, scene.engine.threads, scene.engine.fft_planning)
+            self.conv = fft.Convolver(K, scene.engine.threads, scene.engine.fft_planning, scene.engine.precision)
             self.fft_threshold = self._fft_threshold()
         self.cmask = kernels.conserved_modes(d, L, scene.model.kernel, scene.model.discretisation)
         self.trace = np.zeros(trace, np.int64)

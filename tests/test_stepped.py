@@ -16,9 +16,12 @@ def scene(*over):
 
 
 @pytest.mark.parametrize("over", [("lattice.L=16",), ("lattice.d=3", "lattice.L=8"),
-                                  ("lattice.L=16", "model.kernel=meanfield")])
+                                  ("lattice.L=16", "model.kernel=meanfield"),
+                                  ("lattice.L=16", "engine.precision=float32"),
+                                  ("lattice.d=3", "lattice.L=8", "engine.precision=float32")])
 def test_fft_batch_equals_sum_of_direct_updates(over):
     sc = scene(*over, "engine.dynamics=stepped")
+    f32 = sc.engine.precision == "float32"
     r = Realisation(sc, 0)
     N = sc.N
     rng = np.random.default_rng(5)
@@ -40,7 +43,9 @@ def test_fft_batch_equals_sum_of_direct_updates(over):
     b.ysite[:], b.ydg[:], b.ycentre[:] = r.ysite, r.ydg, r.ycentre
     b.ic[core.NY] = ny
     b._fft_step(0.1)
-    np.testing.assert_allclose(b.s, a.s, rtol=0, atol=1e-12)
+    # float32 (single-precision transforms): 40 direct updates round 40 times at 6e-8 of |s| <~ 1
+    np.testing.assert_allclose(b.s, a.s, rtol=0, atol=1e-5 if f32 else 1e-12)
+    assert b.conv.p.real.dtype == (np.float32 if f32 else np.float64)  # single-precision transforms for float32
     np.testing.assert_array_equal(b.unst, a.unst)
     np.testing.assert_array_equal(b.rowc[0], a.rowc[0])
     assert b.ic[core.NUNST] == a.ic[core.NUNST] == a.unst.sum()

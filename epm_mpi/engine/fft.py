@@ -1,7 +1,7 @@
 """FFT batch updates: all yields of a time step applied as one convolution.
 
-Plans are made once per (shape, threads, planner effort) per process with planned pyfftw real
-transforms and shared by every realisation; FFTW wisdom is kept in
+Plans are made once per (shape, threads, planner effort, precision) per process with planned pyfftw
+real transforms (single precision for a float32 state) and shared by every realisation; FFTW wisdom is kept in
 ``$EPM_MPI_CACHE`` (default ``~/.cache/epm_mpi``) so later runs skip the
 measuring.
 """
@@ -46,22 +46,23 @@ def _save_wisdom() -> None:
 
 
 class _Plans:
-    def __init__(self, shape: tuple, threads: int, planning: str):
+    def __init__(self, shape: tuple, threads: int, planning: str, precision: str):
         _load_wisdom()
         axes = tuple(range(len(shape)))
         effort = "FFTW_" + planning.upper()
-        self.real = pyfftw.empty_aligned(shape, dtype="float64")
+        self.real = pyfftw.empty_aligned(shape, dtype=precision)
         self.fwd = pyfftw.builders.rfftn(self.real, axes=axes, threads=threads, planner_effort=effort,
                                          avoid_copy=True)
-        self.spec = pyfftw.empty_aligned(self.fwd.output_shape, dtype="complex128")
+        self.spec = pyfftw.empty_aligned(self.fwd.output_shape,
+                                         dtype="complex64" if precision == "float32" else "complex128")
         self.inv = pyfftw.builders.irfftn(self.spec, s=shape, axes=axes, threads=threads,
                                           planner_effort=effort, avoid_copy=True)
         self.n = int(np.prod(shape))
         _save_wisdom()
 
 
-def plans(shape: tuple, threads: int = 1, planning: str = "measure") -> _Plans:
-    key = (tuple(shape), int(threads), planning)
+def plans(shape: tuple, threads: int = 1, planning: str = "measure", precision: str = "float64") -> _Plans:
+    key = (tuple(shape), int(threads), planning, precision)
     if key not in _PLANS:
         _PLANS[key] = _Plans(*key)
     return _PLANS[key]
@@ -77,16 +78,23 @@ class Convolver:
     copy or clearing pass: the input stays zero between calls.
     """
 
-    def __init__(self, K: np.ndarray, threads: int = 1, planning: str = "measure"):
+    def __init__(self, K: np.ndarray, threads: int = 1, planning: str = "measure", precision: str = "float64"):
         self.shape = K.shape
-        self.p = plans(K.shape, threads, planning)
-        self.p.real[...] = K
-        self.p.fwd.execute()
+        self.p = plans(K.shape, threads, planning, precision)
         # the 1/N of the inverse transform is folded into the kernel: the raw execute() skips a pass
-        Khat = self.p.fwd.output_array / self.p.n
-        self.p.real[...] = 0.0
+        if precision == "float64":
+            self.p.real[...] = K
+            self.p.fwd.execute()
+            Khat = self.p.fwd.output_array / self.p.n
+            self.p.real[...] = 0.0
+        else:
+            # single-precision transforms for a float32 state (its own rounding is no finer); the kernel's
+            # transform is taken in double precision and rounded once
+            Khat = np.fft.rfftn(np.asarray(K, np.float64)) / self.p.n
+            self.p.real[...] = 0.0  # the input stays zero between calls (pyfftw's arrays start uninitialised)
         scale = np.abs(Khat).max()
-        self.Khat = Khat.real.copy() if np.abs(Khat.imag).max() <= 1e-13 * scale else Khat
+        Khat = Khat.real.copy() if np.abs(Khat.imag).max() <= 1e-13 * scale else Khat
+        self.Khat = Khat.astype(self.p.spec.real.dtype if np.isrealobj(Khat) else self.p.spec.dtype)
         self._flat = self.p.real.reshape(-1)
 
     def __call__(self, field: np.ndarray) -> np.ndarray:

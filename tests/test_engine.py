@@ -256,3 +256,26 @@ def test_row_bounds_hold_and_skipping_rows_changes_nothing(over):
     np.testing.assert_array_equal(fast.s, full.s)
     np.testing.assert_array_equal(fast.gpl, full.gpl)
     assert fast.ic[core.EVENTS] == full.ic[core.EVENTS] >= 6000
+
+
+@pytest.mark.parametrize("L", [16, 12])  # rows of 16 flags are scanned by words, rows of 12 by bytes
+@pytest.mark.parametrize("fraction", [0.005, 0.02, 0.3])  # sparse and dense Fenwick builds
+def test_rebuild_gives_the_fenwick_tree_and_site_order_of_single_adds(L, fraction):
+    """The rebuild pass's tree (sparse or O(N) build) equals one built by single adds; the scan lists sites in order."""
+    N = L * L
+    rng = np.random.default_rng(int(fraction * 1000) + L)
+    s = rng.random(N)
+    thr = float(np.quantile(s, 1 - fraction))
+    unst, tree, rowc = np.zeros(N, np.uint8), np.zeros(N + 1, np.int32), np.zeros((2, L), np.int32)
+    rowb = np.zeros((3, L))
+    n = core.rebuild_unstable(s, unst, tree, rowc, rowb, thr, s, False)
+    sites = np.flatnonzero(s >= thr)
+    assert n == sites.size > 0 and np.array_equal(np.flatnonzero(unst), sites)
+    ref = np.zeros(N + 1, np.int32)
+    for j in sites:
+        core.fenwick_add(ref, j, 1)
+    np.testing.assert_array_equal(tree, ref)
+    out = np.zeros(N, np.int64)
+    assert core.unstable_sites(unst, rowc, out) == n
+    np.testing.assert_array_equal(out[:n], sites)
+    np.testing.assert_array_equal(out[:n], [core.fenwick_select(tree, k) for k in range(n)])

@@ -110,29 +110,30 @@ def unstable_sites(unst, rowc, out):
 
     A flowing state holds hundreds of them: one select per site walks the
     tree from its root (about 17 dependent loads at N = 65536), while this
-    skips empty rows by their count and empty runs of 8 flags by one word.
+    skips empty rows by their count and empty runs of 8 flags by one
+    branch-free OR. (No array is made here: a view would make every caller
+    pay numba's reference counting, even where the call is not taken.)
     """
     nrows = rowc.shape[1]
     n2 = unst.size // nrows
+    n8 = n2 - n2 % 8
     n = 0
-    words = n2 % 8 == 0
-    w8 = unst.view(np.uint64) if words else np.zeros(0, np.uint64)
     for row in range(nrows):
         if rowc[0, row] == 0:
             continue
         o = row * n2
-        if words:
-            for q in range(o // 8, (o + n2) // 8):
-                if w8[_u(q)] != 0:
-                    for b in range(8 * q, 8 * q + 8):
-                        if unst[_u(b)]:
-                            out[n] = b
-                            n += 1
-        else:
-            for k in range(n2):
-                if unst[_u(o + k)]:
-                    out[n] = o + k
-                    n += 1
+        for q in range(o, o + n8, 8):
+            b = _u(q)
+            if (unst[b] | unst[b + 1] | unst[b + 2] | unst[b + 3] | unst[b + 4] | unst[b + 5] | unst[b + 6]
+                    | unst[b + 7]) != 0:
+                for k in range(q, q + 8):
+                    if unst[_u(k)]:
+                        out[n] = k
+                        n += 1
+        for k in range(o + n8, o + n2):
+            if unst[_u(k)]:
+                out[n] = k
+                n += 1
     return n
 
 
@@ -713,14 +714,20 @@ REASONS[FFT_STEP] = "a time step is waiting for its FFT batch update"
 
 
 @nb.njit(**_opts)
-def _select_yields(s, unst, rowc, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre):
-    """Draw the yields of one step; ``ycentre`` is the noise centre of each (annealed meanfield)."""
-    n = unstable_sites(unst, rowc, ysite)
+def _select_yields(s, tree, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre):
+    """Draw the yields of one step; ``ycentre`` is the noise centre of each (annealed meanfield).
+
+    (A scan listing hundreds of unstable sites at once, as ``unstable_sites``
+    does, would be cheaper in a flowing state, but merely calling it from here,
+    even on a branch not taken, made every quasi-static step 2-3x slower:
+    ~50 -> ~140 ns at L = 32.)
+    """
+    n = ic[NUNST]
     N = s.size
     ny = 0
     thr = sc[THR]
     for k in range(n):
-        j = ysite[k]  # ny <= k: the yields are compacted into the same buffer, in site order
+        j = fenwick_select(tree, k)
         if rng.random() < dt:
             e = eps * (2.0 * rng.random() - 1.0)
             ysite[ny] = j
@@ -760,7 +767,7 @@ def _account_yields(s, gpl, sc, ysite, ydg, ny, annealed):
 def _time_step(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
                dt, fft_threshold, ysite, ydg, ycentre):
     """One time step; returns True (nothing applied yet) when it is left to the FFT batch."""
-    ny = _select_yields(s, unst, rowc, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre)
+    ny = _select_yields(s, tree, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre)
     sc[INT_SIGMA_DT] += _sigma(sc) * dt
     if ny >= fft_threshold:
         ic[NY] = ny

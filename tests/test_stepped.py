@@ -1,5 +1,6 @@
 """Time-stepped dynamics, FFT batch updates and float32 re-synchronisation (the fast paths)."""
 import math
+import signal
 
 import numpy as np
 import pytest
@@ -117,12 +118,23 @@ def test_fft_steps_respect_the_event_budget_of_a_chunk():
                "engine.dt=0.2", "run.warmup_strain=0", "run.strain=1e9")
     r = Realisation(sc, 0)
     per_step = 0.05 * sc.N * 0.2
-    while r.stage == "warmup":
-        r.advance()
-    for _ in range(5):
-        e0 = r.ic[core.EVENTS]
-        r.advance(max_events=300)
-        assert 300 <= r.ic[core.EVENTS] - e0 < 300 + 10 * per_step
+
+    def overrun(signum, frame):
+        # the FFT steps loop in Python between numba calls, so the alarm lands: a fail, not a hang
+        raise AssertionError("advance(max_events=300) did not return within 60 s: the chunk ignores its budget")
+
+    previous = signal.signal(signal.SIGALRM, overrun)
+    signal.alarm(60)
+    try:
+        while r.stage == "warmup":
+            r.advance()
+        for _ in range(5):
+            e0 = r.ic[core.EVENTS]
+            r.advance(max_events=300)
+            assert 300 <= r.ic[core.EVENTS] - e0 < 300 + 10 * per_step
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
 
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])

@@ -75,9 +75,14 @@ _opts = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
 # Reassociation only: it lets the float32 threshold count vectorise; no contraction (FMA) and no
 # finite-math assumptions, so every stress update is rounded exactly as without it.
 _opts_reassoc = dict(_opts, fastmath={"reassoc"})
+# Functions run per event that allocate nothing are compiled without numba's reference counting:
+# with it, a function passing arrays on to a call paid an atomic incref/decref of each at every
+# entry and exit, even when the call sat on a branch not taken (~60 ns per call measured here).
+_lean = dict(_opts, _nrt=False)
+_lean_reassoc = dict(_opts_reassoc, _nrt=False)
 
 
-@nb.njit(**_opts)
+@nb.njit(**_lean)
 def fenwick_add(tree, i, delta):
     i += 1
     n = tree.size - 1
@@ -86,7 +91,7 @@ def fenwick_add(tree, i, delta):
         i += i & (-i)
 
 
-@nb.njit(**_opts)
+@nb.njit(**_lean)
 def fenwick_select(tree, k):
     """Index of the (k+1)-th set site in site order (0 <= k < total)."""
     n = tree.size - 1
@@ -104,7 +109,7 @@ def fenwick_select(tree, k):
     return pos
 
 
-@nb.njit(**_opts)
+@nb.njit(**_lean)
 def unstable_sites(unst, rowc, out):
     """The unstable sites in site order (fenwick_select(tree, k) for k = 0, 1, ...) into out; returns their number.
 
@@ -337,7 +342,7 @@ def _rebuild(s, unst, tree, rowc, rowb, thr, conv, add, w, cidx, cval):
     return n, m
 
 
-@nb.njit(**_opts_reassoc)
+@nb.njit(**_lean_reassoc)
 def apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, thr, nunst):
     """s_j += amp * G(j - site) for every j, in one pass that also updates the unstable set.
 
@@ -402,7 +407,7 @@ def apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, thr, nuns
     return nunst
 
 
-@nb.njit(**_opts)
+@nb.njit(**_lean)
 def argmax_stable(s, unst):
     """Index of the largest stored stress among stable sites (-1 if none): a full scan."""
     best = -1
@@ -414,7 +419,7 @@ def argmax_stable(s, unst):
     return best
 
 
-@nb.njit(**_opts_reassoc)
+@nb.njit(**_lean_reassoc)
 def weakest_stable(s, unst, rowc, rowb, sc):
     """argmax_stable, searching only the rows with a site within sc[DELTA] of threshold.
 
@@ -464,7 +469,7 @@ def weakest_stable(s, unst, rowc, rowb, sc):
     return best
 
 
-@nb.njit(**_opts)
+@nb.njit(**_lean)
 def _mark_unstable(unst, tree, rowc, j, ic):
     if unst[j] == 0:
         unst[j] = 1
@@ -473,7 +478,7 @@ def _mark_unstable(unst, tree, rowc, j, ic):
         ic[NUNST] += 1
 
 
-@nb.njit(**_opts)
+@nb.njit(**_lean)
 def _annealed_self(s, sc, site, amp):
     """The deterministic part of the meanfield event: -amp at ``site``, +amp/(N-1) at every other site.
 
@@ -486,7 +491,7 @@ def _annealed_self(s, sc, site, amp):
     sc[SBASE] -= amp / (N - 1)
 
 
-@nb.njit(**_opts)
+@nb.njit(**_lean)
 def _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, amp, fixed_strain, annealed):
     """Apply the propagator of an event of amplitude ``amp`` at ``site`` (a yield or a kick).
 
@@ -504,7 +509,7 @@ def _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, a
     ic[NUNST] = apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, sc[THR], ic[NUNST])
 
 
-@nb.njit(**_opts)
+@nb.njit(**_lean)
 def _plastic_event(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed, trace):
     gpl[site] += dg
     _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed)
@@ -521,12 +526,12 @@ def _plastic_event(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, 
         ic[AV_EVENTS] += 1
 
 
-@nb.njit(**_opts)
+@nb.njit(**_lean)
 def _sigma(sc):
     return sc[SBASE] + 1.0 - sc[THR]
 
 
-@nb.njit(**_opts)
+@nb.njit(**_lean)
 def _start_avalanche(sc, ic, drive):
     ic[PHASE] = 1
     ic[AV_EVENTS] = 0
@@ -683,7 +688,7 @@ def _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, 
     return 0
 
 
-@nb.njit(**_opts)
+@nb.njit(**_lean)
 def kicks_needed(s, Gd, n0, n1, n2, site, A, thr):
     """Smallest n such that n kicks of amplitude A at ``site`` bring some site to threshold (-1: never)."""
     i0, i1, i2 = _coords(site, n1, n2)
@@ -713,21 +718,21 @@ FFT_STEP = 6
 REASONS[FFT_STEP] = "a time step is waiting for its FFT batch update"
 
 
-@nb.njit(**_opts)
-def _select_yields(s, tree, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre):
-    """Draw the yields of one step; ``ycentre`` is the noise centre of each (annealed meanfield).
-
-    (A scan listing hundreds of unstable sites at once, as ``unstable_sites``
-    does, would be cheaper in a flowing state, but merely calling it from here,
-    even on a branch not taken, made every quasi-static step 2-3x slower:
-    ~50 -> ~140 ns at L = 32.)
-    """
+@nb.njit(**_lean)
+def _select_yields(s, unst, tree, rowc, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre):
+    """Draw the yields of one step; ``ycentre`` is the noise centre of each (annealed meanfield)."""
     n = ic[NUNST]
     N = s.size
     ny = 0
     thr = sc[THR]
+    # hundreds of unstable sites (flowing): one scan of the row counts and flag words lists them;
+    # the few of a quasi-static avalanche: a select each (one step per tree level) is cheaper
+    scan = n * 16 >= rowc.shape[1] + N // 64
+    if scan:
+        unstable_sites(unst, rowc, ysite)
     for k in range(n):
-        j = fenwick_select(tree, k)
+        # ny <= k: the yields are compacted into the same buffer, in site order
+        j = ysite[k] if scan else fenwick_select(tree, k)
         if rng.random() < dt:
             e = eps * (2.0 * rng.random() - 1.0)
             ysite[ny] = j
@@ -737,7 +742,7 @@ def _select_yields(s, tree, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre)
     return ny
 
 
-@nb.njit(**_opts)
+@nb.njit(**_lean)
 def _step_bookkeeping(sc, ic, dt, ny, total):
     """Time and avalanche counters of a step whose ny yields (sum ``total``) are applied."""
     if ic[PHASE] == 1 and ny > 0:
@@ -750,7 +755,7 @@ def _step_bookkeeping(sc, ic, dt, ny, total):
     ic[EVENTS] += ny
 
 
-@nb.njit(**_opts)
+@nb.njit(**_lean)
 def _account_yields(s, gpl, sc, ysite, ydg, ny, annealed):
     """Plastic strain of a step's yields (and the meanfield self terms); returns their sum of dgamma."""
     total = 0.0
@@ -763,11 +768,11 @@ def _account_yields(s, gpl, sc, ysite, ydg, ny, annealed):
     return total
 
 
-@nb.njit(**_opts)
+@nb.njit(**_lean)
 def _time_step(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
                dt, fft_threshold, ysite, ydg, ycentre):
     """One time step; returns True (nothing applied yet) when it is left to the FFT batch."""
-    ny = _select_yields(s, tree, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre)
+    ny = _select_yields(s, unst, tree, rowc, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre)
     sc[INT_SIGMA_DT] += _sigma(sc) * dt
     if ny >= fft_threshold:
         ic[NY] = ny

@@ -154,8 +154,8 @@ def _coords(site, n1, n2):
 def _source_row(j0, j1, i0, i1, n0, n1):
     """Row of the propagator (index r0*n1 + r1) that target row (j0, j1) takes from a source in row (i0, i1).
 
-    In the doubled layout that row's slice for a source at column i2 starts at
-    d*2*n2 + n2 - i2: one contiguous run per target row. Walking (j0, j1) in
+    In the doubled layout that row's run for a source at column i2 starts at
+    ``_row_slice(d, n2, i2)``: one contiguous run per target row. Walking (j0, j1) in
     nested loops keeps an integer division per row out of the update.
     """
     r0 = j0 - i0
@@ -165,6 +165,12 @@ def _source_row(j0, j1, i0, i1, n0, n1):
     if r1 < 0:
         r1 += n1
     return r0 * n1 + r1
+
+
+@nb.njit(inline="always")
+def _row_slice(d, n2, i2):
+    """Start, in the doubled propagator, of propagator row d's run for a source at column i2."""
+    return d * 2 * n2 + n2 - i2
 
 
 def _per_dtype(f32, f64):
@@ -271,8 +277,10 @@ def _rebuild(s, unst, tree, rowc, rowb, thr, conv, add, w, cidx, cval):
     """rebuild_unstable that also gathers the stable sites with s >= w into cidx/cval; returns (nunst, gathered).
 
     Rows with no unstable site (the vectorised slack says so) are cleared
-    without a per-site branch and read again only if their slack reaches w;
-    the Fenwick tree is built in O(N) from the flags.
+    without a per-site branch, and only rows whose vectorised count finds a
+    stable site at or above w are gathered from. The Fenwick tree is built
+    from the flags: in O(N), or, when the unstable sites are sparse, by adding
+    each one to the nodes above its own.
     """
     nrows = rowc.shape[1]
     n2 = s.size // nrows
@@ -330,10 +338,7 @@ def _rebuild(s, unst, tree, rowc, rowb, thr, conv, add, w, cidx, cval):
         unstable_sites(unst, rowc, cells)
         for q in range(n):
             i = cells[q] + 1
-            i += i & (-i)
-            while i <= mt:
-                tree[i] += 1
-                i += i & (-i)
+            fenwick_add(tree, i + (i & (-i)) - 1, 1)  # from the node above site j's own
     else:
         for i in range(1, mt + 1):
             p = i + (i & (-i))
@@ -365,7 +370,7 @@ def apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, thr, nuns
         for j1 in range(n1):
             d = _source_row(j0, j1, i0, i1, n0, n1)
             row = j0 * n1 + j1
-            g = d * 2 * n2 + n2 - i2
+            g = _row_slice(d, n2, i2)
             o = row * n2
             # s_new = fl(s + fl(a G)) <= fl(B) <= B + u|B| + u|a G|, B = bound + largest kick (rounding is
             # monotone); amp < 0 (never a yield) takes the looser |amp| max|G|
@@ -695,7 +700,7 @@ def kicks_needed(s, Gd, n0, n1, n2, site, A, thr):
     best = np.inf
     for j0 in range(n0):
         for j1 in range(n1):
-            g = _source_row(j0, j1, i0, i1, n0, n1) * 2 * n2 + n2 - i2
+            g = _row_slice(_source_row(j0, j1, i0, i1, n0, n1), n2, i2)
             o = (j0 * n1 + j1) * n2
             for k in range(n2):
                 G = Gd[_u(g + k)]
@@ -885,7 +890,7 @@ def bare_loop(s, Gd, n0, n1, n2, sites, amp):
         i0, i1, i2 = _coords(site, n1, n2)
         for j0 in range(n0):
             for j1 in range(n1):
-                g = _source_row(j0, j1, i0, i1, n0, n1) * 2 * n2 + n2 - i2
+                g = _row_slice(_source_row(j0, j1, i0, i1, n0, n1), n2, i2)
                 o = (j0 * n1 + j1) * n2
                 for k in range(n2):
                     s[_u(o + k)] += a * Gd[_u(g + k)]

@@ -1,9 +1,9 @@
 """FFT batch updates: all yields of a time step applied as one convolution.
 
-Plans are made once per (shape, threads, planner effort, precision) per process with planned pyfftw
-real transforms (single precision for a float32 state) and shared by every realisation; FFTW wisdom is kept in
-``$EPM_MPI_CACHE`` (default ``~/.cache/epm_mpi``) so later runs skip the
-measuring.
+Plans are made once per (shape, threads, planner effort, precision) per process
+with planned pyfftw real transforms (single precision for a float32 state) and
+shared by every realisation; FFTW wisdom is kept in ``$EPM_MPI_CACHE`` (default
+``~/.cache/epm_mpi``) so later runs skip the measuring.
 """
 from __future__ import annotations
 
@@ -81,17 +81,10 @@ class Convolver:
     def __init__(self, K: np.ndarray, threads: int = 1, planning: str = "measure", precision: str = "float64"):
         self.shape = K.shape
         self.p = plans(K.shape, threads, planning, precision)
-        # the 1/N of the inverse transform is folded into the kernel: the raw execute() skips a pass
-        if precision == "float64":
-            self.p.real[...] = K
-            self.p.fwd.execute()
-            Khat = self.p.fwd.output_array / self.p.n
-            self.p.real[...] = 0.0
-        else:
-            # single-precision transforms for a float32 state (its own rounding is no finer); the kernel's
-            # transform is taken in double precision and rounded once
-            Khat = np.fft.rfftn(np.asarray(K, np.float64)) / self.p.n
-            self.p.real[...] = 0.0  # the input stays zero between calls (pyfftw's arrays start uninitialised)
+        # The kernel's transform is taken once in double precision (rounded once for a float32
+        # state's single-precision plans), with the 1/N of the inverse folded in: execute() skips a pass.
+        Khat = np.fft.rfftn(np.asarray(K, np.float64)) / self.p.n
+        self.p.real[...] = 0.0  # the input stays zero between calls (pyfftw's arrays start uninitialised)
         scale = np.abs(Khat).max()
         Khat = Khat.real.copy() if np.abs(Khat.imag).max() <= 1e-13 * scale else Khat
         self.Khat = Khat.astype(self.p.spec.real.dtype if np.isrealobj(Khat) else self.p.spec.dtype)

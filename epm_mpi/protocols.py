@@ -74,8 +74,7 @@ class Realisation:
         self.shape3 = (1, L, L) if d == 2 else (L, L, L)
         self.N = scene.N
         self.Gd = kernels.engine_propagator(scene).reshape(-1)
-        self.rowb = np.zeros((3, self.N // self.shape3[2]))
-        core.propagator_bounds(self.Gd, self.shape3[2], self.rowb)
+        self.rowc, self.rowb = core.row_arrays(self.Gd, self.N, self.shape3[2])
         self.dtype = np.dtype(scene.engine.precision)
         self.kind = _KIND[scene.protocol.kind]
         self.fixed_strain = scene.protocol.kind in ("extremal", "fixed_rate")
@@ -99,8 +98,7 @@ class Realisation:
         if _state is None:
             self._fresh()
         else:
-            self._restore(_state)
-            self.rowb[0] = np.inf  # the row bounds are not stored: unknown until each row is next read
+            self._restore(_state)  # the row bounds are not stored: unknown (inf) until each row is next read
 
     # --- state ---
     def _fresh(self):
@@ -111,7 +109,6 @@ class Realisation:
         self.gpl = np.zeros(self.N)
         self.unst = np.zeros(self.N, np.uint8)
         self.tree = np.zeros(self.N + 1, np.int32)
-        self.rowc = np.zeros((2, self.N // self.shape3[2]), np.int32)
         self.sc = np.zeros(core.N_SC)
         self.ic = np.zeros(core.N_IC, np.int64)
         self.sc[core.THR] = 1.0
@@ -190,7 +187,8 @@ class Realisation:
         self.gpl = np.array(st["gpl"], dtype=np.float64)
         self.unst = np.array(st["unst"], dtype=np.uint8)
         self.tree = np.array(st["tree"], dtype=np.int32)
-        self.rowc = np.array(st["rowc"], dtype=np.int32)
+        rowc = np.asarray(st["rowc"])
+        self.rowc[: rowc.shape[0]] = rowc  # [2], deferred updates, is 0 in any state outside the engine
         self.sc = np.array(st["sc"], dtype=np.float64)
         self.ic = np.array(st["ic"], dtype=np.int64)
         self.cmodes = np.array(st["cmodes"], dtype=np.complex128)
@@ -245,9 +243,9 @@ class Realisation:
     def _fft_step(self, dt: float) -> None:
         ny = int(self.ic[core.NY])
         conv = self.conv.sources(core.scatter_sources, self.ycentre, self.ydg, ny)
-        core.finish_fft_step(self.s, self.gpl, self.unst, self.tree, self.rowc, self.rowb, self.sc, self.ic, conv,
-                             self.ysite, self.ydg, dt, self.kind, self.fixed_strain, self.annealed, self.n_target,
-                             self.top_window)
+        core.finish_fft_step(self.s, self.gpl, self.unst, self.tree, self.rowc, self.rowb, self.Gd, self.sc, self.ic,
+                             conv, self.ysite, self.ydg, dt, self.kind, self.fixed_strain, self.annealed,
+                             self.n_target, self.top_window)
 
     def _fft_threshold(self) -> int:
         e = self.scene.engine
@@ -259,8 +257,8 @@ class Realisation:
         s = np.zeros(self.N, self.dtype)
         unst = np.zeros(self.N, np.uint8)
         tree = np.zeros(self.N + 1, np.int32)
-        rowc = np.zeros((2, self.N // self.shape3[2]), np.int32)
-        rowb = self.rowb.copy()
+        rowc = np.zeros_like(self.rowc)
+        rowb = self.rowb[:3].copy()  # no room for deferred updates: every row is updated, as in a flowing state
         sc = np.zeros(core.N_SC)
         ic = np.zeros(core.N_IC, np.int64)
         sc[core.THR] = 1.0
@@ -271,8 +269,8 @@ class Realisation:
 
         def batch():
             conv = self.conv.sources(core.scatter_sources, centre, amp, 1)
-            core.finish_fft_step(s, np.zeros(self.N), unst, tree, rowc, rowb, sc, ic, conv, self.ysite, self.ydg, 0.0,
-                                 core.EXTREMAL, False, False, 0, self.top_window)
+            core.finish_fft_step(s, np.zeros(self.N), unst, tree, rowc, rowb, self.Gd, sc, ic, conv, self.ysite,
+                                 self.ydg, 0.0, core.EXTREMAL, False, False, 0, self.top_window)
 
         direct(), batch()  # compile and plan before timing
         return fft.measured_fft_threshold((self.shape3, self.dtype.str, e.threads, e.fft_planning), direct,

@@ -258,6 +258,50 @@ def test_row_bounds_hold_and_skipping_rows_changes_nothing(over):
     assert fast.ic[core.EVENTS] == full.ic[core.EVENTS] >= 6000
 
 
+DEFERRAL_CASES = [
+    ("lattice.L=32",),
+    ("lattice.L=32", "engine.precision=float32"),
+    ("lattice.d=3", "lattice.L=8"),
+    ("lattice.L=32", "protocol.kind=fixed_stress", "protocol.sigma=0.5"),
+    ("lattice.L=32", "protocol.kind=fixed_stress", "protocol.kick=weakest", "protocol.sigma=0.45"),
+    ("lattice.L=32", "protocol.kind=fixed_rate", "protocol.fraction=0.02"),
+    ("lattice.L=32", "protocol.kind=fixed_rate", "protocol.fraction=0.02", "engine.dynamics=auto",
+     "engine.dt=0.1", "engine.fft_threshold=8"),
+    ("lattice.L=32", "protocol.kind=fixed_rate", "protocol.fraction=0.005", "engine.dynamics=auto",
+     "engine.dt=0.1", "engine.fft_threshold=1000"),  # time-stepped, every step by direct updates
+    ("lattice.L=16", "model.kernel=meanfield"),
+]
+
+
+def _with_room(r, P):
+    """r with row arrays holding P deferred updates, its per-row counts and bounds kept."""
+    rowc, rowb = core.row_arrays(r.Gd, r.N, r.shape3[2], P)
+    rowc[:2], rowb[0] = r.rowc[:2], r.rowb[0]
+    r.rowc, r.rowb = rowc, rowb
+    return r
+
+
+@pytest.mark.parametrize("P", [1, 6, core.DEFERRED])  # one, an odd group then a full one, the default room
+@pytest.mark.parametrize("over", DEFERRAL_CASES, ids=lambda o: ",".join(o))
+def test_deferred_updates_change_nothing(over, P):
+    """Updates deferred and applied four per pass give bitwise the run that applies each at once, across a restart."""
+    sc = scene(*over, "run.warmup_strain=0", "run.strain=1e9", "observables.record=S")
+    ref, fast = _with_room(Realisation(sc, 5), 0), _with_room(Realisation(sc, 5), P)
+    deferred = 0
+    for k in range(6):
+        ref.advance(max_events=1500)
+        fast.advance(max_events=1500)
+        deferred += int(fast.rowb[4].any())  # amplitudes of applied deferred updates stay behind
+        assert not fast.rowc[2].any()  # nothing is left pending outside the engine
+        if k == 2:
+            fast = _with_room(Realisation.from_state(sc, 5, fast.get_state()), P)
+        np.testing.assert_array_equal(fast.s, ref.s)
+    np.testing.assert_array_equal(fast.gpl, ref.gpl)
+    np.testing.assert_array_equal(fast.unst, ref.unst)
+    assert fast.ic[core.EVENTS] == ref.ic[core.EVENTS] >= 3000
+    assert deferred > 0
+
+
 @pytest.mark.parametrize("L", [16, 12])  # rows of 16 flags are scanned by words, rows of 12 by bytes
 @pytest.mark.parametrize("fraction", [0.005, 0.02, 0.3])  # sparse and dense Fenwick builds
 def test_rebuild_gives_the_fenwick_tree_and_site_order_of_single_adds(L, fraction):
@@ -266,8 +310,8 @@ def test_rebuild_gives_the_fenwick_tree_and_site_order_of_single_adds(L, fractio
     rng = np.random.default_rng(int(fraction * 1000) + L)
     s = rng.random(N)
     thr = float(np.quantile(s, 1 - fraction))
-    unst, tree, rowc = np.zeros(N, np.uint8), np.zeros(N + 1, np.int32), np.zeros((2, L), np.int32)
-    rowb = np.zeros((3, L))
+    unst, tree = np.zeros(N, np.uint8), np.zeros(N + 1, np.int32)
+    rowc, rowb = core.row_arrays(np.zeros(2 * N), N, L)
     n = core.rebuild_unstable(s, unst, tree, rowc, rowb, thr, s, False)
     sites = np.flatnonzero(s >= thr)
     assert n == sites.size > 0 and np.array_equal(np.flatnonzero(unst), sites)

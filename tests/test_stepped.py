@@ -40,6 +40,7 @@ def test_fft_batch_equals_sum_of_direct_updates(over):
             a.sc[core.THR] += r.ydg[k] / N
         a.ic[core.NUNST] = core.apply_kernel(a.s, a.unst, a.tree, a.rowc, a.rowb, a.Gd, *a.shape3, r.ycentre[k],
                                              r.ydg[k], a.sc[core.THR], a.ic[core.NUNST])
+    core.flush_rows(a.s, a.Gd, a.rowb, a.rowc, a.sc[core.THR], -np.inf)  # updates the engine deferred
     # batch: one convolution
     b.ysite[:], b.ydg[:], b.ycentre[:] = r.ysite, r.ydg, r.ycentre
     b.ic[core.NY] = ny
@@ -171,8 +172,8 @@ def test_fixed_rate_top_up_loads_exactly_the_k_weakest(k):
     s = rng.uniform(-1, 1, N)
     unst = np.zeros(N, np.uint8)
     tree = np.zeros(N + 1, np.int32)
-    rowc = np.zeros((2, L), np.int32)
-    rowb = np.zeros((3, L))
+    Gd = np.zeros(2 * N)  # unused: nothing is deferred here
+    rowc, rowb = core.row_arrays(Gd, N, L)
     sc = np.zeros(core.N_SC)
     ic = np.zeros(core.N_IC, np.int64)
     sc[core.THR] = 0.95
@@ -180,7 +181,7 @@ def test_fixed_rate_top_up_loads_exactly_the_k_weakest(k):
     ic[core.NUNST] = core.rebuild_unstable(s, unst, tree, rowc, rowb, 0.95, s, False)
     n0 = ic[core.NUNST]
     stable = np.sort(s[s < 0.95])
-    core._top_up(s, unst, tree, rowc, rowb, sc, ic, n0 + k)
+    core._top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n0 + k)
     assert ic[core.NUNST] == n0 + k == unst.sum() == tree_total(tree)
     assert sc[core.THR] == stable[-k]  # every stress rose until the k-th weakest stable site reached threshold
     np.testing.assert_array_equal(unst.astype(bool), s >= stable[-k])

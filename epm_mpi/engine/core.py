@@ -16,12 +16,13 @@ State (all flat, site j = (j0*n1 + j1)*n2 + j2; 2D uses n0 = 1):
   over ``unst``: the k-th unstable site *in site order* is found in O(log N),
   so which site yields depends only on the random stream and the physics, not
   on a data-structure ordering (the numpy reference in tests relies on this).
-* ``rowc``   shape (2, rows): per row of the lattice, [0] the number of
+* ``rowc``   shape (3, rows): per row of the lattice, [0] the number of
   unstable sites, [1] scratch for the weakest-site search (the number of
-  sites within sc[DELTA] of threshold). A branchy full argmax per avalanche
-  cost as much as several update passes; a vectorised count per row and a
-  scan of the few rows with candidates cost a fraction of one.
-* ``rowb``   shape (3, rows), float64: [0] an upper bound on each row's
+  sites within sc[DELTA] of threshold), [2] the number of deferred updates
+  (below). A branchy full argmax per avalanche cost as much as several
+  update passes; a vectorised count per row and a scan of the few rows with
+  candidates cost a fraction of one.
+* ``rowb``   shape (3 + 2P, rows), float64: [0] an upper bound on each row's
   largest stored stress (grown by each update's largest kick, re-tightened
   whenever a row is read anyway); [1] and [2] the largest value and the
   largest magnitude of each propagator row. A row whose bound is
@@ -29,6 +30,16 @@ State (all flat, site j = (j0*n1 + j1)*n2 + j2; 2D uses n0 = 1):
   its bookkeeping. Derived data, never part of a checkpoint: a restored
   state starts from +inf (unknown), which the first update of each row
   tightens.
+  [3 + 2e] and [4 + 2e], e < rowc[2]: the deferred updates of the row (the
+  propagator offset and the amplitude of each). Such a row (no unstable
+  site, bound below threshold: most rows, most of the time) is not touched
+  by an update; its updates are applied later, in event order, four per
+  pass over the row (one load and store of the row for four updates instead
+  of one each), so every stress is rounded exactly as by single updates.
+  They are applied when the row is read (by an update whose bound reaches
+  threshold, or a search), when P are waiting, and for every row before
+  ``run_chunk`` returns: outside the engine no update is pending. A rowb of
+  3 rows (P = 0) defers nothing.
 * ``sc``/``ic`` float and integer scalars, indexed by the constants below.
 
 Random stream: only ``rng.random()`` is drawn, in a fixed order per step
@@ -247,6 +258,120 @@ def _row_bound(zmin, tn, u2):
     return (np.float64(tn) - z) + u2 * (z + abs(np.float64(tn)))
 
 
+# deferred updates a row holds at most (rowb[3:]): with the update that applies them, four full passes
+DEFERRED = 15
+
+
+def _group_pass(k, last):
+    """A pass applying k <= 4 updates (offset g, amplitude a), in order, to the row at o; with ``last`` it also
+    returns the row's min of bits(tn - s).
+
+    Each stress is loaded and stored once for the k updates, and rounded after
+    each as by k passes. k and last are constants of the compiled pass (its
+    branches fold away); it is compiled without reassociation, which would
+    let the k additions be regrouped, and kept a call of its own, so that the
+    flags of a caller are not applied to it.
+    """
+    @nb.njit(**_lean)
+    def run(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn):
+        b0, b1, b2, b3 = s.dtype.type(a0), s.dtype.type(a1), s.dtype.type(a2), s.dtype.type(a3)
+        zmin = _bits_top(s)
+        for q in range(n2):
+            v = s[_u(o + q)]
+            if k > 0:
+                v = v + b0 * Gd[_u(g0 + q)]
+            if k > 1:
+                v = v + b1 * Gd[_u(g1 + q)]
+            if k > 2:
+                v = v + b2 * Gd[_u(g2 + q)]
+            if k > 3:
+                v = v + b3 * Gd[_u(g3 + q)]
+            if k > 0:
+                s[_u(o + q)] = v
+            if last:
+                zmin = min(zmin, _bits(tn - v))
+        return zmin
+    return run
+
+
+_PASS = tuple(_group_pass(k, last) for last in (False, True) for k in range(5))
+_P0, _P1, _P2, _P3, _P4, _P0L, _P1L, _P2L, _P3L, _P4L = _PASS
+
+
+@nb.njit(**_lean)
+def _group(s, Gd, o, n2, k, g0, a0, g1, a1, g2, a2, g3, a3, tn, last):
+    """The pass of k updates (see _group_pass); the min of bits(tn - s) if ``last``."""
+    if last:
+        if k == 4:
+            return _P4L(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
+        if k == 3:
+            return _P3L(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
+        if k == 2:
+            return _P2L(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
+        if k == 1:
+            return _P1L(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
+        return _P0L(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
+    if k == 4:
+        return _P4(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
+    if k == 3:
+        return _P3(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
+    if k == 2:
+        return _P2(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
+    return _P1(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
+
+
+@nb.njit(inline="always")
+def _update(rowb, row, i, c, g, amp):
+    """The i-th update of a row: deferred (i < c) or the current one (g, amp)."""
+    if i < c:
+        return np.int64(rowb[3 + 2 * i, row]), rowb[4 + 2 * i, row]
+    return g, amp
+
+
+@nb.njit(**_lean)
+def _apply_row(s, Gd, rowb, rowc, row, n2, g, amp, tn):
+    """Apply the row's deferred updates and then (g, amp) (none if g < 0); returns the min of bits(tn - s) of the row."""
+    c = rowc[2, row]
+    n = c + (1 if g >= 0 else 0)
+    o = row * n2
+    # groups of 4, the odd one first: the last pass, which also takes the min, is a full one
+    e = 0
+    k = n % 4 if n % 4 else min(n, 4)
+    while True:
+        g0, a0 = _update(rowb, row, e, c, g, amp)
+        g1, a1 = _update(rowb, row, e + 1, c, g, amp)
+        g2, a2 = _update(rowb, row, e + 2, c, g, amp)
+        g3, a3 = _update(rowb, row, e + 3, c, g, amp)
+        e += k
+        zmin = _group(s, Gd, o, n2, k, g0, a0, g1, a1, g2, a2, g3, a3, tn, e >= n)
+        if e >= n:
+            break
+        k = 4
+    rowc[2, row] = 0
+    return zmin
+
+
+@nb.njit(**_lean)
+def flush_rows(s, Gd, rowb, rowc, thr, w):
+    """Apply the deferred updates of every row whose bound is at or above w (-inf: every row), before it is read."""
+    nrows = rowc.shape[1]
+    n2 = s.size // nrows
+    tn = s.dtype.type(thr)
+    u2 = 2.0 * _unit_roundoff(s)
+    for row in range(nrows):
+        if rowc[2, row] > 0 and rowb[0, row] >= w:
+            rowb[0, row] = _row_bound(_apply_row(s, Gd, rowb, rowc, row, n2, -1, 0.0, tn), tn, u2)
+
+
+def row_arrays(Gd, N, n2, deferred=DEFERRED):
+    """rowc and rowb (see the module docstring) for a lattice of N sites in rows of n2, with room for ``deferred`` updates."""
+    rows = N // n2
+    rowb = np.zeros((3 + 2 * deferred, rows))
+    propagator_bounds(Gd, n2, rowb)
+    rowb[0] = np.inf
+    return np.zeros((3, rows), np.int32), rowb
+
+
 @nb.njit(**_opts)
 def propagator_bounds(Gd, n2, rowb):
     """rowb[1], rowb[2]: the largest value and the largest magnitude of each propagator row."""
@@ -355,17 +480,20 @@ def apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, thr, nuns
     contiguous slice of the doubled propagator. rowb[0, row] bounds the row's
     largest stress from above; it grows by the row's largest kick (plus the
     rounding margin), and while it stays below threshold and the row holds no
-    unstable site the row is the bare update and nothing else (about 85% of
-    rows in the stationary state at L = 128). Other rows take, in the same
-    pass, the min of bits(thr - s) (see ``_bits``): it says whether a site is
-    at or past threshold and re-tightens the bound; they are rescanned for
-    set changes only if some site is unstable now or was before.
+    unstable site (about 85% of rows in the stationary state at L = 128) the
+    update is only noted in the row's deferred list (see the module
+    docstring), applied with the row's next ones. Other rows apply their
+    deferred updates and this one, and take in the same pass the min of
+    bits(thr - s) (see ``_bits``): it says whether a site is at or past
+    threshold and re-tightens the bound; they are rescanned for set changes
+    only if some site is unstable now or was before.
     """
     i0, i1, i2 = _coords(site, n1, n2)
     a = s.dtype.type(amp)
     tn = s.dtype.type(thr)
     u2 = 2.0 * _unit_roundoff(s)
     aa = abs(amp)
+    P = (rowb.shape[0] - 3) // 2
     for j0 in range(n0):
         for j1 in range(n1):
             d = _source_row(j0, j1, i0, i1, n0, n1)
@@ -377,16 +505,28 @@ def apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, thr, nuns
             m = aa * rowb[2, d]
             B = rowb[0, row] + (amp * rowb[1, d] if amp >= 0.0 else m)
             b = B + u2 * (abs(B) + m)
+            c = rowc[2, row]
             if b < tn and rowc[0, row] == 0:
-                for k in range(n2):
-                    s[_u(o + k)] += a * Gd[_u(g + k)]
-                rowb[0, row] = b
+                if c < P:
+                    rowb[3 + 2 * c, row] = g
+                    rowb[4 + 2 * c, row] = amp
+                    rowc[2, row] = c + 1
+                    rowb[0, row] = b
+                elif c == 0:  # P = 0
+                    for k in range(n2):
+                        s[_u(o + k)] += a * Gd[_u(g + k)]
+                    rowb[0, row] = b
+                else:
+                    rowb[0, row] = _row_bound(_apply_row(s, Gd, rowb, rowc, row, n2, g, amp, tn), tn, u2)
                 continue
-            zmin = _bits_top(s)
-            for k in range(n2):
-                new = s[_u(o + k)] + a * Gd[_u(g + k)]
-                s[_u(o + k)] = new
-                zmin = min(zmin, _bits(tn - new))
+            if c == 0:
+                zmin = _bits_top(s)
+                for k in range(n2):
+                    new = s[_u(o + k)] + a * Gd[_u(g + k)]
+                    s[_u(o + k)] = new
+                    zmin = min(zmin, _bits(tn - new))
+            else:
+                zmin = _apply_row(s, Gd, rowb, rowc, row, n2, g, amp, tn)
             rowb[0, row] = _row_bound(zmin, tn, u2)
             if zmin > 0 and rowc[0, row] == 0:
                 continue
@@ -425,7 +565,7 @@ def argmax_stable(s, unst):
 
 
 @nb.njit(**_lean_reassoc)
-def weakest_stable(s, unst, rowc, rowb, sc):
+def weakest_stable(s, unst, rowc, rowb, Gd, sc):
     """argmax_stable, searching only the rows with a site within sc[DELTA] of threshold.
 
     A vectorised count per row finds those rows (rows whose bound rowb[0] is
@@ -444,6 +584,8 @@ def weakest_stable(s, unst, rowc, rowb, sc):
             if rowb[0, row] < w:
                 rowc[1, row] = 0
                 continue
+            if rowc[2, row] > 0:
+                _apply_row(s, Gd, rowb, rowc, row, n2, -1, 0.0, s.dtype.type(thr))
             o = row * n2
             c = _count_zero(s)
             for k in range(n2):
@@ -454,6 +596,7 @@ def weakest_stable(s, unst, rowc, rowb, sc):
         if ncand > 0:
             break
         if sc[DELTA] > 4.0:
+            flush_rows(s, Gd, rowb, rowc, thr, -np.inf)
             return argmax_stable(s, unst)
         sc[DELTA] *= 4.0
     best = -1
@@ -507,6 +650,9 @@ def _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, a
     """
     if annealed:
         R = int(rng.random() * s.size)
+        row = site // n2
+        if rowc[2, row] > 0:
+            _apply_row(s, Gd, rowb, rowc, row, n2, -1, 0.0, s.dtype.type(sc[THR]))
         _annealed_self(s, sc, site, amp)
         site = R
     if fixed_strain:
@@ -550,7 +696,7 @@ def _start_avalanche(sc, ic, drive):
 
 
 @nb.njit(**_opts)
-def _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target):
+def _top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n_target):
     """fixed_rate: raise Sigma until n_target sites are unstable (never lowers it).
 
     One missing site: the weakest stable site is brought to threshold. k > 1
@@ -563,7 +709,7 @@ def _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target):
     if k <= 16:
         # a few single loads: each one pass, cheaper than a selection over the whole lattice
         for _ in range(k):
-            j = weakest_stable(s, unst, rowc, rowb, sc)
+            j = weakest_stable(s, unst, rowc, rowb, Gd, sc)
             if j < 0:
                 return
             sc[THR] = s[j]
@@ -579,6 +725,7 @@ def _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target):
     n2 = s.size // nrows
     while True:
         w = s.dtype.type(thr - delta)
+        flush_rows(s, Gd, rowb, rowc, thr, w)
         m = 0
         for row in range(nrows):
             if rowb[0, row] >= w:
@@ -631,7 +778,7 @@ def _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, 
         # the driven steady state never rests: load until the target fraction is unstable
         if ic[PHASE] == 0:
             _start_avalanche(sc, ic, 0.0)
-        _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target)
+        _top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n_target)
         if ic[NUNST] == 0:
             ic[REASON] = HARD
             return HARD
@@ -658,14 +805,14 @@ def _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, 
         ic[REASON] = BUFFER_FULL
         return BUFFER_FULL
     if kind == EXTREMAL:
-        j = weakest_stable(s, unst, rowc, rowb, sc)
+        j = weakest_stable(s, unst, rowc, rowb, Gd, sc)
         xmin = sc[THR] - s[j]
         sc[THR] = s[j]
         ic[LOADS] += 1
         _start_avalanche(sc, ic, xmin)
         _mark_unstable(unst, tree, rowc, j, ic)
     elif kick == KICK_WEAKEST:
-        j = weakest_stable(s, unst, rowc, rowb, sc)
+        j = weakest_stable(s, unst, rowc, rowb, Gd, sc)
         _start_avalanche(sc, ic, sc[THR] - s[j])
         e = eps * (2.0 * rng.random() - 1.0)
         dg = (s[j] + 1.0 - sc[THR]) + e
@@ -678,6 +825,7 @@ def _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, 
         i = int(rng.random() * N)
         nk = 0
         passes = 0
+        flush_rows(s, Gd, rowb, rowc, sc[THR], -np.inf)
         while ic[NUNST] == 0:
             n = 1 if annealed else kicks_needed(s, Gd, n0, n1, n2, i, A, sc[THR])
             if n < 0 or passes >= max_kicks:
@@ -808,6 +956,18 @@ def run_chunk(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng,
     ic[NY] yields drawn into ysite/ydg/ycentre when a step has at least
     ``fft_threshold`` yields.
     """
+    code = _run_chunk(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain,
+                      annealed, n_target, max_kicks, buf, rest_target, hard_target, max_events, trace,
+                      stepped, dt, fft_threshold, ysite, ydg, ycentre)
+    flush_rows(s, Gd, rowb, rowc, sc[THR], -np.inf)  # nothing is left deferred outside the engine
+    return code
+
+
+@nb.njit(**_opts)
+def _run_chunk(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng,
+               kind, kick, A, eps, fixed_strain, annealed, n_target, max_kicks,
+               buf, rest_target, hard_target, max_events, trace,
+               stepped, dt, fft_threshold, ysite, ydg, ycentre):
     ev0 = ic[EVENTS]
     while True:
         if ic[EVENTS] - ev0 >= max_events:
@@ -839,7 +999,7 @@ def run_chunk(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng,
             _plastic_event(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed,
                            trace)
         if kind == FIXED_RATE:
-            _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target)
+            _top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n_target)
 
 
 @nb.njit(**_opts)
@@ -850,7 +1010,7 @@ def scatter_sources(field, ycentre, ydg, ny):
 
 
 @nb.njit(**_opts)
-def finish_fft_step(s, gpl, unst, tree, rowc, rowb, sc, ic, conv, ysite, ydg, dt, kind, fixed_strain, annealed,
+def finish_fft_step(s, gpl, unst, tree, rowc, rowb, Gd, sc, ic, conv, ysite, ydg, dt, kind, fixed_strain, annealed,
                     n_target, win):
     """Apply a step's convolution ``conv`` (= K * sources) and finish the step.
 
@@ -879,7 +1039,7 @@ def finish_fft_step(s, gpl, unst, tree, rowc, rowb, sc, ic, conv, ysite, ydg, dt
                 win[0] *= 0.5
             return
         win[0] *= 4.0
-    _top_up(s, unst, tree, rowc, rowb, sc, ic, n_target)
+    _top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n_target)
 
 
 @nb.njit(**_opts)

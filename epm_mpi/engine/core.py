@@ -39,7 +39,8 @@ State (all flat, site j = (j0*n1 + j1)*n2 + j2; 2D uses n0 = 1):
   They are applied when the row is read (by an update whose bound reaches
   threshold, or a search), when P are waiting, and for every row before
   ``run_chunk`` returns: outside the engine no update is pending. A rowb of
-  3 rows (P = 0) defers nothing.
+  3 rows (P = 0) defers nothing: the choice on small lattices and short
+  rows, where deferring was measured to cost more (``deferral_room``).
 * ``sc``/``ic`` float and integer scalars, indexed by the constants below.
 
 Random stream: only ``rng.random()`` is drawn, in a fixed order per step
@@ -363,8 +364,23 @@ def flush_rows(s, Gd, rowb, rowc, thr, w):
             rowb[0, row] = _row_bound(_apply_row(s, Gd, rowb, rowc, row, n2, -1, 0.0, tn), tn, u2)
 
 
-def row_arrays(Gd, N, n2, deferred=DEFERRED):
-    """rowc and rowb (see the module docstring) for a lattice of N sites in rows of n2, with room for ``deferred`` updates."""
+def deferral_room(N, n2):
+    """How many updates a row defers on this lattice: DEFERRED, or 0 where deferring was measured to cost more.
+
+    Engine/bare, no deferral -> DEFERRED (docs/performance.md): 2D L = 32, 64
+    0.24 -> 0.18, 0.54 -> 0.49; 3D L = 16, 32 0.46 -> 0.29, 0.62 -> 0.46 (short
+    rows, or a lattice an avalanche covers: the deferred rows are read again
+    soon, and the calls cost more than the passes saved); 2D L = 128, 512 0.87
+    -> 0.90, 0.92 -> 2.44; 3D L = 48 0.81 -> 0.98.
+    """
+    return DEFERRED if n2 >= 48 and N >= 1 << 14 else 0
+
+
+def row_arrays(Gd, N, n2, deferred=None):
+    """rowc and rowb (see the module docstring) for a lattice of N sites in rows of n2, with room for ``deferred``
+    updates (None: deferral_room)."""
+    if deferred is None:
+        deferred = deferral_room(N, n2)
     rows = N // n2
     rowb = np.zeros((3 + 2 * deferred, rows))
     propagator_bounds(Gd, n2, rowb)

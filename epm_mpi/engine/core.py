@@ -263,62 +263,34 @@ def _row_bound(zmin, tn, u2):
 DEFERRED = 15
 
 
-def _group_pass(k, last):
-    """A pass applying k <= 4 updates (offset g, amplitude a), in order, to the row at o; with ``last`` it also
+def _group_pass(last):
+    """A pass applying four updates (offset g, amplitude a), in order, to the row at o; with ``last`` it also
     returns the row's min of bits(tn - s).
 
-    Each stress is loaded and stored once for the k updates, and rounded after
-    each as by k passes. k and last are constants of the compiled pass (its
-    branches fold away); it is compiled without reassociation, which would
-    let the k additions be regrouped, and kept a call of its own, so that the
-    flags of a caller are not applied to it.
+    Each stress is loaded and stored once for the four updates, and rounded
+    after each as by four passes; a group of fewer is padded with amplitude 0
+    (adding +-0 changes no stress). ``last`` is a constant of the compiled
+    pass; it is compiled without reassociation, which would let the additions
+    be regrouped, and kept a call of its own, so that the flags of a caller
+    are not applied to it.
     """
     @nb.njit(**_lean)
     def run(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn):
         b0, b1, b2, b3 = s.dtype.type(a0), s.dtype.type(a1), s.dtype.type(a2), s.dtype.type(a3)
         zmin = _bits_top(s)
         for q in range(n2):
-            v = s[_u(o + q)]
-            if k > 0:
-                v = v + b0 * Gd[_u(g0 + q)]
-            if k > 1:
-                v = v + b1 * Gd[_u(g1 + q)]
-            if k > 2:
-                v = v + b2 * Gd[_u(g2 + q)]
-            if k > 3:
-                v = v + b3 * Gd[_u(g3 + q)]
-            if k > 0:
-                s[_u(o + q)] = v
+            v = s[_u(o + q)] + b0 * Gd[_u(g0 + q)]
+            v = v + b1 * Gd[_u(g1 + q)]
+            v = v + b2 * Gd[_u(g2 + q)]
+            v = v + b3 * Gd[_u(g3 + q)]
+            s[_u(o + q)] = v
             if last:
                 zmin = min(zmin, _bits(tn - v))
         return zmin
     return run
 
 
-_PASS = tuple(_group_pass(k, last) for last in (False, True) for k in range(5))
-_P0, _P1, _P2, _P3, _P4, _P0L, _P1L, _P2L, _P3L, _P4L = _PASS
-
-
-@nb.njit(**_lean)
-def _group(s, Gd, o, n2, k, g0, a0, g1, a1, g2, a2, g3, a3, tn, last):
-    """The pass of k updates (see _group_pass); the min of bits(tn - s) if ``last``."""
-    if last:
-        if k == 4:
-            return _P4L(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
-        if k == 3:
-            return _P3L(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
-        if k == 2:
-            return _P2L(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
-        if k == 1:
-            return _P1L(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
-        return _P0L(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
-    if k == 4:
-        return _P4(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
-    if k == 3:
-        return _P3(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
-    if k == 2:
-        return _P2(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
-    return _P1(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
+_pass4, _pass4_last = _group_pass(False), _group_pass(True)
 
 
 @nb.njit(inline="always")
@@ -335,18 +307,20 @@ def _apply_row(s, Gd, rowb, rowc, row, n2, g, amp, tn):
     c = rowc[2, row]
     n = c + (1 if g >= 0 else 0)
     o = row * n2
-    # groups of 4, the odd one first: the last pass, which also takes the min, is a full one
+    # groups of 4, the short one first (padded with the offset of its first update, already in cache), so
+    # that the last pass, which also takes the min, is a full one
     e = 0
-    k = n % 4 if n % 4 else min(n, 4)
+    k = n % 4 if n % 4 else 4
     while True:
         g0, a0 = _update(rowb, row, e, c, g, amp)
-        g1, a1 = _update(rowb, row, e + 1, c, g, amp)
-        g2, a2 = _update(rowb, row, e + 2, c, g, amp)
-        g3, a3 = _update(rowb, row, e + 3, c, g, amp)
+        g1, a1 = _update(rowb, row, e + 1, c, g, amp) if k > 1 else (g0, 0.0)
+        g2, a2 = _update(rowb, row, e + 2, c, g, amp) if k > 2 else (g0, 0.0)
+        g3, a3 = _update(rowb, row, e + 3, c, g, amp) if k > 3 else (g0, 0.0)
         e += k
-        zmin = _group(s, Gd, o, n2, k, g0, a0, g1, a1, g2, a2, g3, a3, tn, e >= n)
         if e >= n:
+            zmin = _pass4_last(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
             break
+        _pass4(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
         k = 4
     rowc[2, row] = 0
     return zmin
@@ -972,37 +946,25 @@ def run_chunk(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng,
     ic[NY] yields drawn into ysite/ydg/ycentre when a step has at least
     ``fft_threshold`` yields.
     """
-    code = _run_chunk(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain,
-                      annealed, n_target, max_kicks, buf, rest_target, hard_target, max_events, trace,
-                      stepped, dt, fft_threshold, ysite, ydg, ycentre)
-    flush_rows(s, Gd, rowb, rowc, sc[THR], -np.inf)  # nothing is left deferred outside the engine
-    return code
-
-
-@nb.njit(**_opts)
-def _run_chunk(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng,
-               kind, kick, A, eps, fixed_strain, annealed, n_target, max_kicks,
-               buf, rest_target, hard_target, max_events, trace,
-               stepped, dt, fft_threshold, ysite, ydg, ycentre):
     ev0 = ic[EVENTS]
     while True:
         if ic[EVENTS] - ev0 >= max_events:
-            ic[REASON] = MAX_EVENTS
-            return MAX_EVENTS
+            code = MAX_EVENTS
+            break
         if ic[NUNST] == 0:
             code = _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, kick, A, eps,
                             fixed_strain, annealed, n_target, max_kicks, buf, rest_target, hard_target, trace)
             if code:
-                return code
+                break
             continue
         if sc[GAMMA] >= hard_target:
-            ic[REASON] = HARD
-            return HARD
+            code = HARD
+            break
         if stepped:
             if _time_step(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
                           dt, fft_threshold, ysite, ydg, ycentre):
-                ic[REASON] = FFT_STEP
-                return FFT_STEP
+                code = FFT_STEP
+                break
         else:
             # --- one Gillespie event: every unstable site yields at rate 1 ---
             n = ic[NUNST]
@@ -1016,6 +978,9 @@ def _run_chunk(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng,
                            trace)
         if kind == FIXED_RATE:
             _top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n_target)
+    ic[REASON] = code
+    flush_rows(s, Gd, rowb, rowc, sc[THR], -np.inf)  # nothing is left deferred outside the engine
+    return code
 
 
 @nb.njit(**_opts)

@@ -19,6 +19,7 @@ figure to compare. Nothing here is asserted by a test.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import math
 import os
 import platform
@@ -105,7 +106,8 @@ def bench_flow(L: int, d: int, fraction: float, dts: list, strain: float, repeat
             g0, t = r.strain, time.perf_counter()
             r.run()
             times.append((time.perf_counter() - t) / (r.strain - g0))
-        rows.append((name, statistics.median(times), r.fft_threshold if r.dynamics != "exact" else None))
+        rows.append((name, statistics.median(times), r.fft_threshold if r.dynamics != "exact" else None,
+                     hashlib.sha1(r.s.tobytes()).hexdigest()))
     return rows
 
 
@@ -200,8 +202,16 @@ def section_flow(a):
         rows = bench_flow(L, d, a.flow_fraction, [float(x) for x in a.dt.split(",")], a.flow_strain, a.repeats,
                           prec)
         t_exact = rows[0][1]
-        for name, t, thr in rows:
+        for name, t, thr, _ in rows:
             print(f"| {name} | {t:.3g} | {t_exact / t:.1f}x | {thr if thr is not None else '-'} |", flush=True)
+        # auto ends in the state of one of its two paths when every step chose it: then any difference
+        # of their times is the machine's, not the cost model's
+        final = {name: h for name, _, _, h in rows}
+        for dt in a.dt.split(","):
+            auto = final[f"auto dt={float(dt)}"]
+            for path in ("FFT batch", "direct updates"):
+                if auto == final[f"stepped dt={float(dt)}, {path}"]:
+                    print(f"auto dt={float(dt)}: bitwise the '{path}' run (every step took that path)")
 
 
 def section_tradeoff(a):

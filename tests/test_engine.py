@@ -125,6 +125,21 @@ def test_restart_from_state_is_bitwise_identical():
             np.testing.assert_array_equal(full[k], out[k], err_msg=k)
 
 
+
+def test_restart_from_a_state_without_deferral_counts():
+    """A checkpoint of the earlier layout (rowc of 2 rows, nothing deferred) restores to the same run."""
+    sc = scene("lattice.L=128", "run.warmup_strain=0", "run.strain=1e9", "observables.record=S")
+    a = Realisation(sc, 4)
+    a.advance(max_events=3000)
+    st = a.get_state()
+    assert st["rowc"].shape[0] == 3 and a.rowb.shape[0] > 3  # this lattice defers
+    old = dict(st, rowc=np.asarray(st["rowc"])[:2])
+    b = Realisation.from_state(sc, 4, old)
+    a.advance(max_events=3000)
+    b.advance(max_events=3000)
+    np.testing.assert_array_equal(a.s, b.s)
+    assert a.ic[core.EVENTS] == b.ic[core.EVENTS]
+
 def _block_means(scene_over, n_real):
     vals = []
     for i in range(n_real):

@@ -327,25 +327,29 @@ def _apply_row(s, Gd, rowb, rowc, row, n2, g, amp, tn):
 
 
 @nb.njit(**_lean)
+def _flush_row(s, Gd, rowb, rowc, row, n2, thr):
+    """Apply the row's deferred updates, if any, before it is read; the pass re-tightens its bound."""
+    if rowc[2, row] > 0:
+        tn = s.dtype.type(thr)
+        rowb[0, row] = _row_bound(_apply_row(s, Gd, rowb, rowc, row, n2, -1, 0.0, tn), tn, 2.0 * _unit_roundoff(s))
+
+
+@nb.njit(**_lean)
 def flush_rows(s, Gd, rowb, rowc, thr, w):
     """Apply the deferred updates of every row whose bound is at or above w (-inf: every row), before it is read."""
     nrows = rowc.shape[1]
     n2 = s.size // nrows
-    tn = s.dtype.type(thr)
-    u2 = 2.0 * _unit_roundoff(s)
     for row in range(nrows):
-        if rowc[2, row] > 0 and rowb[0, row] >= w:
-            rowb[0, row] = _row_bound(_apply_row(s, Gd, rowb, rowc, row, n2, -1, 0.0, tn), tn, u2)
+        if rowb[0, row] >= w:
+            _flush_row(s, Gd, rowb, rowc, row, n2, thr)
 
 
 def deferral_room(N, n2):
     """How many updates a row defers on this lattice: DEFERRED, or 0 where deferring was measured to cost more.
 
-    Engine/bare, no deferral -> DEFERRED (docs/performance.md): 2D L = 32, 64
-    0.24 -> 0.18, 0.54 -> 0.49; 3D L = 16, 32 0.46 -> 0.29, 0.62 -> 0.46 (short
-    rows, or a lattice an avalanche covers: the deferred rows are read again
-    soon, and the calls cost more than the passes saved); 2D L = 128, 512 0.87
-    -> 0.90, 0.92 -> 2.44; 3D L = 48 0.81 -> 0.98.
+    Short rows, or a lattice an avalanche covers, read the deferred rows again
+    soon, and the calls cost more than the passes saved (the measured table is
+    in docs/performance.md, section 1).
     """
     return DEFERRED if n2 >= 48 and N >= 1 << 14 else 0
 
@@ -574,8 +578,7 @@ def weakest_stable(s, unst, rowc, rowb, Gd, sc):
             if rowb[0, row] < w:
                 rowc[1, row] = 0
                 continue
-            if rowc[2, row] > 0:
-                _apply_row(s, Gd, rowb, rowc, row, n2, -1, 0.0, s.dtype.type(thr))
+            _flush_row(s, Gd, rowb, rowc, row, n2, thr)
             o = row * n2
             c = _count_zero(s)
             for k in range(n2):
@@ -640,9 +643,7 @@ def _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, a
     """
     if annealed:
         R = int(rng.random() * s.size)
-        row = site // n2
-        if rowc[2, row] > 0:
-            _apply_row(s, Gd, rowb, rowc, row, n2, -1, 0.0, s.dtype.type(sc[THR]))
+        _flush_row(s, Gd, rowb, rowc, site // n2, n2, sc[THR])
         _annealed_self(s, sc, site, amp)
         site = R
     if fixed_strain:

@@ -21,7 +21,6 @@ def reference_yields(scene, index, n_events, max_steps=10 ** 6):
     sigma = initial_stress(scene, rng).reshape((L,) * d)
     fixed_strain = kind in ("extremal", "fixed_rate")
     G = kernels.scene_propagator(scene, fixed_strain=fixed_strain)
-    G0 = kernels.scene_propagator(scene)
     eps, A = scene.model.eps, scene.protocol.A
     target = max(1, round(scene.protocol.fraction * N))
     forced = -1  # a site brought exactly to threshold by a load, until the field next changes
@@ -76,17 +75,10 @@ def reference_yields(scene, index, n_events, max_steps=10 ** 6):
                 j = int(np.argmax(sigma))
                 yield_site(j, eps * (2.0 * rng.random() - 1.0))
             else:
-                i = int(rng.random() * N)
+                # SPEC §2(a), the paper's rule: every kick has its own uniformly random centre (one
+                # rng.random() each, drawn before the kick), kicks until some site is unstable
                 while unstable().size == 0:
-                    if annealed:
-                        apply(i, A, kernel_fixed_strain=False)
-                        if unstable().size == 0:
-                            i = int(rng.random() * N)
-                        continue
-                    g = np.roll(G0, np.unravel_index(i, sigma.shape), axis=tuple(range(d))).ravel()
-                    x = (1.0 - sigma).ravel()
-                    n = max(1, math.ceil(np.min(x[g > 0] / (A * g[g > 0]))))
-                    apply(i, n * A, kernel_fixed_strain=False)
+                    apply(int(rng.random() * N), A, kernel_fixed_strain=False)
             continue
         n = u.size
         _wait = -math.log1p(-rng.random()) / n

@@ -14,6 +14,9 @@ figure to compare. Nothing here is asserted by a test.
              engine, of time-stepped direct updates, FFT batches, and auto.
 * --tradeoff the speed/accuracy table: each fast path against the exact
              float64 reference on the same scenes, deviations with errors.
+* --kicks    fixed stress near Sigma_c: kicks per avalanche, and the wall time
+             of the kick phase against the avalanche it starts, for the paper's
+             rule (a new centre per kick) and the same-centre variant.
 * --ensemble weak scaling of `mpirun -n NP` against 1 rank.
 """
 from __future__ import annotations
@@ -31,7 +34,11 @@ import tempfile
 import time
 from pathlib import Path
 
+import numba as nb
 import numpy as np
+from llvmlite import ir
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from .engine import core
 from .observables import density, scene_edges, signal_stats
@@ -179,6 +186,86 @@ def run_cli(np_: int, realisations: int, extra: list[str], workdir: str) -> floa
     return dt
 
 
+@intrinsic
+def _cycles(typingctx):
+    """The CPU's cycle counter: timing inside a compiled loop, where perf_counter is not available."""
+    def codegen(context, builder, signature, args):
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.IntType(64), []),
+                                            "llvm.readcyclecounter")
+        return builder.call(fn, [])
+    return nb.types.int64(), codegen
+
+
+@nb.njit(cache=True)
+def _kick_phases(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, same_centre, eps, out):
+    """Per avalanche: kicks, events, cycles of the kick phase, cycles of the avalanche (the engine's exact events).
+
+    The engine's own kick functions and event; only the avalanche bookkeeping
+    (histogram rows) is left out, the same for both rules.
+    """
+    trace = np.zeros(0, np.int64)
+    for a in range(out.shape[0]):
+        c0 = _cycles()
+        if same_centre:
+            nk = core.same_centre_kicks(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, 1 << 40)
+        else:
+            nk = core.random_kicks(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, False, 1 << 40)
+        c1 = _cycles()
+        e0 = ic[core.EVENTS]
+        g0 = sc[core.GAMMA]
+        while ic[core.NUNST] > 0:
+            n = ic[core.NUNST]
+            sc[core.TIME] += -math.log1p(-rng.random()) / n
+            site = core.fenwick_select(tree, int(rng.random() * n))
+            dg = (s[site] + 1.0 - sc[core.THR]) + eps * (2.0 * rng.random() - 1.0)
+            core._plastic_event(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, dg, False, False,
+                                trace)
+        c2 = _cycles()
+        out[a, 0] = nk
+        out[a, 1] = ic[core.EVENTS] - e0
+        out[a, 2] = c1 - c0
+        out[a, 3] = c2 - c1
+        out[a, 4] = sc[core.GAMMA] - g0
+
+
+def bench_kicks(d: int, L: int, sigma: float, A: float, rule: str, avalanches: int, warmup: float) -> dict:
+    """Kick phase against avalanche at fixed stress, stationary state, one realisation."""
+    sc = scene_from_dict({}, [f"lattice.d={d}", f"lattice.L={L}", "protocol.kind=fixed_stress",
+                              f"protocol.sigma={sigma}", f"protocol.A={A}", f"protocol.kick={rule}",
+                              f"run.warmup_strain={warmup}", "run.strain=1e9", "observables.record=S"])
+    r = Realisation(sc, 0)
+    while r.stage == "warmup":
+        r.advance()
+    out = np.zeros((avalanches, 5))
+    args = (r.s, r.gpl, r.unst, r.tree, r.rowc, r.rowb, r.Gd, *r.shape3, r.sc, r.ic, r.rng, float(A),
+            rule == "propagator_same_centre", float(sc.model.eps))
+    _kick_phases(*args, out[:1])  # compile
+    t = time.perf_counter()
+    _kick_phases(*args, out)
+    wall = time.perf_counter() - t
+    core.flush_rows(r.s, r.Gd, r.rowb, r.rowc, r.sc[core.THR], -np.inf)
+    hz = out[:, 2:4].sum() / wall
+    return {"kicks": out[:, 0].mean(), "events": out[:, 1].mean(), "S": out[:, 4].mean(),
+            "t_kick": out[:, 2].mean() / hz, "t_aval": out[:, 3].mean() / hz, "frac": out[:, 2].sum() / out[:, 2:4].sum()}
+
+
+def section_kicks(a):
+    print(f"\n## fixed stress: the kick phase against the avalanche it starts; stationary state after warm-up "
+          f"strain {a.kick_warmup}, {a.kick_avalanches} avalanches per row (one realisation); wall times from the "
+          f"cycle counter, scaled by the run's wall clock")
+    print("| d | L | Sigma | A | rule | kicks / avalanche | events / avalanche | <S> | kick phase s | avalanche s | "
+          "kick share of wall |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for item in filter(None, a.kick_sizes.split(",")):
+        d, L = map(int, item.split(":"))
+        sigma = a.kick_sigma2 if d == 2 else a.kick_sigma3
+        for A in (float(x) for x in a.kick_A.split(",")):
+            for rule in a.kick_rules.split(","):
+                b = bench_kicks(d, L, sigma, A, rule, a.kick_avalanches, a.kick_warmup)
+                print(f"| {d} | {L} | {sigma} | {A:g} | {rule} | {b['kicks']:.3g} | {b['events']:.3g} | "
+                      f"{b['S']:.3g} | {b['t_kick']:.3g} | {b['t_aval']:.3g} | {b['frac']:.0%} |", flush=True)
+
+
 def section_engine(a):
     print(f"\n## exact engine: extremal dynamics, eshelby kernel, stationary state after warm-up strain "
           f"{a.warmup}; median of {a.repeats} repeats")
@@ -264,7 +351,7 @@ def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m epm_mpi bench", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     g = ap.add_argument_group("sections (none given: --engine --fft)")
-    for name in ("engine", "fft", "tradeoff", "ensemble"):
+    for name in ("engine", "fft", "tradeoff", "kicks", "ensemble"):
         g.add_argument(f"--{name}", action="store_true")
     ap.add_argument("--repeats", type=int, default=5)
     e = ap.add_argument_group("--engine")
@@ -284,6 +371,14 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--tradeoff-strain", type=float, default=60.0)
     t.add_argument("--tradeoff-warmup", type=float, default=30.0)
     t.add_argument("--flow-sigma", type=float, default=0.6)
+    k = ap.add_argument_group("--kicks")
+    k.add_argument("--kick-sizes", default="2:64,2:128,2:256,3:16,3:32", help="d:L,... lattices")
+    k.add_argument("--kick-A", default="1,0.1", help="kick amplitudes A,...")
+    k.add_argument("--kick-rules", default="propagator,propagator_same_centre")
+    k.add_argument("--kick-sigma2", type=float, default=0.5, help="Sigma of the 2D rows")
+    k.add_argument("--kick-sigma3", type=float, default=0.48, help="Sigma of the 3D rows")
+    k.add_argument("--kick-avalanches", type=int, default=300)
+    k.add_argument("--kick-warmup", type=float, default=5.0)
     m = ap.add_argument_group("--ensemble")
     m.add_argument("--np", type=int, default=2)
     m.add_argument("--per-rank", type=int, default=2)
@@ -293,7 +388,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     a = parser().parse_args(argv)
-    if not (a.engine or a.fft or a.tradeoff or a.ensemble):
+    if not (a.engine or a.fft or a.tradeoff or a.kicks or a.ensemble):
         a.engine = a.fft = True
     a.flow = a.fft_lattices
     print(f"machine: {machine()}")
@@ -303,6 +398,8 @@ def main(argv=None) -> int:
         section_flow(a)
     if a.tradeoff:
         section_tradeoff(a)
+    if a.kicks:
+        section_kicks(a)
     if a.ensemble:
         section_ensemble(a)
     return 0

@@ -13,10 +13,12 @@ Protocol rules (SPEC §2), as implemented:
 * extremal: at rest, lower the stored threshold to the weakest site (every
   stress rises by x_min, recorded as the increment) and mark it unstable; yields
   use the fixed-strain kernel G - 1/N (each lowers Sigma by dgamma/N).
-* fixed_stress: kernel G. At rest, ``kick=propagator`` adds A G(r - i) at
-  random sites i until a site is unstable (the kicks are not yields: no
-  plastic strain, not part of S); ``kick=weakest`` makes the weakest site
-  yield (dgamma = sigma + eps), which is the avalanche's first event.
+* fixed_stress: kernel G. At rest, ``kick=propagator`` adds A G(r - i), each
+  kick at a new uniformly random centre i, until a site is unstable (SPEC
+  §2(a); the kicks are not yields: no plastic strain, not part of S);
+  ``kick=weakest`` makes the weakest site yield (dgamma = sigma + eps), which
+  is the avalanche's first event; ``kick=propagator_same_centre`` is the
+  variant that kicks one random centre again and again.
 * fixed_rate: fixed-strain kernel; whenever fewer than round(fraction*N)
   sites are unstable, every stress is raised until the weakest stable site
   reaches threshold (the stress is never lowered). Flow samples are
@@ -45,7 +47,8 @@ from .scene import Scene
 
 log = logging.getLogger(__name__)
 _KIND = {"extremal": core.EXTREMAL, "fixed_stress": core.FIXED_STRESS, "fixed_rate": core.FIXED_RATE}
-_KICK = {"propagator": core.KICK_PROPAGATOR, "weakest": core.KICK_WEAKEST}
+_KICK = {"propagator": core.KICK_PROPAGATOR, "weakest": core.KICK_WEAKEST,
+         "propagator_same_centre": core.KICK_SAME_CENTRE}
 BUFFER_ROWS = 4096
 _COUNTS = [core.EVENTS, core.AVALANCHES, core.KICKS, core.LOADS]
 

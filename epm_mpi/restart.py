@@ -30,10 +30,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .scene import Scene, SceneError, scene_from_toml
+from .scene import Scene, SceneError, kick_rule_of_old_files, scene_from_toml
 
 FORMAT = "epm_mpi-checkpoint"
-FORMAT_VERSION = 1
+#: 2: fixed-stress ``kick = propagator`` kicks a new random centre each time (SPEC §2(a)); a version-1
+#: checkpoint of such a scene ran the same-centre rule and is read as ``propagator_same_centre``.
+FORMAT_VERSION = 2
 
 #: What a damaged .npz raises inside numpy/zipfile (empty, truncated, garbage, bad CRC).
 _DAMAGED = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error)
@@ -141,10 +143,18 @@ class Checkpoint:
             old = scene_from_toml(saved)
         except (SceneError, ValueError) as exc:
             raise CheckpointError(f"{d}/scene.toml: cannot be read back ({exc})") from None
+        if ver < 2:
+            old = kick_rule_of_old_files(old)
         diff = scene_differences(old, scene)
         if diff:
+            hint = ""
+            if old.protocol.kick != scene.protocol.kick and old.protocol.kick == "propagator_same_centre" and ver < 2:
+                hint = (" (this checkpoint was made before format version 2, when kick = propagator kicked one "
+                        "centre repeatedly; that rule is now protocol.kick = propagator_same_centre, under which "
+                        "it can be resumed: --set protocol.kick=propagator_same_centre; the paper's rule, a new "
+                        "centre per kick, needs a fresh run)")
             raise CheckpointError(f"{d}: checkpoint was written for a different scene; "
-                                  + "; ".join(diff))
+                                  + "; ".join(diff) + hint)
         ck = cls(d, scene)
         ck.check_files()
         return ck

@@ -20,7 +20,7 @@ from typing import Any
 KERNELS = ("eshelby", "laplacian", "meanfield")
 DISCRETISATIONS = ("continuum", "lattice")
 PROTOCOLS = ("extremal", "fixed_stress", "fixed_rate")
-KICKS = ("propagator", "weakest")
+KICKS = ("propagator", "weakest", "propagator_same_centre")
 DYNAMICS = ("exact", "stepped", "auto")
 PRECISIONS = ("float64", "float32")
 FFT_PLANNING = ("estimate", "measure", "patient")
@@ -42,6 +42,21 @@ RECORD_NEEDS = {
     "flow": ("fixed_stress", "fixed_rate"),
     "px": ("extremal", "fixed_stress"),  # fixed_rate never stops
 }
+
+
+def kick_rule_of_old_files(scene: "Scene") -> "Scene":
+    """The scene a checkpoint or results file of format version 1 actually ran.
+
+    Before format version 2, ``kick = propagator`` kicked one random centre
+    again and again: the rule now named ``propagator_same_centre``. A version-1
+    file read back is named by the rule it ran, so that it is never mixed with
+    (or resumed as) a run of the paper's rule. (The meanfield kernel drew a new
+    centre per kick already, and the other protocols never kick.)
+    """
+    p = scene.protocol
+    if p.kind == "fixed_stress" and p.kick == "propagator" and scene.model.kernel != "meanfield":
+        return dataclasses.replace(scene, protocol=dataclasses.replace(p, kick="propagator_same_centre"))
+    return scene
 
 
 class SceneError(ValueError):
@@ -87,9 +102,11 @@ class Model:
 class Protocol:
     kind: str = _f("extremal", "extremal (quasi-static strain) | fixed_stress | fixed_rate", choices=PROTOCOLS)
     sigma: float = _f(0.5, "fixed_stress: the imposed mean stress Sigma")
-    kick: str = _f("propagator", "fixed_stress restart: propagator (random site, amplitude A) | weakest (forced yield)",
+    kick: str = _f("propagator", "fixed_stress restart: propagator (kicks of amplitude A, each at a new random "
+                   "centre, until a site is unstable: SPEC §2(a)) | weakest (forced yield) | "
+                   "propagator_same_centre (one random centre kicked repeatedly: a variant, not the paper's rule)",
                    choices=KICKS)
-    A: float = _f(1.0, "fixed_stress, kick=propagator: kick amplitude")
+    A: float = _f(1.0, "fixed_stress, kick=propagator*: kick amplitude")
     fraction: float = _f(0.01, "fixed_rate: fraction of sites held unstable")
 
 
@@ -127,8 +144,8 @@ class Engine:
     precision: str = _f("float64", "float64 | float32 stress field", choices=PRECISIONS)
     resync_events: int = _f(100_000, "float32: events between re-synchronisations of the conserved modes "
                             "(mean stress included) from their exact values, one FFT each; 0 = never")
-    max_kicks: int = _f(1_000_000, "fixed_stress: kick passes allowed to restart one avalanche before giving up "
-                        "(a pass applies at once every repeat needed on its site; meanfield: one kick a pass)")
+    max_kicks: int = _f(1_000_000, "fixed_stress: kicks allowed to restart one avalanche before giving up "
+                        "(propagator_same_centre: passes, each applying every repeat needed on its centre)")
     chunk_events: int = _f(2_000_000, "events per engine call between returns to Python (checkpoints, progress)")
 
 

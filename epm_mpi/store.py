@@ -24,10 +24,12 @@ from pathlib import Path
 import numpy as np
 
 from . import observables as _obs
-from .scene import Scene, SceneError, scene_from_toml
+from .scene import Scene, SceneError, kick_rule_of_old_files, scene_from_toml
 
 FORMAT = "epm_mpi-results"
-FORMAT_VERSION = 1
+#: 2: fixed-stress ``kick = propagator`` kicks a new random centre each time (SPEC §2(a)); a version-1 file of
+#: such a scene ran the same-centre rule and is read back with ``kick = propagator_same_centre``.
+FORMAT_VERSION = 2
 
 #: One-line descriptions stored as the ``description`` attribute of each dataset.
 DESCRIPTIONS = {
@@ -314,6 +316,8 @@ def read_results(path) -> dict:
                 raise ResultsError(f"{p}: /realisations/index is missing (incomplete file)")
             try:
                 scene = scene_from_toml(attrs.get("scene_toml", ""))
+                if ver < 2:
+                    scene = kick_rule_of_old_files(scene)
             except (SceneError, ValueError) as exc:
                 raise ResultsError(f"{p}: the stored scene (attribute scene_toml) cannot be read: {exc}") from None
             stacked, ragged = _read_realisations(f, p)

@@ -74,6 +74,14 @@ def reference_yields(scene, index, n_events, max_steps=10 ** 6):
             elif scene.protocol.kick == "weakest":
                 j = int(np.argmax(sigma))
                 yield_site(j, eps * (2.0 * rng.random() - 1.0))
+            elif scene.protocol.kick == "propagator_same_centre" and not annealed:
+                # the variant: one centre, kicked n times at once (n A G(r_ij) >= x_j for some j)
+                i = int(rng.random() * N)
+                while unstable().size == 0:
+                    g = shifted(kernels.scene_propagator(scene), i).ravel()
+                    x = (1.0 - sigma).ravel()
+                    n = max(1, math.ceil(np.min(x[g > 0] / (A * g[g > 0]))))
+                    apply(i, n * A, kernel_fixed_strain=False)
             else:
                 # SPEC §2(a), the paper's rule: every kick has its own uniformly random centre (one
                 # rng.random() each, drawn before the kick), kicks until some site is unstable

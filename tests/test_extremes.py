@@ -57,17 +57,28 @@ def test_cycle_detector_finds_the_period_and_not_noise():
     assert det2.add(np.random.default_rng(0).random(300), np.zeros(300)) == 0
 
 
-@pytest.mark.parametrize("A", [1.0, 1e-2, 1e-4, 1e-6, 1e-8])
-def test_tiny_kicks_still_trigger_avalanches_in_bounded_reported_kicks(A):
-    sc = scene("lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=0.5", f"protocol.A={A}",
-               "run.warmup_strain=2", "run.strain=4", "observables.record=S,avalanches")
+@pytest.mark.parametrize("A", [1.0, 1e-1, 1e-2])
+def test_tiny_kicks_still_trigger_avalanches_conserving_sigma(A):
+    """Many small kicks (each at a new centre, SPEC §2(a)) restart every avalanche and keep Sigma to rounding.
+
+    With a new centre per kick, kicks per restart grow about like 1/A^2 as A -> 0 (a
+    random walk of zero-mean kicks has to carry a site across its x): A = 1e-2 at
+    L = 8 takes hundreds per restart, 1e5 or more in all, which is the stability
+    check. Each kick's G sums to zero, so the mean stress may move only by rounding:
+    each kick or yield rounds every stress once, by at most u |sigma| (u = 2^-53,
+    |sigma| < 2 here), which bounds the drift of the mean by (kicks + events) 2u.
+    """
+    sc = scene("lattice.L=8", "protocol.kind=fixed_stress", "protocol.sigma=0.5", f"protocol.A={A}",
+               "run.warmup_strain=1", "run.strain=3", "observables.record=S,avalanches")
     o = run_realisation(sc, 0)
     n_av, kicks = o["counts"][1], o["counts"][2]
     assert n_av > 10
-    # kicks needed scale like 1/A (closed form per restart): reported, and bounded by x_max / (A G_min)
-    per = kicks / n_av
-    assert 0.1 / A < per * 10 and per < 10.0 / A + 10
+    assert kicks == o["aval_drive"].sum()  # every kick of the recorded part is one restart's drive
     assert np.all(o["aval_drive"] >= 1)
+    drift = o["sigma_drift"][0] * sc.protocol.sigma  # stored relative to Sigma
+    assert drift <= (kicks + o["counts"][0]) * 2 * 2.0 ** -53
+    if A == 1e-2:
+        assert kicks > 1e4
 
 
 def test_stress_far_above_threshold_flows_bounded():

@@ -282,8 +282,8 @@ def _make_bad_file(kind: str, d: Path, good: Path) -> tuple[Path, str]:
     if kind == "other_format_version":
         p.write_bytes(good.read_bytes())
         with h5py.File(p, "a") as f:
-            f.attrs["format_version"] = 2
-        return p, "format_version 2 not supported"
+            f.attrs["format_version"] = 3
+        return p, "format_version 3 not supported"
     if kind == "incomplete":
         p.write_bytes(good.read_bytes())
         with h5py.File(p, "a") as f:

@@ -51,7 +51,7 @@ def test_layout_follows_the_contract(written, tiny):
     sc, dicts = tiny
     with h5py.File(written, "r") as f:
         a = f.attrs
-        assert a["format"] == "epm_mpi-results" and a["format_version"] == 1
+        assert a["format"] == "epm_mpi-results" and a["format_version"] == store.FORMAT_VERSION == 2
         assert a["n_ranks"] == 3 and a["epm_mpi_version"] and a["created"]
         assert tomllib.loads(a["scene_toml"])["lattice"]["L"] == 10
         assert set(f["scene"]) == {"lattice", "model", "protocol", "run", "observables", "engine"}

@@ -65,7 +65,7 @@ N_IC = 11
 
 # protocol kinds and kicks
 EXTREMAL, FIXED_STRESS, FIXED_RATE = 0, 1, 2
-KICK_PROPAGATOR, KICK_WEAKEST = 0, 1
+KICK_PROPAGATOR, KICK_WEAKEST, KICK_SAME_CENTRE = 0, 1, 2
 
 # why run_chunk returned
 REST, HARD, BUFFER_FULL, MAX_EVENTS, KICK_LIMIT = 1, 2, 3, 4, 5
@@ -810,26 +810,58 @@ def _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, 
         _plastic_event(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, j, dg, fixed_strain, annealed, trace)
         ic[KICKS] += 1
     else:
-        # Kick a random site with amplitude A, repeated on that site until a site is unstable.
-        # The number of repeats is computed in one pass, so a tiny A costs no more than A = 1.
-        # (Annealed meanfield draws a new noise centre per kick: one kick at a time there.)
-        i = int(rng.random() * N)
-        nk = 0
-        passes = 0
-        flush_rows(s, Gd, rowb, rowc, sc[THR], -np.inf)
-        while ic[NUNST] == 0:
-            n = 1 if annealed else kicks_needed(s, Gd, n0, n1, n2, i, A, sc[THR])
-            if n < 0 or passes >= max_kicks:
-                ic[REASON] = KICK_LIMIT
-                return KICK_LIMIT
-            _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, i, n * A, False, annealed)
-            nk += n
-            passes += 1
-            if annealed and ic[NUNST] == 0:
-                i = int(rng.random() * N)
+        if kick == KICK_SAME_CENTRE and not annealed:
+            nk = same_centre_kicks(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, max_kicks)
+        else:
+            nk = random_kicks(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, annealed, max_kicks)
+        if nk < 0:
+            ic[REASON] = KICK_LIMIT
+            return KICK_LIMIT
         ic[KICKS] += nk
         _start_avalanche(sc, ic, nk)
     return 0
+
+
+@nb.njit(**_lean)
+def random_kicks(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, annealed, max_kicks):
+    """SPEC §2(a): kicks sigma_j += A G(r_j - r_i), each at its own uniformly random centre i, until a site is unstable.
+
+    One rng.random() per kick draws its centre, before the kick (the annealed
+    meanfield kernel then draws its noise centre, as for any event). Returns
+    the number of kicks, or -1 if ``max_kicks`` were not enough.
+    """
+    N = s.size
+    nk = 0
+    while ic[NUNST] == 0:
+        if nk >= max_kicks:
+            return -1
+        i = int(rng.random() * N)
+        _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, i, A, False, annealed)
+        nk += 1
+    return nk
+
+
+@nb.njit(**_lean)
+def same_centre_kicks(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, max_kicks):
+    """The variant ``kick = propagator_same_centre``: one random centre kicked again and again until a site is unstable.
+
+    Not the paper's rule (docs/model.md gives its measured effect). The n
+    repeats are found in one pass (``kicks_needed``) and applied as one kick of
+    amplitude n A (a pass that rounding leaves just short is followed by
+    another). Returns the number of kicks n, or -1 past ``max_kicks`` passes.
+    """
+    i = int(rng.random() * s.size)
+    nk = 0
+    passes = 0
+    flush_rows(s, Gd, rowb, rowc, sc[THR], -np.inf)
+    while ic[NUNST] == 0:
+        n = kicks_needed(s, Gd, n0, n1, n2, i, A, sc[THR])
+        if n < 0 or passes >= max_kicks:
+            return -1
+        _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, i, n * A, False, False)
+        nk += n
+        passes += 1
+    return nk
 
 
 @nb.njit(**_lean)

@@ -1,0 +1,241 @@
+"""Fixed-stress kicks (SPEC §2(a)): every kick at its own random centre, applied exactly.
+
+The engine's kick phase is compared kick by kick with plain numpy: the same
+centres drawn from a copy of the realisation's Generator (one rng.random()
+per kick, before it), each kick added to the whole field, until a site is
+unstable. Then the old checkpoints and results files, which ran the
+same-centre rule under the name ``propagator``, are checked to be named by
+the rule they ran.
+"""
+import json
+
+import numpy as np
+import pytest
+
+from epm_mpi import restart, store
+from epm_mpi.engine import core
+from epm_mpi.protocols import Realisation, run_realisation
+from epm_mpi.scene import scene_from_dict
+
+from reference import reference_yields
+
+
+def scene(*over):
+    return scene_from_dict({}, list(over))
+
+
+def at_rest(sc, index=1, room=None):
+    """A realisation of sc after its warm-up (at rest, about to kick), with ``room`` deferred updates per row."""
+    r = Realisation(sc, index)
+    while r.stage == "warmup":
+        r.advance()
+    assert r.ic[core.NUNST] == 0 and r.sc[core.THR] == 1.0  # stored stress = sigma at fixed stress
+    if room is not None:
+        rowc, rowb = core.row_arrays(r.Gd, r.N, r.shape3[2], room)
+        rowc[:2], rowb[0] = r.rowc[:2], r.rowb[0]
+        r.rowc, r.rowb = rowc, rowb
+    return r
+
+
+def copy_rng(rng):
+    g = np.random.Generator(np.random.PCG64())
+    g.bit_generator.state = rng.bit_generator.state
+    return g
+
+
+def numpy_kicks(r, A, rng, same_centre=False):
+    """Kicks of plain numpy on a copy of r's field: (number of kicks, field, centres)."""
+    n0, n1, n2 = r.shape3
+    G = r.Gd.reshape(n0, n1, 2 * n2)[:, :, :n2]  # the engine's own propagator values, in its precision
+    sigma = r.s.reshape(n0, n1, n2).copy()
+    a = sigma.dtype.type(A)
+    centres = []
+    if same_centre:  # the variant: one centre, n repeats applied as one kick of n A
+        i = int(rng.random() * r.N)
+        g = np.roll(G, np.unravel_index(i, sigma.shape), axis=(0, 1, 2)).astype(np.float64)
+        x = (1.0 - sigma).astype(np.float64)
+        n = max(1, int(np.ceil(np.min(x[g > 0] / (A * g[g > 0])))))
+        sigma = sigma + sigma.dtype.type(n * A) * np.roll(G, np.unravel_index(i, sigma.shape), axis=(0, 1, 2))
+        return n, sigma.ravel(), [i]
+    while not (sigma >= 1.0).any():
+        i = int(rng.random() * r.N)
+        centres.append(i)
+        sigma = sigma + a * np.roll(G, np.unravel_index(i, sigma.shape), axis=(0, 1, 2))
+    return len(centres), sigma.ravel(), centres
+
+
+def relax(r):
+    """Run the avalanche the kicks started, up to the next rest (the engine stops there: rest target reached)."""
+    assert r._chunk(float(r.sc[core.GAMMA]), np.inf, 10 ** 6) == core.REST and r.ic[core.NUNST] == 0
+
+
+def engine_kicks(r, A, same_centre=False):
+    args = (r.s, r.unst, r.tree, r.rowc, r.rowb, r.Gd, *r.shape3, r.sc, r.ic, r.rng, A)
+    nk = core.same_centre_kicks(*args, 10 ** 6) if same_centre else core.random_kicks(*args, False, 10 ** 6)
+    core.flush_rows(r.s, r.Gd, r.rowb, r.rowc, r.sc[core.THR], -np.inf)
+    return nk
+
+
+KICK_CASES = [
+    ("lattice.L=16", "protocol.A=0.1"),
+    ("lattice.L=16", "protocol.A=1"),
+    ("lattice.L=16", "protocol.A=0.1", "engine.precision=float32"),
+    ("lattice.d=3", "lattice.L=6", "protocol.A=0.1"),
+    ("lattice.L=12", "model.discretisation=lattice", "protocol.A=0.1"),
+]
+
+
+@pytest.mark.parametrize("room", [0, 6, core.DEFERRED])
+@pytest.mark.parametrize("over", KICK_CASES, ids=lambda o: ",".join(o))
+def test_kicks_are_the_fields_of_single_kicks_at_new_centres(over, room):
+    """Several restarts: the engine's kick count, field and unstable set are bitwise those of numpy's single kicks."""
+    sc = scene(*over, "protocol.kind=fixed_stress", "protocol.sigma=0.45", "run.warmup_strain=0.5",
+               "run.strain=1e9", "observables.record=S")
+    A = sc.protocol.A
+    r = at_rest(sc, room=room)
+    several = 0
+    for restart_no in range(6):
+        rng = copy_rng(r.rng)
+        n_ref, s_ref, centres = numpy_kicks(r, A, rng)
+        nk = engine_kicks(r, A)
+        assert nk == n_ref
+        np.testing.assert_array_equal(r.s, s_ref)
+        np.testing.assert_array_equal(np.flatnonzero(r.unst), np.flatnonzero(s_ref >= 1.0))
+        assert r.ic[core.NUNST] == np.count_nonzero(s_ref >= 1.0) > 0
+        assert r.rng.bit_generator.state == rng.bit_generator.state  # one draw per kick, no more
+        several += len(set(centres)) >= 3
+        relax(r)
+    if A < 1:
+        assert several >= 3  # restarts that took several kicks at distinct centres
+
+
+def test_same_centre_reuse_is_caught():
+    """Where the rules differ (several kicks needed): the same-centre field is not the engine's."""
+    sc = scene("lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=0.45", "protocol.A=0.1",
+               "run.warmup_strain=0.5", "run.strain=1e9", "observables.record=S")
+    r = at_rest(sc)
+    rng_new, rng_same = copy_rng(r.rng), copy_rng(r.rng)
+    n_new, s_new, centres = numpy_kicks(r, 0.1, rng_new)
+    while n_new < 3:  # find a restart that needs several kicks
+        engine_kicks(r, 0.1)
+        relax(r)
+        rng_new, rng_same = copy_rng(r.rng), copy_rng(r.rng)
+        n_new, s_new, centres = numpy_kicks(r, 0.1, rng_new)
+    _, s_same, _ = numpy_kicks(r, 0.1, rng_same, same_centre=True)
+    assert not np.array_equal(s_new, s_same)
+    assert engine_kicks(r, 0.1) == n_new
+    np.testing.assert_array_equal(r.s, s_new)
+
+
+@pytest.mark.parametrize("A", [1.0, 0.1])
+def test_same_centre_variant_matches_its_numpy_rule(A):
+    sc = scene("lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=0.45", f"protocol.A={A}",
+               "protocol.kick=propagator_same_centre", "run.warmup_strain=0.5", "run.strain=1e9",
+               "observables.record=S")
+    r = at_rest(sc)
+    for _ in range(4):
+        n_ref, s_ref, _ = numpy_kicks(r, A, copy_rng(r.rng), same_centre=True)
+        assert engine_kicks(r, A, same_centre=True) == n_ref
+        np.testing.assert_array_equal(r.s, s_ref)
+        relax(r)
+
+
+REFERENCE_KICK_CASES = [
+    ("lattice.L=4", "protocol.sigma=0.45", "protocol.A=0.1"),
+    ("lattice.L=5", "protocol.sigma=0.45", "protocol.A=0.1", "model.discretisation=lattice"),
+    ("lattice.d=3", "lattice.L=3", "protocol.sigma=0.4", "protocol.A=0.1"),
+    ("lattice.L=4", "protocol.sigma=0.45", "protocol.kick=propagator_same_centre"),
+    ("lattice.L=4", "protocol.sigma=0.45", "protocol.A=0.1", "protocol.kick=propagator_same_centre"),
+]
+
+
+@pytest.mark.parametrize("over", REFERENCE_KICK_CASES, ids=lambda o: ",".join(o))
+def test_kicked_dynamics_event_by_event_as_the_numpy_reference(over):
+    """Whole runs (kicks and avalanches) yield the same sites in the same order as tests/reference.py."""
+    sc = scene(*over, "protocol.kind=fixed_stress", "run.warmup_strain=0", "run.strain=30")
+    K = 400
+    r = Realisation(sc, 3, trace=K)
+    while r.ic[core.NTRACE] < K and not r.done:
+        r.advance(max_events=K)
+    assert r.ic[core.NTRACE] >= K
+    np.testing.assert_array_equal(r.trace, reference_yields(sc, 3, K))
+    if sc.protocol.kick == "propagator":
+        assert r.ic[core.KICKS] >= 2 * r.ic[core.AVALANCHES]  # restarts of several kicks are compared too
+
+
+def _digest(r):
+    import hashlib
+    h = hashlib.sha1()
+    for a in (r.s, r.gpl, r.sc, r.ic):
+        h.update(np.ascontiguousarray(a).tobytes())
+    for k, v in sorted(r.obs.to_dict().items()):
+        if k != "totals":  # holds the wall time
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(v).tobytes())
+    return h.hexdigest()
+
+
+# Regression pins: sha1 of the final state and observables of realisation 2 of each scene, written by
+# commit 5f30746 (the engine before the kick-rule change; `_digest` below, run on that commit). The
+# protocols that never use the propagator kick, and the meanfield kernel (which drew a new centre per kick
+# already), must be bitwise unchanged by it; so must the same-centre rule, under its new name.
+PINNED = {
+    "extremal_2d": (["lattice.L=16", "run.warmup_strain=1", "run.strain=3"], "3751362079f12ac828b2ac2ca3e6e1cbd7b0210d"),
+    "extremal_3d": (["lattice.d=3", "lattice.L=8", "run.warmup_strain=1", "run.strain=2"], "760b35a12c342d3ecab846b6228414e0bb09b15c"),
+    "fixed_rate_2d": (["lattice.L=16", "protocol.kind=fixed_rate", "run.warmup_strain=0.5", "run.strain=1"], "20c3b96b2bb421b867c20667c2a3a7629375a83a"),
+    "fixed_rate_auto": (["lattice.L=16", "protocol.kind=fixed_rate", "engine.dynamics=auto",
+                         "engine.fft_threshold=8", "run.warmup_strain=0.5", "run.strain=1"], "65a5817e5fc98d8c207f2faec7396aee4d060af5"),
+    "fixed_stress_weakest": (["lattice.L=16", "protocol.kind=fixed_stress", "protocol.kick=weakest",
+                              "protocol.sigma=0.45", "run.warmup_strain=1", "run.strain=3"], "f613e16ea618c9ccfae8200a18e93b380adab730"),
+    "meanfield_fixed_stress": (["lattice.L=16", "model.kernel=meanfield", "protocol.kind=fixed_stress",
+                                "protocol.sigma=0.3", "run.warmup_strain=1", "run.strain=3"], "8ee5148d5b6f42be14dcc1d1ca51a6921efd94d6"),
+    "same_centre": (["lattice.L=16", "protocol.kind=fixed_stress", "protocol.kick=propagator_same_centre",
+                     "protocol.sigma=0.45", "run.warmup_strain=1", "run.strain=3"], "8067e332f7a0b7538220fa95a865c199a80a3b40"),
+}
+
+
+@pytest.mark.parametrize("name", list(PINNED))
+def test_pin_unchanged_by_the_kick_rule(name):
+    over, digest = PINNED[name]
+    r = Realisation(scene(*over), 2)
+    r.run()
+    assert _digest(r) == digest
+
+
+def _propagator_scene(**kw):
+    over = ["lattice.L=8", "protocol.kind=fixed_stress", "protocol.sigma=0.45", "run.realisations=1",
+            "run.warmup_strain=0", "run.strain=0.5"] + [f"{k}={v}" for k, v in kw.items()]
+    return scene(*over)
+
+
+def test_version_1_checkpoint_of_propagator_kicks_is_refused_then_resumes_as_same_centre(tmp_path):
+    sc = _propagator_scene()
+    ck = tmp_path / "ck"
+    restart.Checkpoint.create(ck, sc)
+    info = json.loads((ck / "info.json").read_text())
+    info["format_version"] = 1
+    (ck / "info.json").write_text(json.dumps(info))
+    with pytest.raises(restart.CheckpointError, match="propagator_same_centre") as exc:
+        restart.Checkpoint.resume(ck, sc)
+    assert "protocol.kick" in str(exc.value) and "format version 2" in str(exc.value)
+    old = _propagator_scene(**{"protocol.kick": "propagator_same_centre"})
+    assert restart.Checkpoint.resume(ck, old).scene.protocol.kick == "propagator_same_centre"
+    # a version-2 checkpoint of the paper's rule resumes as it is
+    restart.Checkpoint.create(tmp_path / "ck2", sc)
+    assert restart.Checkpoint.resume(tmp_path / "ck2", sc).scene.protocol.kick == "propagator"
+
+
+@pytest.mark.parametrize("over, kick", [
+    ({}, "propagator_same_centre"),                                    # ran the same-centre rule
+    ({"protocol.kick": "weakest"}, "weakest"),                         # never kicked a propagator
+    ({"model.kernel": "meanfield"}, "propagator"),                     # a new centre per kick already
+])
+def test_version_1_results_are_named_by_the_rule_they_ran(tmp_path, over, kick):
+    import h5py
+    sc = _propagator_scene(**over)
+    p = tmp_path / "r.h5"
+    store.write_results(p, sc, [run_realisation(sc, 0)], [0])
+    assert store.read_results(p)["scene"].protocol.kick == sc.protocol.kick
+    with h5py.File(p, "a") as f:
+        f.attrs["format_version"] = 1
+    assert store.read_results(p)["scene"].protocol.kick == kick

@@ -1,4 +1,4 @@
-"""Command line: ``python -m epm_mpi [run|summary|scene|fit|plot|bench] ...`` (also ``mpirun -n N python -m epm_mpi ...``).
+"""Command line: ``python -m epm_mpi [run|summary|merge|scene|fit|plot|bench] ...`` (also ``mpirun -n N python -m epm_mpi ...``).
 
 Exit codes: 0 success; 1 the run failed (an engine error, a crashed rank);
 2 bad input (scene, options, existing output, unreadable results file);
@@ -19,7 +19,7 @@ from . import scene as _scene
 
 DEFAULT_OUTPUT = "epm_results.h5"
 EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 3
-COMMANDS = ("run", "summary", "scene", "fit", "plot", "bench")
+COMMANDS = ("run", "summary", "merge", "scene", "fit", "plot", "bench")
 
 log = logging.getLogger("epm_mpi")
 
@@ -65,6 +65,8 @@ def _parser() -> argparse.ArgumentParser:
                     "  python -m epm_mpi                      run the default scene -> epm_results.h5\n"
                     "  mpirun -n 2 python -m epm_mpi run SCENE.toml --set run.realisations=8 -o out.h5\n"
                     "  python -m epm_mpi summary out.h5 [--json]\n"
+                    "  python -m epm_mpi merge A.h5 B.h5 ... -o ALL.h5   one ensemble run in parts (indices set by "
+                    "run.first_realisation)\n"
                     "  python -m epm_mpi scene [SCENE.toml] [--set ...]   print the resolved scene as TOML\n"
                     "  python -m epm_mpi fit L32.h5 L64.h5 ... | plot ... -o DIR   exponents, figures "
                     "(`fit --help`)\n"
@@ -104,6 +106,18 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("summary", help="summarise a results file", formatter_class=fmt)
     s.add_argument("results", help="results file written by `run`")
     s.add_argument("--json", action="store_true", help="print one JSON object")
+    m = sub.add_parser("merge", formatter_class=fmt,
+                       help="merge results files of one scene that hold disjoint realisation ranges",
+                       description="Merge results files of one ensemble run in parts (each with its own "
+                                   "run.first_realisation) into the file one run of all those indices would "
+                                   "have written: the same datasets, bit for bit, wall times and provenance "
+                                   "aside. Extending an ensemble (indices 16..31 added to 0..15) is the same "
+                                   "operation.\n\nRefused with exit 2 and nothing written: an input that is not "
+                                   "a results file, scenes that differ beyond run.first_realisation and "
+                                   "run.realisations, overlapping indices, a gap in the indices (one run "
+                                   "computes a contiguous range), an output that exists.")
+    m.add_argument("inputs", nargs="+", metavar="FILE.h5", help="results files written by `run` or `merge`")
+    m.add_argument("-o", "--output", required=True, metavar="ALL.h5", help="merged results file (must not exist)")
     c = sub.add_parser("scene", help="print the resolved scene (TOML) and exit", formatter_class=fmt,
                        epilog=settings_help())
     _scene_args(c)
@@ -152,6 +166,8 @@ def main(argv=None) -> int:
         return int(exc.code or 0)
     if args.command == "summary":
         return _summary(args)
+    if args.command == "merge":
+        return _merge(args)
     if args.command == "scene":
         try:
             sc = load(args.scene, args.overrides)
@@ -185,9 +201,11 @@ def _run(args) -> int:
         return fail(exc, EXIT_INPUT)
     show = root and not args.quiet and (args.progress or sys.stderr.isatty())
     if root:
-        log.info("scene %s: %dD %s, %s, L=%d, %d realisations on %d rank%s -> %s",
+        idx = scene.realisation_indices
+        log.info("scene %s: %dD %s, %s, L=%d, %d realisations (indices %d..%d) on %d rank%s -> %s",
                  args.scene or "(default)", scene.lattice.d, scene.model.kernel, scene.protocol.kind,
-                 scene.lattice.L, scene.run.realisations, comm.size, "s" if comm.size > 1 else "", args.output)
+                 scene.lattice.L, len(idx), idx.start, idx.stop - 1, comm.size, "s" if comm.size > 1 else "",
+                 args.output)
     try:
         out = ensemble.run_to_file(scene, args.output, comm, overwrite=args.overwrite, restart=args.restart,
                                    checkpoint_interval=args.checkpoint_interval,
@@ -233,6 +251,23 @@ def stationarity_warnings(res: dict) -> list[str]:
         return [f"{res.get('path', '?')}: stationarity not checked ({type(exc).__name__}: {exc})"]
 
 
+def _merge(args) -> int:
+    from . import merge
+    try:
+        out, warnings = merge.merge_files(args.inputs, args.output)
+    except merge.MergeError as exc:
+        print(f"epm_mpi: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except OSError as exc:  # disk full, I/O error: the partial output was removed
+        print(f"epm_mpi: error: writing {args.output} failed: {exc.strerror or exc}; nothing was written",
+              file=sys.stderr)
+        return EXIT_FAIL
+    for w in warnings:
+        print(f"epm_mpi: warning: {w}", file=sys.stderr)
+    print(f"epm_mpi: merged {len(args.inputs)} files into {out}", file=sys.stderr)
+    return EXIT_OK
+
+
 def _summary(args) -> int:
     from . import store
     try:
@@ -264,6 +299,8 @@ def format_summary(s: dict) -> str:
             v = f"{v:.6g}"
         lines.append(f"  {name:<18} {v}")
 
+    if s.get("first_realisation") is not None:
+        lines.append(f"  {'realisations':<18} indices {s['first_realisation']}..{s['last_realisation']}")
     for k in ("n_realisations", "n_ranks", "events", "avalanches", "kicks", "loads", "strain", "time",
               "wall_time", "flowing", "sigma_mean", "sigma_std", "mean_increment", "sigma_onset_mean",
               "mean_S", "sigma_drift", "strain_rate"):

@@ -11,7 +11,9 @@ Realisation ``i`` is fully determined by ``(scene, i)`` -- its random stream
 is ``SeedSequence(run.seed, spawn_key=(i,))`` -- so the distribution of
 indices over ranks (``round_robin`` or ``block``) changes nothing in the
 results: ``-n 1`` and ``-n 2`` give bitwise identical arrays (wall times
-aside).
+aside). A run computes the indices ``scene.realisation_indices``
+(``run.first_realisation`` onwards), so an ensemble split over several jobs
+and merged (``epm_mpi.merge``) equals the one run of all its indices.
 
 While it runs, each rank
 
@@ -203,13 +205,15 @@ def _launcher_size() -> int:
     return 1
 
 
-def assign(n: int, size: int, rank: int, how: str = "round_robin") -> list[int]:
-    """Realisation indices owned by ``rank`` of ``size``: round_robin (i % size == rank) or block (contiguous)."""
+def assign(n: int, size: int, rank: int, how: str = "round_robin", first: int = 0) -> list[int]:
+    """Realisation indices owned by ``rank`` of ``size`` among ``first .. first + n - 1``.
+
+    round_robin: the k-th index of the range goes to rank k % size; block: contiguous runs."""
     if how == "round_robin":
-        return list(range(rank, n, size))
+        return list(range(first + rank, first + n, size))
     if how == "block":
         q, r = divmod(n, size)
-        lo = rank * q + min(rank, r)
+        lo = first + rank * q + min(rank, r)
         return list(range(lo, lo + q + (rank < r)))
     raise ValueError(f"distribution {how!r}: one of {', '.join(DISTRIBUTIONS)}")
 
@@ -322,7 +326,7 @@ def run_ensemble(scene: Scene, comm=None, *, distribute: str = "round_robin", ch
 
 
 def _run(scene, comm, distribute, ckpt, interval, show, report_interval, sig, log_interval, where):
-    mine = assign(scene.run.realisations, comm.size, comm.rank, distribute)
+    mine = assign(scene.run.realisations, comm.size, comm.rank, distribute, scene.run.first_realisation)
     root = comm.rank == 0
     bar = _Progress(scene, comm, show, log_interval) if root else None
     results: dict = {}

@@ -5,7 +5,8 @@ results file) holding
 
 * ``scene.toml`` -- the scene the run was started with; a restart with a
   different scene is refused, naming the settings that differ;
-* ``info.json`` -- format name and version, number of realisations;
+* ``info.json`` -- format name and version, number of realisations and the
+  first index (``run.first_realisation``; the scene is what is checked);
 * ``state-<index>.npz`` -- the full state of an unfinished realisation
   (``Realisation.get_state()``: stress field, engine counters, random
   generator state, observables so far), written between two engine chunks;
@@ -83,16 +84,19 @@ def _atomic_text(path: Path, text: str) -> None:
         raise
 
 
-def scene_differences(a: Scene, b: Scene) -> list[str]:
-    """``section.key: a -> b`` for every setting that differs."""
+def scene_differences(a: Scene, b: Scene, labels=("checkpoint", "now"), ignore=()) -> list[str]:
+    """``section.key: a (labels[0]) vs b (labels[1])`` for every setting that differs, but those in
+    ``ignore`` (``section.key`` names)."""
     da, db = a.to_dict(), b.to_dict()
     out = []
     for sec in da:
         for k, va in da[sec].items():
+            if f"{sec}.{k}" in ignore:
+                continue
             vb = db[sec][k]
             same = va == vb or (isinstance(va, float) and isinstance(vb, float) and va != va and vb != vb)
             if not same:
-                out.append(f"{sec}.{k}: {va!r} (checkpoint) vs {vb!r} (now)")
+                out.append(f"{sec}.{k}: {va!r} ({labels[0]}) vs {vb!r} ({labels[1]})")
     return out
 
 
@@ -113,7 +117,8 @@ class Checkpoint:
         d.mkdir(parents=True)
         _atomic_text(d / "scene.toml", scene.to_toml())
         _atomic_text(d / "info.json", json.dumps({"format": FORMAT, "format_version": FORMAT_VERSION,
-                                                  "realisations": scene.run.realisations}))
+                                                  "realisations": scene.run.realisations,
+                                                  "first_realisation": scene.run.first_realisation}))
         return cls(d, scene)
 
     @classmethod
@@ -154,15 +159,16 @@ class Checkpoint:
 
         CheckpointError naming the first file that is empty, truncated, not an .npz, lacks the arrays of
         a realisation state, or belongs to a realisation index the scene does not have."""
-        n = self.scene.run.realisations if self.scene is not None else None
+        own = self.scene.realisation_indices if self.scene is not None else None
         for kind in ("state", "done"):
             for path in sorted(self.dir.glob(f"{kind}-*.npz")):
                 try:
                     index = int(path.stem.split("-", 1)[1])
                 except ValueError:
                     raise CheckpointError(f"{path}: not a checkpoint file name ({kind}-<index>.npz)") from None
-                if n is not None and not 0 <= index < n:
-                    raise CheckpointError(f"{path}: realisation {index} is outside this scene's 0..{n - 1}")
+                if own is not None and index not in own:
+                    raise CheckpointError(f"{path}: realisation {index} is outside this scene's "
+                                          f"{own.start}..{own.stop - 1}")
                 try:
                     with np.load(path, allow_pickle=False) as z:
                         names = set(z.files)

@@ -96,6 +96,9 @@ class Protocol:
 @dataclass
 class Run:
     realisations: int = _f(4, "number of independent realisations")
+    first_realisation: int = _f(0, "index of the first realisation: a run computes indices first_realisation .. "
+                                "first_realisation + realisations - 1, so one ensemble can be split over jobs "
+                                "and put together again with `merge`")
     seed: int = _f(0, "root seed; realisation i uses SeedSequence(seed, spawn_key=(i,))")
     warmup_strain: float = _f(10.0, "plastic strain per site discarded before recording (grows with L)")
     strain: float = _f(20.0, "plastic strain per site recorded after the warm-up")
@@ -149,6 +152,11 @@ class Scene:
     @property
     def N(self) -> int:
         return self.lattice.L ** self.lattice.d
+
+    @property
+    def realisation_indices(self) -> range:
+        """The realisation indices this scene's run computes (each one its own random stream)."""
+        return range(self.run.first_realisation, self.run.first_realisation + self.run.realisations)
 
     @property
     def record(self) -> tuple:
@@ -347,6 +355,9 @@ def validate(s: Scene) -> None:
     r = s.run
     if r.realisations < 1:
         raise SceneError("run.realisations", r.realisations, "an integer >= 1")
+    if not 0 <= r.first_realisation <= 2 ** 62:
+        raise SceneError("run.first_realisation", r.first_realisation,
+                         "an integer >= 0 (at most 2^62: indices are stored as int64)")
     if not 0 <= r.seed < 2 ** 63:
         raise SceneError("run.seed", r.seed, "an integer in [0, 2^63)")
     _finite("run.warmup_strain", r.warmup_strain, lo=0.0)

@@ -113,6 +113,8 @@ def _write_header(f, scene: Scene, attrs: dict, indices: np.ndarray) -> None:
         e.create_dataset(k, data=v)
     r = f.create_group("realisations")
     r.attrs["n_realisations"] = len(indices)
+    # which indices the file holds, for browsing and for `merge` (/realisations/index is the full list)
+    r.attrs["first_realisation"] = int(indices[0]) if len(indices) else scene.run.first_realisation
     seeds = [np.random.SeedSequence(scene.run.seed, spawn_key=(int(i),)) for i in indices]
     for name, data in (("index", np.asarray(indices, np.int64)),
                        ("seed_entropy", np.full(len(indices), scene.run.seed, np.uint64)),
@@ -195,8 +197,9 @@ def write_results_collective(comm, path, scene: Scene, local: dict, meta: dict |
     for part in shapes:
         allinfo.update(part)
     indices = np.array(sorted(allinfo), np.int64)
-    if indices.size != n:
-        raise RuntimeError(f"collective write: {indices.size} realisations gathered, scene has {n}")
+    if indices.size != n or not np.array_equal(indices, np.asarray(scene.realisation_indices, np.int64)):
+        raise RuntimeError(f"collective write: {indices.size} realisations gathered, scene has {n} "
+                           f"(indices {scene.run.first_realisation}..{scene.run.first_realisation + n - 1})")
     row = {int(i): k for k, i in enumerate(indices)}
     first = allinfo[int(indices[0])]
     fixed = [k for k in first if k not in _obs.RAGGED]
@@ -265,6 +268,12 @@ def _read_realisations(f, path):
                 raise ResultsError(f"{path}: /realisations/{k} has shape {a.shape}, expected ({n}, ...)")
             stacked[k] = a
     return stacked, ragged
+
+
+def realisation_dicts(res: dict) -> list[dict]:
+    """Each realisation's observables (as ``Observables.to_dict()`` gave them to the writer), in row order,
+    from a results dict of :func:`read_results`: what a writer needs to write the rows again."""
+    return _dicts_from(res["realisations"], res["ragged"], int(res["realisations"]["index"].shape[0]))
 
 
 def _dicts_from(stacked, ragged, n):
@@ -362,6 +371,8 @@ def summarize(res: dict) -> dict:
     out = {
         "scene": _jsonable_scene(res["scene_dict"]),
         "n_realisations": n,
+        "first_realisation": int(real["index"][0]) if n else None,
+        "last_realisation": int(real["index"][-1]) if n else None,
         "n_ranks": res["attrs"].get("n_ranks"),
         "events": int(counts[0]),
         "avalanches": int(counts[1]),

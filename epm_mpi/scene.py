@@ -220,6 +220,10 @@ def _coerce(fname: str, default: Any, value: Any) -> Any:
                     raise ValueError
                 return int(value)
             if isinstance(value, str):
+                try:  # exactly, before the float route (which rounds integers beyond 2^53: seeds, indices)
+                    return int(value.strip().replace("_", ""))
+                except ValueError:
+                    pass
                 v = float(value.replace("_", ""))
                 if not v.is_integer():
                     raise ValueError

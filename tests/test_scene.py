@@ -38,7 +38,21 @@ BAD = [
     ("physics.L=4", "physics", "unknown section"),
     ("lattice.L=abc", "lattice.L", "integer"),
     ("run.realisations=true", "run.realisations", "integer"),
+    ("run.first_realisation=-1", "run.first_realisation", ">= 0"),
+    ("run.first_realisation=2.5", "run.first_realisation", "integer"),
+    ("run.first_realisation=abc", "run.first_realisation", "integer"),
+    ("run.first_realisation=4611686018427387905", "run.first_realisation", "2^62"),
 ]
+
+
+def test_first_realisation_sets_the_index_range():
+    assert scene_from_dict({}).realisation_indices == range(0, 4)
+    sc = scene_from_dict({"run": {"first_realisation": 16, "realisations": 16}})
+    assert sc.realisation_indices == range(16, 32)
+    assert scene_from_toml(sc.to_toml()).run.first_realisation == 16
+    # a scene written before the setting existed reads as the range from 0
+    old = scene_from_toml("[run]\nrealisations = 3\n")
+    assert old.realisation_indices == range(0, 3)
 
 
 @pytest.mark.parametrize("item,field,allowed", BAD)
@@ -107,8 +121,14 @@ def test_every_setting_is_documented():
         assert doc and len(doc) > 10, (sec, key)
         seen.add(f"{sec}.{key}")
     for required in ["lattice.d", "lattice.L", "model.kernel", "model.discretisation", "model.eps", "protocol.kind",
-                     "protocol.sigma", "protocol.kick", "protocol.A", "run.realisations", "run.seed",
+                     "protocol.sigma", "protocol.kick", "protocol.A", "run.realisations", "run.first_realisation", "run.seed",
                      "run.warmup_strain", "run.strain", "observables.record", "engine.dynamics", "engine.dt",
                      "engine.precision"]:
         assert required in seen
     assert isinstance(Scene().N, int)
+
+
+def test_large_integers_from_set_are_exact():
+    """--set strings reach integers beyond 2^53 exactly (a rounded seed would be another ensemble)."""
+    sc = scene_from_dict({}, ["run.seed=9007199254740993", "run.first_realisation=9007199254740995"])
+    assert sc.run.seed == 2 ** 53 + 1 and sc.run.first_realisation == 2 ** 53 + 3

@@ -40,6 +40,11 @@ from .scene import Scene
 INDEX_RANGE = ("run.first_realisation", "run.realisations")
 
 
+def ensemble_differences(a: Scene, b: Scene, labels=("first", "second")) -> list[str]:
+    """The settings in which two scenes differ beyond the index range: empty for parts of one ensemble."""
+    return scene_differences(a, b, labels=labels, ignore=INDEX_RANGE)
+
+
 class MergeError(ValueError):
     """Results files that cannot be merged into the one-run file (nothing was written)."""
 
@@ -84,7 +89,7 @@ def plan(paths) -> tuple[Scene, list[Part], list[str]]:
     parts = [_read(p) for p in paths]
     ref = parts[0]
     for p in parts[1:]:
-        diff = scene_differences(ref.scene, p.scene, labels=(ref.path, p.path), ignore=INDEX_RANGE)
+        diff = ensemble_differences(ref.scene, p.scene, labels=(ref.path, p.path))
         if diff:
             raise MergeError(f"{p.path} is not part of the ensemble of {ref.path}: their scenes differ beyond "
                              f"the index range; " + "; ".join(diff))

@@ -275,3 +275,12 @@ def test_two_ranks_run_the_same_range(runs, tmp_path):
     assert p.returncode == 0, p.stderr
     assert_same_file(out, runs["B"])
     shutil.rmtree(tmp_path / "B2.h5.checkpoint", ignore_errors=True)
+
+
+def test_fit_warns_about_unmerged_parts(runs):
+    from epm_mpi.analysis.pipeline import split_ensemble_warnings
+    a, b, full = (store.read_results(runs[k]) for k in ("A", "B", "ALL4"))
+    w = split_ensemble_warnings([a, b])
+    assert len(w) == 1 and "realisations 0..1" in w[0] and "realisations 2..3" in w[0] and "merge" in w[0]
+    other = dict(full, scene=full["scene"].replace(lattice=type(full["scene"].lattice)(d=2, L=16)))
+    assert split_ensemble_warnings([a, other]) == []  # another size is not a part

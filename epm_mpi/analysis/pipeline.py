@@ -78,7 +78,25 @@ def _describe(res: dict) -> dict:
     sc = res["scene"]
     return {"path": label(res), "kind": sc.protocol.kind, "d": sc.lattice.d, "L": sc.lattice.L,
             "sigma": sc.protocol.sigma if sc.protocol.kind == "fixed_stress" else None,
-            "n_real": n_realisations(res), "record": list(sc.record), "kernel": sc.model.kernel}
+            "n_real": n_realisations(res), "first_realisation": sc.run.first_realisation,
+            "record": list(sc.record), "kernel": sc.model.kernel}
+
+
+def split_ensemble_warnings(results: list[dict]) -> list[str]:
+    """Files that are parts of one ensemble (same scene, other index ranges) would enter the fits as two
+    systems of the same size; they belong merged into one file first."""
+    from ..merge import ensemble_differences
+    out, seen = [], set()
+    for i, a in enumerate(results):
+        for b in results[i + 1:]:
+            if id(b) in seen or ensemble_differences(a["scene"], b["scene"]):
+                continue
+            seen.add(id(b))
+            ra, rb = a["scene"].realisation_indices, b["scene"].realisation_indices
+            out.append(f"{label(a)} (realisations {ra.start}..{ra.stop - 1}) and {label(b)} (realisations "
+                       f"{rb.start}..{rb.stop - 1}) are parts of one ensemble: merge them first "
+                       f"(python -m epm_mpi merge ... -o ALL.h5), or each enters the fits as a size of its own")
+    return out
 
 
 def _try(report: Report, what: str, fn):
@@ -117,6 +135,7 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
     for res in results:
         rep.files.append(_describe(res))
         rep.warnings.extend(stationarity_warnings(res, opt.z_max))
+    rep.warnings.extend(split_ensemble_warnings(results))
     few = [f for f in rep.files if 0 < f["n_real"] < FEW_REALISATIONS]
     if few and not rs.small_sample:
         rep.warnings.append(f"{len(few)} file(s) have fewer than {FEW_REALISATIONS} realisations (e.g. "

@@ -65,6 +65,8 @@ def format_text(report) -> str:
     out.append("files:")
     for f in report.files:
         extra = f" Sigma={f['sigma']:g}" if f.get("sigma") is not None else ""
+        if f.get("first_realisation"):
+            extra += f", indices {f['first_realisation']}..{f['first_realisation'] + f['n_real'] - 1}"
         out.append(f"  {f['path']}: {f['kind']} d={f['d']} L={f['L']}{extra}, {f['n_real']} realisations")
     out.append("")
     if report.rows:

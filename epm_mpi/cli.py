@@ -108,20 +108,25 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print one JSON object")
     m = sub.add_parser("merge", formatter_class=fmt,
                        help="merge results files of one scene that hold disjoint realisation ranges",
-                       description="Merge results files of one ensemble run in parts (each with its own "
+                       description=_wrap("Merge results files of one ensemble run in parts (each with its own "
                                    "run.first_realisation) into the file one run of all those indices would "
                                    "have written: the same datasets, bit for bit, wall times and provenance "
                                    "aside. Extending an ensemble (indices 16..31 added to 0..15) is the same "
                                    "operation.\n\nRefused with exit 2 and nothing written: an input that is not "
                                    "a results file, scenes that differ beyond run.first_realisation and "
                                    "run.realisations, overlapping indices, a gap in the indices (one run "
-                                   "computes a contiguous range), an output that exists.")
+                                   "computes a contiguous range), an output that exists."))
     m.add_argument("inputs", nargs="+", metavar="FILE.h5", help="results files written by `run` or `merge`")
     m.add_argument("-o", "--output", required=True, metavar="ALL.h5", help="merged results file (must not exist)")
     c = sub.add_parser("scene", help="print the resolved scene (TOML) and exit", formatter_class=fmt,
                        epilog=settings_help())
     _scene_args(c)
     return p
+
+
+def _wrap(text: str) -> str:
+    import textwrap
+    return "\n\n".join(textwrap.fill(par, 100) for par in text.split("\n\n"))
 
 
 def _scene_args(p):

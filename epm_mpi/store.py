@@ -12,6 +12,10 @@ Two writers give the same file contents:
   ``mpio`` driver and writes its own realisation rows; then the root rank
   reopens it serially to add the merged arrays. Used only when
   ``h5py.get_config().mpi`` is true.
+
+``merge`` (:mod:`epm_mpi.merge`) writes the rows of several files of one
+ensemble with :func:`write_results` again, so a merged file is the file one
+run of all its indices writes.
 """
 from __future__ import annotations
 

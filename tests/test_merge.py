@@ -284,3 +284,11 @@ def test_fit_warns_about_unmerged_parts(runs):
     assert len(w) == 1 and "realisations 0..1" in w[0] and "realisations 2..3" in w[0] and "merge" in w[0]
     other = dict(full, scene=full["scene"].replace(lattice=type(full["scene"].lattice)(d=2, L=16)))
     assert split_ensemble_warnings([a, other]) == []  # another size is not a part
+
+
+def test_help_documents_merge(capsys):
+    assert cli.main(["merge", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "bit for bit" in out and "overlapping indices" in out and "-o ALL.h5" in out
+    assert cli.main(["--help"]) == 0
+    assert "merge A.h5 B.h5" in capsys.readouterr().out

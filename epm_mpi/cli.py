@@ -1,4 +1,4 @@
-"""Command line: ``python -m epm_mpi [run|summary|scene|fit|plot|bench] ...`` (also ``mpirun -n N python -m epm_mpi ...``).
+"""Command line: ``python -m epm_mpi [run|summary|scene|fit|plot|bench|campaign] ...`` (also ``mpirun -n N python -m epm_mpi ...``).
 
 Exit codes: 0 success; 1 the run failed (an engine error, a crashed rank);
 2 bad input (scene, options, existing output, unreadable results file);
@@ -19,7 +19,7 @@ from . import scene as _scene
 
 DEFAULT_OUTPUT = "epm_results.h5"
 EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 3
-COMMANDS = ("run", "summary", "scene", "fit", "plot", "bench")
+COMMANDS = ("run", "summary", "scene", "fit", "plot", "bench", "campaign")
 
 log = logging.getLogger("epm_mpi")
 
@@ -68,7 +68,9 @@ def _parser() -> argparse.ArgumentParser:
                     "  python -m epm_mpi scene [SCENE.toml] [--set ...]   print the resolved scene as TOML\n"
                     "  python -m epm_mpi fit L32.h5 L64.h5 ... | plot ... -o DIR   exponents, figures "
                     "(`fit --help`)\n"
-                    "  python -m epm_mpi bench [...]          engine benchmarks (`bench --help`)\n\n"
+                    "  python -m epm_mpi bench [...]          engine benchmarks (`bench --help`)\n"
+                    "  python -m epm_mpi campaign plan|run|jobs|report|fit FILE.toml   sweeps over L and Sigma "
+                    "(`campaign --help`)\n\n"
                     "exit codes: 0 ok, 1 run failed, 2 bad input, 3 stopped by a signal (checkpointed)",
         epilog=settings_help())
     from . import __version__
@@ -99,7 +101,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="always gather to the root rank for writing, even if h5py has MPI")
     for name, what in (("fit", "critical exponents with bootstrap errors (see `fit --help`)"),
                        ("plot", "figures from results files (see `plot --help`)"),
-                       ("bench", "engine benchmarks (see `bench --help`)")):
+                       ("bench", "engine benchmarks (see `bench --help`)"),
+                       ("campaign", "plan, run, submit and fit a campaign of scenes (see `campaign --help`)")):
         sub.add_parser(name, help=what, add_help=False)
     s = sub.add_parser("summary", help="summarise a results file", formatter_class=fmt)
     s.add_argument("results", help="results file written by `run`")
@@ -146,6 +149,8 @@ def main(argv=None) -> int:
         return (amain.fit_main if argv[0] == "fit" else amain.plot_main)(argv[1:])
     if argv[0] == "bench":
         return _bench(argv[1:])
+    if argv[0] == "campaign":
+        return _campaign(argv[1:])
     try:
         args = _parser().parse_args(argv)
     except SystemExit as exc:
@@ -285,3 +290,170 @@ def format_summary(s: dict) -> str:
     for w in s.get("warnings", ()):
         lines.append(f"warning: {w}")
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- campaign
+def _campaign_parser() -> tuple[argparse.ArgumentParser, dict]:
+    fmt = argparse.RawDescriptionHelpFormatter
+    p = argparse.ArgumentParser(
+        prog="python -m epm_mpi campaign", formatter_class=fmt,
+        description="Campaigns: a base scene and members (sizes L, Sigma or fractions, realisations, warm-up and "
+                    "strain per size) in one TOML file (docs/campaigns.md).\n\n"
+                    "  campaign plan FILE [--dir DIR]              every run, its estimated events and core-hours\n"
+                    "  [mpirun -n N] python -m epm_mpi campaign run FILE [--dir DIR]   run (resumable)\n"
+                    "  campaign jobs FILE --scheduler slurm|pbs    array job scripts under DIR/jobs\n"
+                    "  campaign report FILE                         estimated beside actual core-hours per member\n"
+                    "  campaign fit FILE [--json|--markdown] [fit options]   the exponent table with drifts\n\n"
+                    "DIR defaults to ./NAME (NAME = campaign.name, else the file's stem).")
+    sub = p.add_subparsers(dest="action", required=True)
+    subs = {}
+    for name, what in (("plan", "print every run with its estimated cost"), ("run", "run every member"),
+                       ("jobs", "write batch job scripts"), ("report", "estimated vs actual core-hours"),
+                       ("fit", "the exponent table over the campaign's outputs")):
+        s = sub.add_parser(name, help=what, formatter_class=fmt)
+        s.add_argument("file", metavar="CAMPAIGN.toml")
+        s.add_argument("--dir", default=None, help="campaign directory (default ./NAME)")
+        subs[name] = s
+    for name in ("plan", "report"):
+        subs[name].add_argument("--calibrate", action="store_true",
+                                help="re-measure the cost model even where the cache has it")
+        subs[name].add_argument("--cost-cache", default=None, metavar="PATH",
+                                help="cost model cache (default $EPM_MPI_COST_CACHE, else "
+                                     "$XDG_CACHE_HOME/epm_mpi/cost_model.json)")
+        subs[name].add_argument("--json", action="store_true", help="print JSON")
+    subs["run"].add_argument("--checkpoint-interval", type=_nonneg, default=60.0, metavar="SECONDS",
+                             help="seconds between checkpoints of unfinished realisations (default 60)")
+    subs["run"].add_argument("--quiet", "-q", action="store_true", help="warnings only")
+    j = subs["jobs"]
+    j.add_argument("--scheduler", choices=("slurm", "pbs"), required=True)
+    j.add_argument("--ntasks", type=int, default=32, help="MPI ranks per array task (default 32)")
+    j.add_argument("--time", default="24:00:00", metavar="HH:MM:SS", help="time limit per task (default 24:00:00)")
+    j.add_argument("--chunk", type=int, default=0, metavar="M",
+                   help="split runs of more than M realisations into chunks of M, one array task each, merged "
+                        "afterwards (needs run.first_realisation and `epm_mpi merge`; default 0: no chunks)")
+    j.add_argument("--python", default="python", help="python command in the scripts (default python)")
+    f = subs["fit"]
+    f.add_argument("--json", action="store_true", help="print JSON")
+    f.add_argument("--markdown", action="store_true", help="print Markdown")
+    return p, subs
+
+
+def _campaign(argv) -> int:
+    from . import campaign as cp
+    p, _ = _campaign_parser()
+    try:
+        args, rest = p.parse_known_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    if rest and args.action != "fit":
+        print(f"epm_mpi campaign: error: unrecognized arguments: {' '.join(rest)}", file=sys.stderr)
+        return EXIT_INPUT
+    try:
+        camp = cp.load(args.file)
+    except cp.CampaignError as exc:
+        print(f"epm_mpi campaign: error: {args.file}: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    directory = Path(args.dir) if args.dir else camp.default_dir()
+    if args.action == "run":
+        return _campaign_run(cp, camp, directory, args)
+    if args.action == "jobs":
+        if args.ntasks < 1 or args.chunk < 0:
+            print("epm_mpi campaign: error: --ntasks must be >= 1 and --chunk >= 0", file=sys.stderr)
+            return EXIT_INPUT
+        for path in cp.write_jobs(camp, directory, args.scheduler, args.ntasks, args.time, args.chunk, args.python):
+            print(path)
+        return EXIT_OK
+    if args.action == "fit":
+        return _campaign_fit(cp, camp, directory, args, rest)
+    from . import cost
+    cache = cost.Cache(args.cost_cache)
+    est = cp.estimates(camp, cache, force=args.calibrate, log=lambda m: print(m, file=sys.stderr))
+    if args.action == "plan":
+        rows = cp.plan_rows(camp, directory, est)
+        if args.json:
+            print(json.dumps({"campaign": camp.name, "dir": str(directory), "cost_cache": str(cache.path),
+                              "machine": cost.machine(), "runs": rows,
+                              "total_core_hours": sum(r["core_hours"] for r in rows)}, indent=1))
+        else:
+            sys.stdout.write(cp.format_plan(camp, directory, rows, cache.path))
+        return EXIT_OK
+    rows = cp.report_rows(camp, directory, est)
+    print(json.dumps(rows, indent=1) if args.json else cp.format_report(rows), end="" if not args.json else "\n")
+    return EXIT_OK
+
+
+def _campaign_run(cp, camp, directory, args) -> int:
+    from . import ensemble
+    from .restart import CheckpointError
+    try:
+        comm = ensemble.get_comm()
+    except RuntimeError as exc:
+        print(f"epm_mpi: error: {exc}", file=sys.stderr)
+        return EXIT_FAIL
+    _setup_logging(comm.rank, comm.size, args.quiet)
+    root = comm.rank == 0
+
+    def fail(msg, code):
+        if root:
+            print(f"epm_mpi campaign: error: {msg}", file=sys.stderr)
+        return code
+    try:
+        cp.run_campaign(camp, directory, comm, checkpoint_interval=args.checkpoint_interval, log=log.info)
+    except (cp.MismatchError, FileExistsError, CheckpointError, ensemble.SetupError) as exc:
+        return fail(exc, EXIT_INPUT)
+    except ensemble.Interrupted as exc:
+        return fail(f"{exc}; run the campaign again to resume", EXIT_INTERRUPTED)
+    except Exception as exc:  # noqa: BLE001 - one clear line, traceback at debug level
+        log.debug("traceback", exc_info=True)
+        return fail(f"{type(exc).__name__}: {exc}", EXIT_FAIL)
+    if root:
+        log.info("campaign %s: every run done in %s", camp.name, directory)
+    return EXIT_OK
+
+
+def _campaign_fit(cp, camp, directory, args, rest) -> int:
+    """The fit pipeline (epm_mpi.analysis) over the campaign's outputs, one table per dimension."""
+    from . import store
+    from .analysis import main as amain
+    from .analysis.common import AnalysisError
+    from .analysis.pipeline import analyse
+    from .analysis.table import to_dict
+    done = cp.finished_outputs(camp, directory)
+    if not done:
+        print(f"epm_mpi campaign: error: no finished outputs in {directory} (run `campaign run` first)",
+              file=sys.stderr)
+        return EXIT_FAIL
+    fp = amain._Parser(prog="epm_mpi campaign fit")
+    amain._common(fp)
+    try:
+        fargs = fp.parse_args([str(p) for _, p in done] + list(rest))
+        results = {r.output: res for (r, _), res in zip(done, amain._read(fargs.files))}
+    except (AnalysisError, store.ResultsError) as exc:
+        print(f"epm_mpi campaign: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    parts = []
+    for d in sorted({res["scene"].lattice.d for res in results.values()}):
+        sub = {k: v for k, v in results.items() if v["scene"].lattice.d == d}
+        try:
+            opt, rs = amain._setup(fargs)
+            rep = analyse(list(sub.values()), opt, rs)
+            dropped_list = cp.drop_smallest(camp, sub)
+            dropped = None
+            if dropped_list:
+                opt2, rs2 = amain._setup(fargs)
+                dropped = analyse(dropped_list, opt2, rs2)
+        except AnalysisError as exc:
+            print(f"epm_mpi campaign: error: {d}D: {exc}", file=sys.stderr)
+            return EXIT_FAIL
+        parts.append({"d": d, "table": cp.table(rep, dropped), "fit": to_dict(rep),
+                      "stationarity": cp.stationarity(camp, directory, sub, fargs.z_max)})
+    if args.json:
+        print(json.dumps({"campaign": camp.name, "dir": str(directory), "tables": parts}, indent=1,
+                         allow_nan=False))
+    elif args.markdown:
+        sys.stdout.write(cp.format_fit_markdown(camp.name, parts))
+    else:
+        sys.stdout.write(cp.format_fit_text(camp.name, parts))
+    return EXIT_OK

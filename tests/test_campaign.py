@@ -1,0 +1,362 @@
+"""Campaigns (epm_mpi.campaign, epm_mpi.cost): validation of the file, the plan and its cost model, the smoke
+campaign end to end under 2 ranks (killed and resumed), the job scripts."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from epm_mpi import campaign as cp
+from epm_mpi import cli, cost, restart, store
+from epm_mpi.scene import scene_from_toml
+
+from mpi_helpers import REPO, compare_results, kill_group, needs_mpirun, run, start, wait_for
+
+SMOKE = REPO / "campaigns" / "smoke_2d.toml"
+BASH = shutil.which("bash")
+
+GOOD = """
+[base.lattice]
+d = 2
+[[members]]
+name = "ext"
+protocol = "extremal"
+sizes = [8, 16]
+realisations = 4
+warmup_strain = 2.0
+strain = 5.0
+[[members]]
+name = "fs"
+protocol = "fixed_stress"
+sizes = [8]
+sigma = [0.45, 0.5]
+realisations = {8 = 3}
+warmup_strain = {rule = "a*L**b", a = 0.25, b = 1.0}
+strain = 4.0
+"""
+
+
+def _write(tmp_path, text, name="c.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+# ---------------------------------------------------------------- validation
+BAD = [
+    ('sizes = [8, 16]', 'sizes = []', "members[0].sizes"),
+    ('sizes = [8, 16]', 'sizes = [1, 8]', "members[0].sizes"),
+    ('sizes = [8, 16]', 'sizes = [8, 8]', "members[0].sizes"),
+    ('protocol = "extremal"', 'protocol = "quasi"', "members[0].protocol"),
+    ('protocol = "extremal"', 'protocol = "extremal"\nsigma = [0.5]', "members[0].sigma"),
+    ('sigma = [0.45, 0.5]', '', "members[1].sigma"),
+    ('sigma = [0.45, 0.5]', 'sigma = [0.5, 0.5]', "members[1].sigma"),
+    ('realisations = 4', 'realisations = 0', "members[0] (L=8): run.realisations"),
+    ('realisations = 4', 'realisations = 2.5', "members[0].realisations"),
+    ('realisations = 4', 'realisations = {rule = "a*L**b", a = 1, b = 1}', "members[0].realisations"),
+    ('strain = 5.0', 'strain = {8 = 5.0}', "members[0].strain.16"),
+    ('strain = 5.0', 'strain = {8 = 5.0, 16 = 5.0, 32 = 1.0}', "members[0].strain.32"),
+    ('strain = 5.0', 'strain = -1.0', "members[0] (L=8): run.strain"),
+    ('rule = "a*L**b"', 'rule = "exp(L)"', "members[1].warmup_strain.rule"),
+    ('a = 0.25, b = 1.0', 'a = 0.25', "members[1].warmup_strain.b"),
+    ('name = "ext"', 'name = "ext"\ncolour = "red"', "members[0].colour"),
+    ('name = "fs"', 'name = "ext"', "members[1].name"),
+    ('name = "fs"', 'name = "f s"', "members[1].name"),
+    ('[base.lattice]\nd = 2', '[base.lattice]\nd = 4', "base.lattice.d"),
+    ('[base.lattice]\nd = 2', '[base.lattice]\nd = 2\nL = 32', "base.lattice.L"),
+    ('strain = 4.0', 'strain = 4.0\n[members.scene.model]\neps = 5.0', "members[1] (L=8, sigma=0.45): model.eps"),
+    ('strain = 4.0', 'strain = 4.0\n[members.scene.run]\nrealisations = 9', "members[1].scene.run.realisations"),
+]
+
+
+@pytest.mark.parametrize("old,new,field", BAD, ids=[b[2] for b in BAD])
+@pytest.mark.parametrize("action", ["plan", "run"])
+def test_bad_campaign_is_refused_with_the_field_named_and_nothing_written(tmp_path, capsys, old, new, field,
+                                                                          action):
+    assert old in GOOD
+    f = _write(tmp_path, GOOD.replace(old, new, 1))
+    d = tmp_path / "dir"
+    rc = cli.main(["campaign", action, str(f), "--dir", str(d)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert field in err and "is not allowed" in err, err
+    assert not d.exists()
+    with pytest.raises(cp.CampaignError) as ei:
+        cp.load(f)
+    assert ei.value.field.startswith(field.split(":")[0])
+
+
+def test_a_good_campaign_expands_into_validated_scenes_with_deterministic_names(tmp_path):
+    c = cp.load(_write(tmp_path, GOOD))
+    assert [r.output for r in c.runs] == ["ext_L8.h5", "ext_L16.h5", "fs_L8_sigma0.45.h5", "fs_L8_sigma0.5.h5"]
+    fs = c.runs[2].scene
+    assert (fs.protocol.kind, fs.protocol.sigma, fs.lattice.L) == ("fixed_stress", 0.45, 8)
+    assert fs.run.realisations == 3 and fs.run.warmup_strain == pytest.approx(2.0)  # 0.25 * 8
+    assert c.runs[1].scene.run.strain == 5.0 and c.name == "c"
+
+
+def test_shipped_campaigns_validate():
+    for name in ("smoke_2d", "table_2d", "table_3d"):
+        c = cp.load(REPO / "campaigns" / f"{name}.toml")
+        assert c.runs and c.name == name
+
+
+def test_production_campaigns_reach_the_sizes_the_table_needs():
+    t2 = cp.load(REPO / "campaigns" / "table_2d.toml")
+    ext = [r.L for r in t2.runs if r.scene.protocol.kind == "extremal"]
+    fs = [r for r in t2.runs if r.scene.protocol.kind == "fixed_stress" and "px" in r.scene.record]
+    flow = [r for r in t2.runs if r.scene.protocol.kind == "fixed_stress" and "flow" in r.scene.record]
+    assert max(ext) >= 256 and max(r.L for r in fs) >= 256
+    assert len({r.scene.protocol.sigma for r in flow if r.L >= 128}) >= 6
+    t3 = cp.load(REPO / "campaigns" / "table_3d.toml")
+    assert max(r.L for r in t3.runs if r.scene.protocol.kind == "extremal") >= 32
+
+
+# ---------------------------------------------------------------- cost model and plan
+def _fake_cache(tmp_path, camp, e=1.25, t0=1e-6, b=1e-9):
+    """A cache whose entries follow t = t0 + b N exactly, e events per strain per site."""
+    c = cost.Cache(tmp_path / "cache.json")
+    for runs in cp.families(camp).values():
+        for L in cost.calibration_sizes(2, [r.L for r in runs]):
+            sc = runs[0].scene
+            sc = dataclasses.replace(sc, lattice=dataclasses.replace(sc.lattice, L=L))
+            c.put(cost.lattice_key(sc), {"events_per_strain_site": e, "seconds_per_event": t0 + b * L * L})
+    c.save()
+    return c
+
+
+def test_overhead_plus_sites_fit_recovers_its_parameters_and_never_goes_negative():
+    import numpy as np
+    N = np.array([64.0, 256.0, 1024.0])
+    a, b = cost.fit_overhead_plus_sites(N, 3e-6 + 2e-9 * N)
+    assert a == pytest.approx(3e-6) and b == pytest.approx(2e-9)
+    a, b = cost.fit_overhead_plus_sites(N, np.array([5e-6, 4e-6, 3e-6]))  # noise: falling with N
+    assert a == 0.0 and b == pytest.approx(3e-6 / 1024)
+
+
+def test_plan_prints_every_run_with_events_and_cost_from_the_cached_model(tmp_path, capsys):
+    text = GOOD.replace("sizes = [8, 16]", "sizes = [8, 16, 128]").replace(
+        "realisations = 4", "realisations = 4", 1)
+    f = _write(tmp_path, text)
+    camp = cp.load(f)
+    cache = _fake_cache(tmp_path, camp)
+    d = tmp_path / "dir"
+    rc = cli.main(["campaign", "plan", str(f), "--dir", str(d), "--cost-cache", str(cache.path), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and len(out["runs"]) == len(camp.runs)
+    by = {Path(r["output"]).name: r for r in out["runs"]}
+    r128 = by["ext_L128.h5"]
+    ev = 4 * (2.0 + 5.0) * 1.25 * 128 ** 2
+    assert r128["events"] == pytest.approx(ev)
+    # L = 128 is not calibrated (N > 4096): t = a + b N extrapolated from the calibrated sizes
+    assert not r128["calibrated_size"]
+    assert r128["core_hours"] == pytest.approx(ev * (1e-6 + 1e-9 * 128 ** 2) / 3600)
+    assert out["total_core_hours"] == pytest.approx(sum(r["core_hours"] for r in out["runs"]))
+    assert all(r["status"] == "to do" for r in out["runs"])
+    rc = cli.main(["campaign", "plan", str(f), "--dir", str(d), "--cost-cache", str(cache.path)])
+    text = capsys.readouterr().out
+    assert rc == 0 and "total:" in text and "ext_L128.h5" in text and " *" in text
+    for r in camp.runs:
+        assert r.output in text
+
+
+@pytest.mark.slow
+def test_cost_model_predicts_a_measured_run_within_a_factor_3(tmp_path):
+    """Calibrate at L = 8 and 16 (extremal), predict L = 32 (extrapolated), measure its engine time."""
+    from epm_mpi import ensemble
+    text = GOOD.replace("sizes = [8, 16]", "sizes = [8, 16, 32]").replace("strain = 5.0", "strain = {8 = 5.0, 16 = 5.0, 32 = 300.0}")
+    camp = cp.load(_write(tmp_path, text))
+    runs = [r for r in camp.runs if r.member == "ext"]
+    cache = cost.Cache(tmp_path / "cache.json")
+    model = cost.model_for(runs[0].scene, [8, 16], cache)
+    assert sorted(model.points) == [8, 16]
+    r32 = runs[2]
+    est = model.estimate(32, r32.scene.run.realisations, r32.total_strain)
+    assert not est["measured"]
+    out = ensemble.run_to_file(r32.scene, tmp_path / "L32.h5", checkpoint_interval=0)
+    res = store.read_results(out)
+    engine_hours = float(res["realisations"]["wall_time"].sum()) / 3600
+    events = float(res["realisations"]["events"].sum())
+    ratio = est["core_hours"] / engine_hours
+    print(f"L=32: estimated {est['core_hours'] * 3600:.3g} core-s, engine {engine_hours * 3600:.3g} s "
+          f"(ratio {ratio:.2f}); events recorded {events:.3g}, estimated (warm-up included) {est['events']:.3g}")
+    assert 1 / 3 < ratio < 3
+
+
+# ---------------------------------------------------------------- job scripts
+def _directives(path, prefix):
+    return [ln.split(None, 1)[1].strip() for ln in path.read_text().splitlines() if ln.startswith(prefix)]
+
+
+def _task_lines(path):
+    return [ln for ln in path.read_text().splitlines() if re.match(r"^\s+\d+\) ", ln)]
+
+
+@pytest.mark.parametrize("scheduler,prefix,launcher", [("slurm", "#SBATCH", "srun"), ("pbs", "#PBS", "mpiexec")])
+def test_job_writer_directives_tasks_chunks_and_merge(tmp_path, scheduler, prefix, launcher):
+    camp = cp.load(_write(tmp_path, GOOD.replace("realisations = 4", "realisations = 5")))
+    d = tmp_path / "dir"
+    rc = cli.main(["campaign", "jobs", str(_write(tmp_path, GOOD.replace("realisations = 4", "realisations = 5"))),
+                   "--scheduler", scheduler, "--dir", str(d), "--ntasks", "8", "--time", "02:00:00",
+                   "--chunk", "2"])
+    assert rc == 0
+    arr = d / "jobs" / f"array.{scheduler}.sh"
+    dirs = _directives(arr, prefix)
+    tasks = _task_lines(arr)
+    # ext L8, L16: 5 realisations in chunks of 2 -> 3 tasks each; fs: 3 realisations -> 2 tasks each
+    assert len(tasks) == 3 + 3 + 2 + 2
+    if scheduler == "slurm":
+        assert "--array=0-9" in dirs and "--ntasks=8" in dirs and "--time=02:00:00" in dirs
+        assert "--signal=USR1@300" in dirs  # as jobs/slurm_ensemble.sh: the ranks, not only the shell
+        assert re.search(r"^srun --kill-on-bad-exit=1 python -m epm_mpi run", arr.read_text(), re.M)
+    else:
+        assert "-J 0-9" in dirs and "-l walltime=02:00:00" in dirs
+        assert any("mpiprocs=8" in x for x in dirs)
+    for x in dirs:
+        assert "#" not in x
+    assert "SCENE=scenes/ext_L8.toml; OUT=chunks/ext_L8.r000004-000004.h5; " \
+           "SETS='--set run.first_realisation=4 --set run.realisations=1'" in arr.read_text()
+    for r in camp.runs:  # every scene file is the run's full scene
+        sc = scene_from_toml((d / "scenes" / f"{r.stem}.toml").read_text())
+        assert not restart.scene_differences(sc, r.scene)
+    merge = (d / "jobs" / f"merge.{scheduler}.sh").read_text()
+    assert ("[ -e ext_L8.h5 ] || python -m epm_mpi merge chunks/ext_L8.r000000-000001.h5 "
+            "chunks/ext_L8.r000002-000003.h5 chunks/ext_L8.r000004-000004.h5 -o ext_L8.h5") in merge
+    sub = (d / "jobs" / f"submit_{scheduler}.sh").read_text()
+    assert ("--dependency=afterok:$jid" if scheduler == "slurm" else "-W depend=afterok:$jid") in sub
+    if BASH is None:
+        return
+    # run task 2 (third chunk of ext L8) with the launcher replaced by a stub that records its arguments
+    bindir = tmp_path / "bin"
+    bindir.mkdir()
+    (bindir / launcher).write_text('#!/bin/sh\nprintf "%s\\n" "$@" > "$STUB_ARGS"\n')
+    (bindir / launcher).chmod(0o755)
+    envx = dict(os.environ, PATH=f"{bindir}{os.pathsep}{os.environ['PATH']}", STUB_ARGS=str(tmp_path / "args"),
+                SLURM_ARRAY_TASK_ID="2", PBS_ARRAY_INDEX="2")
+
+    def launch():
+        if (tmp_path / "args").exists():
+            (tmp_path / "args").unlink()
+        p = subprocess.run([BASH, str(arr)], cwd=tmp_path, env=envx, capture_output=True, text=True, timeout=60)
+        assert p.returncode == 0, p.stderr
+        return (tmp_path / "args").read_text().splitlines() if (tmp_path / "args").exists() else None
+
+    args = launch()
+    assert args[args.index("run") + 1] == "scenes/ext_L8.toml"
+    assert args[args.index("-o") + 1] == "chunks/ext_L8.r000004-000004.h5"
+    assert "--restart" not in args and "run.first_realisation=4" in args and "run.realisations=1" in args
+    restart.Checkpoint.create(d / "chunks" / "ext_L8.r000004-000004.h5.checkpoint", camp.runs[0].scene)
+    assert "--restart" in launch()
+    (d / "chunks" / "ext_L8.r000004-000004.h5").write_text("done")
+    assert launch() is None  # a finished output: the task exits 0 without launching
+
+
+def test_jobs_without_chunks_run_each_run_whole(tmp_path):
+    f = _write(tmp_path, GOOD)
+    assert cli.main(["campaign", "jobs", str(f), "--scheduler", "slurm", "--dir", str(tmp_path / "d")]) == 0
+    arr = tmp_path / "d" / "jobs" / "array.slurm.sh"
+    assert len(_task_lines(arr)) == 4 and "first_realisation" not in arr.read_text()
+    assert not (tmp_path / "d" / "jobs" / "merge.slurm.sh").exists()
+
+
+# ---------------------------------------------------------------- the smoke campaign, end to end
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    d = tmp_path_factory.mktemp("smoke_ref")
+    p = run(["campaign", "run", SMOKE, "--dir", d / "c", "-q"], n=2, cwd=d, timeout=600)
+    assert p.returncode == 0, p.stderr
+    return d / "c"
+
+
+@needs_mpirun
+def test_smoke_campaign_killed_and_rerun_gives_the_uninterrupted_results(tmp_path, uninterrupted):
+    camp = cp.load(SMOKE)
+    d = tmp_path / "c"
+    # plan first (fresh cost cache: the calibration runs here)
+    p = run(["campaign", "plan", SMOKE, "--dir", d], cwd=tmp_path, EPM_MPI_COST_CACHE=tmp_path / "cost.json")
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.count(".h5") == len(camp.runs) and "total:" in p.stdout and not d.exists()
+    # kill the 2-rank campaign once the third run's output exists (part way through the fixed-stress member)
+    third = d / camp.runs[2].output
+    proc = start(["campaign", "run", SMOKE, "--dir", d, "-q", "--checkpoint-interval", "0.05"], n=2, cwd=tmp_path)
+    try:
+        wait_for(third.exists, 300, f"{third}", proc)
+    finally:
+        kill_group(proc)
+        proc.communicate()
+    missing = [r.output for r in camp.runs if not (d / r.output).exists()]
+    assert missing, "the campaign finished before it was killed: the test proves nothing"
+    logd = json.loads((d / cp.LOG_NAME).read_text())
+    assert any(s["outcome"] == "running" for e in logd["runs"].values() for s in e["sessions"])
+    p = run(["campaign", "plan", SMOKE, "--dir", d], cwd=tmp_path, EPM_MPI_COST_CACHE=tmp_path / "cost.json")
+    assert p.returncode == 0 and " done" in p.stdout and "to do" in p.stdout + "partial", p.stdout
+    p = run(["campaign", "run", SMOKE, "--dir", d], n=2, cwd=tmp_path, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert "done, skipped" in p.stderr
+    for r in camp.runs:
+        a, b = store.read_results(uninterrupted / r.output), store.read_results(d / r.output)
+        assert not compare_results(a, b), (r.output, compare_results(a, b))
+        assert not list(d.glob(f"{r.output}.checkpoint"))
+    logd = json.loads((d / cp.LOG_NAME).read_text())
+    sessions = [s for e in logd["runs"].values() for s in e["sessions"]]
+    assert any(s["outcome"] == "killed" for s in sessions)
+    assert all(s["outcome"] in ("done", "killed") for s in sessions)
+    assert all(e["sessions"][-1]["outcome"] == "done" for e in logd["runs"].values())
+    # a third run does nothing
+    p = run(["campaign", "run", SMOKE, "--dir", d, "-q"], cwd=tmp_path)
+    assert p.returncode == 0 and json.loads((d / cp.LOG_NAME).read_text()) == logd
+    # report: estimate beside actual, per member
+    p = run(["campaign", "report", SMOKE, "--dir", d, "--json"], cwd=tmp_path,
+            EPM_MPI_COST_CACHE=tmp_path / "cost.json")
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(p.stdout)
+    assert [m["member"] for m in rep] == camp.members()
+    for m in rep:
+        assert m["done"] == m["runs"] and m["actual_core_hours"] > 0 and m["estimate_core_hours"] > 0
+
+
+@needs_mpirun
+def test_smoke_campaign_fit_gives_the_table_with_drift_and_stationarity(uninterrupted):
+    p = run(["campaign", "fit", SMOKE, "--dir", uninterrupted, "--json", "--n-resamples", "40"],
+            cwd=uninterrupted.parent)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    (t,) = out["tables"]
+    assert t["d"] == 2
+    names = {r["name"] for r in t["table"]}
+    assert {"nu", "Sigma_c", "d_f", "z", "tau", "theta"} <= names
+    for r in t["table"]:
+        assert r["value"] is not None and r["drift_from"]
+        if r["name"] == "tau":  # per-size estimate: drift against the next smaller size
+            assert r["drift_from"] == "value at L=8" and r["drift"] is not None
+    assert [s["member"] for s in t["stationarity"]] == cp.load(SMOKE).members()
+    assert all(s["verdict"] in ("stationary", "NOT stationary") for s in t["stationarity"])
+    # the same numbers as `fit` on the same files (the campaign layer adds no fitting of its own)
+    files = [str(uninterrupted / r.output) for r in cp.load(SMOKE).runs]
+    q = run(["fit", *files, "--json", "--n-resamples", "40"], cwd=uninterrupted.parent)
+    ref = json.loads(q.stdout)
+    assert t["fit"]["estimates"] == ref["estimates"]
+    p = run(["campaign", "fit", SMOKE, "--dir", uninterrupted, "--markdown", "--n-resamples", "40"],
+            cwd=uninterrupted.parent)
+    assert p.returncode == 0 and "| quantity |" in p.stdout and "Stationarity per member" in p.stdout
+
+
+def test_an_output_of_another_scene_is_refused_before_any_work(tmp_path, capsys):
+    f = _write(tmp_path, GOOD)
+    camp = cp.load(f)
+    d = tmp_path / "dir"
+    d.mkdir()
+    other = camp.runs[1].scene  # ext L16 written under ext_L8's name
+    store.write_results(d / camp.runs[0].output, other, [], [], {})
+    rc = cli.main(["campaign", "run", str(f), "--dir", str(d)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "holds another scene" in err and "lattice.L" in err, err
+    assert sorted(p.name for p in d.iterdir()) == [camp.runs[0].output]

@@ -276,6 +276,7 @@ def uninterrupted(tmp_path_factory):
     return d / "c"
 
 
+@pytest.mark.slow  # ~45 s on the shared 2-core machine (calibration, three 2-rank campaign runs)
 @needs_mpirun
 def test_smoke_campaign_killed_and_rerun_gives_the_uninterrupted_results(tmp_path, uninterrupted):
     camp = cp.load(SMOKE)
@@ -323,6 +324,7 @@ def test_smoke_campaign_killed_and_rerun_gives_the_uninterrupted_results(tmp_pat
         assert m["done"] == m["runs"] and m["actual_core_hours"] > 0 and m["estimate_core_hours"] > 0
 
 
+@pytest.mark.slow  # ~20 s per fit of the 8 files on the shared 2-core machine, three fits
 @needs_mpirun
 def test_smoke_campaign_fit_gives_the_table_with_drift_and_stationarity(uninterrupted):
     p = run(["campaign", "fit", SMOKE, "--dir", uninterrupted, "--json", "--n-resamples", "40"],

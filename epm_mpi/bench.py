@@ -228,42 +228,55 @@ def _kick_phases(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A,
         out[a, 4] = sc[core.GAMMA] - g0
 
 
-def bench_kicks(d: int, L: int, sigma: float, A: float, rule: str, avalanches: int, warmup: float) -> dict:
-    """Kick phase against avalanche at fixed stress, stationary state, one realisation."""
+def bench_kicks(d: int, L: int, sigma: float, A: float, rule: str, avalanches: int, warmup: float,
+                repeats: int) -> dict:
+    """Kick phase against avalanche at fixed stress, stationary state, one realisation.
+
+    ``repeats`` runs of ``avalanches`` restarts each; each time is the median over the
+    runs of its per-avalanche mean (a run the shared machine paused is an outlier).
+    """
     sc = scene_from_dict({}, [f"lattice.d={d}", f"lattice.L={L}", "protocol.kind=fixed_stress",
                               f"protocol.sigma={sigma}", f"protocol.A={A}", f"protocol.kick={rule}",
                               f"run.warmup_strain={warmup}", "run.strain=1e9", "observables.record=S"])
     r = Realisation(sc, 0)
     while r.stage == "warmup":
         r.advance()
-    out = np.zeros((avalanches, 5))
     args = (r.s, r.gpl, r.unst, r.tree, r.rowc, r.rowb, r.Gd, *r.shape3, r.sc, r.ic, r.rng, float(A),
             rule == "propagator_same_centre", float(sc.model.eps))
-    _kick_phases(*args, out[:1])  # compile
-    t = time.perf_counter()
-    _kick_phases(*args, out)
-    wall = time.perf_counter() - t
+    _kick_phases(*args, np.zeros((1, 5)))  # compile
+    runs = []
+    for _ in range(repeats):
+        out = np.zeros((avalanches, 5))
+        t = time.perf_counter()
+        _kick_phases(*args, out)
+        wall = time.perf_counter() - t
+        hz = out[:, 2:4].sum() / wall
+        runs.append({"kicks": out[:, 0].mean(), "events": out[:, 1].mean(), "S": out[:, 4].mean(),
+                     "t_kick": out[:, 2].mean() / hz, "t_aval": out[:, 3].mean() / hz,
+                     "per_kick": out[:, 2].sum() / out[:, 0].sum() / hz,
+                     "per_event": out[:, 3].sum() / max(out[:, 1].sum(), 1) / hz})
     core.flush_rows(r.s, r.Gd, r.rowb, r.rowc, r.sc[core.THR], -np.inf)
-    hz = out[:, 2:4].sum() / wall
-    return {"kicks": out[:, 0].mean(), "events": out[:, 1].mean(), "S": out[:, 4].mean(),
-            "t_kick": out[:, 2].mean() / hz, "t_aval": out[:, 3].mean() / hz, "frac": out[:, 2].sum() / out[:, 2:4].sum()}
+    res = {k: statistics.median(run[k] for run in runs) for k in runs[0]}
+    res["frac"] = res["t_kick"] / (res["t_kick"] + res["t_aval"])
+    return res
 
 
 def section_kicks(a):
     print(f"\n## fixed stress: the kick phase against the avalanche it starts; stationary state after warm-up "
-          f"strain {a.kick_warmup}, {a.kick_avalanches} avalanches per row (one realisation); wall times from the "
-          f"cycle counter, scaled by the run's wall clock")
+          f"strain {a.kick_warmup}; {a.kick_avalanches} restarts per run, median of {a.repeats} runs (one "
+          f"realisation); wall times from the cycle counter, scaled by the run's wall clock")
     print("| d | L | Sigma | A | rule | kicks / avalanche | events / avalanche | <S> | kick phase s | avalanche s | "
-          "kick share of wall |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "kick share of wall | s per kick / s per event |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for item in filter(None, a.kick_sizes.split(",")):
         d, L = map(int, item.split(":"))
         sigma = a.kick_sigma2 if d == 2 else a.kick_sigma3
         for A in (float(x) for x in a.kick_A.split(",")):
             for rule in a.kick_rules.split(","):
-                b = bench_kicks(d, L, sigma, A, rule, a.kick_avalanches, a.kick_warmup)
+                b = bench_kicks(d, L, sigma, A, rule, a.kick_avalanches, a.kick_warmup, a.repeats)
                 print(f"| {d} | {L} | {sigma} | {A:g} | {rule} | {b['kicks']:.3g} | {b['events']:.3g} | "
-                      f"{b['S']:.3g} | {b['t_kick']:.3g} | {b['t_aval']:.3g} | {b['frac']:.0%} |", flush=True)
+                      f"{b['S']:.3g} | {b['t_kick']:.3g} | {b['t_aval']:.3g} | {b['frac']:.0%} | "
+                      f"{b['per_kick'] / b['per_event']:.2f} |", flush=True)
 
 
 def section_engine(a):
@@ -377,7 +390,7 @@ def parser() -> argparse.ArgumentParser:
     k.add_argument("--kick-rules", default="propagator,propagator_same_centre")
     k.add_argument("--kick-sigma2", type=float, default=0.5, help="Sigma of the 2D rows")
     k.add_argument("--kick-sigma3", type=float, default=0.48, help="Sigma of the 3D rows")
-    k.add_argument("--kick-avalanches", type=int, default=300)
+    k.add_argument("--kick-avalanches", type=int, default=200)
     k.add_argument("--kick-warmup", type=float, default=5.0)
     m = ap.add_argument_group("--ensemble")
     m.add_argument("--np", type=int, default=2)

@@ -239,3 +239,20 @@ def test_version_1_results_are_named_by_the_rule_they_ran(tmp_path, over, kick):
     with h5py.File(p, "a") as f:
         f.attrs["format_version"] = 1
     assert store.read_results(p)["scene"].protocol.kick == kick
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="SPEC §2 says A = 0.1 gives the avalanche statistics of A = 1; under the "
+                   "paper's rule (a new centre per kick) they were measured to differ (docs/model.md: <S> 25.7 "
+                   "against 7.1 at L = 32, Sigma = 0.5). Strict: if the two ever agree, this fails and the "
+                   "record in docs/model.md must be revisited.")
+def test_kick_amplitudes_01_and_1_give_the_same_avalanche_sizes():
+    """Two-sample Kolmogorov-Smirnov test on S, 4 realisations per amplitude, 2D L = 32 at Sigma = 0.5."""
+    from scipy.stats import ks_2samp
+    sizes = {}
+    for A in (1.0, 0.1):
+        sc = scene("lattice.L=32", "protocol.kind=fixed_stress", "protocol.sigma=0.5", f"protocol.A={A}",
+                   "run.warmup_strain=5", "run.strain=5", "observables.record=S,avalanches")
+        sizes[A] = np.concatenate([run_realisation(sc, i)["aval_S"] for i in range(4)])
+    assert min(map(len, sizes.values())) > 1000
+    assert ks_2samp(sizes[1.0], sizes[0.1]).pvalue > 0.01

@@ -6,6 +6,8 @@ import pytest
 
 from epm_mpi import kernels
 
+from reference import eshelby_symbol, propagator
+
 SIZES_2D = [2, 3, 4, 7, 16, 33]
 SIZES_3D = [2, 3, 4, 8, 9]
 
@@ -14,7 +16,6 @@ SIZES_3D = [2, 3, 4, 8, 9]
 @pytest.mark.parametrize("L", SIZES_2D)
 def test_eshelby_2d_sum_rules(L, disc):
     G = kernels.propagator(2, L, "eshelby", disc)
-    assert G[0, 0] == -1.0
     assert abs(math.fsum(G.ravel())) < 1e-15
     # every line and every column sums to zero: the kx = 0 and ky = 0 modes vanish
     np.testing.assert_allclose(G.sum(axis=0), 0.0, atol=1e-12)
@@ -28,7 +29,6 @@ def test_eshelby_2d_sum_rules(L, disc):
 @pytest.mark.parametrize("L", SIZES_3D)
 def test_eshelby_3d_sum_rules(L, disc):
     G = kernels.propagator(3, L, "eshelby", disc)
-    assert G[0, 0, 0] == -1.0
     assert abs(math.fsum(G.ravel())) < 1e-15
     # planes normal to x and to y sum to zero ...
     np.testing.assert_allclose(G.sum(axis=(1, 2)), 0.0, atol=1e-12)
@@ -56,6 +56,57 @@ def test_eshelby_3d_matches_fourier_form():
     scale = Ghat[1, 0, 1] / ref[1, 0, 1]  # the G(0) = -1 normalisation
     np.testing.assert_allclose(Ghat, scale * ref, atol=1e-12)
     np.testing.assert_allclose(np.fft.fftn(G).imag, 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("disc", ["continuum", "lattice"])
+@pytest.mark.parametrize("d,L", [(2, 4), (2, 7), (2, 16), (3, 4), (3, 5), (3, 8)])
+def test_eshelby_matches_its_closed_form_symbol_mode_by_mode(d, L, disc):
+    """fftn(G) = c * G(k) of SPEC §1 on every mode, with one c; G(0) = -1 follows from the Fourier side.
+
+    The symbol is written out independently in tests/reference.py (full FFT grid, k_a^2 or
+    2 - 2 cos k_a). G(0) is the mean of G(k) over the modes, so G(0) = -1 is checked as
+    c * mean(G(k)) = -1, not by reading back the value the code sets.
+    """
+    G = kernels.propagator(d, L, "eshelby", disc)
+    F = np.fft.fftn(G)
+    np.testing.assert_allclose(F.imag, 0.0, atol=1e-12)  # G is even: a real symbol
+    ref = eshelby_symbol(d, L, disc)
+    sel = np.abs(ref) > 1e-3
+    c = np.median(F.real[sel] / ref[sel])
+    np.testing.assert_allclose(F.real, c * ref, atol=1e-12, rtol=1e-12)
+    assert abs(c * ref.mean() + 1.0) < 1e-12  # G(r = 0) = (1/N) sum_k G(k) = -1
+
+
+@pytest.mark.parametrize("d,L", [(2, 8), (3, 6)])
+def test_lattice_and_continuum_kernels_differ(d, L):
+    """model.discretisation changes the kernel: on the short-range part by more than rounding, not on the sum rules."""
+    a = kernels.propagator(d, L, "eshelby", "continuum")
+    b = kernels.propagator(d, L, "eshelby", "lattice")
+    assert np.max(np.abs(a - b)) > 1e-3
+    np.testing.assert_allclose(a, propagator(d, L, "eshelby", "continuum"), atol=1e-14)
+    np.testing.assert_allclose(b, propagator(d, L, "eshelby", "lattice"), atol=1e-14)
+
+
+@pytest.mark.parametrize("d,L", [(2, 3), (2, 8), (3, 3), (3, 4)])
+def test_laplacian_symbol(d, L):
+    """SPEC §5's kernel in Fourier space: -1 + (1/2d) sum of the 2d neighbours = -(1/2d) sum_a (2 - 2 cos k_a)."""
+    F = np.fft.fftn(kernels.propagator(d, L, "laplacian"))
+    k = 2 * np.pi * np.fft.fftfreq(L)
+    ks = np.meshgrid(*([k] * d), indexing="ij")
+    ref = -sum(2 - 2 * np.cos(q) for q in ks) / (2 * d)
+    np.testing.assert_allclose(F.real, ref, atol=1e-13)
+    np.testing.assert_allclose(F.imag, 0.0, atol=1e-13)
+
+
+@pytest.mark.parametrize("d,L", [(2, 4), (3, 3)])
+def test_meanfield_symbol(d, L):
+    """-1 on the site and 1/(N-1) on every other: G(k) = -N/(N-1) off k = 0, and 0 at k = 0 (Sigma conserved)."""
+    N = L ** d
+    F = np.fft.fftn(kernels.propagator(d, L, "meanfield"))
+    ref = np.full((L,) * d, -N / (N - 1))
+    ref[(0,) * d] = 0.0
+    np.testing.assert_allclose(F.real, ref, atol=1e-13)
+    np.testing.assert_allclose(F.imag, 0.0, atol=1e-13)
 
 
 def test_eshelby_2d_far_field_cos4phi():

@@ -78,7 +78,10 @@ def test_stress_far_above_threshold_flows_bounded():
     o = r.run().to_dict()
     assert o["flowing"][0] == 1
     assert o["counts"][1] == 0  # no avalanche ever ended
-    assert 5 <= o["totals"][0] < 5 + 2 * sc.N  # stopped at the strain budget
+    # stopped at the strain budget, by the first event past it: the check comes before every event and one
+    # event adds dgamma / N = (sigma_i + eps) / N of strain; sigma_i <= max of the field, eps <= 0.1
+    overshoot = (r.stress().max() + 0.1) / sc.N
+    assert 5 <= o["totals"][0] < 5 + 2 * overshoot
     assert abs(r.mean_stress() - 5) < 1e-11
     w = o["flow_windows"]
     assert np.all(w[:, 1] / w[:, 0] > 1)  # fast flow: gamma_dot ~ Sigma
@@ -91,7 +94,9 @@ def test_zero_and_negative_stress_follow_the_rules(sigma):
     r = Realisation(sc, 0)
     o = r.run().to_dict()
     assert abs(r.mean_stress() - sigma) < 1e-12
-    assert o["counts"][1] > 0 and np.all(o["aval_S"] > 0)  # yields still relax: dgamma = sigma_i + eps > 0
+    # yields still relax: a site yields only when sigma_i >= 1, so each dgamma = sigma_i + eps >= 0.9 and an
+    # avalanche (at least one yield) has S >= 0.9, at any Sigma
+    assert o["counts"][1] > 0 and np.all(o["aval_S"] >= 0.9 - 1e-12)
 
 
 @pytest.mark.slow

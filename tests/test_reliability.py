@@ -592,10 +592,9 @@ def test_summary_reports_stationarity_warnings(tmp_path, capsys, monkeypatch):
 def test_summary_of_a_stationary_run_has_no_warnings(tmp_path, capsys, good):
     assert cli.main(["summary", str(good), "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
-    assert "warnings" in s and all(isinstance(w, str) for w in s["warnings"])
+    assert s["warnings"] == []
     assert cli.main(["summary", str(good)]) == 0
-    assert len([ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("warning: ")]) \
-        == len(s["warnings"])
+    assert not [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("warning: ")]
 
 
 def test_bench_dispatches_to_epm_mpi_bench(monkeypatch, capsys):

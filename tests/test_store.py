@@ -199,8 +199,15 @@ def test_summary_of_fixed_stress_and_fixed_rate(tmp_path):
             assert s["sigma_drift"] is None and math.isfinite(s["sigma_mean"])
 
 
-def test_has_mpio_matches_h5py():
-    assert store.has_mpio() == bool(h5py.get_config().mpi)
+def test_has_mpio_says_whether_an_mpio_file_opens(tmp_path):
+    """has_mpio() against the thing itself: whether h5py opens a file with driver='mpio'."""
+    try:
+        from mpi4py import MPI
+        with h5py.File(tmp_path / "probe.h5", "w", driver="mpio", comm=MPI.COMM_SELF):
+            opens = True
+    except (ValueError, ImportError, OSError):
+        opens = False
+    assert store.has_mpio() is opens
 
 
 def _parallel_h5py():
@@ -262,13 +269,19 @@ def test_collective_and_gathered_files_are_identical(tmp_path):
     assert len(outs["mpio"]["ragged"]["aval_S"]) == 3
 
 
+@needs_mpirun
 def test_writer_choice_is_recorded(tmp_path):
-    """Without parallel h5py the serial writer is used and says so in the file."""
+    """On two ranks the collective writer is used exactly when h5py has parallel HDF5, and the file says which.
+
+    (One rank always writes serially, whatever h5py is built with: that case cannot tell the choice.)
+    """
     sc = tmp_path / "s.toml"
     sc.write_text(TINY)
-    p = run(["run", sc, "-o", tmp_path / "o.h5", "-q"], cwd=tmp_path)
+    p = run(["run", sc, "-o", tmp_path / "o.h5", "-q"], n=2, cwd=tmp_path)
     assert p.returncode == 0, p.stderr
-    assert store.read_results(tmp_path / "o.h5")["attrs"]["writer"] == "serial"
+    attrs = store.read_results(tmp_path / "o.h5")["attrs"]
+    assert attrs["n_ranks"] == 2
+    assert attrs["writer"] == ("mpio" if store.has_mpio() else "serial")
 
 
 def test_merged_signal_statistics_are_attributes(written, tiny):

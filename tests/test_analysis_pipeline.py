@@ -101,8 +101,12 @@ def _write(tmp_path, tiny, names):
 def test_fit_main_and_plot_main_on_files(tiny, tmp_path, capsys):
     paths = _write(tmp_path, tiny, ["ext8", "ext16", "fs16", "flow0.6", "flow0.7", "flow0.8"])
     rc = fit_main(paths + ["--n-resamples", "20", "--window", "S=1:10"])
-    out = capsys.readouterr().out
-    assert rc in (0, 1) and "deltaSigma" in out and "S in [1, 10]" in out
+    cap = capsys.readouterr()
+    out = cap.out
+    errors = [ln for ln in cap.err.splitlines() if ln.startswith("error: ")]
+    # exit 1 exactly when some estimate failed, and then it says which; never a silent failure
+    assert rc == (1 if errors else 0), cap.err
+    assert "deltaSigma" in out and "S in [1, 10]" in out
     rc = fit_main(paths[:2] + ["--n-resamples", "20", "--json"])
     d = json.loads(capsys.readouterr().out)
     assert any(e["name"] == "nu" for e in d["estimates"])
@@ -111,8 +115,10 @@ def test_fit_main_and_plot_main_on_files(tiny, tmp_path, capsys):
     assert md.read_text().startswith("**Estimates**") and json.loads(js.read_text())["estimates"]
     assert "deltaSigma" in capsys.readouterr().out
     # a flag before the files must not swallow a result file as an output path
-    assert fit_main(["--json"] + paths[:2] + ["--n-resamples", "20"]) in (0, 1)
-    json.loads(capsys.readouterr().out)
+    rc = fit_main(["--json"] + paths[:2] + ["--n-resamples", "20"])
+    cap = capsys.readouterr()
+    assert rc == (1 if "error: " in cap.err else 0), cap.err
+    assert any(e["name"] == "nu" for e in json.loads(cap.out)["estimates"])
     assert fit_main(paths[:2] + ["--json-file", paths[0]]) == 2
     assert os.path.getsize(paths[0]) > 1000
     outdir = tmp_path / "figs"

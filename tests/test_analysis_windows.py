@@ -15,12 +15,14 @@ EDGES = log_edges(1e-6, 10.0, 10)
 @given(st.floats(-6.5, 1.5), st.floats(0.05, 8.0))
 def test_snapped_bins_lie_inside_the_window(log_lo, width):
     w = Window(10 ** log_lo, 10 ** (log_lo + width))
-    try:
-        k0, k1 = bins_in_window(EDGES, w)
-    except AnalysisError as exc:
-        assert "no whole bin" in str(exc)
+    # independently: the edges inside the window (to the same relative tolerance); a whole bin needs two
+    inside = [i for i, e in enumerate(EDGES) if w.lo * (1 - 1e-9) <= e <= w.hi * (1 + 1e-9)]
+    if len(inside) < 2:
+        with pytest.raises(AnalysisError, match="no whole bin"):
+            bins_in_window(EDGES, w)
         return
-    assert k1 > k0
+    k0, k1 = bins_in_window(EDGES, w)
+    assert (k0, k1) == (inside[0], inside[-1])
     assert EDGES[k0] >= w.lo * (1 - 1e-9) and EDGES[k1] <= w.hi * (1 + 1e-9)
     # maximal: the neighbouring bins would stick out
     assert k0 == 0 or EDGES[k0 - 1] < w.lo * (1 - 1e-9)

@@ -139,7 +139,8 @@ def test_sigusr1_checkpoints_and_goes_on(tmp_path, reference):
     wait_for(lambda: _files(ck, "done-*.npz"), 120, "a finished realisation", p)
     assert not _files(ck, "state-*.npz")
     p.send_signal(signal.SIGUSR1)
-    wait_for(lambda: _files(ck, "state-*.npz") or out.exists(), 60, "a checkpoint after SIGUSR1", p)
+    # only the state file counts: a run that ignored the signal would simply finish (and leave none)
+    wait_for(lambda: _files(ck, "state-*.npz"), 60, "a checkpoint after SIGUSR1", p)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 0, err
     assert not compare_results(reference, store.read_results(out))

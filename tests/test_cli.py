@@ -2,14 +2,18 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import pty
 import subprocess
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from epm_mpi.protocols import run_realisation
+from epm_mpi.scene import scene_from_dict
 from epm_mpi import cli, scene, store
 
 from mpi_helpers import PY, REPO, env, needs_mpirun, run
@@ -137,7 +141,18 @@ def test_summary_json_and_table(tmp_path, capsys):
               "sigma_onset_mean", "mean_S", "sigma_drift", "S_hist", "T_hist"):
         assert k in s
     assert s["n_realisations"] == 2 and s["scene"]["lattice"]["L"] == 8
-    assert 0.2 < s["sigma_mean"] < 0.8 and s["sigma_std"] > 0 and s["sigma_drift"] is None
+    assert s["sigma_drift"] is None
+    # sigma_mean / sigma_std against an independent computation: rerun both realisations in-process with the
+    # avalanche columns (recording them does not change the dynamics) and integrate Sigma(gamma) over strain,
+    # falling from each onset stress by S/N along slope -1 (Simpson's rule, exact on a line)
+    sc = scene_from_dict(tomllib.loads(TINY), ["observables.record=S,T,signal,avalanches"])
+    cols = [run_realisation(sc, i) for i in range(2)]
+    a = np.concatenate([c["aval_sigma0"] for c in cols])
+    w = np.concatenate([c["aval_S"] for c in cols]) / sc.N
+    b, m = a - w, a - w / 2
+    mean = np.sum(w * m) / w.sum()
+    std = math.sqrt(np.sum(w * (a * a + 4 * m * m + b * b) / 6) / w.sum() - mean * mean)
+    assert abs(s["sigma_mean"] - mean) < 1e-12 and abs(s["sigma_std"] - std) < 1e-9
     assert cli.main(["summary", str(out)]) == 0
     table = capsys.readouterr().out
     assert "sigma_mean" in table and "S_hist" in table
@@ -212,8 +227,15 @@ def test_progress_bar_only_on_a_terminal(tmp_path):
 
 @pytest.mark.slow
 @needs_mpirun
-def test_default_scene_on_two_ranks(tmp_path):
-    """`mpirun -n 2 python -m epm_mpi` exactly as the README says (about a minute)."""
+def test_default_scene_on_two_ranks_regression_pin(tmp_path):
+    """`mpirun -n 2 python -m epm_mpi` exactly as the README says (about a minute).
+
+    A regression pin, not a physics bound: the ranges on sigma_mean and sigma_std bracket the values this
+    code has measured for the default scene (Sigma_c and deltaSigma are non-universal, SPEC §1; no
+    closed form gives them). A change that moves them is a change of the model or of its numerics,
+    to be explained, not a proof of a bug. The engine's own numbers are checked against the numpy
+    reference in tests/test_references.py.
+    """
     p = run([], n=2, cwd=tmp_path, timeout=900)
     assert p.returncode == 0, p.stderr
     s = store.summarize(store.read_results(tmp_path / "epm_results.h5"))

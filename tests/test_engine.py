@@ -177,8 +177,15 @@ def test_extremal_increments_balance_drops_quick():
     b = o["signal_blocks"].sum(axis=0)
     sd = math.sqrt(b[5] / n - (b[4] / n) ** 2) / math.sqrt(n)
     assert abs(st["mean_increment"] - st["mean_drop"]) < 6 * sd
-    # every unit of strain of stress drop was loaded back, up to the last avalanche
-    assert abs(b[4] - b[8]) < 0.5
+    # the recorded part starts and ends at rest, so the field's own mean stress changed by exactly the sum of
+    # the increments minus the sum of the drops (S / N each): the book-kept signal against the field
+    sc = scene("lattice.L=16", "run.warmup_strain=10", "run.strain=40")
+    r = Realisation(sc, 0)
+    while r.stage == "warmup":
+        r.advance()
+    s0 = r.mean_stress()
+    b = r.run().to_dict()["signal_blocks"].sum(axis=0)
+    assert abs((r.mean_stress() - s0) - (b[4] - b[8])) < 1e-10
 
 
 def _px(over, n_real=3):
@@ -228,15 +235,32 @@ def test_fixed_rate_holds_the_unstable_fraction():
     o = r.obs.to_dict()
     w = o["flow_windows"]
     assert np.all(w[:, 0] > 0) and np.all(w[:, 1] > 0)
-    rate = w[:, 1] / w[:, 0]
-    assert np.all(rate > 0)
+    # Gillespie: events come at a rate equal to the number of unstable sites, never below the target (held
+    # after every event), so events / time >= n_target up to the Poisson error of the count; each event
+    # adds dgamma = sigma_i + eps >= 0.9, so the strain rate is at least 0.9 events / time / N
+    n_target = round(0.02 * 256)
+    events, time = w[:, 3].sum(), w[:, 0].sum()
+    assert events / time > n_target * (1 - 4 / math.sqrt(events))
+    assert np.all(w[:, 1] * sc.N >= 0.9 * w[:, 3])
 
 
-def test_float32_engine_runs_and_agrees_roughly():
+def test_float32_engine_follows_the_float64_trajectory():
+    """Same (scene, index) in float32 and float64: the same yields, and the signal equal to float32 rounding.
+
+    The rounding of float32 stresses (2^-24 ~ 6e-8 per update of an O(1) stress, accumulating like a
+    random walk over ~1e4 events: ~1e-5 at most) is far below the seed-to-seed spread of sigma_mean
+    (~4e-4 here), so a float32 fault that moves the signal by more than rounding is caught. The
+    resynchronisation of the conserved modes runs several times (engine.resync_events).
+    """
     base = ("lattice.L=16", "run.warmup_strain=10", "run.strain=40")
-    a = signal_stats(run_realisation(scene(*base), 0)["signal_blocks"])
-    b = signal_stats(run_realisation(scene(*base, "engine.precision=float32"), 0)["signal_blocks"])
-    assert abs(a["sigma_mean"] - b["sigma_mean"]) < 0.02
+    K = 2000
+    a = Realisation(scene(*base), 0, trace=K)
+    b = Realisation(scene(*base, "engine.precision=float32", "engine.resync_events=3000"), 0, trace=K)
+    sa, sb = (signal_stats(r.run().to_dict()["signal_blocks"]) for r in (a, b))
+    assert b.ic[core.EVENTS] > 3 * 3000
+    np.testing.assert_array_equal(a.trace, b.trace)
+    assert abs(sa["sigma_mean"] - sb["sigma_mean"]) < 1e-5 and abs(sa["sigma_std"] - sb["sigma_std"]) < 1e-5
+    assert abs(b.sigma() - b.mean_stress()) < 1e-5
 
 
 def test_kick_limit_is_reported():

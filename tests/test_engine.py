@@ -242,6 +242,15 @@ def test_fixed_rate_holds_the_unstable_fraction():
     events, time = w[:, 3].sum(), w[:, 0].sum()
     assert events / time > n_target * (1 - 4 / math.sqrt(events))
     assert np.all(w[:, 1] * sc.N >= 0.9 * w[:, 3])
+    # the Gillespie clock itself: each waiting time times the number of unstable sites before it is Exp(1)
+    r = Realisation(sc, 1)
+    wn = []
+    for _ in range(2000):
+        n, t, e = r.ic[core.NUNST], r.sc[core.TIME], r.ic[core.EVENTS]
+        r.advance(max_events=1)
+        if r.ic[core.EVENTS] == e + 1 and n > 0:
+            wn.append((r.sc[core.TIME] - t) * n)
+    assert len(wn) > 1500 and abs(np.mean(wn) - 1) < 4 / math.sqrt(len(wn))
 
 
 def test_float32_engine_follows_the_float64_trajectory():

@@ -100,7 +100,7 @@ def test_histograms_equal_the_reference(pair):
 
 
 def test_one_event_avalanches_have_T_zero_and_are_underflow(pair):
-    """docs/model.md: a one-event avalanche has T = 0, counted in the T underflow bin (T < 1e-3)."""
+    """docs/model.md, docs/results-format.md: a one-event avalanche has T = 0, counted in the T underflow bin."""
     name, sc, r, out, ref = pair
     one = ref["aval"]["events"] == 1
     assert one.any() and (~one).any()

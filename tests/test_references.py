@@ -5,10 +5,6 @@ against the slow numpy automaton (tests/reference.py, propagators from their
 closed-form definitions); the stress-signal moments recomputed from the
 avalanche columns without ``observables``; the normalisations of the
 histograms; one time-stepped step against a numpy step.
-
-Fixed stress with ``kick = propagator`` is not compared here: the reference
-follows the paper's rule (a new centre per kick, SPEC §2(a)) and the engine is
-being changed to it on another branch.
 """
 import math
 
@@ -32,6 +28,13 @@ CASES = {
     "meanfield": ("lattice.L=4", "model.kernel=meanfield", "run.warmup_strain=2", "run.strain=25", REC),
     "fixed_stress-weakest": ("lattice.L=4", "protocol.kind=fixed_stress", "protocol.kick=weakest",
                              "protocol.sigma=0.5", "run.warmup_strain=2", "run.strain=25", REC_FS),
+    "fixed_stress-propagator": ("lattice.L=4", "protocol.kind=fixed_stress", "protocol.sigma=0.45",
+                                "run.warmup_strain=2", "run.strain=25", REC_FS),
+    "fixed_stress-propagator-A0.1": ("lattice.L=4", "protocol.kind=fixed_stress", "protocol.sigma=0.45",
+                                     "protocol.A=0.1", "run.warmup_strain=2", "run.strain=25", REC_FS),
+    "fixed_stress-same-centre": ("lattice.L=4", "protocol.kind=fixed_stress", "protocol.sigma=0.45",
+                                 "protocol.kick=propagator_same_centre", "protocol.A=0.1", "run.warmup_strain=2",
+                                 "run.strain=25", REC_FS),
     "fixed_stress-weakest-3d": ("lattice.d=3", "lattice.L=3", "protocol.kind=fixed_stress", "protocol.kick=weakest",
                                 "protocol.sigma=0.5", "run.warmup_strain=2", "run.strain=20", REC_FS),
 }

@@ -14,7 +14,12 @@ Arrays, by recorded observable (``scene.record``):
   recorded part ended inside an avalanche that never stopped).
 * ``S``: ``S_counts`` on ``edges['S']`` with an underflow and an overflow bin
   (first and last entries).
-* ``T``: ``T_counts`` likewise; T = 0 (one-event avalanches) is underflow.
+* ``T``: ``T_counts`` likewise, T from the first yield to the last, so T = 0
+  (one-event avalanches) is underflow; and ``T_onset_counts``, the duration
+  from the onset (the load or kick that made a site unstable, or the forced
+  yield) to the last yield, after which no site is unstable: a one-event
+  avalanche lasts its waiting time (Exp(1) after an extremal load), so only
+  the ~1e-3 of waits below the first edge (1e-3) are underflow.
 * ``px``: ``px_counts`` of x over all sites at each snapshot, on
   ``edges['x']`` plus underflow (x < px_xmin, including x = 0) and overflow;
   ``px_snapshots``.
@@ -22,7 +27,7 @@ Arrays, by recorded observable (``scene.record``):
   the avalanches whose onset falls in each strain block.
 * ``flow``: ``flow_windows`` (windows x FLOW_FIELDS).
 * ``avalanches``: ragged per-avalanche columns ``aval_S``, ``aval_T``,
-  ``aval_sigma0``, ``aval_drive`` (kept in recording order).
+  ``aval_sigma0``, ``aval_drive``, ``aval_T_onset`` (kept in recording order).
 * ``cycle_period`` (when ``model.eps = 0``): the period, in avalanches, of a
   repeating sequence of (S, drive) detected in the recorded part, 0 if none.
   With eps = 0 the automaton can lock into periodic dynamics (SPEC §1); with
@@ -34,12 +39,13 @@ import math
 
 import numpy as np
 
+from .engine import core
 from .scene import Scene
 
 SIGNAL_FIELDS = ("n", "dgamma", "int_sigma", "int_sigma2", "increment", "increment2",
                  "onset", "onset2", "drop", "drop2")
 FLOW_FIELDS = ("time", "dgamma", "int_sigma_dt", "events")
-RAGGED = ("aval_S", "aval_T", "aval_sigma0", "aval_drive")
+RAGGED = ("aval_S", "aval_T", "aval_sigma0", "aval_drive", "aval_T_onset")
 
 
 def log_edges(lo: float, hi: float, per_decade: int) -> np.ndarray:
@@ -78,6 +84,7 @@ class Observables:
             a["S_counts"] = np.zeros(self.edges["S"].size + 1, np.int64)
         if "T" in self.record:
             a["T_counts"] = np.zeros(self.edges["T"].size + 1, np.int64)
+            a["T_onset_counts"] = np.zeros(self.edges["T"].size + 1, np.int64)
         if "px" in self.record:
             a["px_counts"] = np.zeros(self.edges["x"].size + 1, np.int64)
             a["px_snapshots"] = np.zeros(1, np.int64)
@@ -97,18 +104,20 @@ class Observables:
 
     # --- feeding (called by the protocol driver) ---
     def add_avalanches(self, rows: np.ndarray, gamma_start: float) -> None:
-        """rows: engine buffer rows (S, T, sigma0, drive, events, gamma0, time0), gamma0 in sum-units."""
+        """rows: engine buffer rows (columns core.B_*), gamma0 in sum-units."""
         if rows.shape[0] == 0:
             return
-        S, T, s0, drive = rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3]
+        S, T, s0, drive = rows[:, core.B_S], rows[:, core.B_T], rows[:, core.B_SIGMA0], rows[:, core.B_DRIVE]
+        T_onset = rows[:, core.B_T_ONSET]
         a = self.arrays
         if "S_counts" in a:
             a["S_counts"] += bin_counts(S, self.edges["S"])
         if "T_counts" in a:
             a["T_counts"] += bin_counts(T, self.edges["T"])
+            a["T_onset_counts"] += bin_counts(T_onset, self.edges["T"])
         if "signal_blocks" in a:
             dgam = S / self._N
-            onset_strain = (rows[:, 5] - gamma_start) / self._N
+            onset_strain = (rows[:, core.B_GAMMA0] - gamma_start) / self._N
             blk = np.clip((onset_strain / self._block).astype(np.int64), 0, a["signal_blocks"].shape[0] - 1)
             # Sigma(gamma) falls with slope -1 during an avalanche: integrate the linear descent.
             cols = np.stack([np.ones_like(S), dgam, dgam * (s0 - dgam / 2),
@@ -116,7 +125,7 @@ class Observables:
                              drive, drive * drive, s0, s0 * s0, dgam, dgam * dgam], axis=1)
             np.add.at(a["signal_blocks"], blk, cols)
         if self.ragged:
-            for k, col in zip(RAGGED, (S, T, s0, drive)):
+            for k, col in zip(RAGGED, (S, T, s0, drive, T_onset)):
                 self.ragged[k].append(col.copy())
         if self.cycles is not None:
             p = self.cycles.add(S, drive)

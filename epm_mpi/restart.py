@@ -35,7 +35,8 @@ from .scene import Scene, SceneError, kick_rule_of_old_files, scene_from_toml
 
 FORMAT = "epm_mpi-checkpoint"
 #: 2: fixed-stress ``kick = propagator`` kicks a new random centre each time (SPEC §2(a)); a version-1
-#: checkpoint of such a scene ran the same-centre rule and is read as ``propagator_same_centre``.
+#: checkpoint of such a scene ran the same-centre rule and is read as ``propagator_same_centre``; and the
+#: observables gained T_onset_counts / aval_T_onset, so version-1 checkpoints recording T are refused.
 FORMAT_VERSION = 2
 
 #: What a damaged .npz raises inside numpy/zipfile (empty, truncated, garbage, bad CRC).
@@ -160,6 +161,10 @@ class Checkpoint:
                         "centre per kick, needs a fresh run)")
             raise CheckpointError(f"{d}: checkpoint was written for a different scene; "
                                   + "; ".join(diff) + hint)
+        if ver < 2 and "T" in scene.record:
+            raise CheckpointError(f"{d}: checkpoint format_version 1 was made before durations from the onset "
+                                  f"(T_onset_counts) were recorded; its partial histograms cannot be completed: "
+                                  f"run again without --restart")
         ck = cls(d, scene)
         ck.check_files()
         return ck

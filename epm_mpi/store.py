@@ -48,12 +48,16 @@ DESCRIPTIONS = {
     "flowing": "1 if the recorded part ended inside an avalanche that never stopped",
     "S_counts": "avalanche sizes counted on edges/S, with underflow (first) and overflow (last) bins",
     "T_counts": "avalanche durations counted on edges/T, with underflow (first, includes T=0) and overflow bins",
+    "T_onset_counts": "avalanche durations from the onset (the load, kick or forced yield that started it) to the last "
+                      "yield, counted on edges/T, with underflow and overflow bins",
     "px_counts": "x = 1 - sigma_i of all sites at each snapshot, counted on edges/x plus underflow/overflow",
     "px_snapshots": "number of P(x) snapshots",
     "signal_blocks": "per strain block sums, columns " + ", ".join(_obs.SIGNAL_FIELDS),
     "flow_windows": "per strain window sums, columns " + ", ".join(_obs.FLOW_FIELDS),
     "aval_S": "avalanche sizes in recording order (ragged: see <name>_offsets)",
     "aval_T": "avalanche durations in recording order (ragged)",
+    "aval_T_onset": "avalanche durations from the onset (load, kick or forced yield) to the last yield, in recording "
+                    "order (ragged)",
     "aval_sigma0": "mean stress at avalanche onset (ragged)",
     "aval_drive": "drive that started each avalanche (ragged)",
 }

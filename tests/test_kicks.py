@@ -204,7 +204,7 @@ def test_pin_unchanged_by_the_kick_rule(name):
 
 def _propagator_scene(**kw):
     over = ["lattice.L=8", "protocol.kind=fixed_stress", "protocol.sigma=0.45", "run.realisations=1",
-            "run.warmup_strain=0", "run.strain=0.5"] + [f"{k}={v}" for k, v in kw.items()]
+            "run.warmup_strain=0", "run.strain=0.5", "observables.record=S,px"] + [f"{k}={v}" for k, v in kw.items()]
     return scene(*over)
 
 
@@ -223,6 +223,17 @@ def test_version_1_checkpoint_of_propagator_kicks_is_refused_then_resumes_as_sam
     # a version-2 checkpoint of the paper's rule resumes as it is
     restart.Checkpoint.create(tmp_path / "ck2", sc)
     assert restart.Checkpoint.resume(tmp_path / "ck2", sc).scene.protocol.kick == "propagator"
+
+
+def test_version_1_checkpoint_recording_durations_is_refused(tmp_path):
+    """Version-1 states lack T_onset_counts: a resumed histogram would miss the part run before."""
+    sc = scene("lattice.L=8", "run.realisations=1", "run.strain=0.5")  # extremal: S, T, signal
+    restart.Checkpoint.create(tmp_path / "ck", sc)
+    info = json.loads((tmp_path / "ck" / "info.json").read_text())
+    info["format_version"] = 1
+    (tmp_path / "ck" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(restart.CheckpointError, match="T_onset_counts"):
+        restart.Checkpoint.resume(tmp_path / "ck", sc)
 
 
 @pytest.mark.parametrize("over, kick", [

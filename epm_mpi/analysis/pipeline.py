@@ -225,15 +225,22 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
         if not ext_fit:
             break
 
+        if what == "T" and all("T_onset_counts" in r.get("realisations", {}) for r in ext_fit):
+            key = "T_onset_counts"  # the duration from the onset to the end (older files: first to last yield)
+
         def run_col(what=what, key=key, names=names, wname=wname):
             hs = [need(r, key, f"the rho({what}, L) collapse") for r in ext_fit]
             Ls_ = [r["scene"].lattice.L for r in ext_fit]
             if len(set(Ls_)) < 2:
                 raise NotApplicable(f"rho({what}, L) collapse needs extremal files at 2 or more sizes, got L = {Ls_}")
             w = opt.window(wname).resolve(1.0, None) if opt.window(wname).lo is None else opt.window(wname)
-            return col.collapse_estimate(hs, [r["edges"][what] for r in ext_fit], Ls_, rs, [label(r) for r in ext_fit],
-                                         window=w,
-                                         what=what, names=names)
+            out = col.collapse_estimate(hs, [r["edges"][what] for r in ext_fit], Ls_, rs, [label(r) for r in ext_fit],
+                                        window=w, what=what, names=names)
+            if what == "T":
+                for e in out:
+                    e.extra["duration"] = ("from onset (load) to the last yield" if key == "T_onset_counts"
+                                           else "from the first yield to the last")
+            return out
         out = _try(rep, f"collapse of rho({what}, L)", run_col)
         if out and out[0].extra.get("quality", 0) > POOR_COLLAPSE:
             rep.warnings.append(f"the rho({what}, L) collapse is poor (chi2 per overlapping point = "

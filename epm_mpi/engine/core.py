@@ -73,9 +73,11 @@ REASONS = {REST: "at rest past the strain target", HARD: "strain target reached"
            BUFFER_FULL: "avalanche buffer full", MAX_EVENTS: "event budget of the call used",
            KICK_LIMIT: "kick limit reached without triggering an avalanche"}
 
-# avalanche buffer columns
-B_S, B_T, B_SIGMA0, B_DRIVE, B_EVENTS, B_GAMMA0, B_TIME0 = range(7)
-N_B = 7
+# avalanche buffer columns: B_T runs from the first yield to the last (0 for one event); B_T_ONSET from the
+# onset (the load, kick or forced yield that started the avalanche, at B_TIME0) to the last yield, after
+# which no site is unstable
+B_S, B_T, B_SIGMA0, B_DRIVE, B_EVENTS, B_GAMMA0, B_TIME0, B_T_ONSET = range(8)
+N_B = 8
 
 # Numba maps a negative signed index i to i + size, element by element. For an index it cannot
 # prove non-negative (a row offset plus k) that select turned the contiguous propagator loads of
@@ -783,6 +785,7 @@ def _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, 
         buf[r, B_EVENTS] = ic[AV_EVENTS]
         buf[r, B_GAMMA0] = sc[AV_GAMMA0]
         buf[r, B_TIME0] = sc[AV_TIME0]
+        buf[r, B_T_ONSET] = sc[AV_T1] - sc[AV_TIME0]
         ic[NBUF] += 1
         ic[AVALANCHES] += 1
         ic[PHASE] = 0

@@ -13,7 +13,7 @@ def test_onset_duration_adds_the_wait_for_the_first_yield():
     fraction below 0.5 is 1 - e^-0.5 within 5 binomial sigmas; and T_onset_counts is
     the histogram of the per-avalanche values.
     """
-    sc = scene_from_dict({}, ["lattice.L=16", "run.warmup_strain=2", "run.strain=20",
+    sc = scene_from_dict({}, ["lattice.L=16", "run.warmup_strain=2", "run.strain=50",
                               "observables.record=S,T,avalanches"])
     o = run_realisation(sc, 0)
     T, Ton = o["aval_T"], o["aval_T_onset"]

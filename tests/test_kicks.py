@@ -169,7 +169,7 @@ def _digest(r):
     for a in (r.s, r.gpl, r.sc, r.ic):
         h.update(np.ascontiguousarray(a).tobytes())
     for k, v in sorted(r.obs.to_dict().items()):
-        if k != "totals":  # holds the wall time
+        if k not in ("totals", "T_onset_counts", "aval_T_onset"):  # the wall time; observables added since the pin
             h.update(k.encode())
             h.update(np.ascontiguousarray(v).tobytes())
     return h.hexdigest()

@@ -266,9 +266,12 @@ def format_summary(s: dict) -> str:
 
     for k in ("n_realisations", "n_ranks", "events", "avalanches", "kicks", "loads", "strain", "time",
               "wall_time", "flowing", "sigma_mean", "sigma_std", "mean_increment", "sigma_onset_mean",
-              "mean_S", "sigma_drift", "strain_rate"):
+              "mean_S", "sigma_drift", "strain_rate", "strain_rate_std"):
         if k in s:
             row(k, s[k])
+    if "strain_rate_of" in s:
+        lines.append(f"  {'':<18} (recorded strain / recorded time of the {s['strain_rate_of']} flowing "
+                     f"realisation{'s' if s['strain_rate_of'] != 1 else ''}; the std is over them)")
     for name in ("S_hist", "T_hist", "px"):
         if name in s:
             h = s[name]

@@ -41,7 +41,7 @@ import numpy as np
 from . import kernels
 from .engine import core, fft
 from .observables import Observables
-from .scene import Scene
+from .scene import Scene, stress_scales
 
 log = logging.getLogger(__name__)
 _KIND = {"extremal": core.EXTREMAL, "fixed_stress": core.FIXED_STRESS, "fixed_rate": core.FIXED_RATE}
@@ -114,6 +114,7 @@ class Realisation:
         self.sc[core.THR] = 1.0
         self.sc[core.DELTA] = 1e-3
         self.sc[core.SBASE] = math.fsum(self.s.astype(np.float64)) / self.N
+        self._check_finite("the initial stress field")
         self.ic[core.NUNST] = self._rebuild(1.0)
         if self.ic[core.NUNST] > 0:
             # the initial relaxation is an avalanche like any other (it is never recorded, but a
@@ -232,13 +233,32 @@ class Realisation:
                 # the event budget holds for FFT steps too: chunks end, so checkpoints and signals are served
                 reason = self.ic[core.REASON] = core.MAX_EVENTS
                 break
+        self._check_finite(f"the state after {int(self.ic[core.EVENTS])} events")
         rows = self.buf[: self.ic[core.NBUF]]
         if self.stage == "record":
             self.obs.add_avalanches(rows[rows[:, core.B_GAMMA0] >= self.gamma_start], self.gamma_start)
+        if reason == core.NOT_FINITE:  # _check_finite says why; this only if a future check were weaker
+            raise EngineError(f"realisation {self.index}: {core.REASONS[reason]}")
         if reason == core.KICK_LIMIT:
             raise EngineError(f"realisation {self.index}: no avalanche after engine.max_kicks = "
                               f"{self.scene.engine.max_kicks} kicks of amplitude protocol.A = {p.A}")
         return reason
+
+    def _check_finite(self, what: str) -> None:
+        """EngineError unless every stress and every engine scalar is finite.
+
+        A nan or inf stress never reaches a target strain, so a run would go on forever; validation bounds
+        the stress scales (scene.stress_scale_limit), this catches whatever still gets through, once per
+        chunk (one pass over the field, next to the chunk's millions of events)."""
+        if np.isfinite(self.sc).all() and np.isfinite(self.s).all():
+            return
+        bad = int(np.count_nonzero(~np.isfinite(self.s)))
+        scales = ", ".join(f"{k} = {v:g}" for k, v in stress_scales(self.scene))
+        raise EngineError(
+            f"realisation {self.index}: {what} is not finite ({bad} of {self.N} stresses nan or inf, "
+            f"threshold {self.sc[core.THR]:.6g}, total strain {self.sc[core.GAMMA]:.6g}): the stress scales "
+            f"{scales} (engine.precision = {self.scene.engine.precision}) are beyond what the arithmetic "
+            "holds, or the state is damaged")
 
     def _fft_step(self, dt: float) -> None:
         ny = int(self.ic[core.NY])

@@ -238,6 +238,33 @@ def _coerce(fname: str, default: Any, value: Any) -> Any:
     raise SceneError(fname, value, f"must be {kind}")
 
 
+class _SetValue:
+    """A ``--set`` value: read as a TOML value first, as in a scene file (``record=["S", "T"]``,
+    ``kernel="laplacian"``, ``L=64``); where that is not TOML, or not of the setting's type, the text
+    itself (``record=S,T``, ``kernel=laplacian``) is coerced, and its error is the one reported."""
+
+    def __init__(self, text: str):
+        self.text = text
+        try:
+            doc = tomllib.loads(f"v = {text}")
+        except tomllib.TOMLDecodeError:
+            doc = {}
+        # one value, not a line break smuggling in more keys
+        self.is_toml = list(doc) == ["v"]
+        self.toml = doc.get("v")
+
+    def __repr__(self) -> str:  # in error messages: the value as the user typed it
+        return repr(self.text)
+
+    def coerce(self, fname: str, default: Any) -> Any:
+        if self.is_toml:
+            try:
+                return _coerce(fname, default, self.toml)
+            except SceneError:
+                pass
+        return _coerce(fname, default, self.text)
+
+
 def scene_from_dict(d: dict, overrides: list[str] | tuple = ()) -> Scene:
     """Build and validate a scene from nested dicts (TOML layout) and ``section.key=value`` strings."""
     d = {k: dict(v) if isinstance(v, dict) else v for k, v in d.items()}
@@ -251,7 +278,7 @@ def scene_from_dict(d: dict, overrides: list[str] | tuple = ()) -> Scene:
         d.setdefault(sname, {})
         if not isinstance(d[sname], dict):
             raise SceneError(sname, d[sname], "must be a table of settings")
-        d[sname][k] = value
+        d[sname][k] = _SetValue(value)
     kwargs = {}
     for sname, sec in d.items():
         if sname not in SECTIONS:
@@ -266,7 +293,10 @@ def scene_from_dict(d: dict, overrides: list[str] | tuple = ()) -> Scene:
                 raise SceneError(f"{sname}.{k}", v, f"unknown setting; {sname} has {', '.join(known)}")
             f = known[k]
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-            vals[k] = _coerce(f"{sname}.{k}", default, v)
+            if isinstance(v, _SetValue):
+                vals[k] = v.coerce(f"{sname}.{k}", default)
+            else:
+                vals[k] = _coerce(f"{sname}.{k}", default, v)
         kwargs[sname] = cls(**vals)
     scene = Scene(**kwargs)
     validate(scene)
@@ -291,6 +321,31 @@ def load_scene(path: str | Path | None = None, overrides: list[str] | tuple = ()
 
 def scene_from_toml(text: str) -> Scene:
     return scene_from_dict(tomllib.loads(text))
+
+
+#: The largest finite value of each engine.precision.
+FLOAT_MAX = {"float64": 1.7976931348623157e308, "float32": 3.4028234663852886e38}
+
+
+def stress_scale_limit(N: int, precision: str) -> float:
+    """The largest stress scale a run of N sites holds without overflow.
+
+    A stress of size X enters sums over the N sites (the initial field's FFT, the mean, a propagator kick
+    summed over sources) and, in the recorded signal, products of three stresses (dgamma sigma^2): every
+    such value stays finite while (N X)^3 is a float64 and N X is a number of the stored precision."""
+    return min(FLOAT_MAX["float64"] ** (1.0 / 3.0), FLOAT_MAX[precision]) / N
+
+
+def stress_scales(s: "Scene") -> list[tuple[str, float]]:
+    """The settings of this scene that set the size of its stresses, with their values."""
+    out = [("model.init_width", s.model.init_width), ("model.init_sigma", s.init_sigma)]
+    if s.protocol.kind == "fixed_stress":
+        out.append(("protocol.sigma", s.protocol.sigma))
+        if s.protocol.kick == "propagator":
+            out.append(("protocol.A", s.protocol.A))
+    if s.model.kernel == "meanfield":
+        out.append(("model.meanfield_std", s.model.meanfield_std))
+    return out
 
 
 def _choice(name, value, choices):
@@ -333,6 +388,14 @@ def validate(s: Scene) -> None:
         _finite("model.init_sigma", m.init_sigma, lo=-10, hi=10)
     _finite("model.meanfield_std", m.meanfield_std, lo=0.0, lo_open=True)
     p = s.protocol
+    limit = stress_scale_limit(s.N, s.engine.precision)
+    # an initial stress reaches |init_sigma| + init_width, and |init_sigma| <= 10
+    for name, value, cap in (("model.init_width", m.init_width, limit - 10.0), ("protocol.A", p.A, limit),
+                             ("model.meanfield_std", m.meanfield_std, limit)):
+        if value > cap:
+            raise SceneError(name, value, f"at most {cap:.3g} here: beyond min(cbrt(float64 max), "
+                             f"{s.engine.precision} max) / N (N = {s.N} sites) the sums and moments of the "
+                             "stresses overflow")
     need = PROTOCOL_BOUNDARY[p.kind]
     if m.boundary not in ("auto", need):
         raise SceneError("model.boundary", m.boundary,

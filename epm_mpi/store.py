@@ -352,6 +352,24 @@ def _jsonable_scene(d):
     return {s: {k: (_num(v) if isinstance(v, float) else v) for k, v in sec.items()} for s, sec in d.items()}
 
 
+def _flowing_rate(out: dict, real: dict) -> None:
+    """gamma_dot of the flowing realisations without flow windows: recorded strain per site over recorded time.
+
+    Only the flowing ones: a realisation that came to rest spent no time between its avalanches, so its
+    strain over time is no steady rate. The spread is over those realisations."""
+    flowing = np.asarray(real["flowing"]).reshape(-1).astype(bool) if "flowing" in real else None
+    if flowing is None or "totals" not in real:
+        return
+    tot = np.asarray(real["totals"])[flowing]
+    ok = tot[:, 1] > 0
+    g, t = tot[ok, 0], tot[ok, 1]
+    if not t.size:
+        return
+    out["strain_rate"] = _num(g.sum() / t.sum())
+    out["strain_rate_std"] = _num(np.std(g / t)) if t.size > 1 else None
+    out["strain_rate_of"] = int(t.size)
+
+
 def summarize(res: dict) -> dict:
     """The summary of a results dict (from :func:`read_results`): JSON-ready (nan -> None)."""
     scene: Scene = res["scene"]
@@ -408,6 +426,8 @@ def summarize(res: dict) -> dict:
             s_rw = s_rw[np.isfinite(s_rw)]
             out["sigma_std"] = _num(np.std(s_rw)) if s_rw.size > 1 else None
         out["strain_rate"] = _num(dg.sum() / t.sum()) if t.sum() > 0 else None
+    if out["flowing"] and "strain_rate" not in out:
+        _flowing_rate(out, real)
     if out["sigma_mean"] is None and scene.protocol.kind == "fixed_stress":
         out["sigma_mean"] = float(scene.protocol.sigma)  # imposed and conserved (see sigma_drift)
     for name, key, ek in (("S_hist", "S_counts", "S"), ("T_hist", "T_counts", "T"), ("px", "px_counts", "x")):

@@ -116,3 +116,85 @@ def test_histograms_at_the_extremes():
     assert c[0] == 2 and c[-1] == 1 and c[1:-1].sum() == 2
     # T = 0 (one-event avalanche) is underflow
     assert bin_counts(np.array([0.0]), e["T"])[0] == 1
+
+
+def _run_planted(plants, over, budget=20.0):
+    """tests/plant_nonfinite.py in a subprocess: {plant: (status, seconds, message)}. Once the engine is compiled,
+    a run that never returns is killed after ``budget`` seconds and fails the test instead of hanging the suite."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    from mpi_helpers import env
+    script = Path(__file__).with_name("plant_nonfinite.py")
+    p = subprocess.Popen([sys.executable, str(script), ",".join(plants), *over], env=env(),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        assert p.stdout.readline().strip() == "ready", p.communicate(timeout=60)
+        try:
+            p.wait(timeout=budget)  # (not communicate: readline has buffered what followed "ready")
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"planted {plants} with {over}: no return within {budget} s (a compiled loop "
+                                 "that ignores its event budget, deaf to SIGTERM)") from None
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    out, err = p.stdout.read(), p.stderr.read()
+    assert p.returncode == 0, err
+    res = {}
+    for line in out.splitlines():
+        what, status, secs, *msg = line.split(" ", 3)
+        res[what] = (status, float(secs), msg[0] if msg else "")
+    assert set(res) == set(plants), out
+    return res
+
+
+PLANT_SCENES = {
+    "extremal": ("lattice.L=8",),
+    "fixed_stress_weakest": ("lattice.L=8", "protocol.kind=fixed_stress", "protocol.kick=weakest",
+                             "protocol.sigma=0.4"),
+    "fixed_stress_propagator": ("lattice.L=8", "protocol.kind=fixed_stress", "protocol.sigma=0.4"),
+    "fixed_rate": ("lattice.L=8", "protocol.kind=fixed_rate"),
+}
+
+
+@pytest.mark.parametrize("proto", list(PLANT_SCENES))
+def test_a_planted_non_finite_stress_is_a_clear_error_within_seconds(proto):
+    """A nan/inf stress never reaches a strain target: the engine returns within its budget (an all-nan field
+    at rest has no site to load: it used to walk a Fenwick tree from index -1 forever) and the chunk's
+    finiteness check ends the run with an error naming the stress-scale settings. Extremal also gets a
+    degenerate finite state, sc[DELTA] = 0: the weakest-site search must still widen, end, and the run finish."""
+    plants = ["all_nan", "nan", "inf"] + (["delta_zero"] if proto == "extremal" else [])
+    res = _run_planted(plants, PLANT_SCENES[proto] + ("run.warmup_strain=1", "run.strain=2"))
+    for plant in set(plants) - {"delta_zero"}:
+        status, secs, msg = res[plant]
+        assert status == "error" and secs < 10.0, (plant, res[plant])
+        assert "not finite" in msg and "model.init_width = 0.5" in msg and "stresses nan or inf" in msg, msg
+    if "delta_zero" in res:
+        assert res["delta_zero"][0] == "done", res["delta_zero"]
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_stress_scales_beyond_the_float_range_are_refused(precision):
+    """The bound is min(cbrt(float64 max), precision max) / N: just below it a scene is accepted, above refused
+    naming the field (init_width 1e308 used to run forever: its conserved-mode projection overflowed)."""
+    from epm_mpi.scene import SceneError, stress_scale_limit
+    L = 8
+    lim = stress_scale_limit(L * L, precision)
+    assert lim == min(np.finfo(np.float64).max ** (1 / 3), np.finfo(precision).max) / L ** 2
+    base = (f"lattice.L={L}", f"engine.precision={precision}")
+    fs = base + ("protocol.kind=fixed_stress",)
+    scene(*base, f"model.init_width={lim * 0.99!r}")
+    scene(*fs, f"protocol.A={lim * 0.99!r}")
+    scene(*base, "model.kernel=meanfield", f"model.meanfield_std={lim * 0.99!r}")
+    for over, field in (((*base, f"model.init_width={lim * 1.01!r}"), "model.init_width"),
+                        ((*base, "model.init_width=1e308"), "model.init_width"),
+                        ((*fs, f"protocol.A={lim * 1.01!r}"), "protocol.A"),
+                        ((*base, "model.kernel=meanfield", f"model.meanfield_std={lim * 1.01!r}"),
+                         "model.meanfield_std")):
+        with pytest.raises(SceneError) as ei:
+            scene(*over)
+        assert ei.value.field == field and "overflow" in str(ei.value)
+    # a width just below the bound gives a finite field
+    r = Realisation(scene(*base, f"model.init_width={lim * 0.99!r}"), 0)
+    assert np.all(np.isfinite(r.s))

@@ -72,6 +72,10 @@ REST, HARD, BUFFER_FULL, MAX_EVENTS, KICK_LIMIT = 1, 2, 3, 4, 5
 REASONS = {REST: "at rest past the strain target", HARD: "strain target reached",
            BUFFER_FULL: "avalanche buffer full", MAX_EVENTS: "event budget of the call used",
            KICK_LIMIT: "kick limit reached without triggering an avalanche"}
+# at rest with no stable site of finite stress to load or yield (the field holds nan): the dynamics has no next
+# step, so the call returns instead of going on with an index of -1
+NOT_FINITE = 7
+REASONS[NOT_FINITE] = "no stable site has a finite stress"
 
 # avalanche buffer columns
 B_S, B_T, B_SIGMA0, B_DRIVE, B_EVENTS, B_GAMMA0, B_TIME0 = range(7)
@@ -588,10 +592,10 @@ def weakest_stable(s, unst, rowc, rowb, Gd, sc):
                 ncand += 1
         if ncand > 0:
             break
-        if sc[DELTA] > 4.0:
+        if not sc[DELTA] <= 4.0:  # also a nan DELTA (a damaged state): the full scan ends the search
             flush_rows(s, Gd, rowb, rowc, thr, -np.inf)
             return argmax_stable(s, unst)
-        sc[DELTA] *= 4.0
+        sc[DELTA] = max(sc[DELTA] * 4.0, 1e-13)  # DELTA = 0 would never grow
     best = -1
     bv = -np.inf
     for row in range(nrows):
@@ -724,7 +728,7 @@ def _top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n_target):
                 for k2 in range(n2):
                     m += np.int32(s[_u(o + k2)] >= w)
         m -= ic[NUNST]
-        if m >= k or delta > 8.0:
+        if m >= k or not delta <= 8.0:
             break
         delta *= 4.0
     cidx = np.empty(max(m, 1), np.int64)
@@ -797,6 +801,9 @@ def _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, 
         return BUFFER_FULL
     if kind == EXTREMAL:
         j = weakest_stable(s, unst, rowc, rowb, Gd, sc)
+        if j < 0:
+            ic[REASON] = NOT_FINITE
+            return NOT_FINITE
         xmin = sc[THR] - s[j]
         sc[THR] = s[j]
         ic[LOADS] += 1
@@ -804,6 +811,9 @@ def _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, 
         _mark_unstable(unst, tree, rowc, j, ic)
     elif kick == KICK_WEAKEST:
         j = weakest_stable(s, unst, rowc, rowb, Gd, sc)
+        if j < 0:
+            ic[REASON] = NOT_FINITE
+            return NOT_FINITE
         _start_avalanche(sc, ic, sc[THR] - s[j])
         e = eps * (2.0 * rng.random() - 1.0)
         dg = (s[j] + 1.0 - sc[THR]) + e

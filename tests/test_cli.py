@@ -233,3 +233,10 @@ def test_bad_input_on_two_ranks_exits_2_once(tmp_path):
     assert p.returncode == 2 and "--overwrite" in p.stderr
     assert (tmp_path / "epm_results.h5").read_bytes() == b"precious"
     assert sorted(x.name for x in tmp_path.iterdir()) == ["epm_results.h5"]
+
+
+def test_set_takes_a_toml_list_on_the_command_line(capsys):
+    """`--set 'observables.record=["flow"]'` (a TOML list, as in a scene file) and `record=flow,px` both work."""
+    for item, want in (('observables.record=["flow"]', ["flow"]), ("observables.record=S,px", ["S", "px"])):
+        assert cli.main(["scene", "--set", "protocol.kind=fixed_stress", "--set", item]) == 0
+        assert tomllib.loads(capsys.readouterr().out)["observables"]["record"] == want

@@ -112,3 +112,45 @@ def test_every_setting_is_documented():
                      "engine.precision"]:
         assert required in seen
     assert isinstance(Scene().N, int)
+
+
+@pytest.mark.parametrize("item,key,want", [
+    ('observables.record=["flow"]', ("observables", "record"), ("flow",)),
+    ("observables.record=['S', 'px']", ("observables", "record"), ("S", "px")),
+    ("observables.record=S,px", ("observables", "record"), ("S", "px")),   # the comma list still works
+    ("observables.record=[]", ("observables", "record"), ()),
+    ("observables.record=", ("observables", "record"), ()),
+    ('model.kernel="laplacian"', ("model", "kernel"), "laplacian"),
+    ("model.kernel=laplacian", ("model", "kernel"), "laplacian"),
+    ("lattice.L=1_6", ("lattice", "L"), 16),
+    ("lattice.L=0x10", ("lattice", "L"), 16),
+    ("lattice.L=16.0", ("lattice", "L"), 16),
+    ("model.eps=1e-1", ("model", "eps"), 0.1),
+    ("model.eps = 0.2", ("model", "eps"), 0.2),
+    ('model.init_sigma="nan"', ("model", "init_sigma"), "nan"),
+    ("model.init_sigma=nan", ("model", "init_sigma"), "nan"),
+    ("protocol.sigma=+0.25", ("protocol", "sigma"), 0.25),
+])
+def test_set_takes_toml_values(item, key, want):
+    """--set reads its value as TOML first (as a scene file would hold it), else as today's plain text."""
+    s = scene_from_dict({"protocol": {"kind": "fixed_stress"}}, [item])
+    got = getattr(getattr(s, key[0]), key[1])
+    if want == "nan":
+        assert math.isnan(got)
+    else:
+        assert got == want and type(got) is type(want)
+
+
+@pytest.mark.parametrize("item,field,words", [
+    ("run.realisations=true", "run.realisations", ["'true'", "integer"]),
+    ("lattice.L=[8]", "lattice.L", ["'[8]'", "integer"]),
+    ('observables.record=["S", "Q"]', "observables.record", ["Q", "one of"]),
+    ("model.kernel=3", "model.kernel", ["'3'", "one of eshelby"]),
+    ("lattice.L=8\nd = 3", "lattice.L", ["integer"]),  # one value, not a second key smuggled in
+])
+def test_set_values_that_fit_neither_way_are_refused(item, field, words):
+    with pytest.raises(SceneError) as ei:
+        scene_from_dict({}, [item])
+    assert ei.value.field == field
+    for w in words:
+        assert w in str(ei.value), (w, str(ei.value))

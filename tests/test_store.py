@@ -199,37 +199,97 @@ def test_summary_of_fixed_stress_and_fixed_rate(tmp_path):
             assert s["sigma_drift"] is None and math.isfinite(s["sigma_mean"])
 
 
-def test_has_mpio_matches_h5py():
-    assert store.has_mpio() == bool(h5py.get_config().mpi)
-
-
 def _parallel_h5py():
-    """(python, mpirun argv prefix, extra env) of an interpreter whose h5py has MPI, or None.
+    """(python, mpirun argv prefix for 2 ranks, extra env, why not) of an interpreter whose h5py has MPI.
 
     This venv's h5py (PyPI) is serial. Debian's python3-h5py-mpi + python3-mpi4py (Open MPI, for
     /usr/bin/python3; its h5py switches to the MPI build under mpirun) is the known working
     alternative on these machines; it is used when installed together with the engine's
-    dependencies (python3-numba, python3-pyfftw, python3-scipy, python3-tomli-w, python3-tqdm)."""
+    dependencies (python3-numba, python3-pyfftw, python3-scipy, python3-tomli-w, python3-tqdm;
+    `.ci/run` installs them). It has no editable install of epm_mpi: `env()` puts the checkout first
+    on PYTHONPATH. Returns (None, None, None, reason) when there is none."""
     import os
     import shutil
     import subprocess
     import sys
     from mpi_helpers import MPIRUN
     if h5py.get_config().mpi and MPIRUN:
-        return sys.executable, [MPIRUN, "-n", "2"], {}
+        return sys.executable, [MPIRUN, "-n", "2"], {}, None
     py, orun = "/usr/bin/python3", shutil.which("mpirun.openmpi")
-    if not (orun and os.path.exists(py)):
-        return None
-    probe = ("import h5py, mpi4py, numba, pyfftw, scipy, tomli_w, tqdm; "
-             "assert h5py.get_config().mpi; print('ok')")
+    if not os.path.exists(py):
+        return None, None, None, f"{py} does not exist"
+    if not orun:
+        return None, None, None, "no mpirun.openmpi on PATH (Debian's openmpi-bin)"
+    probe = ("import h5py, mpi4py, numba, pyfftw, scipy, tomli_w, tqdm, epm_mpi; "
+             "assert h5py.get_config().mpi, 'h5py without MPI'; print('ok')")
     try:
         p = subprocess.run([py, "-c", probe], env=env(H5PY_ALWAYS_USE_MPI=1), capture_output=True, text=True,
-                           timeout=60)
-    except (OSError, subprocess.TimeoutExpired):
-        return None
+                           timeout=120)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return None, None, None, f"{py} probe failed: {exc}"
     if p.returncode != 0 or "ok" not in p.stdout:
-        return None
-    return py, [orun, "--allow-run-as-root", "--oversubscribe", "-n", "2"], {}
+        return None, None, None, f"{py} cannot import the parallel stack: {p.stderr.strip().splitlines()[-1:]}"
+    return py, [orun, "--allow-run-as-root", "--oversubscribe", "-n", "2"], {}, None
+
+
+def _need_parallel_h5py():
+    """_parallel_h5py() or skip; under CI (CI=true, where `.ci/run` installs Debian's stack) a failure."""
+    import os
+    py, launcher, extra, why = _parallel_h5py()
+    if py is None:
+        msg = (f"no h5py built with MPI here ({why}; the PyPI wheel is serial; Debian's python3-h5py-mpi with "
+               "python3-mpi4py, python3-numba, python3-pyfftw, python3-scipy, python3-tomli-w, python3-tqdm and "
+               "openmpi-bin is what `.ci/run` installs): the collective mpio writer cannot run")
+        if os.environ.get("CI", "").lower() in ("true", "1", "yes"):
+            pytest.fail("CI: " + msg)
+        pytest.skip(msg)
+    return py, launcher, extra
+
+
+def _parallel_env(**extra):
+    # a separate, persistent numba cache: another numba version must not rewrite the venv's cache index
+    import tempfile
+    from pathlib import Path
+    return env(NUMBA_CACHE_DIR=Path(tempfile.gettempdir()) / "epm_mpi-test-numba-parallel-h5py", **extra)
+
+
+_MPIO_PROBE = """
+import sys, tempfile, os
+import h5py
+from mpi4py import MPI
+from epm_mpi import store
+path = os.path.join(sys.argv[1], "probe.h5")
+try:
+    with h5py.File(path, "w", driver="mpio", comm=MPI.COMM_WORLD) as f:
+        f.create_dataset("x", data=[MPI.COMM_WORLD.size])
+    opened = True
+except Exception:
+    opened = False
+print(f"{MPI.COMM_WORLD.rank} {store.has_mpio()} {opened}")
+"""
+
+
+def test_has_mpio_says_whether_the_mpio_driver_opens_a_file(tmp_path):
+    """store.has_mpio() against the fact: a file opened with driver='mpio' by every rank (this venv's serial
+    h5py: refused; Debian's parallel h5py on 2 ranks: written)."""
+    import subprocess
+    import sys
+    from mpi_helpers import MPIRUN
+    cases = [([sys.executable] if MPIRUN is None else [MPIRUN, "-n", "1", sys.executable], env())]
+    if not h5py.get_config().mpi:
+        py, launcher, extra = _need_parallel_h5py()
+        cases.append((launcher + [py], _parallel_env(**extra)))
+    seen = set()
+    for cmd, e in cases:
+        p = subprocess.run(cmd + ["-c", _MPIO_PROBE, str(tmp_path)], env=e, capture_output=True, text=True,
+                           timeout=300)
+        assert p.returncode == 0, p.stderr
+        lines = p.stdout.split()
+        assert len(lines) % 3 == 0 and lines, p.stdout
+        for rank, claim, fact in zip(lines[::3], lines[1::3], lines[2::3]):
+            assert claim == fact, (cmd, rank, claim, fact, p.stderr)
+            seen.add(claim)
+    assert seen == {"True", "False"}  # both answers were checked
 
 
 @pytest.mark.mpi
@@ -237,23 +297,15 @@ def test_collective_and_gathered_files_are_identical(tmp_path):
     """Two ranks write collectively (driver='mpio') and by gather-to-root: same datasets, same values."""
     import subprocess
     from mpi_helpers import compare_results
-    par = _parallel_h5py()
-    if par is None:
-        pytest.skip("no h5py built with MPI here (the PyPI wheel is serial; Debian's python3-h5py-mpi with "
-                    "python3-mpi4py, python3-numba, python3-pyfftw, python3-scipy, python3-tomli-w, python3-tqdm "
-                    "is not installed): the collective mpio writer cannot run")
-    py, launcher, extra = par
+    py, launcher, extra = _need_parallel_h5py()
     sc = tmp_path / "s.toml"
     sc.write_text(TINY)
-    # a separate, persistent numba cache: another numba version must not rewrite the venv's cache index
-    import tempfile
-    from pathlib import Path
-    e = env(NUMBA_CACHE_DIR=Path(tempfile.gettempdir()) / "epm_mpi-test-numba-parallel-h5py", **extra)
+    e = _parallel_env(**extra)
     outs = {}
     for label, flags in (("mpio", []), ("gather", ["--no-mpio"])):
         out = tmp_path / f"{label}.h5"
         p = subprocess.run(launcher + [py, "-m", "epm_mpi", "run", str(sc), "-o", str(out), "-q"] + flags,
-                           cwd=tmp_path, env=e, capture_output=True, text=True, timeout=600)
+                           cwd=tmp_path, env=e, capture_output=True, text=True, timeout=900)
         assert p.returncode == 0, p.stderr
         outs[label] = store.read_results(out)
     assert outs["mpio"]["attrs"]["writer"] == "mpio" and outs["gather"]["attrs"]["writer"] == "serial"
@@ -262,13 +314,26 @@ def test_collective_and_gathered_files_are_identical(tmp_path):
     assert len(outs["mpio"]["ragged"]["aval_S"]) == 3
 
 
+@pytest.mark.mpi
 def test_writer_choice_is_recorded(tmp_path):
-    """Without parallel h5py the serial writer is used and says so in the file."""
+    """The writer is chosen by ranks and h5py, and the file says which: parallel h5py on 2 ranks -> mpio;
+    the same h5py on 1 rank -> serial (nothing to gather); a serial h5py on 2 ranks -> serial."""
+    import subprocess
+    from mpi_helpers import MPIRUN
+    py, launcher, extra = _need_parallel_h5py()
     sc = tmp_path / "s.toml"
     sc.write_text(TINY)
-    p = run(["run", sc, "-o", tmp_path / "o.h5", "-q"], cwd=tmp_path)
-    assert p.returncode == 0, p.stderr
-    assert store.read_results(tmp_path / "o.h5")["attrs"]["writer"] == "serial"
+    one = [a if a != "2" else "1" for a in launcher]
+    cases = [("mpio", launcher + [py], _parallel_env(**extra)), ("serial", one + [py], _parallel_env(**extra))]
+    if MPIRUN is not None and not h5py.get_config().mpi:
+        cases.append(("serial", [MPIRUN, "-n", "2", PY], env()))
+    for i, (want, cmd, e) in enumerate(cases):
+        out = tmp_path / f"o{i}.h5"
+        p = subprocess.run(cmd + ["-m", "epm_mpi", "run", str(sc), "-o", str(out), "-q"], cwd=tmp_path, env=e,
+                           capture_output=True, text=True, timeout=900)
+        assert p.returncode == 0, p.stderr
+        a = store.read_results(out)["attrs"]
+        assert a["writer"] == want and a["n_ranks"] == int(cmd[cmd.index("-n") + 1]), (cmd, a)
 
 
 def test_merged_signal_statistics_are_attributes(written, tiny):
@@ -278,3 +343,25 @@ def test_merged_signal_statistics_are_attributes(written, tiny):
         a = f["merged/signal_blocks"].attrs
         for k, v in st.items():
             assert a[k] == v, k
+
+
+def test_summary_of_a_flowing_fixed_stress_run_without_flow_gives_the_strain_rate(tmp_path):
+    """Far above threshold (Sigma = 5) every realisation flows. Without `flow` recorded, summary takes gamma_dot
+    from the recorded strain and time; the same realisations recorded with flow windows (the same random
+    stream, stopped at the strain target instead of past it) measure the same rate."""
+    from epm_mpi import cli
+    base = ["lattice.L=8", "protocol.kind=fixed_stress", "protocol.sigma=5", "run.realisations=3",
+            "run.warmup_strain=1", "run.strain=20"]
+    summ = {}
+    for rec in ("S", "S,flow"):
+        sc = scene_from_dict({}, base + [f"observables.record={rec}"])
+        p = tmp_path / f"{rec}.h5"
+        store.write_results(p, sc, [run_realisation(sc, i) for i in range(3)], [0, 1, 2])
+        summ[rec] = store.summarize(store.read_results(p))
+    s, f = summ["S"], summ["S,flow"]
+    assert s["flowing"] == 3 and "flow" not in s
+    assert s["strain_rate_of"] == 3 and 0 < s["strain_rate_std"] < s["strain_rate"]
+    assert abs(s["strain_rate"] / f["strain_rate"] - 1) < 0.02, (s["strain_rate"], f["strain_rate"])
+    assert "strain_rate_of" not in f  # the flow windows' rate is the one given
+    text = cli.format_summary(s)
+    assert "strain_rate" in text and "strain_rate_std" in text and "3 flowing realisations" in text

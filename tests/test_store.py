@@ -265,7 +265,8 @@ try:
     opened = True
 except Exception:
     opened = False
-print(f"{MPI.COMM_WORLD.rank} {store.has_mpio()} {opened}")
+with open(os.path.join(sys.argv[1], f"rank{MPI.COMM_WORLD.rank}"), "w") as f:
+    f.write(f"{store.has_mpio()} {opened}")
 """
 
 
@@ -280,14 +281,16 @@ def test_has_mpio_says_whether_the_mpio_driver_opens_a_file(tmp_path):
         py, launcher, extra = _need_parallel_h5py()
         cases.append((launcher + [py], _parallel_env(**extra)))
     seen = set()
-    for cmd, e in cases:
-        p = subprocess.run(cmd + ["-c", _MPIO_PROBE, str(tmp_path)], env=e, capture_output=True, text=True,
-                           timeout=300)
+    for i, (cmd, e) in enumerate(cases):
+        d = tmp_path / str(i)
+        d.mkdir()
+        p = subprocess.run(cmd + ["-c", _MPIO_PROBE, str(d)], env=e, capture_output=True, text=True, timeout=300)
         assert p.returncode == 0, p.stderr
-        lines = p.stdout.split()
-        assert len(lines) % 3 == 0 and lines, p.stdout
-        for rank, claim, fact in zip(lines[::3], lines[1::3], lines[2::3]):
-            assert claim == fact, (cmd, rank, claim, fact, p.stderr)
+        ranks = sorted(d.glob("rank*"))
+        assert len(ranks) == (int(cmd[cmd.index("-n") + 1]) if "-n" in cmd else 1), (cmd, ranks)
+        for r in ranks:
+            claim, fact = r.read_text().split()
+            assert claim == fact, (cmd, r.name, "has_mpio", claim, "mpio opened", fact, p.stderr)
             seen.add(claim)
     assert seen == {"True", "False"}  # both answers were checked
 

@@ -332,8 +332,11 @@ class MismatchError(ValueError):
     pass
 
 
-def run_campaign(camp: Campaign, directory: Path, comm, checkpoint_interval: float = 60.0, log=None) -> None:
+def run_campaign(camp: Campaign, directory: Path, comm, checkpoint_interval: float = 60.0, log=None,
+                 max_L: int | None = None) -> None:
     """Run every run not yet done, members in file order, each with all ranks of ``comm``.
+
+    ``max_L``: only the runs with L <= max_L (the cheap part first; a later call without it does the rest).
 
     Raises MismatchError (before any work) when an output or checkpoint holds another scene, and
     ensemble.Interrupted when a signal stopped the run (the checkpoint is kept)."""
@@ -363,6 +366,10 @@ def run_campaign(camp: Campaign, directory: Path, comm, checkpoint_interval: flo
         if st == "done":
             if root and log:
                 log(f"{r.label}: {out.name} done, skipped")
+            continue
+        if max_L is not None and r.scene.lattice.L > max_L:
+            if root and log:
+                log(f"{r.label}: held back (L > --max-L {max_L})")
             continue
         ckdir = restart.default_dir(out)
         resume = comm.bcast(restart.Checkpoint.exists(ckdir) if root else None, root=0)

@@ -369,6 +369,9 @@ def _campaign_parser() -> tuple[argparse.ArgumentParser, dict]:
     subs["run"].add_argument("--checkpoint-interval", type=_nonneg, default=60.0, metavar="SECONDS",
                              help="seconds between checkpoints of unfinished realisations (default 60)")
     subs["run"].add_argument("--quiet", "-q", action="store_true", help="warnings only")
+    subs["run"].add_argument("--max-L", type=int, default=None, metavar="L",
+                             help="run only the runs with L <= this (the cheap part first; run again without it "
+                                  "for the rest)")
     j = subs["jobs"]
     j.add_argument("--scheduler", choices=("slurm", "pbs"), required=True)
     j.add_argument("--ntasks", type=int, default=32, help="MPI ranks per array task (default 32)")
@@ -443,7 +446,8 @@ def _campaign_run(cp, camp, directory, args) -> int:
             print(f"epm_mpi campaign: error: {msg}", file=sys.stderr)
         return code
     try:
-        cp.run_campaign(camp, directory, comm, checkpoint_interval=args.checkpoint_interval, log=log.info)
+        cp.run_campaign(camp, directory, comm, checkpoint_interval=args.checkpoint_interval, log=log.info,
+                        max_L=args.max_L)
     except (cp.MismatchError, FileExistsError, CheckpointError, ensemble.SetupError) as exc:
         return fail(exc, EXIT_INPUT)
     except ensemble.Interrupted as exc:
@@ -452,7 +456,9 @@ def _campaign_run(cp, camp, directory, args) -> int:
         log.debug("traceback", exc_info=True)
         return fail(f"{type(exc).__name__}: {exc}", EXIT_FAIL)
     if root:
-        log.info("campaign %s: every run done in %s", camp.name, directory)
+        held = args.max_L is not None and any(r.scene.lattice.L > args.max_L for r in camp.runs)
+        log.info("campaign %s: every run%s done in %s", camp.name,
+                 f" with L <= {args.max_L}" if held else "", directory)
     return EXIT_OK
 
 

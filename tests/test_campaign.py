@@ -362,3 +362,20 @@ def test_an_output_of_another_scene_is_refused_before_any_work(tmp_path, capsys)
     err = capsys.readouterr().err
     assert rc == 2 and "holds another scene" in err and "lattice.L" in err, err
     assert sorted(p.name for p in d.iterdir()) == [camp.runs[0].output]
+
+
+@pytest.mark.slow
+def test_max_L_runs_the_small_sizes_only_and_a_later_run_does_the_rest(tmp_path):
+    """`campaign run --max-L 8` leaves the L = 16 runs alone; the same call again skips what is done."""
+    from epm_mpi.ensemble import SerialComm
+    camp = cp.load(REPO / "campaigns" / "smoke_2d.toml")
+    small = [r for r in camp.runs if r.scene.lattice.L <= 8]
+    assert small and len(small) < len(camp.runs)
+    lines = []
+    cp.run_campaign(camp, tmp_path, SerialComm(), log=lines.append, max_L=8)
+    for r in camp.runs:
+        assert (tmp_path / r.output).exists() == (r.scene.lattice.L <= 8), r.label
+    assert sum("held back" in m for m in lines) == len(camp.runs) - len(small)
+    lines.clear()
+    cp.run_campaign(camp, tmp_path, SerialComm(), log=lines.append, max_L=8)
+    assert sum("done, skipped" in m for m in lines) == len(small)

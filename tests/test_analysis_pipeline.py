@@ -38,7 +38,12 @@ def tiny():
 
 def test_analyse_real_tiny_scenes(tiny):
     res = [results_from_realisations(s, d, name) for name, (s, d) in tiny.items()]
-    rep = analyse(res, Options(), Resampler(30, 0.9, 0))
+    default = analyse(res, Options(), Resampler(30, 0.9, 0))
+    # L = 16: the default tau window [10, 16] spans less than a decade: refused, naming the window to set
+    assert default.get("tau") is None
+    assert any("tau" in m and "refused" in m and "--window S=" in m for m in default.errors)
+    from epm_mpi.analysis.common import Window
+    rep = analyse(res, Options(windows={"S": Window(1.0, None)}), Resampler(30, 0.9, 0))
     names = {e.name for e in rep.rows}
     assert {"<Sigma>", "deltaSigma", "<DeltaSigma>", "nu", "Sigma_c", "tau", "beta"} <= names
     # collapses of such tiny runs may be unconstrained: then an error with the reason, never a number
@@ -61,7 +66,8 @@ def test_binned_tau_when_no_raw_samples(tiny):
     s, d = tiny["fs16"]
     dd = [{k: v for k, v in x.items() if not k.startswith("aval_")} for x in d]
     r = results_from_realisations(s, dd, "fs16-hist")
-    rep = analyse([r], Options(), Resampler(30))
+    from epm_mpi.analysis.common import Window
+    rep = analyse([r], Options(windows={"S": Window(1.0, None)}), Resampler(30))
     e = rep.get("tau")
     assert e is not None and "histogram" in e.method
 

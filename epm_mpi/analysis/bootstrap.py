@@ -46,6 +46,23 @@ class Estimate:
     n_real: str = ""          # realisations used, e.g. "8" or "4,4,4"
     extra: dict = field(default_factory=dict)    # auxiliary fitted parameters (for plots / JSON)
     replicates: np.ndarray | None = field(default=None, repr=False)
+    gof: dict = field(default_factory=dict)      # goodness of fit and the scale factor applied (see below)
+
+    def apply_scale_factor(self, statistic: str, chi2: float | None) -> None:
+        """Record the goodness of fit ``chi2`` (per degree of freedom, or per point: ``statistic`` says which)
+        and, when it exceeds 1, widen the interval about the value by S = sqrt(chi2), as the PDG scale
+        factor does: the bootstrap only sees the statistical scatter of the points, a fit that misses them by
+        more than that scatter is uncertain by more. The replicates are widened alike, so the predictions
+        derived from them inherit the widening. ``chi2`` None or nan: the fit has no degree of freedom left
+        to test (e.g. a line through 2 sizes); recorded as untested, nothing widened."""
+        c = None if chi2 is None or not math.isfinite(chi2) else float(chi2)
+        s = math.sqrt(c) if c is not None and c > 1 else 1.0
+        self.gof = {"statistic": statistic, "value": c, "scale": s, "ci_unscaled": [self.lo, self.hi]}
+        if s > 1:
+            v = self.value
+            self.lo, self.hi = v - s * (v - self.lo), v + s * (self.hi - v)
+            if self.replicates is not None:
+                self.replicates = v + s * (self.replicates - v)
 
     @property
     def err(self) -> float:
@@ -56,7 +73,7 @@ class Estimate:
         return {"name": self.name, "value": _num(self.value), "ci": [_num(self.lo), _num(self.hi)],
                 "confidence": self.confidence, "n_resamples": self.n_resamples, "n_failed": self.n_failed,
                 "method": self.method, "window": self.window, "source": self.source, "n_real": self.n_real,
-                "extra": {k: _jsonable(v) for k, v in self.extra.items()}}
+                "gof": _jsonable(self.gof), "extra": {k: _jsonable(v) for k, v in self.extra.items()}}
 
 
 def _num(v):

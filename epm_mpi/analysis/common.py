@@ -24,12 +24,22 @@ class AnalysisError(ValueError):
     """An input the analysis cannot turn into a number (says what and which value)."""
 
 
+class Refused(AnalysisError):
+    """The data give a number, but one the analysis will not report (the fit does not describe the data,
+    or the default window is too narrow); the message names the window or option to change."""
+
+
 class NotApplicable(AnalysisError):
     """The data needed by an estimator are simply not there (e.g. no extremal file)."""
 
 
 #: Smallest number of independent realisations per file a bootstrap error is computed from.
 MIN_REALISATIONS = 3
+
+#: Default lower end of every fit over avalanche sizes and durations (tau, the collapses): ten microscopic
+#: units. One yield contributes S = dgamma ~ 1 and lasts ~ 1 (an Exp(1) wait), so below ~10 an avalanche
+#: is one or a few events, a regime with no reason to follow the critical scaling form.
+MICROSCOPIC = 10.0
 
 
 @dataclass(frozen=True)

@@ -264,6 +264,17 @@ def fit_loglog(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     return float(slope), float(icpt)
 
 
+def line_chi2_dof(x, y, sy) -> float:
+    """chi^2 per degree of freedom of the unweighted least-squares line y(x), with errors ``sy`` on y.
+
+    nan when there is no degree of freedom (fewer than 3 points) or an error is not positive."""
+    x, y, sy = (np.asarray(v, float) for v in (x, y, sy))
+    if x.size < 3 or np.any(~np.isfinite(sy)) or np.any(sy <= 0):
+        return math.nan
+    coef = np.polyfit(x, y, 1)
+    return float(np.sum(((y - np.polyval(coef, x)) / sy) ** 2) / (x.size - 2))
+
+
 def fit_theta_increment(Ls: np.ndarray, mean_increment: np.ndarray, d: int) -> float:
     """theta from <DeltaSigma>(L) ~ L^(-d/(1+theta))."""
     slope, _ = fit_loglog(Ls, mean_increment)

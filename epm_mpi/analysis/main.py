@@ -13,7 +13,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    from .pipeline import WINDOW_NAMES
+    from .pipeline import MAX_COLLAPSE_CHI2, WINDOW_NAMES
     p.add_argument("files", nargs="+", metavar="FILE.h5", help="result files (several L and protocols)")
     p.add_argument("--window", action="append", default=[], metavar="NAME=LO:HI",
                    help="fit window, repeatable; either bound may be empty. NAME is one of: " +
@@ -33,6 +33,9 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="P(x) model: x^theta, P0 + c x^theta, or both (default)")
     p.add_argument("--theta-from", choices=("auto", "px", "increment"), default="auto",
                    help="theta used in the tau scaling relation (auto: P(x) at the largest L, else <DeltaSigma>(L))")
+    p.add_argument("--max-collapse-chi2", type=float, default=MAX_COLLAPSE_CHI2, metavar="Q",
+                   help=f"refuse a collapse (d_f, z) whose chi2 per overlapping point exceeds Q (default "
+                        f"{MAX_COLLAPSE_CHI2:g}); below Q its interval is widened by sqrt(chi2/pt)")
     p.add_argument("--z-max", type=float, default=3.0,
                    help="stationarity: warn when a trend across strain blocks exceeds this many errors (default 3)")
 
@@ -47,8 +50,10 @@ def _setup(args):
             raise AnalysisError(f"--window {w!r}: unknown window {name!r}; windows are {', '.join(WINDOW_NAMES)}")
         windows[name] = win
     forms = ("offset", "power") if args.px_form == "both" else (args.px_form,)
+    if not args.max_collapse_chi2 > 0:
+        raise AnalysisError(f"--max-collapse-chi2 {args.max_collapse_chi2}: must be a positive number")
     opt = Options(windows=windows, px_forms=forms, sigma_c=args.sigma_c, theta_from=args.theta_from,
-                  z_max=args.z_max)
+                  z_max=args.z_max, max_collapse_chi2=args.max_collapse_chi2)
     rs = Resampler(args.n_resamples, args.confidence, args.seed, args.min_realisations,
                    small_sample=args.small_sample_correction)
     return opt, rs

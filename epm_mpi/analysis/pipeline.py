@@ -25,21 +25,29 @@ from ..observables import FLOW_FIELDS, signal_stats
 from . import collapse as col
 from . import fits
 from .bootstrap import Estimate, Resampler
-from .common import AnalysisError, NotApplicable, Window, label, n_realisations, need, need_ragged
+from .common import (MICROSCOPIC, AnalysisError, NotApplicable, Refused, Window, label, n_realisations, need,
+                     need_ragged)
 from .stationarity import stationarity_warnings
 
 WINDOW_NAMES = {
-    "S": "avalanche sizes [S_min, S_max] of the tau fit (default [1, L])",
+    "S": f"avalanche sizes [S_min, S_max] of the tau fit (default [{MICROSCOPIC:g}, L], refused when L < "
+         f"{10 * MICROSCOPIC:g})",
     "x": "x range of the P(x) fits (default [1/N, 0.1])",
-    "Scollapse": "S range used in the rho(S, L) collapse (default [1, inf))",
-    "Tcollapse": "T range used in the rho(T, L) collapse (default [1, inf))",
+    "Scollapse": f"S range used in the rho(S, L) collapse (default [{MICROSCOPIC:g}, inf))",
+    "Tcollapse": f"T range used in the rho(T, L) collapse (default [{MICROSCOPIC:g}, inf))",
     "L": "extremal sizes used in the fits against L (nu, Sigma_c, theta from <DeltaSigma>) and in the "
          "collapses (default all)",
     "flow": "Sigma - Sigma_c range of the Herschel-Bulkley fit (default all Sigma > Sigma_c)",
 }
 FEW_REALISATIONS = 10  # below this, a warning that bootstrap intervals undercover
-POOR_COLLAPSE = 5.0
-POOR_FIT = 4.0         # chi2/dof of a fit against L above which it is flagged   # chi2 per overlapping point above which a collapse is flagged
+MAX_COLLAPSE_CHI2 = 10.0  # chi2 per overlapping point above which a collapse is refused (default)
+POOR_FIT = 4.0         # chi2/dof of a fit against L above which it is flagged
+TAU_MIN_SPAN = 10.0    # the default tau window must span a decade, else tau is refused
+#: What each duration histogram measures (said in the rows of z).
+DURATIONS = {"T_onset_counts": "T from the onset (load) to the last yield",
+             "T_counts": "T from the first yield to the last"}
+#: The raw per-avalanche column holding the same quantity as a histogram (moments from it when recorded).
+RAGGED_OF = {"S_counts": "aval_S", "T_onset_counts": "aval_T_onset", "T_counts": "aval_T"}
 _FT = FLOW_FIELDS.index("time")
 _FG = FLOW_FIELDS.index("dgamma")
 _FI = FLOW_FIELDS.index("int_sigma_dt")
@@ -52,6 +60,7 @@ class Options:
     sigma_c: float | None = None                     # given Sigma_c for beta (None: from extremal, else free)
     theta_from: str = "auto"                         # auto | px | increment (for the tau prediction)
     z_max: float = 3.0                               # stationarity threshold (sigma)
+    max_collapse_chi2: float = MAX_COLLAPSE_CHI2      # a collapse worse than this is refused
 
     def window(self, name: str) -> Window:
         return self.windows.get(name, Window())
@@ -102,6 +111,8 @@ def split_ensemble_warnings(results: list[dict]) -> list[str]:
 def _try(report: Report, what: str, fn):
     try:
         return fn()
+    except Refused as exc:
+        report.errors.append(f"{what}: refused: {exc}")
     except NotApplicable as exc:
         report.skipped.append(f"{what}: {exc}")
     except AnalysisError as exc:
@@ -217,51 +228,121 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
             est["theta_inc"] = e
             rep.rows.append(e)
         rep.data["extremal"] = {"L": Ls, "files": keys}
-        _goodness_of_L_fits(rep, Ls, d)
+        _goodness_of_L_fits(rep, Ls, d, est)
 
-    # --- collapses ---
+    # --- d_f and z: collapses and moment ratios ---
     for what, key, names, wname in (("S", "S_counts", ("d_f", "tau (collapse)"), "Scollapse"),
                                     ("T", "T_counts", ("z", "tau_T (collapse)"), "Tcollapse")):
         if not ext_fit:
             break
-
         if what == "T" and all("T_onset_counts" in r.get("realisations", {}) for r in ext_fit):
             key = "T_onset_counts"  # the duration from the onset to the end (older files: first to last yield)
+        data = f"{key}: {DURATIONS[key]}" if what == "T" else key
+        sym = names[0]
 
-        def run_col(what=what, key=key, names=names, wname=wname):
+        def run_col(what=what, key=key, names=names, wname=wname, data=data):
             hs = [need(r, key, f"the rho({what}, L) collapse") for r in ext_fit]
             Ls_ = [r["scene"].lattice.L for r in ext_fit]
             if len(set(Ls_)) < 2:
                 raise NotApplicable(f"rho({what}, L) collapse needs extremal files at 2 or more sizes, got L = {Ls_}")
-            w = opt.window(wname).resolve(1.0, None) if opt.window(wname).lo is None else opt.window(wname)
-            out = col.collapse_estimate(hs, [r["edges"][what] for r in ext_fit], Ls_, rs, [label(r) for r in ext_fit],
+            w = opt.window(wname).resolve(MICROSCOPIC, None) if opt.window(wname).lo is None else opt.window(wname)
+            edges = [r["edges"][what] for r in ext_fit]
+            out = col.collapse_estimate(hs, edges, Ls_, rs, [label(r) for r in ext_fit],
                                         window=w, what=what, names=names)
-            if what == "T":
-                for e in out:
-                    e.extra["duration"] = ("from onset (load) to the last yield" if key == "T_onset_counts"
-                                           else "from the first yield to the last")
+            q = out[0].extra["quality"]
+            if q > opt.max_collapse_chi2:
+                raise Refused(f"the rho({what}, L) collapse gives {names[0]} = {out[0].value:.4g} at chi2 per "
+                              f"overlapping point {q:.3g} > {opt.max_collapse_chi2:g} (--max-collapse-chi2): the "
+                              f"curves do not collapse within their errors and the minimum may be spurious; "
+                              f"raise the lower end of --window {wname}={w.lo:g}: or drop the smallest L "
+                              f"(--window L={int(sorted(set(Ls_))[1])}:); {names[0]} from moment ratios is "
+                              f"reported instead")
+            moved = {}
+            lo2 = 2 * w.lo
+            if w.hi is None or lo2 < w.hi:
+                try:
+                    moved[f"{what}_min x2"] = col.fit_collapse([h.sum(axis=0) for h in hs], edges, Ls_,
+                                                               Window(lo2, w.hi), what=what)["exponent"]
+                except AnalysisError as exc:
+                    moved[f"{what}_min x2"] = f"no fit ({exc})"
+            for e in out:
+                e.apply_scale_factor("chi2/pt", q)
+                e.extra["from"] = "collapse"
+                e.source += f" ({data})"
+            out[0].extra["window_moved"] = moved
             return out
         out = _try(rep, f"collapse of rho({what}, L)", run_col)
-        if out and out[0].extra.get("quality", 0) > POOR_COLLAPSE:
-            rep.warnings.append(f"the rho({what}, L) collapse is poor (chi2 per overlapping point = "
-                                f"{out[0].extra['quality']:.3g} > {POOR_COLLAPSE:g}): its interval understates the "
-                                f"error; raise the lower end of --window {wname}=LO: or drop the smallest L")
         if out:
             est[names[0]] = out[0]
             est[names[0] + "_tau"] = out[1]
             rep.rows.extend(out)
+
+        def run_mom(what=what, key=key, data=data, sym=sym):
+            rag = RAGGED_OF[key]
+            sums = []
+            for r in ext_fit:
+                if rag in r.get("ragged", {}):
+                    sums.append(col.moment_sums_from_samples(r["ragged"][rag]))
+                else:
+                    sums.append(col.moment_sums_from_counts(need(r, key, f"{sym} from moment ratios"),
+                                                            r["edges"][what]))
+            Ls_ = [r["scene"].lattice.L for r in ext_fit]
+            if len(set(Ls_)) < 2:
+                raise NotApplicable(f"{sym} from moment ratios needs extremal files at 2 or more sizes, "
+                                    f"got L = {Ls_}")
+            used = rag if all(rag in r.get("ragged", {}) for r in ext_fit) else key
+            out = []
+            for k in (1, 2):
+                e = col.moment_ratio_estimate(sums, Ls_, k, rs, [label(r) for r in ext_fit], name=sym, what=what)
+                e.source += f" ({used}" + (f": {DURATIONS[key]})" if what == "T" else ")")
+                out.append(e)
+            return out
+        mom = _try(rep, f"{sym} from moment ratios of rho({what}, L)", run_mom)
+        if mom:
+            rep.rows.extend(mom)
+            est.setdefault(sym, mom[-1])  # the collapse if accepted, else <X^3>/<X^2>
+            c = out[0] if out else None
+            m = mom[-1]
+            if c is not None and abs(c.value - m.value) > math.hypot(c.err, m.err):
+                rep.warnings.append(
+                    f"{sym}: the rho({what}, L) collapse ({c.value:.4g} [{c.lo:.4g}, {c.hi:.4g}]) and the moment "
+                    f"ratio <{what}^3>/<{what}^2> ({m.value:.4g} [{m.lo:.4g}, {m.hi:.4g}]) disagree beyond their "
+                    f"intervals: at least one is not yet in its scaling regime; raise --window {wname}=LO: or "
+                    f"drop the smallest L (--window L=LO:)")
 
     # --- fixed stress: tau, theta from P(x) ---
     for r in sorted(fxs, key=lambda r: (r["scene"].lattice.L, r["scene"].protocol.sigma)):
         sc = r["scene"]
         src = f"fixed_stress L={sc.lattice.L} Sigma={sc.protocol.sigma:g}"
         key = label(r)
-        wS = opt.window("S").resolve(1.0, float(sc.lattice.L))
 
-        def run_tau(r=r, src=src, key=key, wS=wS):
-            if "aval_S" in r.get("ragged", {}):
-                return fits.tau_samples_estimate(need_ragged(r, "aval_S", "tau"), wS, rs, key, source=src)
-            return fits.tau_binned_estimate(need(r, "S_counts", "tau"), r["edges"]["S"], wS, rs, key, source=src)
+        def run_tau(r=r, src=src, key=key, L=sc.lattice.L):
+            given = opt.window("S")
+            if given.lo is None and (given.hi if given.hi is not None else L) < TAU_MIN_SPAN * MICROSCOPIC:
+                raise Refused(f"the default tau window [S_min, S_max] = [{MICROSCOPIC:g}, "
+                              f"{given.hi if given.hi is not None else L:g}] spans less than a factor "
+                              f"{TAU_MIN_SPAN:g} (S_min = {MICROSCOPIC:g}: ten events; S_max = L); set it from "
+                              f"the rho(S) figure with --window S=LO:HI, LO above the one-event regime (S ~ 1) "
+                              f"and HI below the cut-off")
+            wS = given.resolve(MICROSCOPIC, float(L))
+            raw = "aval_S" in r.get("ragged", {})
+            if raw:
+                samples = need_ragged(r, "aval_S", "tau")
+                e = fits.tau_samples_estimate(samples, wS, rs, key, source=src)
+                point = lambda w: fits.fit_tau_samples(np.concatenate(samples), w.lo, w.hi)  # noqa: E731
+            else:
+                counts = need(r, "S_counts", "tau")
+                e = fits.tau_binned_estimate(counts, r["edges"]["S"], wS, rs, key, source=src)
+                point = lambda w: fits.fit_tau_binned(counts.sum(axis=0), r["edges"]["S"], w)["tau"]  # noqa: E731
+            e.extra["S_min rule"] = "given" if given.lo is not None else f"default: {MICROSCOPIC:g} (ten events)"
+            moved = {}
+            for lab, f in (("S_min/2", 0.5), ("S_min x2", 2.0)):
+                try:
+                    moved[lab] = point(Window(wS.lo * f, wS.hi))
+                except AnalysisError as exc:
+                    moved[lab] = f"no fit ({exc})"
+            e.extra["window_moved"] = moved
+            return e
         has = set(r.get("realisations", {})) | set(r.get("ragged", {}))
         e = _try(rep, f"tau from {key}", run_tau) if has & {"S_counts", "aval_S"} else None
         if e:
@@ -349,20 +430,9 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
     return rep
 
 
-def _chi2_dof(x, y, sy, log: bool) -> float:
-    """chi^2 per degree of freedom of a straight-line least-squares fit (log-log if ``log``)."""
-    x, y, sy = (np.asarray(v, float) for v in (x, y, sy))
-    if x.size < 3 or np.any(~np.isfinite(sy)) or np.any(sy <= 0):
-        return math.nan
-    if log:
-        sy = sy / y
-        x, y = np.log(x), np.log(y)
-    coef = np.polyfit(x, y, 1)
-    return float(np.sum(((y - np.polyval(coef, x)) / sy) ** 2) / (x.size - 2))
-
-
-def _goodness_of_L_fits(rep: Report, Ls: np.ndarray, d) -> None:
-    """Warn when a fit against L misses its points by more than their bootstrap errors."""
+def _goodness_of_L_fits(rep: Report, Ls: np.ndarray, d, est: dict) -> None:
+    """The chi2/dof of each fit against L, with the bootstrap errors of the per-L values; recorded in the
+    estimate, which is widened by sqrt(chi2/dof) when above 1, and a warning above POOR_FIT."""
     per = {}
     for e in rep.rows:
         if e.name in ("<Sigma>", "deltaSigma", "<DeltaSigma>") and e.replicates is not None:
@@ -371,17 +441,23 @@ def _goodness_of_L_fits(rep: Report, Ls: np.ndarray, d) -> None:
     if any(set(int(v) for v in Ls) - set(m) for m in need_):
         return
     val = lambda k, i: np.array([per[k][int(L)][i] for L in Ls])  # noqa: E731
-    checks = (("nu: deltaSigma(L) ~ L^(-1/nu)", Ls, val("deltaSigma", 0), val("deltaSigma", 1), True),
-              ("Sigma_c: <Sigma> linear in deltaSigma", val("deltaSigma", 0), val("<Sigma>", 0), val("<Sigma>", 1),
-               False),
-              ("theta: <DeltaSigma>(L) ~ L^(-d/(1+theta))", Ls, val("<DeltaSigma>", 0), val("<DeltaSigma>", 1), True))
-    for what, x, y, sy, log in checks:
-        c = _chi2_dof(x, y, sy, log)
+    lnL = np.log(Ls)
+    logs = lambda k: (np.log(val(k, 0)), val(k, 1) / val(k, 0))  # noqa: E731
+    checks = (("nu: deltaSigma(L) ~ L^(-1/nu)", ("nu",), lnL, *logs("deltaSigma")),
+              ("Sigma_c: <Sigma> linear in deltaSigma", ("Sigma_c",), val("deltaSigma", 0), val("<Sigma>", 0),
+               val("<Sigma>", 1)),
+              ("theta: <DeltaSigma>(L) ~ L^(-d/(1+theta))", ("theta_inc",), lnL, *logs("<DeltaSigma>")))
+    for what, keys, x, y, sy in checks:
+        c = fits.line_chi2_dof(x, y, sy)
         rep.data.setdefault("chi2_dof", {})[what.split(":")[0]] = c
+        for k in keys:
+            if k in est:
+                est[k].apply_scale_factor("chi2/dof", c)
         if math.isfinite(c) and c > POOR_FIT:
             rep.warnings.append(f"{what} misses the points by more than their errors over L = "
                                 f"{','.join(str(int(v)) for v in Ls)} (chi2/dof = {c:.3g}): corrections to scaling; "
-                                f"the interval understates the error: drop the smallest L (--window L=LO:)")
+                                f"its interval is widened by sqrt(chi2/dof) = {math.sqrt(c):.3g}; "
+                                f"drop the smallest L (--window L={int(Ls[1])}:)")
 
 
 def _pick_theta(est: dict, opt: Options):
@@ -425,5 +501,6 @@ def _predictions(rep: Report, rs: Resampler, est: dict, d, opt: Options) -> None
         except AnalysisError as exc:
             rep.errors.append(f"prediction {rel}: {exc}")
             continue
-        p.source = ", ".join(f"{i.name} [{i.source}]" for i in inputs)
+        p.source = ", ".join(f"{i.name}" + (f" ({i.extra['from']})" if i.extra.get("from") else "")
+                             + f" [{i.source}]" for i in inputs)
         rep.predictions.append((rel, p, meas))

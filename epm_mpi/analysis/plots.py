@@ -96,7 +96,10 @@ def plot_rho(results, report, outdir, paths, what):
     if not curves:
         return
     sym = "d_f" if what == "S" else "z"
-    ex, tt = report.get(sym), report.get("tau (collapse)" if what == "S" else "tau_T (collapse)")
+    ex = next((e for e in report.rows if e.name == sym and e.extra.get("from") == "collapse"), None)
+    tt = report.get("tau (collapse)" if what == "S" else "tau_T (collapse)")
+    if tt is None:
+        ex = None
     plt = _plt()
     fig, axes = plt.subplots(1, 2 if ex is not None else 1, figsize=(11 if ex is not None else 6, 4.2),
                              squeeze=False)

@@ -8,7 +8,7 @@ import json
 
 from .bootstrap import Estimate
 
-_HEAD = ("quantity", "value", "CI", "window", "method", "data", "n_real")
+_HEAD = ("quantity", "value", "CI", "fit quality", "window", "window moved", "method", "data", "n_real")
 
 
 def _fmt(v) -> str:
@@ -31,10 +31,29 @@ def _window(e: Estimate) -> str:
     return "; ".join(parts) or "-"
 
 
+def _quality(e: Estimate) -> str:
+    """The goodness of fit and what it did to the interval (``Estimate.apply_scale_factor``)."""
+    g = e.gof
+    if not g:
+        return "-"
+    if g.get("value") is None:
+        return f"{g['statistic']} untested (no dof)"
+    s = f"{g['statistic']}={_fmt(g['value'])}"
+    return s + (f", CI widened x{g['scale']:.3g}" if g.get("scale", 1.0) > 1 else "")
+
+
+def _moved(e: Estimate) -> str:
+    m = e.extra.get("window_moved")
+    if not m:
+        return "-"
+    return "; ".join(f"{k}: {_fmt(v) if isinstance(v, (int, float)) else 'no fit'}" for k, v in m.items())
+
+
 def _row(e: Estimate) -> tuple:
     failed = f" ({e.n_failed} failed)" if e.n_failed else ""
-    return (e.name, _fmt(e.value), f"[{_fmt(e.lo)}, {_fmt(e.hi)}]{failed}", _window(e), e.method, e.source,
-            e.n_real or "-")
+    name = e.name + (f" [{e.extra['from']}]" if e.extra.get("from") else "")
+    return (name, _fmt(e.value), f"[{_fmt(e.lo)}, {_fmt(e.hi)}]{failed}", _quality(e), _window(e), _moved(e),
+            e.method, e.source, e.n_real or "-")
 
 
 def _pred_rows(report) -> list[tuple]:

@@ -67,3 +67,16 @@ def signal_blocks_from_samples(samples_per_block, increments_per_block=None):
             sb[b, i["increment"]] = inc.sum()
             sb[b, i["increment2"]] = (inc * inc).sum()
     return sb
+
+
+def results_dict(scene, path, realisations=None, ragged=None, edges=None):
+    """A results dict (the layout of store.read_results) holding only the given arrays."""
+    from epm_mpi.observables import scene_edges
+    e = scene_edges(scene)
+    e.update(edges or {})
+    return {"path": path, "scene": scene, "realisations": realisations or {}, "ragged": ragged or {}, "edges": e}
+
+
+def scene(kind, L, **protocol):
+    from epm_mpi.scene import scene_from_dict
+    return scene_from_dict({"lattice": {"L": L}, "protocol": {"kind": kind, **protocol}})

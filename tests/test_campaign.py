@@ -327,7 +327,9 @@ def test_smoke_campaign_killed_and_rerun_gives_the_uninterrupted_results(tmp_pat
 @pytest.mark.slow  # ~20 s per fit of the 8 files on the shared 2-core machine, three fits
 @needs_mpirun
 def test_smoke_campaign_fit_gives_the_table_with_drift_and_stationarity(uninterrupted):
-    p = run(["campaign", "fit", SMOKE, "--dir", uninterrupted, "--json", "--n-resamples", "40"],
+    # L = 8, 16: the default tau window [10, L] would span less than a decade and be refused; set one
+    win = ["--window", "S=1:"]
+    p = run(["campaign", "fit", SMOKE, "--dir", uninterrupted, "--json", "--n-resamples", "40", *win],
             cwd=uninterrupted.parent)
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
@@ -343,7 +345,7 @@ def test_smoke_campaign_fit_gives_the_table_with_drift_and_stationarity(uninterr
     assert all(s["verdict"] in ("stationary", "NOT stationary") for s in t["stationarity"])
     # the same numbers as `fit` on the same files (the campaign layer adds no fitting of its own)
     files = [str(uninterrupted / r.output) for r in cp.load(SMOKE).runs]
-    q = run(["fit", *files, "--json", "--n-resamples", "40"], cwd=uninterrupted.parent)
+    q = run(["fit", *files, "--json", "--n-resamples", "40", *win], cwd=uninterrupted.parent)
     ref = json.loads(q.stdout)
     assert t["fit"]["estimates"] == ref["estimates"]
     p = run(["campaign", "fit", SMOKE, "--dir", uninterrupted, "--markdown", "--n-resamples", "40"],

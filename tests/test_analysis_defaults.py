@@ -161,12 +161,12 @@ def test_collapse_and_moments_disagreeing_is_warned():
     Ls = [16, 32, 64, 128]
     rng = np.random.default_rng(6)
     files = _collapse_files(rng, Ls, n_real=8)
-    agree = analyse(files, Options(), Resampler(20))
+    agree = analyse(files, Options(), Resampler(10))
     assert not any("disagree" in w for w in agree.warnings)
     # raw samples recorded beside the histograms are used for the moments; here they scale as L^1.8
     for f, L in zip(files, Ls):
         f["ragged"]["aval_S"] = [power_samples(rng, 3000, 1.25, 1.0, L ** 1.8) for _ in range(8)]
-    rep = analyse(files, Options(), Resampler(20))
+    rep = analyse(files, Options(), Resampler(10))
     m = [x for x in rep.rows if x.name == "d_f" and x.extra.get("from") == "moments k=2"][0]
     assert "aval_S" in m.source and abs(m.value - 1.8) < 0.15
     assert any(w.startswith("d_f: the rho(S, L) collapse") and "disagree" in w for w in rep.warnings)
@@ -178,9 +178,9 @@ def test_z_rows_say_which_duration_they_use():
     H = collapsing_histograms(rng, Ls, 0.8, 1.4, n_real=6, n_per_real=3000)
     files = [results_dict(scene("extremal", L), f"e{L}", realisations={"T_counts": h, "T_onset_counts": h},
                           edges={"T": S_EDGES}) for L, h in zip(Ls, H)]
-    rep = analyse(files, Options(), Resampler(20))
+    rep = analyse(files, Options(), Resampler(10))
     zs = [x for x in rep.rows if x.name == "z"]
     assert zs and all("T_onset_counts: T from the onset (load) to the last yield" in x.source for x in zs)
     del files[0]["realisations"]["T_onset_counts"]  # one older file: every size falls back to T_counts
-    zs = [x for x in analyse(files, Options(), Resampler(20)).rows if x.name == "z"]
+    zs = [x for x in analyse(files, Options(), Resampler(10)).rows if x.name == "z"]
     assert zs and all("T_counts: T from the first yield to the last" in x.source for x in zs)

@@ -285,11 +285,22 @@ def test_smoke_campaign_killed_and_rerun_gives_the_uninterrupted_results(tmp_pat
     p = run(["campaign", "plan", SMOKE, "--dir", d], cwd=tmp_path, EPM_MPI_COST_CACHE=tmp_path / "cost.json")
     assert p.returncode == 0, p.stderr
     assert p.stdout.count(".h5") == len(camp.runs) and "total:" in p.stdout and not d.exists()
-    # kill the 2-rank campaign once the third run's output exists (part way through the fixed-stress member)
+    # kill the 2-rank campaign once the third run's output exists and a later run is in progress (logged as
+    # running, not yet written): killed then, that run's session must be found 'running' and marked 'killed'
     third = d / camp.runs[2].output
+
+    def in_a_later_run():
+        if not third.exists():
+            return False
+        try:
+            logd = json.loads((d / cp.LOG_NAME).read_text())
+        except (OSError, ValueError):
+            return False
+        return any(s["outcome"] == "running" and not (d / out).exists()
+                   for out, e in logd["runs"].items() for s in e["sessions"])
     proc = start(["campaign", "run", SMOKE, "--dir", d, "-q", "--checkpoint-interval", "0.05"], n=2, cwd=tmp_path)
     try:
-        wait_for(third.exists, 300, f"{third}", proc)
+        wait_for(in_a_later_run, 300, f"{third} and a later run in progress", proc)
     finally:
         kill_group(proc)
         proc.communicate()

@@ -18,6 +18,7 @@ from epm_mpi.protocols import run_realisation
 from epm_mpi.restart import Checkpoint, CheckpointError
 from epm_mpi.scene import scene_from_toml
 
+from h5compare import assert_same_file
 from mpi_helpers import env, needs_mpirun, run
 
 TINY = """
@@ -33,11 +34,6 @@ blocks = 3
 [observables]
 record = ["S", "T", "signal", "avalanches"]
 """
-
-#: Root attributes that describe how and when a file was made, not what it holds.
-PROVENANCE = {"created", "n_ranks", "distribute", "writer", "run_wall_time", "scene_source", "merged_from",
-              "epm_mpi_version"}
-
 
 def _run(scene_path, out, first, n, *extra):
     code = cli.main(["run", str(scene_path), "--set", f"run.first_realisation={first}",
@@ -55,50 +51,6 @@ def runs(tmp_path_factory):
     for name, first, n in (("A", 0, 2), ("B", 2, 2), ("C", 4, 1), ("ALL4", 0, 4), ("ALL5", 0, 5)):
         f[name] = _run(sc, d / f"{name}.h5", first, n)
     return f
-
-
-def _items(path):
-    """{name: (kind, attrs, data)} of every group and dataset, the root's provenance attributes dropped."""
-    out = {}
-    with h5py.File(path, "r") as f:
-        out["/"] = ("group", {k: v for k, v in f.attrs.items() if k not in PROVENANCE}, None)
-
-        def visit(name, obj):
-            attrs = dict(obj.attrs.items())
-            if isinstance(obj, h5py.Dataset):
-                out[name] = ("dataset", attrs, obj[()])
-            else:
-                out[name] = ("group", attrs, None)
-        f.visititems(visit)
-    return out
-
-
-def _same_attr(a, b):
-    a, b = np.asarray(a), np.asarray(b)
-    if a.dtype == object or b.dtype == object:  # variable-length strings: compare the values, not pointers
-        return a.dtype == b.dtype and a.tolist() == b.tolist()
-    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
-
-
-def assert_same_file(path_a, path_b):
-    """Every group, dataset and attribute equal bit for bit, but wall times and root provenance."""
-    a, b = _items(path_a), _items(path_b)
-    assert sorted(a) == sorted(b)
-    for name in a:
-        (ka, attrs_a, da), (kb, attrs_b, db) = a[name], b[name]
-        assert ka == kb, name
-        assert sorted(attrs_a) == sorted(attrs_b), name
-        for k in attrs_a:
-            assert _same_attr(attrs_a[k], attrs_b[k]), f"{name} attribute {k}: {attrs_a[k]!r} vs {attrs_b[k]!r}"
-        if ka != "dataset":
-            continue
-        if name == "realisations/wall_time":
-            assert da.shape == db.shape
-            continue
-        if name in ("realisations/totals", "merged/totals"):  # the last column is wall seconds
-            da, db = da[..., :2], db[..., :2]
-        assert da.dtype == db.dtype and da.shape == db.shape, name
-        assert np.ascontiguousarray(da).tobytes() == np.ascontiguousarray(db).tobytes(), name
 
 
 @pytest.mark.parametrize("order", ["AB", "BA"])

@@ -40,13 +40,24 @@ import time as _time
 
 import numpy as np
 
-from . import kernels
+from . import kernels, registry
 from .engine import core, fft
 from .observables import Observables
 from .scene import Scene, stress_scales
 
 log = logging.getLogger(__name__)
-_KIND = {"extremal": core.EXTREMAL, "fixed_stress": core.FIXED_STRESS, "fixed_rate": core.FIXED_RATE}
+
+
+def _engine_codes() -> dict[str, int]:
+    """protocol name -> its engine code (registry.ProtocolSpec.engine_code, a constant of engine/core.py)."""
+    missing = [p.name for p in registry.PROTOCOLS.values() if not isinstance(getattr(core, p.engine_code, None), int)]
+    if missing:
+        raise registry.RegistryError(f"protocol(s) {missing} are registered but have no engine branch: "
+                                     "engine/core.py defines no constant of that engine_code")
+    return {p.name: getattr(core, p.engine_code) for p in registry.PROTOCOLS.values()}
+
+
+_KIND = _engine_codes()
 _KICK = {"propagator": core.KICK_PROPAGATOR, "weakest": core.KICK_WEAKEST,
          "propagator_same_centre": core.KICK_SAME_CENTRE}
 BUFFER_ROWS = 4096
@@ -79,8 +90,9 @@ class Realisation:
         self.Gd = kernels.engine_propagator(scene).reshape(-1)
         self.rowc, self.rowb = core.row_arrays(self.Gd, self.N, self.shape3[2])
         self.dtype = np.dtype(scene.engine.precision)
-        self.kind = _KIND[scene.protocol.kind]
-        self.fixed_strain = scene.protocol.kind in ("extremal", "fixed_rate")
+        self.spec = registry.protocol(scene.protocol.kind)
+        self.kind = _KIND[self.spec.name]
+        self.fixed_strain = self.spec.boundary == "fixed_strain"
         self.n_target = max(1, round(scene.protocol.fraction * self.N))
         self.buf = np.zeros((BUFFER_ROWS, core.N_B))
         self.dynamics = scene.engine.dynamics
@@ -323,9 +335,7 @@ class Realisation:
         self.next_resync = int(self.ic[core.EVENTS]) + self.scene.engine.resync_events
 
     def _slack(self, span: float) -> float:
-        # How far past a rest target a run may go inside one avalanche before it counts as flowing.
-        # fixed_rate never rests: its targets are exact.
-        return 0.0 if self.kind == core.FIXED_RATE else self.N * max(2.0, 0.1 * span)
+        return self.spec.slack(self.N, span)
 
     def advance(self, max_events: int | None = None) -> bool:
         """Run one chunk (at most ``max_events`` events); return True when the realisation is done."""
@@ -356,7 +366,7 @@ class Realisation:
                 self._close_window()
             self._track_drift()
             if g >= end:
-                ends_flow = reason == core.HARD and ("flow" in self.obs.record or self.kind == core.FIXED_RATE)
+                ends_flow = reason == core.HARD and ("flow" in self.obs.record or not self.spec.rests)
                 if reason == core.REST or ends_flow or g >= hard_t:
                     self._finish(reason)
         self.wall += _time.perf_counter() - t0
@@ -376,7 +386,8 @@ class Realisation:
         self.mark0 = [int(v) for v in self.ic[_COUNTS]] + [float(self.sc[core.TIME])]
         self.window = 0
         self.window_mark = self._flow_mark()
-        self.sigma_ref = self.mean_stress() if self.kind == core.FIXED_STRESS else None
+        # the kernel without 1/N conserves the mean stress: its drift measures the arithmetic
+        self.sigma_ref = self.mean_stress() if self.spec.boundary == "fixed_stress" else None
 
     def _flow_mark(self):
         return [float(self.sc[core.TIME]), float(self.sc[core.GAMMA]), float(self.sc[core.INT_SIGMA_DT]),
@@ -409,7 +420,7 @@ class Realisation:
         a["totals"][1] = self.sc[core.TIME] - self.mark0[4]
         # Flowing: the run ends inside an avalanche that has already made every site yield about once.
         in_avalanche = self.ic[core.PHASE] == 1 and reason != core.REST
-        a["flowing"][0] = int(self.kind == core.FIXED_RATE or
+        a["flowing"][0] = int(not self.spec.rests or
                               (in_avalanche and self.sc[core.GAMMA] - self.sc[core.AV_GAMMA0] >= self.N))
         if a.get("cycle_period", [0])[0]:
             log.warning("realisation %d: periodic dynamics, the avalanche sequence repeats with period %d "

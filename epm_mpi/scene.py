@@ -17,31 +17,19 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from . import registry
+
 KERNELS = ("eshelby", "laplacian", "meanfield")
 DISCRETISATIONS = ("continuum", "lattice")
-PROTOCOLS = ("extremal", "fixed_stress", "fixed_rate")
+#: protocol.kind: the registered protocols (registry.py declares each one, with everything it needs)
+PROTOCOLS = tuple(registry.PROTOCOLS)
 KICKS = ("propagator", "weakest", "propagator_same_centre")
 DYNAMICS = ("exact", "stepped", "auto")
 PRECISIONS = ("float64", "float32")
 FFT_PLANNING = ("estimate", "measure", "patient")
 INITS = ("uniform",)
-BOUNDARIES = ("auto", "fixed_strain", "fixed_stress")
-#: The kernel boundary condition each protocol's rules need (SPEC §2).
-PROTOCOL_BOUNDARY = {"extremal": "fixed_strain", "fixed_stress": "fixed_stress", "fixed_rate": "fixed_strain"}
-OBSERVABLES = ("S", "T", "px", "signal", "flow", "avalanches")
-
-#: What each protocol records when ``observables.record`` is left empty.
-DEFAULT_RECORD = {
-    "extremal": ("S", "T", "signal"),
-    "fixed_stress": ("S", "T", "px"),
-    "fixed_rate": ("flow",),
-}
-#: Observables that only make sense for some protocols.
-RECORD_NEEDS = {
-    "signal": ("extremal",),
-    "flow": ("fixed_stress", "fixed_rate"),
-    "px": ("extremal", "fixed_stress"),  # fixed_rate never stops
-}
+BOUNDARIES = ("auto",) + registry.BOUNDARIES
+OBSERVABLES = registry.OBSERVABLES
 
 
 def kick_rule_of_old_files(scene: "Scene") -> "Scene":
@@ -100,7 +88,8 @@ class Model:
 
 @dataclass
 class Protocol:
-    kind: str = _f("extremal", "extremal (quasi-static strain) | fixed_stress | fixed_rate", choices=PROTOCOLS)
+    kind: str = _f("extremal", " | ".join(f"{p.name} ({p.doc})" for p in registry.PROTOCOLS.values()),
+                   choices=PROTOCOLS)
     sigma: float = _f(0.5, "fixed_stress: the imposed mean stress Sigma")
     kick: str = _f("propagator", "fixed_stress restart: propagator (kicks of amplitude A, each at a new random "
                    "centre, until a site is unstable: SPEC §2(a)) | weakest (forced yield) | "
@@ -177,7 +166,7 @@ class Scene:
 
     @property
     def record(self) -> tuple:
-        return tuple(self.observables.record) or DEFAULT_RECORD[self.protocol.kind]
+        return tuple(self.observables.record) or registry.protocol(self.protocol.kind).default_record
 
     @property
     def init_sigma(self) -> float:
@@ -425,17 +414,17 @@ def validate(s: Scene) -> None:
             raise SceneError(name, value, f"at most {cap:.3g} here: beyond min(cbrt(float64 max), "
                              f"{s.engine.precision} max) / N (N = {s.N} sites) the sums and moments of the "
                              "stresses overflow")
-    need = PROTOCOL_BOUNDARY[p.kind]
-    if m.boundary not in ("auto", need):
+    spec = registry.protocol(p.kind)
+    if m.boundary not in ("auto", spec.boundary):
         raise SceneError("model.boundary", m.boundary,
-                         f"protocol.kind = {p.kind} needs the {need} kernel (or auto): with {m.boundary} "
-                         + ("the imposed Sigma would not stay fixed" if p.kind == "fixed_stress"
+                         f"protocol.kind = {p.kind} needs the {spec.boundary} kernel (or auto): with {m.boundary} "
+                         + ("the imposed Sigma would not stay fixed" if spec.boundary == "fixed_stress"
                             else "Sigma could only rise"))
     _finite("protocol.sigma", p.sigma, lo=-10.0, hi=10.0)
     _finite("protocol.A", p.A, lo=0.0, lo_open=True)
     _finite("protocol.fraction", p.fraction, lo=0.0, hi=1.0, lo_open=True)
-    if p.kind == "fixed_rate" and round(p.fraction * s.N) < 1:
-        raise SceneError("protocol.fraction", p.fraction, f"at least one unstable site: fraction >= 1/N = {1 / s.N:.3g}")
+    if spec.validate is not None:
+        spec.validate(s)
     r = s.run
     if r.realisations < 1:
         raise SceneError("run.realisations", r.realisations, "an integer >= 1")
@@ -454,10 +443,10 @@ def validate(s: Scene) -> None:
     if len(set(o.record)) != len(o.record):
         raise SceneError("observables.record", list(o.record), "each observable at most once")
     for name in s.record:
-        need = RECORD_NEEDS.get(name)
-        if need and p.kind not in need:
+        if name not in spec.allowed_record:
+            can = [q.name for q in registry.PROTOCOLS.values() if name in q.allowed_record]
             raise SceneError("observables.record", name,
-                             f"'{name}' is measured only with protocol.kind in {', '.join(need)} (got {p.kind})")
+                             f"'{name}' is measured only with protocol.kind in {', '.join(can)} (got {p.kind})")
     if not 1 <= o.bins_per_decade <= 100:
         raise SceneError("observables.bins_per_decade", o.bins_per_decade, "an integer in [1, 100]")
     _finite("observables.px_interval", o.px_interval, lo=0.0, lo_open=True)

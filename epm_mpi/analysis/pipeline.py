@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import registry
 from ..observables import FLOW_FIELDS, signal_stats
 from . import collapse as col
 from . import fits
@@ -154,9 +155,14 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
                             f"undercover (95% intervals cover ~78% at 4, ~91% at 8); run more realisations or "
                             f"pass --small-sample-correction")
 
-    ext = [r for r in results if r["scene"].protocol.kind == "extremal"]
-    fxs = [r for r in results if r["scene"].protocol.kind == "fixed_stress"]
+    role = {id(r): registry.protocol(r["scene"].protocol.kind).analysis_role for r in results}
+    ext = [r for r in results if role[id(r)] == "signal"]
+    fxs = [r for r in results if role[id(r)] == "avalanches_at_sigma"]
     flows = [r for r in results if "flow_windows" in r.get("realisations", {})]
+    for r in results:
+        if role[id(r)] == "flow_only" and r not in flows:
+            rep.warnings.append(f"{label(r)}: protocol {r['scene'].protocol.kind} files feed only the flow curve, "
+                                "and this one recorded no flow windows: it is not used")
     # --- extremal: per-L signal statistics ---
     dims = sorted({r["scene"].lattice.d for r in ext})
     if len(dims) > 1:

@@ -39,7 +39,7 @@ import math
 
 import numpy as np
 
-from .engine import core
+from .engine import layout
 from .scene import Scene
 
 SIGNAL_FIELDS = ("n", "dgamma", "int_sigma", "int_sigma2", "increment", "increment2",
@@ -104,11 +104,11 @@ class Observables:
 
     # --- feeding (called by the protocol driver) ---
     def add_avalanches(self, rows: np.ndarray, gamma_start: float) -> None:
-        """rows: engine buffer rows (columns core.B_*), gamma0 in sum-units."""
+        """rows: engine buffer rows (columns layout.B_*), gamma0 in sum-units."""
         if rows.shape[0] == 0:
             return
-        S, T, s0, drive = rows[:, core.B_S], rows[:, core.B_T], rows[:, core.B_SIGMA0], rows[:, core.B_DRIVE]
-        T_onset = rows[:, core.B_T_ONSET]
+        S, T, s0, drive = rows[:, layout.B_S], rows[:, layout.B_T], rows[:, layout.B_SIGMA0], rows[:, layout.B_DRIVE]
+        T_onset = rows[:, layout.B_T_ONSET]
         a = self.arrays
         if "S_counts" in a:
             a["S_counts"] += bin_counts(S, self.edges["S"])
@@ -117,7 +117,7 @@ class Observables:
             a["T_onset_counts"] += bin_counts(T_onset, self.edges["T"])
         if "signal_blocks" in a:
             dgam = S / self._N
-            onset_strain = (rows[:, core.B_GAMMA0] - gamma_start) / self._N
+            onset_strain = (rows[:, layout.B_GAMMA0] - gamma_start) / self._N
             blk = np.clip((onset_strain / self._block).astype(np.int64), 0, a["signal_blocks"].shape[0] - 1)
             # Sigma(gamma) falls with slope -1 during an avalanche: integrate the linear descent.
             cols = np.stack([np.ones_like(S), dgam, dgam * (s0 - dgam / 2),

@@ -77,11 +77,8 @@ REASONS = {REST: "at rest past the strain target", HARD: "strain target reached"
 NOT_FINITE = 7
 REASONS[NOT_FINITE] = "no stable site has a finite stress"
 
-# avalanche buffer columns: B_T runs from the first yield to the last (0 for one event); B_T_ONSET from the
-# onset (the load, kick or forced yield that started the avalanche, at B_TIME0) to the last yield, after
-# which no site is unstable
-B_S, B_T, B_SIGMA0, B_DRIVE, B_EVENTS, B_GAMMA0, B_TIME0, B_T_ONSET = range(8)
-N_B = 8
+# avalanche buffer columns (what each holds: layout.py)
+from .layout import B_DRIVE, B_EVENTS, B_GAMMA0, B_S, B_SIGMA0, B_T, B_T_ONSET, B_TIME0, N_B  # noqa: E402,F401
 
 # Numba maps a negative signed index i to i + size, element by element. For an index it cannot
 # prove non-negative (a row offset plus k) that select turned the contiguous propagator loads of

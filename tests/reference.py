@@ -73,6 +73,11 @@ def propagator(d, L, kernel="eshelby", discretisation="continuum", fixed_strain=
     return G - 1.0 / N if fixed_strain else G
 
 
+#: The protocols this reference has a rule for (SPEC §2), written out here and not read from the package's
+#: registry: a newly registered protocol needs its own rule below before the engine is compared with it.
+KNOWN_PROTOCOLS = ("extremal", "fixed_stress", "fixed_rate")
+
+
 class Automaton:
     """The stress field of one realisation and the rules of SPEC §1-2, applied literally."""
 
@@ -81,6 +86,8 @@ class Automaton:
         d, L, N = scene.lattice.d, scene.lattice.L, scene.N
         self.d, self.L, self.N = d, L, N
         self.kind = scene.protocol.kind
+        if self.kind not in KNOWN_PROTOCOLS:
+            raise NotImplementedError(f"the reference has no rule for protocol {self.kind!r}")
         self.rng = np.random.Generator(np.random.PCG64(realisation_seed(scene, index)))
         self.sigma = initial_stress(scene, self.rng).reshape((L,) * d)
         m = scene.model

@@ -18,6 +18,7 @@ import json
 import math
 import os
 import re
+import socket
 import time
 import tomllib
 from pathlib import Path
@@ -323,6 +324,22 @@ def _close_killed_sessions(entry: dict, ckdir: Path) -> None:
                 s["note"] = "killed; wall time unknown"
 
 
+def session_state(s: dict) -> str:
+    """A logged session's outcome; one still logged 'running' is 'running' while its root process lives
+    (on this host), and 'killed' once it does not (a kill leaves no chance to log it)."""
+    if s.get("outcome") != "running":
+        return s.get("outcome", "unknown")
+    if s.get("host") != socket.gethostname() or "pid" not in s:
+        return "running elsewhere, or killed" if "host" in s else "killed"
+    try:
+        os.kill(int(s["pid"]), 0)
+    except ProcessLookupError:
+        return "killed"
+    except PermissionError:  # alive, another user's
+        pass
+    return "running"
+
+
 def actual_core_hours(entry: dict) -> float:
     return sum(s.get("core_hours", 0.0) or 0.0 for s in entry.get("sessions", []))
 
@@ -379,7 +396,8 @@ def run_campaign(camp: Campaign, directory: Path, comm, checkpoint_interval: flo
             entry = data["runs"].setdefault(r.output, {"member": r.member, "label": r.label, "sessions": []})
             _close_killed_sessions(entry, ckdir)
             entry["sessions"].append({"start": _iso(start), "start_epoch": start, "ranks": comm.size,
-                                      "outcome": "running", "resumed": bool(resume)})
+                                      "outcome": "running", "resumed": bool(resume),
+                                      "host": socket.gethostname(), "pid": os.getpid()})
             write_log(directory, data)
             if log:
                 log(f"{r.label}: {'resuming' if resume else 'running'} -> {out}")
@@ -463,14 +481,17 @@ def report_rows(camp: Campaign, directory: Path, est: dict) -> list[dict]:
     per = {}
     for r in camp.runs:
         m = per.setdefault(r.member, {"member": r.member, "runs": 0, "done": 0, "estimate_core_hours": 0.0,
-                                      "actual_core_hours": 0.0, "sessions": 0, "killed_sessions": 0})
+                                      "actual_core_hours": 0.0, "sessions": 0, "killed_sessions": 0,
+                                      "running_sessions": 0})
         m["runs"] += 1
         m["done"] += status(r, directory) == "done"
         m["estimate_core_hours"] += est[r.output]["core_hours"]
         entry = data["runs"].get(r.output, {})
         m["actual_core_hours"] += actual_core_hours(entry)
         m["sessions"] += len(entry.get("sessions", []))
-        m["killed_sessions"] += sum(s.get("outcome") in ("killed", "running") for s in entry.get("sessions", []))
+        states = [session_state(s) for s in entry.get("sessions", [])]
+        m["killed_sessions"] += sum(st == "killed" for st in states)
+        m["running_sessions"] += sum(st.startswith("running") for st in states)
     for m in per.values():
         a, e = m["actual_core_hours"], m["estimate_core_hours"]
         m["actual_over_estimate"] = a / e if e > 0 and m["done"] == m["runs"] else None
@@ -483,7 +504,8 @@ def format_report(rows: list[dict]) -> str:
     body = [(m["member"], f"{m['done']}/{m['runs']}", format_hours(m["estimate_core_hours"]),
              format_hours(m["actual_core_hours"]),
              f"{m['actual_over_estimate']:.2f}" if m["actual_over_estimate"] is not None else "-",
-             str(m["sessions"]) + (f" ({m['killed_sessions']} killed)" if m["killed_sessions"] else ""))
+             str(m["sessions"]) + (f" ({m['killed_sessions']} killed)" if m["killed_sessions"] else "")
+             + (f" ({m['running_sessions']} running)" if m["running_sessions"] else ""))
             for m in rows]
     w = [max(len(x) for x in col) for col in zip(head, *body)]
     fmt = lambda t: "  ".join(x.ljust(n) for x, n in zip(t, w)).rstrip()  # noqa: E731

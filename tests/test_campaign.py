@@ -392,3 +392,16 @@ def test_max_L_runs_the_small_sizes_only_and_a_later_run_does_the_rest(tmp_path)
     lines.clear()
     cp.run_campaign(camp, tmp_path, SerialComm(), log=lines.append, max_L=8)
     assert sum("done, skipped" in m for m in lines) == len(small)
+
+
+def test_a_session_logged_running_is_running_while_its_process_lives_and_killed_after():
+    import socket
+    import sys
+    host = socket.gethostname()
+    assert cp.session_state({"outcome": "running", "host": host, "pid": os.getpid()}) == "running"
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    assert cp.session_state({"outcome": "running", "host": host, "pid": gone.pid}) == "killed"
+    assert cp.session_state({"outcome": "running"}) == "killed"  # logged before hosts were recorded
+    assert cp.session_state({"outcome": "running", "host": host + "-other", "pid": 1}).startswith("running")
+    assert cp.session_state({"outcome": "done", "host": host, "pid": os.getpid()}) == "done"

@@ -35,32 +35,21 @@ FORMAT = "epm_mpi-results"
 #: such a scene ran the same-centre rule and is read back with ``kick = propagator_same_centre``.
 FORMAT_VERSION = 2
 
-#: One-line descriptions stored as the ``description`` attribute of each dataset.
-DESCRIPTIONS = {
-    "index": "realisation index i; its random stream is SeedSequence(seed_entropy[i], spawn_key=(i,))",
-    "seed_entropy": "root seed (run.seed) of each realisation's SeedSequence",
-    "seed_state": "SeedSequence(seed_entropy, spawn_key=(index,)).generate_state(4): a fingerprint of the stream",
-    "wall_time": "wall-clock seconds spent on each realisation (accumulated over restarts)",
-    "events": "plastic events in the recorded part of each realisation",
-    "counts": "[events, avalanches, kicks, loads] in the recorded part",
-    "totals": "[recorded plastic strain per site, recorded time, wall seconds]",
-    "sigma_drift": "largest relative change of the conserved mean stress (fixed stress; nan elsewhere)",
-    "flowing": "1 if the recorded part ended inside an avalanche that never stopped",
-    "S_counts": "avalanche sizes counted on edges/S, with underflow (first) and overflow (last) bins",
-    "T_counts": "avalanche durations counted on edges/T, with underflow (first, includes T=0) and overflow bins",
-    "T_onset_counts": "avalanche durations from the onset (the load, kick or forced yield that started it) to the last "
-                      "yield, counted on edges/T, with underflow and overflow bins",
-    "px_counts": "x = 1 - sigma_i of all sites at each snapshot, counted on edges/x plus underflow/overflow",
-    "px_snapshots": "number of P(x) snapshots",
-    "signal_blocks": "per strain block sums, columns " + ", ".join(_obs.SIGNAL_FIELDS),
-    "flow_windows": "per strain window sums, columns " + ", ".join(_obs.FLOW_FIELDS),
-    "aval_S": "avalanche sizes in recording order (ragged: see <name>_offsets)",
-    "aval_T": "avalanche durations in recording order (ragged)",
-    "aval_T_onset": "avalanche durations from the onset (load, kick or forced yield) to the last yield, in recording "
-                    "order (ragged)",
-    "aval_sigma0": "mean stress at avalanche onset (ragged)",
-    "aval_drive": "drive that started each avalanche (ragged)",
-}
+#: The rows the store adds to every realisation's observables, kept per realisation only (never merged).
+BOOKKEEPING = (
+    _obs.ArraySpec("index", np.int64, lambda scene, edges: (), _obs.PER_REALISATION,
+                   "realisation index i; its random stream is SeedSequence(seed_entropy[i], spawn_key=(i,))"),
+    _obs.ArraySpec("seed_entropy", np.uint64, lambda scene, edges: (), _obs.PER_REALISATION,
+                   "root seed (run.seed) of each realisation's SeedSequence"),
+    _obs.ArraySpec("seed_state", np.uint32, lambda scene, edges: (4,), _obs.PER_REALISATION,
+                   "SeedSequence(seed_entropy, spawn_key=(index,)).generate_state(4): a fingerprint of the stream"),
+    _obs.ArraySpec("wall_time", np.float64, lambda scene, edges: (), _obs.PER_REALISATION,
+                   "wall-clock seconds spent on each realisation (accumulated over restarts)"),
+    _obs.ArraySpec("events", np.int64, lambda scene, edges: (), _obs.PER_REALISATION,
+                   "plastic events in the recorded part of each realisation"),
+)
+#: The ``description`` attribute of every dataset, from the declarations (a name without one is a KeyError).
+DESCRIPTIONS = {a.name: a.description for a in BOOKKEEPING + tuple(_obs.ARRAYS.values())}
 
 
 class ResultsError(ValueError):
@@ -138,11 +127,11 @@ def _write_merged(f, dicts: list[dict]) -> None:
         return
     for k, v in _obs.merge(dicts).items():
         ds = m.create_dataset(k, data=np.asarray(v))
-        if k in DESCRIPTIONS:
-            ds.attrs["description"] = DESCRIPTIONS[k]
-        if k == "signal_blocks":  # the stress-signal statistics, for browsing (recomputable from the sums)
-            for name, val in _obs.signal_stats(np.asarray(v)).items():
-                ds.attrs[name] = float(val)
+        ds.attrs["description"] = DESCRIPTIONS[k]
+        browse = _obs.ARRAYS[k].browse
+        if browse is not None:
+            for name, val in browse(np.asarray(v)).items():
+                ds.attrs[name] = val
 
 
 def write_results(path, scene: Scene, per_realisation_dicts: list[dict], indices, meta: dict | None = None) -> Path:
@@ -165,13 +154,12 @@ def write_results(path, scene: Scene, per_realisation_dicts: list[dict], indices
         r = f["realisations"]
         for k in fixed:
             ds = r.create_dataset(k, data=np.stack([np.asarray(d[k]) for d in dicts]))
-            if k in DESCRIPTIONS:
-                ds.attrs["description"] = DESCRIPTIONS[k]
+            ds.attrs["description"] = DESCRIPTIONS[k]
         for k in ragged:
             parts = [np.asarray(d[k]) for d in dicts]
             offsets = np.concatenate([[0], np.cumsum([p.size for p in parts])]).astype(np.int64)
             ds = r.create_dataset(k, data=np.concatenate(parts) if parts else np.zeros(0))
-            ds.attrs["description"] = DESCRIPTIONS.get(k, "ragged")
+            ds.attrs["description"] = DESCRIPTIONS[k]
             r.create_dataset(k + "_offsets", data=offsets)
         _write_per_realisation_extras(r, dicts)
         _write_merged(f, dicts)
@@ -222,14 +210,13 @@ def write_results_collective(comm, path, scene: Scene, local: dict, meta: dict |
         for k in fixed:
             shape, dt = first[k]
             dsets[k] = r.create_dataset(k, shape=(n,) + tuple(shape), dtype=np.dtype(dt))
-            if k in DESCRIPTIONS:
-                dsets[k].attrs["description"] = DESCRIPTIONS[k]
+            dsets[k].attrs["description"] = DESCRIPTIONS[k]
         offsets = {}
         for k in ragged:
             lengths = [allinfo[int(i)][k][0][0] for i in indices]
             offsets[k] = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
             dsets[k] = r.create_dataset(k, shape=(int(offsets[k][-1]),), dtype=np.dtype(first[k][1]))
-            dsets[k].attrs["description"] = DESCRIPTIONS.get(k, "ragged")
+            dsets[k].attrs["description"] = DESCRIPTIONS[k]
             r.create_dataset(k + "_offsets", data=offsets[k])
         wall = r.create_dataset("wall_time", shape=(n,), dtype=np.float64)
         wall.attrs["description"] = DESCRIPTIONS["wall_time"]
@@ -287,7 +274,7 @@ def realisation_dicts(res: dict) -> list[dict]:
 
 
 def _dicts_from(stacked, ragged, n):
-    skip = {"index", "seed_entropy", "seed_state", "wall_time", "events"}
+    skip = {a.name for a in BOOKKEEPING}
     out = []
     for j in range(n):
         d = {k: v[j] for k, v in stacked.items() if k not in skip}

@@ -488,8 +488,8 @@ def _campaign_fit(cp, camp, directory, args, rest) -> int:
     for d in sorted({res["scene"].lattice.d for res in results.values()}):
         sub = {k: v for k, v in results.items() if v["scene"].lattice.d == d}
         try:
-            opt, rs = amain._setup(fargs)
-            rep = analyse(list(sub.values()), opt, rs)
+            opt, resampler = amain._setup(fargs)
+            rep = analyse(list(sub.values()), opt, resampler)
             dropped_list = cp.drop_smallest(camp, sub)
             dropped = None
             if dropped_list:

@@ -480,11 +480,11 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
     and there is more than one rank; ``never`` always gathers to the root.
     Returns the output path on the root rank, None elsewhere.
     """
-    from . import restart as rs
+    from .restart import Checkpoint, CheckpointError, default_dir
     from . import store
     comm = comm or SerialComm()
     out = Path(output)
-    ckdir = Path(checkpoint_dir) if checkpoint_dir else rs.default_dir(out)
+    ckdir = Path(checkpoint_dir) if checkpoint_dir else default_dir(out)
     t0 = time.time()
 
     # --- pre-flight on the root, verdict shared with every rank ---
@@ -492,7 +492,7 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
     if comm.rank == 0:
         try:
             verdict = ("ok", _preflight(scene, out, ckdir, overwrite, restart))
-        except (FileExistsError, rs.CheckpointError, SetupError) as exc:
+        except (FileExistsError, CheckpointError, SetupError) as exc:
             verdict = (type(exc).__name__, str(exc))
         except OSError as exc:
             verdict = ("SetupError", str(exc))
@@ -500,10 +500,10 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
             verdict = ("RuntimeError", f"{type(exc).__name__}: {exc}")
     verdict = comm.bcast(verdict, root=0)
     if verdict[0] != "ok":
-        kind = {"FileExistsError": FileExistsError, "CheckpointError": rs.CheckpointError,
+        kind = {"FileExistsError": FileExistsError, "CheckpointError": CheckpointError,
                 "SetupError": SetupError}.get(verdict[0], RuntimeError)
         raise kind(verdict[1])
-    ckpt = rs.Checkpoint(ckdir, scene)
+    ckpt = Checkpoint(ckdir, scene)
     if comm.rank == 0 and verdict[1]:
         log.info("resuming from %s: %s", ckdir, verdict[1])
 
@@ -532,7 +532,7 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
             else:
                 os.replace(tmp, out)
                 replaced = True
-                rs.Checkpoint.discard(ckdir)
+                Checkpoint.discard(ckdir)
     except BaseException as exc:
         if replaced:  # the results file is complete; only the clean-up of the checkpoint failed
             raise
@@ -571,7 +571,7 @@ def _usable_dir(d: Path, what: str) -> None:
 
 
 def _preflight(scene, out: Path, ckdir: Path, overwrite: bool, restart: bool) -> str:
-    from . import restart as rs
+    from .restart import Checkpoint, CheckpointError
     if out.is_dir():
         raise FileExistsError(f"{out} is a directory, not a results file name")
     if out.exists() and not overwrite:
@@ -582,19 +582,19 @@ def _preflight(scene, out: Path, ckdir: Path, overwrite: bool, restart: bool) ->
         while not anc.exists() and anc != anc.parent:
             anc = anc.parent
         _usable_dir(anc, f"checkpoint location of {ckdir}")
-    if rs.Checkpoint.exists(ckdir):
+    if Checkpoint.exists(ckdir):
         if restart:
-            ck = rs.Checkpoint.resume(ckdir, scene)
+            ck = Checkpoint.resume(ckdir, scene)
             st = ck.status()
             return f"{len(st['done'])} realisations done, {len(st['partial'])} partial"
         if not overwrite:
             raise FileExistsError(f"checkpoint {ckdir} exists from an unfinished run: resume it with --restart, "
                                   f"or discard it with --overwrite")
     elif ckdir.exists() and not (ckdir.is_dir() and not any(ckdir.iterdir())):
-        raise rs.CheckpointError(f"{ckdir}: exists but is not an epm_mpi checkpoint (no info.json); "
+        raise CheckpointError(f"{ckdir}: exists but is not an epm_mpi checkpoint (no info.json); "
                                  + ("cannot resume from it; " if restart else "")
                                  + "it is left untouched: move it away or give --checkpoint-dir")
     elif restart:
         log.warning("--restart: no checkpoint in %s, starting from scratch", ckdir)
-    rs.Checkpoint.create(ckdir, scene)
+    Checkpoint.create(ckdir, scene)
     return ""

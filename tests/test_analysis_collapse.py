@@ -138,9 +138,9 @@ def test_scaling_relations_values():
 
 
 def test_derived_estimate_keeps_replicates():
-    rs = Resampler(50, 0.9, 0)
-    a = rs.run("a", lambda idx: float(np.mean(np.arange(10.0)[idx[0]])), [("f", 10)])
-    p = rs.derived("2a", lambda x: 2 * x, [a])
+    resampler = Resampler(50, 0.9, 0)
+    a = resampler.run("a", lambda idx: float(np.mean(np.arange(10.0)[idx[0]])), [("f", 10)])
+    p = resampler.derived("2a", lambda x: 2 * x, [a])
     assert p.value == pytest.approx(2 * a.value)
     assert p.lo == pytest.approx(2 * a.lo) and p.hi == pytest.approx(2 * a.hi)
 

@@ -33,13 +33,13 @@ def _fixed_stress(rng, L, n_real=16, n=3000, micro=0.4):
 
 def test_tau_default_window_leaves_out_the_one_event_regime():
     r = _fixed_stress(np.random.default_rng(0), 200)
-    rs = Resampler(100, CONF, 0)
-    rep = analyse([r], Options(), rs)
+    resampler = Resampler(100, CONF, 0)
+    rep = analyse([r], Options(), resampler)
     e = rep.get("tau")
     assert e.window == {"S": [MICROSCOPIC, 200.0]} and MICROSCOPIC == 10.0
     assert e.lo <= TAU <= e.hi and abs(e.value - TAU) < 0.05, (e.value, e.lo, e.hi)
     # the same data fitted from S = 1 (the old default) miss the truth far outside their interval
-    old = analyse([r], Options(windows={"S": Window(1.0, None)}), rs).get("tau")
+    old = analyse([r], Options(windows={"S": Window(1.0, None)}), resampler).get("tau")
     assert not old.lo <= TAU <= old.hi and abs(old.value - TAU) > 0.04
     # what moving the window changes: tau at S_min/2 and 2 S_min, the same fits done independently
     allx = np.concatenate(r["ragged"]["aval_S"])

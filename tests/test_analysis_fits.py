@@ -16,7 +16,7 @@ N_BOOT = 200
 CONF = 0.99
 
 
-def rs(n=N_BOOT):
+def resampler(n=N_BOOT):
     return Resampler(n, CONF, seed=3)
 
 
@@ -30,7 +30,7 @@ def test_tau_samples_pure_power_law(tau):
     # (estimator unbiased to < 1e-4 over 40 independent data sets of this size; see docs/analysis.md)
     rng = np.random.default_rng([11, int(100 * tau)])
     S = [power_samples(rng, 750, tau) for _ in range(32)]
-    e = fits.tau_samples_estimate(S, Window(1.0, 1e4), rs(), "pure")
+    e = fits.tau_samples_estimate(S, Window(1.0, 1e4), resampler(), "pure")
     inside(e, tau, 0.03)
     assert e.window == {"S": [1.0, 1e4]}
 
@@ -38,14 +38,14 @@ def test_tau_samples_pure_power_law(tau):
 def test_tau_samples_with_cutoff_inside_window():
     rng = np.random.default_rng(12)
     S = [power_samples(rng, 1000, 1.3, cutoff=1e4) for _ in range(32)]
-    inside(fits.tau_samples_estimate(S, Window(1.0, 100.0), rs(), "cut"), 1.3, 0.03)
+    inside(fits.tau_samples_estimate(S, Window(1.0, 100.0), resampler(), "cut"), 1.3, 0.03)
 
 
 def test_tau_window_past_cutoff_is_detectably_biased():
     # the same estimator must *fail* to recover tau when the window includes the cut-off
     rng = np.random.default_rng(13)
     S = [power_samples(rng, 1000, 1.3, cutoff=30.0) for _ in range(32)]
-    e = fits.tau_samples_estimate(S, Window(1.0, 1e4), rs(), "cut2")
+    e = fits.tau_samples_estimate(S, Window(1.0, 1e4), resampler(), "cut2")
     assert not (e.lo <= 1.3 <= e.hi)
     assert e.value > 1.35
 
@@ -54,9 +54,9 @@ def test_tau_binned_matches_truth_and_samples():
     rng = np.random.default_rng(14)
     S = [power_samples(rng, 1000, 1.3, cutoff=1e4) for _ in range(32)]
     C = np.stack([bin_counts(s, S_EDGES) for s in S])
-    e = fits.tau_binned_estimate(C, S_EDGES, Window(1.0, 100.0), rs(), "binned")
+    e = fits.tau_binned_estimate(C, S_EDGES, Window(1.0, 100.0), resampler(), "binned")
     inside(e, 1.3, 0.03)
-    e2 = fits.tau_samples_estimate(S, Window(1.0, 100.0), rs(), "binned")
+    e2 = fits.tau_samples_estimate(S, Window(1.0, 100.0), resampler(), "binned")
     assert abs(e.value - e2.value) < 0.5 * (e2.hi - e2.lo)
 
 
@@ -76,7 +76,7 @@ def test_powerlaw_package_fit_matches_own_likelihood():
 def test_theta_px_pure_power():
     rng = np.random.default_rng(21)
     C = np.stack([bin_counts(px_samples(rng, 4000, 0.6), X_EDGES) for _ in range(32)])
-    e = fits.theta_px_estimate(C, X_EDGES, Window(1e-4, 0.5), rs(), "px", form="power")
+    e = fits.theta_px_estimate(C, X_EDGES, Window(1e-4, 0.5), resampler(), "px", form="power")
     inside(e, 0.6, 0.03)
     lo, hi = e.window["x"]
     assert 1e-4 * (1 - 1e-9) <= lo and hi <= 0.5
@@ -85,10 +85,10 @@ def test_theta_px_pure_power():
 def test_theta_px_with_plateau_needs_offset_form():
     rng = np.random.default_rng(22)
     C = np.stack([bin_counts(px_samples(rng, 4000, 0.6, plateau=0.05), X_EDGES) for _ in range(32)])
-    e = fits.theta_px_estimate(C, X_EDGES, Window(1e-4, 0.5), rs(100), "px2", form="offset")
+    e = fits.theta_px_estimate(C, X_EDGES, Window(1e-4, 0.5), resampler(100), "px2", form="offset")
     inside(e, 0.6, 0.08)
     assert e.extra["P0"] > 0
-    pure = fits.theta_px_estimate(C, X_EDGES, Window(1e-4, 0.5), rs(), "px2", form="power")
+    pure = fits.theta_px_estimate(C, X_EDGES, Window(1e-4, 0.5), resampler(), "px2", form="power")
     assert not (pure.lo <= 0.6 <= pure.hi)  # the pure power law is biased by the plateau
 
 
@@ -102,7 +102,7 @@ def test_theta_from_increments():
         blocks = [signal_blocks_from_samples([np.zeros(200)] * 4,
                                              [rng.exponential(mean, 200) for _ in range(4)]) for _ in range(16)]
         sums.append(fits.increment_sums(np.stack(blocks)))
-    e = fits.theta_increment_estimate(Ls, sums, d, rs(), [f"L{L}" for L in Ls])
+    e = fits.theta_increment_estimate(Ls, sums, d, resampler(), [f"L{L}" for L in Ls])
     inside(e, theta, 0.05)
 
 
@@ -111,32 +111,32 @@ def test_theta_from_increments():
 def test_empty_histogram_raises():
     C = np.zeros((4, X_EDGES.size + 1))
     with pytest.raises(AnalysisError, match="empty"):
-        fits.theta_px_estimate(C, X_EDGES, Window(1e-4, 0.5), rs(), "e")
+        fits.theta_px_estimate(C, X_EDGES, Window(1e-4, 0.5), resampler(), "e")
 
 
 def test_window_outside_data_raises():
     rng = np.random.default_rng(31)
     C = np.stack([bin_counts(px_samples(rng, 1000, 0.6), X_EDGES) for _ in range(4)])
     with pytest.raises(AnalysisError, match="window"):
-        fits.theta_px_estimate(C, X_EDGES, Window(2.0, 5.0), rs(), "w")
+        fits.theta_px_estimate(C, X_EDGES, Window(2.0, 5.0), resampler(), "w")
     with pytest.raises(AnalysisError, match="no whole bin"):
         fits.fit_tau_binned(C[0], X_EDGES, Window(1e3, 1e4))
     S = [power_samples(rng, 100, 1.3) for _ in range(4)]
     with pytest.raises(AnalysisError, match="samples inside"):
-        fits.tau_samples_estimate(S, Window(1e8, 1e9), rs(), "w")
+        fits.tau_samples_estimate(S, Window(1e8, 1e9), resampler(), "w")
 
 
 def test_tau_needs_explicit_window():
     S = [np.ones(50) for _ in range(4)]
     with pytest.raises(AnalysisError, match="explicit"):
-        fits.tau_samples_estimate(S, Window(1.0, None), rs(), "x")
+        fits.tau_samples_estimate(S, Window(1.0, None), resampler(), "x")
 
 
 def test_too_few_realisations_raises():
     rng = np.random.default_rng(32)
     S = [power_samples(rng, 1000, 1.3) for _ in range(2)]
     with pytest.raises(AnalysisError, match="2 realisation"):
-        fits.tau_samples_estimate(S, Window(1.0, 100.0), rs(), "few")
+        fits.tau_samples_estimate(S, Window(1.0, 100.0), resampler(), "few")
 
 
 def test_single_size_for_increment_fit_raises():

@@ -54,9 +54,9 @@ def _setup(args):
         raise AnalysisError(f"--max-collapse-chi2 {args.max_collapse_chi2}: must be a positive number")
     opt = Options(windows=windows, px_forms=forms, sigma_c=args.sigma_c, theta_from=args.theta_from,
                   z_max=args.z_max, max_collapse_chi2=args.max_collapse_chi2)
-    rs = Resampler(args.n_resamples, args.confidence, args.seed, args.min_realisations,
+    resampler = Resampler(args.n_resamples, args.confidence, args.seed, args.min_realisations,
                    small_sample=args.small_sample_correction)
-    return opt, rs
+    return opt, resampler
 
 
 def _read(paths):
@@ -84,8 +84,8 @@ def _prepare(p, argv, check=None):
         args = p.parse_args(argv)
         if check is not None:
             check(args)
-        opt, rs = _setup(args)
-        return args, opt, rs, _read(args.files)
+        opt, resampler = _setup(args)
+        return args, opt, resampler, _read(args.files)
     except AnalysisError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -115,11 +115,11 @@ def fit_main(argv: list[str]) -> int:
     prepared = _prepare(p, argv, refuse_inputs_as_outputs)
     if isinstance(prepared, int):
         return prepared
-    args, opt, rs, results = prepared
+    args, opt, resampler, results = prepared
     from .pipeline import analyse
     from .table import format_text, to_json, to_markdown
     try:
-        report = analyse(results, opt, rs)
+        report = analyse(results, opt, resampler)
     except AnalysisError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -154,11 +154,11 @@ def plot_main(argv: list[str]) -> int:
     prepared = _prepare(p, argv)
     if isinstance(prepared, int):
         return prepared
-    args, opt, rs, results = prepared
+    args, opt, resampler, results = prepared
     from .pipeline import analyse
     from .plots import plot_all
     try:
-        report = analyse(results, opt, rs)
+        report = analyse(results, opt, resampler)
         paths = plot_all(results, report, args.output)
     except AnalysisError as exc:
         print(f"error: {exc}", file=sys.stderr)

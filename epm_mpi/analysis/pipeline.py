@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import partial
+from typing import Callable
 
 import numpy as np
 
@@ -47,8 +49,6 @@ TAU_MIN_SPAN = 10.0    # the default tau window must span a decade, else tau is 
 #: What each duration histogram measures (said in the rows of z).
 DURATIONS = {"T_onset_counts": "T from the onset (load) to the last yield",
              "T_counts": "T from the first yield to the last"}
-#: The raw per-avalanche column holding the same quantity as a histogram (moments from it when recorded).
-RAGGED_OF = {"S_counts": "aval_S", "T_onset_counts": "aval_T_onset", "T_counts": "aval_T"}
 _FT = FLOW_FIELDS.index("time")
 _FG = FLOW_FIELDS.index("dgamma")
 _FI = FLOW_FIELDS.index("int_sigma_dt")
@@ -138,23 +138,341 @@ def _flow_point(fw: np.ndarray, idx) -> tuple[float, float]:
     return t[_FI] / t[_FT], t[_FG] / t[_FT]
 
 
-def analyse(results: list[dict], options: Options | None = None, resampler: Resampler | None = None) -> Report:
-    opt = options or Options()
-    rs = resampler or Resampler()
-    rep = Report()
-    if not results:
-        raise AnalysisError("no result files given")
-    for res in results:
-        rep.files.append(_describe(res))
-        rep.warnings.extend(stationarity_warnings(res, opt.z_max))
-    rep.warnings.extend(split_ensemble_warnings(results))
-    few = [f for f in rep.files if 0 < f["n_real"] < FEW_REALISATIONS]
-    if few and not rs.small_sample:
-        rep.warnings.append(f"{len(few)} file(s) have fewer than {FEW_REALISATIONS} realisations (e.g. "
-                            f"{few[0]['path']}: {few[0]['n_real']}): bootstrap intervals over so few realisations "
-                            f"undercover (95% intervals cover ~78% at 4, ~91% at 8); run more realisations or "
-                            f"pass --small-sample-correction")
+# ---------------------------------------------------------------- typed results
+@dataclass(frozen=True)
+class CollapseAxis:
+    """What the rho(S, L) or rho(T, L) analysis is called and reads: one per axis, no name is built."""
 
+    what: str                 # "S" or "T": the variable and the key of its edges
+    counts: str               # its histogram (T: replaced by T_onset_counts when every file has it)
+    exponent: str             # the row name of the cut-off exponent: d_f or z
+    tau_name: str             # the row name of the collapse's tau
+    window: str               # the --window of the collapse
+    min_doubled: str          # the key, in window_moved, of the collapse refitted with the lower end doubled
+
+
+SIZE_AXIS = CollapseAxis("S", "S_counts", "d_f", "tau (collapse)", "Scollapse", "S_min x2")
+DURATION_AXIS = CollapseAxis("T", "T_counts", "z", "tau_T (collapse)", "Tcollapse", "T_min x2")
+
+
+@dataclass
+class ExtremalSizes:
+    """The extremal files fitted against L: their sizes and signal blocks, in increasing L."""
+
+    Ls: np.ndarray
+    blocks: list            # signal_blocks (n_real, blocks, fields), per file
+    keys: list              # file labels (the resampler's keys)
+
+    @property
+    def groups(self) -> list[tuple[str, int]]:
+        return list(zip(self.keys, [b.shape[0] for b in self.blocks]))
+
+    def nu_sigma_c(self, idx) -> tuple[float, float]:
+        """(nu, Sigma_c) from the resampled realisations ``idx`` of every file."""
+        st = [_sig_stats(b, i) for b, i in zip(self.blocks, idx)]
+        f = col.fit_nu_sigma_c(self.Ls, [x["sigma_mean"] for x in st], [x["sigma_std"] for x in st])
+        return f["nu"], f["sigma_c"]
+
+
+@dataclass
+class SignalStatistics:
+    """<Sigma>, deltaSigma and <DeltaSigma> of one extremal file."""
+
+    sigma_mean: Estimate
+    sigma_std: Estimate
+    mean_increment: Estimate
+
+    def rows(self) -> list[Estimate]:
+        return [self.sigma_mean, self.sigma_std, self.mean_increment]
+
+
+@dataclass
+class CriticalStress:
+    """nu and Sigma_c from one fit of the extremal signal against L (sharing replicates)."""
+
+    nu: Estimate
+    sigma_c: Estimate
+
+
+@dataclass
+class Collapse:
+    """The cut-off exponent (d_f or z) and tau of an accepted rho(X, L) collapse."""
+
+    exponent: Estimate
+    tau: Estimate
+
+
+@dataclass
+class MomentRatios:
+    """The cut-off exponent from <X^2>/<X> and from <X^3>/<X^2> against L."""
+
+    second_over_first: Estimate
+    third_over_second: Estimate
+
+
+@dataclass
+class Exponents:
+    """The estimates other estimates read (beta, the goodness of fits, the scaling relations); None: none."""
+
+    nu: Estimate | None = None
+    sigma_c: Estimate | None = None
+    theta_increment: Estimate | None = None  # theta from <DeltaSigma>(L)
+    d_f: Estimate | None = None              # the collapse if accepted, else <S^3>/<S^2>
+    d_f_tau: Estimate | None = None          # tau of the rho(S, L) collapse
+    z: Estimate | None = None
+    z_tau: Estimate | None = None
+    beta: Estimate | None = None
+    tau_per_file: list = field(default_factory=list)   # tau of each fixed-stress file
+    theta_px: list = field(default_factory=list)       # theta from P(x), each file and form
+
+
+# ---------------------------------------------------------------- the estimates
+def signal_statistics(res: dict, resampler: Resampler) -> SignalStatistics:
+    """<Sigma>, deltaSigma and <DeltaSigma> of one extremal file, bootstrapped over its realisations."""
+    sb = need(res, "signal_blocks", "the extremal stress signal")
+    L = res["scene"].lattice.L
+    out = resampler.run(("<Sigma>", "deltaSigma", "<DeltaSigma>"), partial(_signal_point, sb),
+                        [(label(res), sb.shape[0])], method="extremal stress signal, strain-weighted",
+                        source=f"extremal L={L}")
+    for e in out:
+        e.extra["L"] = L
+    return SignalStatistics(*out)
+
+
+def _signal_point(sb: np.ndarray, idx) -> list[float]:
+    st = _sig_stats(sb, idx[0])
+    return [st["sigma_mean"], st["sigma_std"], st["mean_increment"]]
+
+
+def nu_and_sigma_c(sizes: ExtremalSizes, resampler: Resampler) -> CriticalStress:
+    """nu from deltaSigma(L) ~ L^(-1/nu), Sigma_c from the linear extrapolation of <Sigma> in deltaSigma."""
+    Ls = sizes.Ls
+    if np.unique(Ls).size < 2:
+        raise NotApplicable(f"extremal files at one size only (L = {sorted(set(Ls.astype(int).tolist()))}); "
+                            f"nu and Sigma_c need at least 2")
+    nu, sigma_c = resampler.run(
+        ("nu", "Sigma_c"), sizes.nu_sigma_c, sizes.groups,
+        method="deltaSigma ~ L^(-1/nu); <Sigma> = Sigma_c + k deltaSigma (linear extrapolation)",
+        window={"L": [float(Ls.min()), float(Ls.max())]},
+        source="extremal, L = " + ",".join(str(int(v)) for v in Ls))
+    return CriticalStress(nu=nu, sigma_c=sigma_c)
+
+
+def theta_from_increment(sizes: ExtremalSizes, d: int, resampler: Resampler) -> Estimate:
+    """theta from <DeltaSigma>(L) ~ L^(-d/(1+theta))."""
+    if np.unique(sizes.Ls).size < 2:
+        raise NotApplicable("theta from <DeltaSigma>(L) needs extremal files at 2 or more sizes")
+    e = fits.theta_increment_estimate(list(sizes.Ls), [fits.increment_sums(b) for b in sizes.blocks], d,
+                                      resampler, sizes.keys)
+    e.name = "theta"
+    e.extra["from"] = "increment"
+    return e
+
+
+def counts_of(axis: CollapseAxis, files: list[dict]) -> str:
+    """The histogram an axis reads: for T, the duration from the onset to the end when every file has it
+    (older files: from the first yield to the last)."""
+    if axis is DURATION_AXIS and all("T_onset_counts" in r.get("realisations", {}) for r in files):
+        return "T_onset_counts"
+    return axis.counts
+
+
+def _data_of(axis: CollapseAxis, counts: str) -> str:
+    return f"{counts}: {DURATIONS[counts]}" if axis is DURATION_AXIS else counts
+
+
+def collapse(files: list[dict], axis: CollapseAxis, opt: Options, resampler: Resampler) -> Collapse:
+    """The rho(X, L) collapse: the cut-off exponent and tau; refused above --max-collapse-chi2."""
+    what, counts = axis.what, counts_of(axis, files)
+    hs = [need(r, counts, f"the rho({what}, L) collapse") for r in files]
+    Ls = [r["scene"].lattice.L for r in files]
+    if len(set(Ls)) < 2:
+        raise NotApplicable(f"rho({what}, L) collapse needs extremal files at 2 or more sizes, got L = {Ls}")
+    given = opt.window(axis.window)
+    w = given.resolve(MICROSCOPIC, None) if given.lo is None else given
+    edges = [r["edges"][what] for r in files]
+    exponent, tau = col.collapse_estimate(hs, edges, Ls, resampler, [label(r) for r in files], window=w,
+                                          what=what, names=(axis.exponent, axis.tau_name))
+    q = exponent.extra["quality"]
+    if q > opt.max_collapse_chi2:
+        raise Refused(f"the rho({what}, L) collapse gives {axis.exponent} = {exponent.value:.4g} at chi2 per "
+                      f"overlapping point {q:.3g} > {opt.max_collapse_chi2:g} (--max-collapse-chi2): the "
+                      f"curves do not collapse within their errors and the minimum may be spurious; "
+                      f"raise the lower end of --window {axis.window}={w.lo:g}: or drop the smallest L "
+                      f"(--window L={int(sorted(set(Ls))[1])}:); {axis.exponent} from moment ratios is "
+                      f"reported instead")
+    moved = {}
+    lo2 = 2 * w.lo
+    if w.hi is None or lo2 < w.hi:
+        try:
+            moved[axis.min_doubled] = col.fit_collapse([h.sum(axis=0) for h in hs], edges, Ls,
+                                                       Window(lo2, w.hi), what=what)["exponent"]
+        except AnalysisError as exc:
+            moved[axis.min_doubled] = f"no fit ({exc})"
+    for e in (exponent, tau):
+        e.apply_scale_factor("chi2/pt", q)
+        e.extra["from"] = "collapse"
+        e.source += f" ({_data_of(axis, counts)})"
+    exponent.extra["window_moved"] = moved
+    return Collapse(exponent=exponent, tau=tau)
+
+
+#: The raw per-avalanche column holding the same quantity as a histogram (moments from it when recorded).
+RAGGED_OF = {"S_counts": "aval_S", "T_onset_counts": "aval_T_onset", "T_counts": "aval_T"}
+
+
+def moment_ratios(files: list[dict], axis: CollapseAxis, resampler: Resampler) -> MomentRatios:
+    """The cut-off exponent as the slope of <X^(k+1)>/<X^k> against L (k = 1, 2), from the raw samples
+    when recorded, else from the histogram."""
+    what, counts, sym = axis.what, counts_of(axis, files), axis.exponent
+    raw = RAGGED_OF[counts]
+    sums = []
+    for r in files:
+        if raw in r.get("ragged", {}):
+            sums.append(col.moment_sums_from_samples(r["ragged"][raw]))
+        else:
+            sums.append(col.moment_sums_from_counts(need(r, counts, f"{sym} from moment ratios"), r["edges"][what]))
+    Ls = [r["scene"].lattice.L for r in files]
+    if len(set(Ls)) < 2:
+        raise NotApplicable(f"{sym} from moment ratios needs extremal files at 2 or more sizes, got L = {Ls}")
+    used = raw if all(raw in r.get("ragged", {}) for r in files) else counts
+    out = []
+    for k in (1, 2):
+        e = col.moment_ratio_estimate(sums, Ls, k, resampler, [label(r) for r in files], name=sym, what=what)
+        e.source += f" ({used}" + (f": {DURATIONS[counts]})" if axis is DURATION_AXIS else ")")
+        out.append(e)
+    return MomentRatios(*out)
+
+
+def tau_of_file(res: dict, opt: Options, resampler: Resampler) -> Estimate:
+    """tau of one fixed-stress file in [S_min, S_max] (default [MICROSCOPIC, L]), from the raw sizes when
+    recorded (maximum likelihood), else from the histogram; with the fit at S_min moved by 2 either way."""
+    sc = res["scene"]
+    L = sc.lattice.L
+    key = label(res)
+    given = opt.window("S")
+    if given.lo is None and (given.hi if given.hi is not None else L) < TAU_MIN_SPAN * MICROSCOPIC:
+        raise Refused(f"the default tau window [S_min, S_max] = [{MICROSCOPIC:g}, "
+                      f"{given.hi if given.hi is not None else L:g}] spans less than a factor "
+                      f"{TAU_MIN_SPAN:g} (S_min = {MICROSCOPIC:g}: ten events; S_max = L); set it from "
+                      f"the rho(S) figure with --window S=LO:HI, LO above the one-event regime (S ~ 1) "
+                      f"and HI below the cut-off")
+    wS = given.resolve(MICROSCOPIC, float(L))
+    src = _fixed_stress_source(res)
+    if "aval_S" in res.get("ragged", {}):
+        samples = need_ragged(res, "aval_S", "tau")
+        e = fits.tau_samples_estimate(samples, wS, resampler, key, source=src)
+        pooled = np.concatenate(samples)
+
+        def tau_in(w: Window) -> float:
+            return fits.fit_tau_samples(pooled, w.lo, w.hi)
+    else:
+        counts = need(res, "S_counts", "tau")
+        e = fits.tau_binned_estimate(counts, res["edges"]["S"], wS, resampler, key, source=src)
+        total, edges = counts.sum(axis=0), res["edges"]["S"]
+
+        def tau_in(w: Window) -> float:
+            return fits.fit_tau_binned(total, edges, w)["tau"]
+    e.extra["S_min rule"] = "given" if given.lo is not None else f"default: {MICROSCOPIC:g} (ten events)"
+    moved = {}
+    for name, factor in (("S_min/2", 0.5), ("S_min x2", 2.0)):
+        try:
+            moved[name] = tau_in(Window(wS.lo * factor, wS.hi))
+        except AnalysisError as exc:
+            moved[name] = f"no fit ({exc})"
+    e.extra["window_moved"] = moved
+    e.extra["L"] = L
+    return e
+
+
+def theta_from_px(res: dict, form: str, resampler: Resampler, window: Window) -> Estimate:
+    """theta from P(x) of one fixed-stress file, fitted as ``form`` (power: x^theta; offset: P0 + c x^theta)."""
+    e = fits.theta_px_estimate(need(res, "px_counts", "theta from P(x)"), res["edges"]["x"], window, resampler,
+                               label(res), form=form, source=_fixed_stress_source(res))
+    e.extra["L"] = res["scene"].lattice.L
+    e.extra["from"] = "px"
+    e.extra["path"] = label(res)
+    return e
+
+
+def _fixed_stress_source(res: dict) -> str:
+    sc = res["scene"]
+    return f"fixed_stress L={sc.lattice.L} Sigma={sc.protocol.sigma:g}"
+
+
+@dataclass
+class FlowCurve:
+    """The flow-curve points at the largest L, and the extremal fit Sigma_c may come from."""
+
+    windows: list           # flow_windows (n_real, windows, fields) of each point at the largest L
+    keys: list              # their file labels
+    L: int
+    sigma_c_mode: str       # given | extremal | free
+    sigma_c_given: float | None
+    extremal: ExtremalSizes | None  # with sigma_c_mode = extremal
+    window: Window
+
+    def points(self, idx) -> np.ndarray:
+        return np.array([_flow_point(fw, i) for fw, i in zip(self.windows, idx)])
+
+    def groups(self) -> list[tuple[str, int]]:
+        ext = self.extremal.groups if self.sigma_c_mode == "extremal" else []
+        return ext + [(k, fw.shape[0]) for k, fw in zip(self.keys, self.windows)]
+
+    def beta(self, idx) -> float:
+        """beta from resampled realisations: the extremal files' first (Sigma_c refitted), then the points."""
+        if self.sigma_c_mode == "extremal":
+            n_e = len(self.extremal.groups)
+            _, sigma_c = self.extremal.nu_sigma_c(idx[:n_e])
+            p = self.points(idx[n_e:])
+        else:
+            sigma_c = self.sigma_c_given if self.sigma_c_mode == "given" else None
+            p = self.points(idx)
+        return col.fit_herschel_bulkley(p[:, 0], p[:, 1], sigma_c, self.window)["beta"]
+
+
+def beta_of_flow(curve: FlowCurve, sigma_c: Estimate | None, resampler: Resampler) -> Estimate:
+    """beta from the Herschel-Bulkley fit gamma_dot = A (Sigma - Sigma_c)^beta at the largest L."""
+    wf = curve.window
+    e = resampler.run("beta", curve.beta, curve.groups(),
+                      method=f"Herschel-Bulkley gamma_dot = A (Sigma - Sigma_c)^beta, log-log LSQ, Sigma_c "
+                             f"{curve.sigma_c_mode}",
+                      window={"Sigma-Sigma_c": [wf.lo, wf.hi]},
+                      source=f"flow curve L={curve.L}, {len(curve.windows)} points")
+    p = curve.points([np.arange(fw.shape[0]) for fw in curve.windows])
+    if curve.sigma_c_mode == "given":
+        scv = curve.sigma_c_given
+    else:
+        scv = sigma_c.value if curve.sigma_c_mode == "extremal" else None
+    e.extra.update(col.fit_herschel_bulkley(p[:, 0], p[:, 1], scv, wf))
+    e.window = {"Sigma-Sigma_c": [wf.lo, wf.hi], "points used": e.extra["used"]}
+    return e
+
+
+def flow_point(key: str, L: int, fw: np.ndarray, resampler: Resampler) -> list[Estimate]:
+    """Sigma and gamma_dot of one flow file, bootstrapped over its realisations."""
+    out = resampler.run(("Sigma (flow)", "gamma_dot"), partial(_flow_point_of_first, fw), [(key, fw.shape[0])],
+                        method="flow windows: integral Sigma dt / time, strain / time", source=f"flow L={L} {key}")
+    for e in out:
+        e.extra["L"] = L
+    return out
+
+
+def _flow_point_of_first(fw: np.ndarray, idx) -> tuple[float, float]:
+    return _flow_point(fw, idx[0])
+
+
+# ---------------------------------------------------------------- the table
+@dataclass
+class _Files:
+    extremal: list          # one per L, increasing L
+    extremal_fit: list      # those inside --window L
+    fixed_stress: list
+    flow: list              # files with flow windows
+    d: int | None           # the dimension of the extremal files
+
+
+def _classify(results: list[dict], rep: Report, opt: Options) -> _Files:
     role = {id(r): registry.protocol(r["scene"].protocol.kind).analysis_role for r in results}
     ext = [r for r in results if role[id(r)] == "signal"]
     fxs = [r for r in results if role[id(r)] == "avalanches_at_sigma"]
@@ -163,7 +481,6 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
         if role[id(r)] == "flow_only" and r not in flows:
             rep.warnings.append(f"{label(r)}: protocol {r['scene'].protocol.kind} files feed only the flow curve, "
                                 "and this one recorded no flow windows: it is not used")
-    # --- extremal: per-L signal statistics ---
     dims = sorted({r["scene"].lattice.d for r in ext})
     if len(dims) > 1:
         rep.errors.append(f"extremal files mix d = {dims}: pass files of one dimension per fit")
@@ -179,264 +496,144 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
     Lwin = opt.window("L")
     ext_fit = [r for r in ext if (Lwin.lo is None or r["scene"].lattice.L >= Lwin.lo)
                and (Lwin.hi is None or r["scene"].lattice.L <= Lwin.hi)]
-    sig = {}
-    for r in ext:
-        L = r["scene"].lattice.L
+    return _Files(ext, ext_fit, fxs, flows, dims[0] if dims else None)
 
-        def per_file(r=r, L=L):
-            sb = need(r, "signal_blocks", "the extremal stress signal")
-            sig[label(r)] = sb
-            return rs.run(("<Sigma>", "deltaSigma", "<DeltaSigma>"),
-                          lambda idx: [_sig_stats(sb, idx[0])[k] for k in
-                                       ("sigma_mean", "sigma_std", "mean_increment")],
-                          [(label(r), sb.shape[0])], method="extremal stress signal, strain-weighted",
-                          source=f"extremal L={L}")
-        out = _try(rep, f"stress signal of {label(r)}", per_file)
-        if out:
-            for e in out:
-                e.extra["L"] = L
-            rep.rows.extend(out)
-    d = dims[0] if dims else None
-    est = {}
-    fit_files = [r for r in ext_fit if label(r) in sig]
-    if len(fit_files) >= 1 and d is not None:
-        Ls = np.array([r["scene"].lattice.L for r in fit_files], float)
-        sbs = [sig[label(r)] for r in fit_files]
-        keys = [label(r) for r in fit_files]
-        groups = list(zip(keys, [s.shape[0] for s in sbs]))
 
-        def nu_sc(idx):
-            st = [_sig_stats(s, i) for s, i in zip(sbs, idx)]
-            f = col.fit_nu_sigma_c(Ls, [x["sigma_mean"] for x in st], [x["sigma_std"] for x in st])
-            return f["nu"], f["sigma_c"]
-
-        def run_nu():
-            if np.unique(Ls).size < 2:
-                raise NotApplicable(f"extremal files at one size only (L = {sorted(set(Ls.astype(int).tolist()))}); "
-                                    f"nu and Sigma_c need at least 2")
-            return rs.run(("nu", "Sigma_c"), nu_sc, groups,
-                          method="deltaSigma ~ L^(-1/nu); <Sigma> = Sigma_c + k deltaSigma (linear extrapolation)",
-                          window={"L": [float(Ls.min()), float(Ls.max())]},
-                          source="extremal, L = " + ",".join(str(int(v)) for v in Ls))
-        out = _try(rep, "nu and Sigma_c", run_nu)
-        if out:
-            est["nu"], est["Sigma_c"] = out
-            rep.rows.extend(out)
-
-        def run_theta_inc():
-            if np.unique(Ls).size < 2:
-                raise NotApplicable("theta from <DeltaSigma>(L) needs extremal files at 2 or more sizes")
-            return fits.theta_increment_estimate(list(Ls), [fits.increment_sums(s) for s in sbs], d, rs, keys)
-        e = _try(rep, "theta from <DeltaSigma>(L)", run_theta_inc)
-        if e:
-            e.name = "theta"
-            e.extra["from"] = "increment"
-            est["theta_inc"] = e
-            rep.rows.append(e)
-        rep.data["extremal"] = {"L": Ls, "files": keys}
-        _goodness_of_L_fits(rep, Ls, d, est)
-
-    # --- d_f and z: collapses and moment ratios ---
-    for what, key, names, wname in (("S", "S_counts", ("d_f", "tau (collapse)"), "Scollapse"),
-                                    ("T", "T_counts", ("z", "tau_T (collapse)"), "Tcollapse")):
-        if not ext_fit:
-            break
-        if what == "T" and all("T_onset_counts" in r.get("realisations", {}) for r in ext_fit):
-            key = "T_onset_counts"  # the duration from the onset to the end (older files: first to last yield)
-        data = f"{key}: {DURATIONS[key]}" if what == "T" else key
-        sym = names[0]
-
-        def run_col(what=what, key=key, names=names, wname=wname, data=data):
-            hs = [need(r, key, f"the rho({what}, L) collapse") for r in ext_fit]
-            Ls_ = [r["scene"].lattice.L for r in ext_fit]
-            if len(set(Ls_)) < 2:
-                raise NotApplicable(f"rho({what}, L) collapse needs extremal files at 2 or more sizes, got L = {Ls_}")
-            w = opt.window(wname).resolve(MICROSCOPIC, None) if opt.window(wname).lo is None else opt.window(wname)
-            edges = [r["edges"][what] for r in ext_fit]
-            out = col.collapse_estimate(hs, edges, Ls_, rs, [label(r) for r in ext_fit],
-                                        window=w, what=what, names=names)
-            q = out[0].extra["quality"]
-            if q > opt.max_collapse_chi2:
-                raise Refused(f"the rho({what}, L) collapse gives {names[0]} = {out[0].value:.4g} at chi2 per "
-                              f"overlapping point {q:.3g} > {opt.max_collapse_chi2:g} (--max-collapse-chi2): the "
-                              f"curves do not collapse within their errors and the minimum may be spurious; "
-                              f"raise the lower end of --window {wname}={w.lo:g}: or drop the smallest L "
-                              f"(--window L={int(sorted(set(Ls_))[1])}:); {names[0]} from moment ratios is "
-                              f"reported instead")
-            moved = {}
-            lo2 = 2 * w.lo
-            if w.hi is None or lo2 < w.hi:
-                try:
-                    moved[f"{what}_min x2"] = col.fit_collapse([h.sum(axis=0) for h in hs], edges, Ls_,
-                                                               Window(lo2, w.hi), what=what)["exponent"]
-                except AnalysisError as exc:
-                    moved[f"{what}_min x2"] = f"no fit ({exc})"
-            for e in out:
-                e.apply_scale_factor("chi2/pt", q)
-                e.extra["from"] = "collapse"
-                e.source += f" ({data})"
-            out[0].extra["window_moved"] = moved
-            return out
-        out = _try(rep, f"collapse of rho({what}, L)", run_col)
-        if out:
-            est[names[0]] = out[0]
-            est[names[0] + "_tau"] = out[1]
-            rep.rows.extend(out)
-
-        def run_mom(what=what, key=key, data=data, sym=sym):
-            rag = RAGGED_OF[key]
-            sums = []
-            for r in ext_fit:
-                if rag in r.get("ragged", {}):
-                    sums.append(col.moment_sums_from_samples(r["ragged"][rag]))
-                else:
-                    sums.append(col.moment_sums_from_counts(need(r, key, f"{sym} from moment ratios"),
-                                                            r["edges"][what]))
-            Ls_ = [r["scene"].lattice.L for r in ext_fit]
-            if len(set(Ls_)) < 2:
-                raise NotApplicable(f"{sym} from moment ratios needs extremal files at 2 or more sizes, "
-                                    f"got L = {Ls_}")
-            used = rag if all(rag in r.get("ragged", {}) for r in ext_fit) else key
-            out = []
-            for k in (1, 2):
-                e = col.moment_ratio_estimate(sums, Ls_, k, rs, [label(r) for r in ext_fit], name=sym, what=what)
-                e.source += f" ({used}" + (f": {DURATIONS[key]})" if what == "T" else ")")
-                out.append(e)
-            return out
-        mom = _try(rep, f"{sym} from moment ratios of rho({what}, L)", run_mom)
-        if mom:
-            rep.rows.extend(mom)
-            est.setdefault(sym, mom[-1])  # the collapse if accepted, else <X^3>/<X^2>
-            c = out[0] if out else None
-            m = mom[-1]
-            if c is not None and abs(c.value - m.value) > math.hypot(c.err, m.err):
-                rep.warnings.append(
-                    f"{sym}: the rho({what}, L) collapse ({c.value:.4g} [{c.lo:.4g}, {c.hi:.4g}]) and the moment "
-                    f"ratio <{what}^3>/<{what}^2> ({m.value:.4g} [{m.lo:.4g}, {m.hi:.4g}]) disagree beyond their "
-                    f"intervals: at least one is not yet in its scaling regime; raise --window {wname}=LO: or "
-                    f"drop the smallest L (--window L=LO:)")
-
-    # --- fixed stress: tau, theta from P(x) ---
-    for r in sorted(fxs, key=lambda r: (r["scene"].lattice.L, r["scene"].protocol.sigma)):
-        sc = r["scene"]
-        src = f"fixed_stress L={sc.lattice.L} Sigma={sc.protocol.sigma:g}"
-        key = label(r)
-
-        def run_tau(r=r, src=src, key=key, L=sc.lattice.L):
-            given = opt.window("S")
-            if given.lo is None and (given.hi if given.hi is not None else L) < TAU_MIN_SPAN * MICROSCOPIC:
-                raise Refused(f"the default tau window [S_min, S_max] = [{MICROSCOPIC:g}, "
-                              f"{given.hi if given.hi is not None else L:g}] spans less than a factor "
-                              f"{TAU_MIN_SPAN:g} (S_min = {MICROSCOPIC:g}: ten events; S_max = L); set it from "
-                              f"the rho(S) figure with --window S=LO:HI, LO above the one-event regime (S ~ 1) "
-                              f"and HI below the cut-off")
-            wS = given.resolve(MICROSCOPIC, float(L))
-            raw = "aval_S" in r.get("ragged", {})
-            if raw:
-                samples = need_ragged(r, "aval_S", "tau")
-                e = fits.tau_samples_estimate(samples, wS, rs, key, source=src)
-                point = lambda w: fits.fit_tau_samples(np.concatenate(samples), w.lo, w.hi)  # noqa: E731
-            else:
-                counts = need(r, "S_counts", "tau")
-                e = fits.tau_binned_estimate(counts, r["edges"]["S"], wS, rs, key, source=src)
-                point = lambda w: fits.fit_tau_binned(counts.sum(axis=0), r["edges"]["S"], w)["tau"]  # noqa: E731
-            e.extra["S_min rule"] = "given" if given.lo is not None else f"default: {MICROSCOPIC:g} (ten events)"
-            moved = {}
-            for lab, f in (("S_min/2", 0.5), ("S_min x2", 2.0)):
-                try:
-                    moved[lab] = point(Window(wS.lo * f, wS.hi))
-                except AnalysisError as exc:
-                    moved[lab] = f"no fit ({exc})"
-            e.extra["window_moved"] = moved
-            return e
-        has = set(r.get("realisations", {})) | set(r.get("ragged", {}))
-        e = _try(rep, f"tau from {key}", run_tau) if has & {"S_counts", "aval_S"} else None
-        if e:
-            e.extra["L"] = sc.lattice.L
-            rep.rows.append(e)
-            est.setdefault("tau_list", []).append(e)
-        wx = opt.window("x").resolve(1.0 / sc.N, 0.1)
-        for form in (opt.px_forms if "px_counts" in has else ()):
-            def run_px(r=r, src=src, key=key, form=form, wx=wx):
-                return fits.theta_px_estimate(need(r, "px_counts", "theta from P(x)"), r["edges"]["x"], wx, rs, key,
-                                              form=form, source=src)
-            e = _try(rep, f"theta ({form}) from P(x) of {key}", run_px)
-            if e:
-                e.extra["L"] = sc.lattice.L
-                e.extra["from"] = "px"
-                e.extra["path"] = key
-                rep.rows.append(e)
-                est.setdefault("theta_px", []).append(e)
-
-    # --- flow curve: beta ---
-    if flows:
-        pts = []
-        for r in flows:
-            fw = need(r, "flow_windows", "the flow curve")
-            pts.append((label(r), r["scene"].lattice.L, fw))
-        Lmax = max(p[1] for p in pts)
-        use = [p for p in pts if p[1] == Lmax]
-        wf = opt.window("flow")
-        ext_groups = [(label(r), sig[label(r)].shape[0]) for r in fit_files] if fit_files else []
-
-        def flow_pts(idx):
-            return np.array([_flow_point(fw, i) for (_, _, fw), i in zip(use, idx)])
-
-        if opt.sigma_c is not None:
-            sc_mode = "given"
-        elif "Sigma_c" in est:
-            sc_mode = "extremal"
-        else:
-            sc_mode = "free"
-
-        def beta_stat(idx):
-            if sc_mode == "extremal":
-                n_e = len(ext_groups)
-                _, sc_ = nu_sc(idx[:n_e])
-                p = flow_pts(idx[n_e:])
-            else:
-                sc_ = opt.sigma_c if sc_mode == "given" else None
-                p = flow_pts(idx)
-            return col.fit_herschel_bulkley(p[:, 0], p[:, 1], sc_, wf)["beta"]
-
-        def run_beta():
-            groups = (ext_groups if sc_mode == "extremal" else []) + [(k, fw.shape[0]) for k, _, fw in use]
-            e = rs.run("beta", beta_stat, groups,
-                       method=f"Herschel-Bulkley gamma_dot = A (Sigma - Sigma_c)^beta, log-log LSQ, Sigma_c {sc_mode}",
-                       window={"Sigma-Sigma_c": [wf.lo, wf.hi]}, source=f"flow curve L={Lmax}, {len(use)} points")
-            p = flow_pts([np.arange(fw.shape[0]) for _, _, fw in use])
-            scv = opt.sigma_c if sc_mode == "given" else (est["Sigma_c"].value if sc_mode == "extremal" else None)
-            e.extra.update(col.fit_herschel_bulkley(p[:, 0], p[:, 1], scv, wf))
-            e.window = {"Sigma-Sigma_c": [wf.lo, wf.hi], "points used": e.extra["used"]}
-            return e
-        e = _try(rep, "beta", run_beta)
-        if e:
-            est["beta"] = e
-            rep.rows.append(e)
-        allp = []
-        flow_rows = []
-        for k, L, fw in sorted(pts, key=lambda p: (p[1], p[0])):
-            try:
-                s_, g_ = _flow_point(fw, np.arange(fw.shape[0]))
-                allp.append((L, s_, g_))
-                out = rs.run(("Sigma (flow)", "gamma_dot"), lambda idx, fw=fw: _flow_point(fw, idx[0]),
-                             [(k, fw.shape[0])], method="flow windows: integral Sigma dt / time, strain / time",
-                             source=f"flow L={L} {k}")
-                for e in out:
-                    e.extra["L"] = L
-                flow_rows.extend(out)
-            except AnalysisError as exc:
-                rep.errors.append(f"flow point of {k}: {exc}")
-        rep.data["flow"] = np.array(allp, float).reshape(-1, 3)
-        rep.data["flow_rows"] = flow_rows
-
-    # --- scaling relations ---
-    _predictions(rep, rs, est, d, opt)
-    rep.rows.extend(rep.data.get("flow_rows", []))
+def analyse(results: list[dict], options: Options | None = None, resampler: Resampler | None = None) -> Report:
+    """Every estimate the files allow, in table order; what cannot be estimated is listed, with why."""
+    opt = options or Options()
+    resampler = resampler or Resampler()
+    rep = Report()
+    if not results:
+        raise AnalysisError("no result files given")
+    for res in results:
+        rep.files.append(_describe(res))
+        rep.warnings.extend(stationarity_warnings(res, opt.z_max))
+    rep.warnings.extend(split_ensemble_warnings(results))
+    few = [f for f in rep.files if 0 < f["n_real"] < FEW_REALISATIONS]
+    if few and not resampler.small_sample:
+        rep.warnings.append(f"{len(few)} file(s) have fewer than {FEW_REALISATIONS} realisations (e.g. "
+                            f"{few[0]['path']}: {few[0]['n_real']}): bootstrap intervals over so few realisations "
+                            f"undercover (95% intervals cover ~78% at 4, ~91% at 8); run more realisations or "
+                            f"pass --small-sample-correction")
+    files = _classify(results, rep, opt)
+    exps = Exponents()
+    sizes = _extremal(rep, files, resampler, exps)
+    if files.extremal_fit:
+        _cutoff_exponent(rep, files.extremal_fit, SIZE_AXIS, opt, resampler, exps)
+        _cutoff_exponent(rep, files.extremal_fit, DURATION_AXIS, opt, resampler, exps)
+    _fixed_stress(rep, files.fixed_stress, opt, resampler, exps)
+    flow_rows = _flow(rep, files.flow, sizes, opt, resampler, exps) if files.flow else []
+    _predictions(rep, resampler, exps, files.d, opt)
+    rep.rows.extend(flow_rows)
     return rep
 
 
-def _goodness_of_L_fits(rep: Report, Ls: np.ndarray, d, est: dict) -> None:
+def _extremal(rep: Report, files: _Files, resampler: Resampler, exps: Exponents) -> ExtremalSizes | None:
+    """Per-L signal statistics; nu, Sigma_c and theta from <DeltaSigma> against L."""
+    blocks = {}
+    for r in files.extremal:
+        sb = r.get("realisations", {}).get("signal_blocks")
+        if sb is not None:  # enters the fits against L even when its own bootstrap is refused
+            blocks[label(r)] = np.asarray(sb)
+        stats = _try(rep, f"stress signal of {label(r)}", partial(signal_statistics, r, resampler))
+        if stats:
+            rep.rows.extend(stats.rows())
+    fit_files = [r for r in files.extremal_fit if label(r) in blocks]
+    if not fit_files or files.d is None:
+        return None
+    keys = [label(r) for r in fit_files]
+    sizes = ExtremalSizes(Ls=np.array([r["scene"].lattice.L for r in fit_files], float),
+                          blocks=[blocks[k] for k in keys], keys=keys)
+    critical = _try(rep, "nu and Sigma_c", partial(nu_and_sigma_c, sizes, resampler))
+    if critical:
+        exps.nu, exps.sigma_c = critical.nu, critical.sigma_c
+        rep.rows.extend([critical.nu, critical.sigma_c])
+    theta = _try(rep, "theta from <DeltaSigma>(L)", partial(theta_from_increment, sizes, files.d, resampler))
+    if theta:
+        exps.theta_increment = theta
+        rep.rows.append(theta)
+    rep.data["extremal"] = {"L": sizes.Ls, "files": keys}
+    _goodness_of_L_fits(rep, sizes.Ls, exps)
+    return sizes
+
+
+def _cutoff_exponent(rep: Report, files: list[dict], axis: CollapseAxis, opt: Options, resampler: Resampler,
+                     exps: Exponents) -> None:
+    """d_f (or z): the collapse, and the moment ratios, which stand in when the collapse is refused."""
+    what, sym = axis.what, axis.exponent
+    c = _try(rep, f"collapse of rho({what}, L)", partial(collapse, files, axis, opt, resampler))
+    if c:
+        rep.rows.extend([c.exponent, c.tau])
+    mom = _try(rep, f"{sym} from moment ratios of rho({what}, L)", partial(moment_ratios, files, axis, resampler))
+    if mom:
+        rep.rows.extend([mom.second_over_first, mom.third_over_second])
+    best = c.exponent if c else (mom.third_over_second if mom else None)
+    if axis is SIZE_AXIS:
+        exps.d_f, exps.d_f_tau = best, c.tau if c else None
+    else:
+        exps.z, exps.z_tau = best, c.tau if c else None
+    if c and mom:
+        m = mom.third_over_second
+        if abs(c.exponent.value - m.value) > math.hypot(c.exponent.err, m.err):
+            e = c.exponent
+            rep.warnings.append(
+                f"{sym}: the rho({what}, L) collapse ({e.value:.4g} [{e.lo:.4g}, {e.hi:.4g}]) and the moment "
+                f"ratio <{what}^3>/<{what}^2> ({m.value:.4g} [{m.lo:.4g}, {m.hi:.4g}]) disagree beyond their "
+                f"intervals: at least one is not yet in its scaling regime; raise --window {axis.window}=LO: or "
+                f"drop the smallest L (--window L=LO:)")
+
+
+def _fixed_stress(rep: Report, files: list[dict], opt: Options, resampler: Resampler, exps: Exponents) -> None:
+    """tau and theta from P(x) of each fixed-stress file, by L then Sigma."""
+    for r in sorted(files, key=lambda r: (r["scene"].lattice.L, r["scene"].protocol.sigma)):
+        key = label(r)
+        has = set(r.get("realisations", {})) | set(r.get("ragged", {}))
+        if has & {"S_counts", "aval_S"}:
+            tau = _try(rep, f"tau from {key}", partial(tau_of_file, r, opt, resampler))
+            if tau:
+                rep.rows.append(tau)
+                exps.tau_per_file.append(tau)
+        wx = opt.window("x").resolve(1.0 / r["scene"].N, 0.1)
+        for form in (opt.px_forms if "px_counts" in has else ()):
+            theta = _try(rep, f"theta ({form}) from P(x) of {key}", partial(theta_from_px, r, form, resampler, wx))
+            if theta:
+                rep.rows.append(theta)
+                exps.theta_px.append(theta)
+
+
+def _flow(rep: Report, files: list[dict], sizes: ExtremalSizes | None, opt: Options, resampler: Resampler,
+          exps: Exponents) -> list[Estimate]:
+    """beta at the largest L; the flow-curve points of every file (returned: they close the table)."""
+    pts = [(label(r), r["scene"].lattice.L, need(r, "flow_windows", "the flow curve")) for r in files]
+    Lmax = max(p[1] for p in pts)
+    use = [p for p in pts if p[1] == Lmax]
+    if opt.sigma_c is not None:
+        mode = "given"
+    elif exps.sigma_c is not None:
+        mode = "extremal"
+    else:
+        mode = "free"
+    curve = FlowCurve(windows=[fw for _, _, fw in use], keys=[k for k, _, _ in use], L=Lmax, sigma_c_mode=mode,
+                      sigma_c_given=opt.sigma_c, extremal=sizes, window=opt.window("flow"))
+    beta = _try(rep, "beta", partial(beta_of_flow, curve, exps.sigma_c, resampler))
+    if beta:
+        exps.beta = beta
+        rep.rows.append(beta)
+    allp, flow_rows = [], []
+    for k, L, fw in sorted(pts, key=lambda p: (p[1], p[0])):
+        try:
+            s_, g_ = _flow_point(fw, np.arange(fw.shape[0]))
+            allp.append((L, s_, g_))
+            flow_rows.extend(flow_point(k, L, fw, resampler))
+        except AnalysisError as exc:
+            rep.errors.append(f"flow point of {k}: {exc}")
+    rep.data["flow"] = np.array(allp, float).reshape(-1, 3)
+    rep.data["flow_rows"] = flow_rows
+    return flow_rows
+
+
+def _goodness_of_L_fits(rep: Report, Ls: np.ndarray, exps: Exponents) -> None:
     """The chi2/dof of each fit against L, with the bootstrap errors of the per-L values; recorded in the
     estimate, which is widened by sqrt(chi2/dof) when above 1, and a warning above POOR_FIT."""
     per = {}
@@ -446,19 +643,23 @@ def _goodness_of_L_fits(rep: Report, Ls: np.ndarray, d, est: dict) -> None:
     need_ = [per.get(k, {}) for k in ("<Sigma>", "deltaSigma", "<DeltaSigma>")]
     if any(set(int(v) for v in Ls) - set(m) for m in need_):
         return
-    val = lambda k, i: np.array([per[k][int(L)][i] for L in Ls])  # noqa: E731
+
+    def val(k, i):
+        return np.array([per[k][int(L)][i] for L in Ls])
+
+    def logs(k):
+        return np.log(val(k, 0)), val(k, 1) / val(k, 0)
+
     lnL = np.log(Ls)
-    logs = lambda k: (np.log(val(k, 0)), val(k, 1) / val(k, 0))  # noqa: E731
-    checks = (("nu: deltaSigma(L) ~ L^(-1/nu)", ("nu",), lnL, *logs("deltaSigma")),
-              ("Sigma_c: <Sigma> linear in deltaSigma", ("Sigma_c",), val("deltaSigma", 0), val("<Sigma>", 0),
+    checks = (("nu: deltaSigma(L) ~ L^(-1/nu)", exps.nu, lnL, *logs("deltaSigma")),
+              ("Sigma_c: <Sigma> linear in deltaSigma", exps.sigma_c, val("deltaSigma", 0), val("<Sigma>", 0),
                val("<Sigma>", 1)),
-              ("theta: <DeltaSigma>(L) ~ L^(-d/(1+theta))", ("theta_inc",), lnL, *logs("<DeltaSigma>")))
-    for what, keys, x, y, sy in checks:
+              ("theta: <DeltaSigma>(L) ~ L^(-d/(1+theta))", exps.theta_increment, lnL, *logs("<DeltaSigma>")))
+    for what, estimate, x, y, sy in checks:
         c = fits.line_chi2_dof(x, y, sy)
         rep.data.setdefault("chi2_dof", {})[what.split(":")[0]] = c
-        for k in keys:
-            if k in est:
-                est[k].apply_scale_factor("chi2/dof", c)
+        if estimate is not None:
+            estimate.apply_scale_factor("chi2/dof", c)
         if math.isfinite(c) and c > POOR_FIT:
             rep.warnings.append(f"{what} misses the points by more than their errors over L = "
                                 f"{','.join(str(int(v)) for v in Ls)} (chi2/dof = {c:.3g}): corrections to scaling; "
@@ -466,8 +667,9 @@ def _goodness_of_L_fits(rep: Report, Ls: np.ndarray, d, est: dict) -> None:
                                 f"drop the smallest L (--window L={int(Ls[1])}:)")
 
 
-def _pick_theta(est: dict, opt: Options):
-    px = est.get("theta_px", [])
+def _pick_theta(exps: Exponents, opt: Options) -> Estimate | None:
+    """theta for the tau relation: from P(x) at the largest L (offset form first), else from <DeltaSigma>."""
+    px = exps.theta_px
     if opt.theta_from in ("auto", "px") and px:
         Lmax = max(e.extra["L"] for e in px)
         best = [e for e in px if e.extra["L"] == Lmax]
@@ -476,37 +678,63 @@ def _pick_theta(est: dict, opt: Options):
                 if e.extra.get("form") == form:
                     return e
     if opt.theta_from in ("auto", "increment"):
-        return est.get("theta_inc")
+        return exps.theta_increment
     return None
 
 
-def _predictions(rep: Report, rs: Resampler, est: dict, d, opt: Options) -> None:
+@dataclass(frozen=True)
+class ScalingRelation:
+    """One relation between exponents: what it predicts, from which inputs, and what it is compared with."""
+
+    relation: str
+    predicted: str           # the row name of the prediction
+    inputs: tuple            # (name, Estimate | None) of each input, in the order ``func`` takes them
+    func: Callable
+    measured: Estimate | None
+
+
+def scaling_relations(exps: Exponents, d: int, opt: Options) -> list[ScalingRelation]:
+    theta = _pick_theta(exps, opt)
+    taus = exps.tau_per_file
+    tau_measured = max(taus, key=lambda e: e.extra["L"]) if taus else exps.d_f_tau
+    return [
+        ScalingRelation("tau = 2 - theta/(theta+1) d/d_f", "tau (predicted)", (("theta", theta), ("d_f", exps.d_f)),
+                        partial(_tau_relation, d=d), tau_measured),
+        ScalingRelation("beta = 1 + z/(d-d_f)", "beta (predicted)", (("z", exps.z), ("d_f", exps.d_f)),
+                        partial(_beta_relation, d=d), exps.beta),
+        ScalingRelation("nu = 1/(d-d_f)", "nu (predicted)", (("d_f", exps.d_f),), partial(_nu_relation, d=d), exps.nu),
+    ]
+
+
+def _tau_relation(theta, d_f, d):
+    return col.tau_prediction(theta, d_f, d)
+
+
+def _beta_relation(z, d_f, d):
+    return col.beta_prediction(z, d_f, d)
+
+
+def _nu_relation(d_f, d):
+    return col.nu_prediction(d_f, d)
+
+
+def _predictions(rep: Report, resampler: Resampler, exps: Exponents, d, opt: Options) -> None:
     if d is None:
         d_all = sorted({f["d"] for f in rep.files})
         d = d_all[0] if d_all else None
     if d is None:
         return
-    theta = _pick_theta(est, opt)
-    d_f, z = est.get("d_f"), est.get("z")
-    taus = est.get("tau_list", [])
-    tau_meas = max(taus, key=lambda e: e.extra["L"]) if taus else est.get("d_f_tau")
-    todo = [
-        ("tau = 2 - theta/(theta+1) d/d_f", "tau", ("theta", "d_f"), (theta, d_f),
-         lambda t, f: col.tau_prediction(t, f, d), tau_meas),
-        ("beta = 1 + z/(d-d_f)", "beta", ("z", "d_f"), (z, d_f),
-         lambda zz, f: col.beta_prediction(zz, f, d), est.get("beta")),
-        ("nu = 1/(d-d_f)", "nu", ("d_f",), (d_f,), lambda f: col.nu_prediction(f, d), est.get("nu")),
-    ]
-    for rel, name, in_names, inputs, func, meas in todo:
-        missing = [n for n, i in zip(in_names, inputs) if i is None]
+    for rel in scaling_relations(exps, d, opt):
+        missing = [name for name, e in rel.inputs if e is None]
         if missing:
-            rep.skipped.append(f"prediction {rel}: no estimate of {', '.join(missing)}")
+            rep.skipped.append(f"prediction {rel.relation}: no estimate of {', '.join(missing)}")
             continue
+        inputs = [e for _, e in rel.inputs]
         try:
-            p = rs.derived(name + " (predicted)", func, inputs, method=rel)
+            p = resampler.derived(rel.predicted, rel.func, inputs, method=rel.relation)
         except AnalysisError as exc:
-            rep.errors.append(f"prediction {rel}: {exc}")
+            rep.errors.append(f"prediction {rel.relation}: {exc}")
             continue
         p.source = ", ".join(f"{i.name}" + (f" ({i.extra['from']})" if i.extra.get("from") else "")
                              + f" [{i.source}]" for i in inputs)
-        rep.predictions.append((rel, p, meas))
+        rep.predictions.append((rel.relation, p, rel.measured))

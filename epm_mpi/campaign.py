@@ -238,14 +238,14 @@ def parse(d: dict, path: Path) -> Campaign:
                     sd = _merge(sd, {"protocol": {prm[0]: prm[1]}})
                 at = f"{w} (L={L}" + (f", {prm[0]}={prm[1]:g}" if prm else "") + ")"
                 try:
-                    sc = _scene.scene_from_dict(sd)
+                    scene = _scene.scene_from_dict(sd)
                 except _scene.SceneError as exc:
                     raise CampaignError(f"{at}: {exc.field}", exc.value, exc.allowed) from None
                 out = f"{mname}_L{L}" + (f"_{prm[0]}{_num_name(prm[1])}" if prm else "") + ".h5"
                 if out in outputs:
                     raise CampaignError(f"{w}.name", mname, f"output names must be distinct ({out} twice)")
                 outputs.add(out)
-                runs.append(Run(mname, i, L, prm, sc, out))
+                runs.append(Run(mname, i, L, prm, scene, out))
     desc = head.get("description", "")
     return Campaign(name, path, desc if isinstance(desc, str) else str(desc), runs)
 

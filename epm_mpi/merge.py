@@ -6,11 +6,11 @@ run.first_realisation + run.realisations - 1`` of its scene, and realisation
 index ranges of one scene are exactly the rows that one run of the union
 would have computed. :func:`merge_files` writes them with the writer that
 ``run`` uses (:func:`epm_mpi.store.write_results`), which recomputes
-``/merged`` with :func:`epm_mpi.observables.merge` over all rows in index
-order: the merged file equals the one-run file dataset for dataset, bit for
-bit (wall times and provenance attributes aside). Adding the inputs'
-``/merged`` arrays instead would not: floating-point sums depend on their
-order.
+``/merged`` with :func:`epm_mpi.observables.merge` (each array by the
+merge rule its observable declares) over all rows in index order: the
+merged file equals the one-run file dataset for dataset, bit for bit (wall
+times and provenance attributes aside). Adding the inputs' ``/merged``
+arrays instead would not: floating-point sums depend on their order.
 
 Extending an ensemble later is the same operation: merge the file of 0..15
 with a run of ``first_realisation = 16``. The union must be contiguous,

@@ -79,15 +79,15 @@ def _curves(hists: list[np.ndarray], edges, window: Window, min_count: int, inte
 
 def collapse_quality(curves, logL: np.ndarray, d_f: float, tau: float) -> float:
     """Mean chi^2 per overlapping point of the collapse at (d_f, tau) (see module doc)."""
-    sc = []
+    shifted = []
     for c, lL in zip(curves, logL):
         x, y, v = c[:3]
-        sc.append((x - d_f * lL, y + d_f * tau * lL, v, d_f * lL, d_f * tau * lL, c[3] if len(c) > 3 else None))
+        shifted.append((x - d_f * lL, y + d_f * tau * lL, v, d_f * lL, d_f * tau * lL, c[3] if len(c) > 3 else None))
     total, npts = 0.0, 0
-    for i, (xi, yi, vi, dxi, dyi, fi) in enumerate(sc):
+    for i, (xi, yi, vi, dxi, dyi, fi) in enumerate(shifted):
         if xi.size < 2:
             continue
-        for j, (xj, yj, vj, _, _, _) in enumerate(sc):
+        for j, (xj, yj, vj, _, _, _) in enumerate(shifted):
             if i == j:
                 continue
             m = (xj >= xi[0]) & (xj <= xi[-1])
@@ -302,23 +302,23 @@ def fit_herschel_bulkley(sigma, rate, sigma_c: float | None, window: Window = Wi
     s, r = sigma[ok], rate[ok]
 
     def cost(p):
-        sc, beta, la = p
-        dx = s - sc
+        sigma_c_fit, beta, la = p
+        dx = s - sigma_c_fit
         if np.any(dx <= 0):
             return 1e10 + float(np.sum(np.maximum(-dx, 0)))
         return float(np.sum((np.log(r) - la - beta * np.log(dx)) ** 2))
 
     best = None
     for frac in (0.5, 0.9, 0.99):
-        sc0 = s.min() - (1 - frac) * (s.max() - s.min()) - 1e-3
-        b0, la0 = np.polyfit(np.log(s - sc0), np.log(r), 1)
-        res = minimize(cost, [sc0, b0, la0], method="Nelder-Mead", options={"xatol": 1e-8, "fatol": 1e-12,
+        sigma_c_start = s.min() - (1 - frac) * (s.max() - s.min()) - 1e-3
+        b0, la0 = np.polyfit(np.log(s - sigma_c_start), np.log(r), 1)
+        res = minimize(cost, [sigma_c_start, b0, la0], method="Nelder-Mead", options={"xatol": 1e-8, "fatol": 1e-12,
                                                                             "maxiter": 4000})
         if best is None or res.fun < best.fun:
             best = res
-    sc, beta, la = map(float, best.x)
-    return {"beta": beta, "A": math.exp(la), "sigma_c": sc, "n": int(ok.sum()),
-            "used": [float(s.min() - sc), float(s.max() - sc)]}
+    sigma_c_fit, beta, la = map(float, best.x)
+    return {"beta": beta, "A": math.exp(la), "sigma_c": sigma_c_fit, "n": int(ok.sum()),
+            "used": [float(s.min() - sigma_c_fit), float(s.max() - sigma_c_fit)]}
 
 
 # --- scaling relations ------------------------------------------------------------------------

@@ -10,9 +10,22 @@ Files are classified by protocol and size:
 * files with ``flow_windows``: one flow-curve point (Sigma, gamma_dot) each;
   beta from the Herschel-Bulkley fit at the largest L, given Sigma_c.
 
-An estimator whose data are absent is *skipped* (listed, not an error); one
-whose data are present but unusable (window outside the data, too few
-realisations, ...) is listed under *errors* with the reason.
+Each estimate is one function (``signal_statistics``, ``nu_and_sigma_c``,
+``theta_from_increment``, ``collapse``, ``moment_ratios``, ``tau_of_file``,
+``theta_from_px``, ``beta_of_flow``, ``flow_point``, ``scaling_relations``)
+returning an :class:`~.bootstrap.Estimate` (value, interval, window, sizes,
+method, failed replicates) or a small dataclass of them. It refuses by
+raising: :class:`NotApplicable` when its data are absent (*skipped*: listed,
+not an error), :class:`Refused` or :class:`AnalysisError` when they are
+present but unusable (window outside the data, too few realisations, a fit
+that does not describe them: listed under *errors* with the reason).
+:func:`analyse` calls them in table order through ``_try``, which records
+the refusals, and keeps in :class:`Exponents` the estimates others read.
+
+Add an estimate (checklist; ``docs/architecture.md`` says more): a function
+here returning an Estimate (its row names written out, so grep finds them),
+a call in :func:`analyse` or one of its sections, a field of ``Exponents`` if
+another estimate reads it, and a test in ``tests/test_analysis_pipeline.py``.
 """
 from __future__ import annotations
 
@@ -85,11 +98,11 @@ class Report:
 
 
 def _describe(res: dict) -> dict:
-    sc = res["scene"]
-    return {"path": label(res), "kind": sc.protocol.kind, "d": sc.lattice.d, "L": sc.lattice.L,
-            "sigma": sc.protocol.sigma if sc.protocol.kind == "fixed_stress" else None,
-            "n_real": n_realisations(res), "first_realisation": sc.run.first_realisation,
-            "record": list(sc.record), "kernel": sc.model.kernel}
+    scene = res["scene"]
+    return {"path": label(res), "kind": scene.protocol.kind, "d": scene.lattice.d, "L": scene.lattice.L,
+            "sigma": scene.protocol.sigma if scene.protocol.kind == "fixed_stress" else None,
+            "n_real": n_realisations(res), "first_realisation": scene.run.first_realisation,
+            "record": list(scene.record), "kernel": scene.model.kernel}
 
 
 def split_ensemble_warnings(results: list[dict]) -> list[str]:
@@ -220,7 +233,6 @@ class Exponents:
     d_f: Estimate | None = None              # the collapse if accepted, else <S^3>/<S^2>
     d_f_tau: Estimate | None = None          # tau of the rho(S, L) collapse
     z: Estimate | None = None
-    z_tau: Estimate | None = None
     beta: Estimate | None = None
     tau_per_file: list = field(default_factory=list)   # tau of each fixed-stress file
     theta_px: list = field(default_factory=list)       # theta from P(x), each file and form
@@ -347,8 +359,8 @@ def moment_ratios(files: list[dict], axis: CollapseAxis, resampler: Resampler) -
 def tau_of_file(res: dict, opt: Options, resampler: Resampler) -> Estimate:
     """tau of one fixed-stress file in [S_min, S_max] (default [MICROSCOPIC, L]), from the raw sizes when
     recorded (maximum likelihood), else from the histogram; with the fit at S_min moved by 2 either way."""
-    sc = res["scene"]
-    L = sc.lattice.L
+    scene = res["scene"]
+    L = scene.lattice.L
     key = label(res)
     given = opt.window("S")
     if given.lo is None and (given.hi if given.hi is not None else L) < TAU_MIN_SPAN * MICROSCOPIC:
@@ -396,8 +408,8 @@ def theta_from_px(res: dict, form: str, resampler: Resampler, window: Window) ->
 
 
 def _fixed_stress_source(res: dict) -> str:
-    sc = res["scene"]
-    return f"fixed_stress L={sc.lattice.L} Sigma={sc.protocol.sigma:g}"
+    scene = res["scene"]
+    return f"fixed_stress L={scene.lattice.L} Sigma={scene.protocol.sigma:g}"
 
 
 @dataclass
@@ -441,10 +453,10 @@ def beta_of_flow(curve: FlowCurve, sigma_c: Estimate | None, resampler: Resample
                       source=f"flow curve L={curve.L}, {len(curve.windows)} points")
     p = curve.points([np.arange(fw.shape[0]) for fw in curve.windows])
     if curve.sigma_c_mode == "given":
-        scv = curve.sigma_c_given
+        sigma_c_point = curve.sigma_c_given
     else:
-        scv = sigma_c.value if curve.sigma_c_mode == "extremal" else None
-    e.extra.update(col.fit_herschel_bulkley(p[:, 0], p[:, 1], scv, wf))
+        sigma_c_point = sigma_c.value if curve.sigma_c_mode == "extremal" else None
+    e.extra.update(col.fit_herschel_bulkley(p[:, 0], p[:, 1], sigma_c_point, wf))
     e.window = {"Sigma-Sigma_c": [wf.lo, wf.hi], "points used": e.extra["used"]}
     return e
 
@@ -572,7 +584,7 @@ def _cutoff_exponent(rep: Report, files: list[dict], axis: CollapseAxis, opt: Op
     if axis is SIZE_AXIS:
         exps.d_f, exps.d_f_tau = best, c.tau if c else None
     else:
-        exps.z, exps.z_tau = best, c.tau if c else None
+        exps.z = best
     if c and mom:
         m = mom.third_over_second
         if abs(c.exponent.value - m.value) > math.hypot(c.exponent.err, m.err):

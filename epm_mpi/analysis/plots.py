@@ -134,12 +134,12 @@ def plot_tau(results, report, outdir, paths):
         c = _rho(r, "S")
         if c is None or not c[0].size:
             continue
-        sc = r["scene"]
+        scene = r["scene"]
         x, y = c
-        line, = ax.loglog(x, y, "o", ms=3, label=f"L={sc.lattice.L}, $\\Sigma$={sc.protocol.sigma:g}")
+        line, = ax.loglog(x, y, "o", ms=3, label=f"L={scene.lattice.L}, $\\Sigma$={scene.protocol.sigma:g}")
         drew = True
         e = next((e for e in report.rows if e.name == "tau" and e.source.startswith("fixed_stress")
-                  and f"L={sc.lattice.L} Sigma={sc.protocol.sigma:g}" in e.source), None)
+                  and f"L={scene.lattice.L} Sigma={scene.protocol.sigma:g}" in e.source), None)
         if e is not None:
             lo, hi = e.window["S"]
             m = (x >= lo) & (x <= hi)
@@ -165,13 +165,13 @@ def plot_px(results, report, outdir, paths):
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     for r in fx:
-        sc = r["scene"]
+        scene = r["scene"]
         c = np.asarray(r["realisations"]["px_counts"]).sum(axis=0)
         e = np.asarray(r["edges"]["x"])
         p = density(c, e)
         ok = p > 0
         x = geometric_centres(e)
-        line, = ax.loglog(x[ok], p[ok], "o", ms=3, label=f"L={sc.lattice.L}, $\\Sigma$={sc.protocol.sigma:g}")
+        line, = ax.loglog(x[ok], p[ok], "o", ms=3, label=f"L={scene.lattice.L}, $\\Sigma$={scene.protocol.sigma:g}")
         for est in report.rows:
             if est.name == "theta" and est.extra.get("path") == label(r):
                 lo, hi = est.window["x"]
@@ -238,18 +238,18 @@ def plot_flow(report, outdir, paths):
         return
     plt = _plt()
     beta, nu = report.get("beta"), report.get("nu")
-    sc = beta.extra.get("sigma_c") if beta is not None else None
-    two = beta is not None and nu is not None and sc is not None
+    sigma_c = beta.extra.get("sigma_c") if beta is not None else None
+    two = beta is not None and nu is not None and sigma_c is not None
     fig, axes = plt.subplots(1, 2 if two else 1, figsize=(11 if two else 6, 4.2), squeeze=False)
     ax = axes[0, 0]
     for L in sorted(set(pts[:, 0])):
         p = pts[pts[:, 0] == L]
         o = np.argsort(p[:, 1])
         ax.plot(p[o, 1], p[o, 2], "o-", ms=4, label=f"L={int(L)}")
-    if beta is not None and sc is not None:
-        xx = np.linspace(sc, pts[:, 1].max(), 100)[1:]
-        ax.plot(xx, beta.extra["A"] * (xx - sc) ** beta.value, "k--",
-                label=rf"HB: $\beta$ = {beta.value:.3g} [{beta.lo:.3g}, {beta.hi:.3g}], $\Sigma_c$ = {sc:.4g}")
+    if beta is not None and sigma_c is not None:
+        xx = np.linspace(sigma_c, pts[:, 1].max(), 100)[1:]
+        ax.plot(xx, beta.extra["A"] * (xx - sigma_c) ** beta.value, "k--",
+                label=rf"HB: $\beta$ = {beta.value:.3g} [{beta.lo:.3g}, {beta.hi:.3g}], $\Sigma_c$ = {sigma_c:.4g}")
     ax.set_xlabel(r"$\Sigma$ [$\sigma_{th}$]")
     ax.set_ylabel(r"$\dot\gamma$ [$1/\tau_c$]")
     ax.set_title("flow curves")
@@ -257,11 +257,11 @@ def plot_flow(report, outdir, paths):
     if two:
         ax = axes[0, 1]
         for L in sorted(set(pts[:, 0])):
-            p = pts[(pts[:, 0] == L) & (pts[:, 1] > sc) & (pts[:, 2] > 0)]
+            p = pts[(pts[:, 0] == L) & (pts[:, 1] > sigma_c) & (pts[:, 2] > 0)]
             if not len(p):
                 continue
             o = np.argsort(p[:, 1])
-            ax.loglog((p[o, 1] - sc) * L ** (1 / nu.value), p[o, 2] * L ** (beta.value / nu.value), "o-", ms=4,
+            ax.loglog((p[o, 1] - sigma_c) * L ** (1 / nu.value), p[o, 2] * L ** (beta.value / nu.value), "o-", ms=4,
                       label=f"L={int(L)}")
         ax.set_xlabel(r"$(\Sigma - \Sigma_c)\,L^{1/\nu}$")
         ax.set_ylabel(r"$\dot\gamma\,L^{\beta/\nu}$")
@@ -279,7 +279,7 @@ def plot_stationarity(results, outdir, paths):
     names = sorted({k for _, _, d in series for k in d})
     fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 3.8), squeeze=False)
     for ax, nm in zip(axes[0], names):
-        for path, sc, d in series:
+        for path, scene, d in series:
             if nm not in d:
                 continue
             v = d[nm]
@@ -287,7 +287,7 @@ def plot_stationarity(results, outdir, paths):
                 m = np.nanmean(v, axis=0)
                 e = np.nanstd(v, axis=0, ddof=1) / np.sqrt(v.shape[0]) if v.shape[0] > 1 else None
             ax.errorbar(np.arange(m.size), m, yerr=e, fmt="o-", ms=3,
-                        label=f"L={sc.lattice.L} {sc.protocol.kind} ({os.path.basename(path)})")
+                        label=f"L={scene.lattice.L} {scene.protocol.kind} ({os.path.basename(path)})")
         ax.set_xlabel("strain block of the recorded part")
         ax.set_ylabel(nm)
         ax.legend(fontsize=6)

@@ -112,9 +112,9 @@ def stationarity_warnings(results: dict, z_max: float = Z_MAX) -> list[str]:
     if not series:
         return out
     warm = ""
-    sc = results.get("scene")
-    if sc is not None:
-        warm = f" (now run.warmup_strain = {sc.run.warmup_strain:g} at L = {sc.lattice.L})"
+    scene = results.get("scene")
+    if scene is not None:
+        warm = f" (now run.warmup_strain = {scene.run.warmup_strain:g} at L = {scene.lattice.L})"
     for r in series:
         if not math.isfinite(r["slope"]):
             out.append(f"{name}: stationarity of the {r['series']} not checked ({r['blocks']} strain block(s); "

@@ -316,6 +316,8 @@ RAGGED = tuple(name for name, a in ARRAYS.items() if a.ragged)
 
 
 class Observables:
+    """One realisation's arrays: those of every declared observable its scene has, zeroed, then fed."""
+
     def __init__(self, scene: Scene):
         self.record = scene.record
         self.edges = scene_edges(scene)

@@ -182,3 +182,27 @@ def test_fits_against_L_flag_corrections_to_scaling():
     assert not any("chi2/dof" in w for w in clean.warnings)
     bent = analyse(_synthetic_extremal(Ls, 1.4, 0.57, -1.5, 12, curvature=1.0), Options(), Resampler(50))
     assert any(w.startswith("nu:") and "chi2/dof" in w for w in bent.warnings)
+
+
+def test_each_estimate_is_a_function_with_a_typed_result(tiny):
+    """The estimate functions, called alone, give the rows analyse puts in the table; they refuse by raising."""
+    from epm_mpi.analysis import pipeline as pl
+    from epm_mpi.analysis.common import NotApplicable, Refused, Window
+    res = {name: results_from_realisations(s, d, name) for name, (s, d) in tiny.items()}
+    wide = Options(windows={"S": Window(1.0, None)})
+    rep = analyse(list(res.values()), wide, Resampler(30, 0.9, 0))
+    st = pl.signal_statistics(res["ext16"], Resampler(30, 0.9, 0))
+    assert isinstance(st, pl.SignalStatistics)
+    assert [e.name for e in st.rows()] == ["<Sigma>", "deltaSigma", "<DeltaSigma>"]
+    row = rep.get("<Sigma>", "L=16")
+    assert (st.sigma_mean.value, st.sigma_mean.lo, st.sigma_mean.hi) == (row.value, row.lo, row.hi)
+    tau = pl.tau_of_file(res["fs16"], wide, Resampler(30, 0.9, 0))
+    assert tau.value == rep.get("tau", "fixed_stress").value and tau.extra["L"] == 16
+    with pytest.raises(Refused, match="--window S="):
+        pl.tau_of_file(res["fs16"], Options(), Resampler(30, 0.9, 0))
+    one = pl.ExtremalSizes(Ls=np.array([8.0]), blocks=[res["ext8"]["realisations"]["signal_blocks"]], keys=["ext8"])
+    with pytest.raises(NotApplicable, match="one size"):
+        pl.nu_and_sigma_c(one, Resampler(30, 0.9, 0))
+    # durations from the onset, when every file has them
+    assert pl.counts_of(pl.DURATION_AXIS, [res["ext8"], res["ext16"]]) == "T_onset_counts"
+    assert pl.counts_of(pl.SIZE_AXIS, [res["ext8"], res["ext16"]]) == "S_counts"

@@ -23,6 +23,7 @@ import time
 import tomllib
 from pathlib import Path
 
+from . import registry
 from . import scene as _scene
 
 LOG_NAME = "campaign_log.json"
@@ -666,8 +667,9 @@ def _row_key(e) -> tuple:
     return (e.name, e.extra.get("form"), e.extra.get("from"), kind, sig.group(1) if sig else None)
 
 
-def _is_per_size_row(e) -> bool:
-    return "L" in e.extra and not e.source.startswith("extremal,")
+def _is_per_size(extra: dict, source: str) -> bool:
+    """A row from one file (tau, theta from P(x) at one L), not a fit over sizes."""
+    return "L" in extra and not source.startswith("extremal,")
 
 
 def table(report, dropped) -> list[dict]:
@@ -688,7 +690,7 @@ def table(report, dropped) -> list[dict]:
         for e in dropped.rows:
             dmap.setdefault(_row_key(e), []).append(e)
     for key, es in by_key.items():
-        if _is_per_size_row(es[0]):
+        if _is_per_size(es[0].extra, es[0].source):
             es = sorted(es, key=lambda e: e.extra["L"])
             e = es[-1]
             ref = es[-2] if len(es) >= 2 else None
@@ -732,18 +734,59 @@ def drop_smallest(camp: Campaign, results: dict) -> list[dict]:
     return [results[r.output] for r in camp.runs if r.output in results and r.L != smallest[r.member]]
 
 
+def attach_core_hours(rows: list[dict], camp: Campaign, directory: Path, results: dict) -> None:
+    """Each table row's ``core_hours``: what the files behind it cost, from the campaign log.
+
+    A per-file row (tau, theta from P(x) at one L and Sigma) costs its file; beta costs every flow file;
+    every other row (fits against L, collapses, moment ratios) costs the files of the members whose protocol
+    feeds the signal estimates (registry ``analysis_role = signal``). None where the log has no session."""
+    runs = {r.output: r for r in camp.runs if r.output in results}
+    log = read_log(directory)["runs"]
+    cost = {o: actual_core_hours(log[o]) if o in log else None for o in runs}
+
+    def total(pick) -> float | None:
+        c = [cost[o] for o, r in runs.items() if pick(r)]
+        return None if not c or None in c else sum(c)
+
+    for row in rows:
+        m = re.search(r"L=(\d+) Sigma=([0-9.eE+-]+)", row["sizes"])
+        if m and _is_per_size(row["extra"], row["sizes"]):
+            L, sig = int(m.group(1)), float(m.group(2))
+            row["core_hours"] = total(lambda r: r.L == L and _role(r) == "avalanches_at_sigma"
+                                      and "flow" not in r.scene.record
+                                      and math.isclose(r.scene.protocol.sigma, sig, rel_tol=1e-9))
+        elif row["name"] == "beta":
+            row["core_hours"] = total(lambda r: "flow" in r.scene.record)
+        else:
+            row["core_hours"] = total(lambda r: _role(r) == "signal")
+
+
+def _role(r: Run) -> str:
+    return registry.protocol(r.scene.protocol.kind).analysis_role
+
+
+def _quality(row: dict) -> str:
+    g = row.get("gof") or {}
+    if not g or g.get("value") is None:
+        return "-"
+    return f"{g['statistic']} = {g['value']:.3g}" + (f", CI x{g['scale']:.3g}" if g.get("scale", 1.0) > 1 else "")
+
+
 def format_fit_markdown(name: str, parts: list[dict]) -> str:
     out = [f"# campaign {name}: exponent table", ""]
     for p in parts:
-        out += [f"## {p['d']}D", "", "| quantity | value | 95% CI | drift | drift from | window | data | n_real |",
-                "|---|---|---|---|---|---|---|---|"]
+        out += [f"## {p['d']}D", "", "| quantity | value | 95% CI | ± | fit quality | drift | drift from | window | "
+                "data | n_real | core-h |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in p["table"]:
             f = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731
             win = "; ".join(f"{k}={v}" for k, v in r["window"].items()) or "-"
             extra = f" ({r['extra']['form']})" if r["extra"].get("form") else ""
             extra += f" [{r['extra']['from']}]" if r["extra"].get("from") else ""
-            out.append(f"| {r['name']}{extra} | {f(r['value'])} | [{f(r['ci'][0])}, {f(r['ci'][1])}] | "
-                       f"{f(r['drift'])} | {r['drift_from']} | {win} | {r['sizes']} | {r['n_real']} |")
+            half = (r["ci"][1] - r["ci"][0]) / 2 if None not in r["ci"] else None
+            ch = r.get("core_hours")
+            out.append(f"| {r['name']}{extra} | {f(r['value'])} | [{f(r['ci'][0])}, {f(r['ci'][1])}] | {f(half)} | "
+                       f"{_quality(r)} | {f(r['drift'])} | {r['drift_from']} | {win} | {r['sizes']} | {r['n_real']} | "
+                       f"{'-' if ch is None else f'{ch:.2f}'} |")
         out += ["", "**Scaling relations**", ""]
         for s in p["fit"]["scaling_relations"]:
             pr, me = s["predicted"], s["measured"]

@@ -498,7 +498,9 @@ def _campaign_fit(cp, camp, directory, args, rest) -> int:
         except AnalysisError as exc:
             print(f"epm_mpi campaign: error: {d}D: {exc}", file=sys.stderr)
             return EXIT_FAIL
-        parts.append({"d": d, "table": cp.table(rep, dropped), "fit": to_dict(rep),
+        rows = cp.table(rep, dropped)
+        cp.attach_core_hours(rows, camp, directory, sub)
+        parts.append({"d": d, "table": rows, "fit": to_dict(rep),
                       "stationarity": cp.stationarity(camp, directory, sub, fargs.z_max)})
     if args.json:
         print(json.dumps({"campaign": camp.name, "dir": str(directory), "tables": parts}, indent=1,

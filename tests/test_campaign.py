@@ -354,6 +354,19 @@ def test_smoke_campaign_fit_gives_the_table_with_drift_and_stationarity(uninterr
             assert r["drift_from"] == "value at L=8" and r["drift"] is not None
     assert [s["member"] for s in t["stationarity"]] == cp.load(SMOKE).members()
     assert all(s["verdict"] in ("stationary", "NOT stationary") for s in t["stationarity"])
+    # core-hours per number: its own file for a per-size row, the extremal member's files for fits over L
+    camp, log = cp.load(SMOKE), cp.read_log(uninterrupted)["runs"]
+    spent = {r.output: cp.actual_core_hours(log[r.output]) for r in camp.runs}
+    extremal = sum(spent[r.output] for r in camp.runs if r.scene.protocol.kind == "extremal")
+    for r in t["table"]:
+        if r["name"] == "nu":
+            assert r["core_hours"] == pytest.approx(extremal)
+        if r["name"] == "tau":
+            sigma = float(re.search(r"Sigma=([0-9.]+)", r["sizes"]).group(1))
+            (mine,) = [q.output for q in camp.runs if q.scene.protocol.kind == "fixed_stress"
+                       and q.L == r["extra"]["L"] and "flow" not in q.scene.record
+                       and math.isclose(q.scene.protocol.sigma, sigma)]
+            assert r["core_hours"] == pytest.approx(spent[mine]) and 0 < spent[mine] < extremal + spent[mine]
     # the same numbers as `fit` on the same files (the campaign layer adds no fitting of its own)
     files = [str(uninterrupted / r.output) for r in cp.load(SMOKE).runs]
     q = run(["fit", *files, "--json", "--n-resamples", "40", *win], cwd=uninterrupted.parent)

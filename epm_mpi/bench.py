@@ -60,26 +60,28 @@ def machine() -> str:
 
 
 def bench(d: int, L: int, precision: str, repeats: int, events: int | None, warmup: float) -> dict:
-    sc = scene_from_dict({}, [f"lattice.d={d}", f"lattice.L={L}", f"engine.precision={precision}",
+    scene = scene_from_dict({}, [f"lattice.d={d}", f"lattice.L={L}", f"engine.precision={precision}",
                               f"run.warmup_strain={warmup}", "run.strain=1e9", "observables.record=S"])
-    r = Realisation(sc, 0)
-    N = sc.N
+    r = Realisation(scene, 0)
+    N = scene.N
     while r.stage == "warmup":
         r.advance()
     n_ev = events or max(2000, int(4e8 / N))
     rng = np.random.default_rng(1)
     sites = rng.integers(0, N, n_ev)
-    s_bare = r.s.copy()
-    core.bare_loop(s_bare, r.Gd, *r.shape3, sites[:2], 1e-9)
+    s_bare = r.state.stress.copy()
+    G, shape = r.params.propagator, r.params.shape
+    core.bare_loop(s_bare, G, *shape, sites[:2], 1e-9)
     eng, bare = [], []
+    ic = r.state.int_scalars
     for _ in range(repeats):
-        e0 = r.ic[core.EVENTS]
+        e0 = ic[core.EVENTS]
         t = time.perf_counter()
         r.advance(max_events=n_ev)
         dt = time.perf_counter() - t
-        eng.append((r.ic[core.EVENTS] - e0) / dt)
+        eng.append((ic[core.EVENTS] - e0) / dt)
         t = time.perf_counter()
-        core.bare_loop(s_bare, r.Gd, *r.shape3, sites, 1e-9)
+        core.bare_loop(s_bare, G, *shape, sites, 1e-9)
         bare.append(n_ev / (time.perf_counter() - t))
     ev = statistics.median(eng)
     bv = statistics.median(bare)
@@ -101,20 +103,20 @@ def bench_flow(L: int, d: int, fraction: float, dts: list, strain: float, repeat
                      (f"stepped dt={dt}, FFT batch", ["engine.dynamics=stepped", f"engine.dt={dt}"]),
                      (f"auto dt={dt}", ["engine.dynamics=auto", f"engine.dt={dt}"])]
     for name, extra in variants:
-        sc = scene_from_dict({}, [f"lattice.d={d}", f"lattice.L={L}", "protocol.kind=fixed_rate",
+        scene = scene_from_dict({}, [f"lattice.d={d}", f"lattice.L={L}", "protocol.kind=fixed_rate",
                                   f"protocol.fraction={fraction}", "run.warmup_strain=0.2",
                                   f"run.strain={strain}", "observables.record=flow",
                                   f"engine.precision={precision}"] + extra)
         times = []
         for rep in range(repeats):
-            r = Realisation(sc, rep)
+            r = Realisation(scene, rep)
             while r.stage == "warmup":
                 r.advance()
             g0, t = r.strain, time.perf_counter()
             r.run()
             times.append((time.perf_counter() - t) / (r.strain - g0))
-        rows.append((name, statistics.median(times), r.fft_threshold if r.dynamics != "exact" else None,
-                     hashlib.sha1(r.s.tobytes()).hexdigest()))
+        rows.append((name, statistics.median(times), r.params.fft_threshold if r.dynamics != "exact" else None,
+                     hashlib.sha1(r.state.stress.tobytes()).hexdigest()))
     return rows
 
 
@@ -129,8 +131,8 @@ VARIANTS = [
 ]
 
 
-def px_slope(o, sc, lo=3e-3, hi=0.1):
-    e = scene_edges(sc)["x"]
+def px_slope(o, scene, lo=3e-3, hi=0.1):
+    e = scene_edges(scene)["x"]
     p = density(o["px_counts"], e)
     x = np.sqrt(e[1:] * e[:-1])
     sel = (x > lo) & (x < hi) & (p > 0)
@@ -138,19 +140,19 @@ def px_slope(o, sc, lo=3e-3, hi=0.1):
 
 
 def measure_variant(base, extra, n, kind):
-    sc = scene_from_dict({}, base + extra)
+    scene = scene_from_dict({}, base + extra)
     # compile (or load from numba's cache) every specialisation first: compiling is not the variant's cost
     run_realisation(scene_from_dict({}, base + extra + ["run.warmup_strain=0.01", "run.strain=0.01"]), 0)
     vals, wall, strain = [], 0.0, 0.0
     for i in range(n):
         t = time.perf_counter()
-        o = run_realisation(sc, i)
+        o = run_realisation(scene, i)
         wall += time.perf_counter() - t
         strain += o["totals"][0]
         if kind == "extremal":
             st = signal_stats(o["signal_blocks"])
             b = o["signal_blocks"].sum(axis=0)
-            vals.append([st["sigma_mean"], st["sigma_std"], b[8] / b[0] * sc.N, px_slope(o, sc)])
+            vals.append([st["sigma_mean"], st["sigma_std"], b[8] / b[0] * scene.N, px_slope(o, scene)])
         else:
             w = o["flow_windows"]
             vals.append([w[:, 1].sum() / w[:, 0].sum()])
@@ -197,19 +199,24 @@ def _cycles(typingctx):
 
 
 @nb.njit(cache=True)
-def _kick_phases(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, same_centre, eps, out):
+def _kick_phases(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, A, same_centre,
+                 eps, out):
     """Per avalanche: kicks, events, cycles of the kick phase, cycles of the avalanche (the engine's exact events).
 
     The engine's own kick functions and event; only the avalanche bookkeeping
-    (histogram rows) is left out, the same for both rules.
+    (histogram rows) is left out, the same for both rules. The arguments are
+    the engine's, by its short names (engine/core.py); the caller flushes the
+    deferred updates afterwards (the deferral invariant, engine/layout.py).
     """
     trace = np.zeros(0, np.int64)
     for a in range(out.shape[0]):
         c0 = _cycles()
         if same_centre:
-            nk = core.same_centre_kicks(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, 1 << 40)
+            nk = core.same_centre_kicks(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, A,
+                                        1 << 40)
         else:
-            nk = core.random_kicks(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, False, 1 << 40)
+            nk = core.random_kicks(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, A, False,
+                                   1 << 40)
         c1 = _cycles()
         e0 = ic[core.EVENTS]
         g0 = sc[core.GAMMA]
@@ -218,8 +225,8 @@ def _kick_phases(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A,
             sc[core.TIME] += -math.log1p(-rng.random()) / n
             site = core.fenwick_select(tree, int(rng.random() * n))
             dg = (s[site] + 1.0 - sc[core.THR]) + eps * (2.0 * rng.random() - 1.0)
-            core._plastic_event(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, dg, False, False,
-                                trace)
+            core._plastic_event(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, site,
+                                dg, False, False, trace)
         c2 = _cycles()
         out[a, 0] = nk
         out[a, 1] = ic[core.EVENTS] - e0
@@ -235,14 +242,16 @@ def bench_kicks(d: int, L: int, sigma: float, A: float, rule: str, avalanches: i
     ``repeats`` runs of ``avalanches`` restarts each; each time is the median over the
     runs of its per-avalanche mean (a run the shared machine paused is an outlier).
     """
-    sc = scene_from_dict({}, [f"lattice.d={d}", f"lattice.L={L}", "protocol.kind=fixed_stress",
+    scene = scene_from_dict({}, [f"lattice.d={d}", f"lattice.L={L}", "protocol.kind=fixed_stress",
                               f"protocol.sigma={sigma}", f"protocol.A={A}", f"protocol.kick={rule}",
                               f"run.warmup_strain={warmup}", "run.strain=1e9", "observables.record=S"])
-    r = Realisation(sc, 0)
+    r = Realisation(scene, 0)
     while r.stage == "warmup":
         r.advance()
-    args = (r.s, r.gpl, r.unst, r.tree, r.rowc, r.rowb, r.Gd, *r.shape3, r.sc, r.ic, r.rng, float(A),
-            rule == "propagator_same_centre", float(sc.model.eps))
+    e = r.state
+    args = (e.stress, e.plastic_strain, e.unstable, e.fenwick, e.row_counts, e.row_bounds, r.params.propagator,
+            *r.params.shape, e.scalars, e.int_scalars, e.rng, float(A), rule == "propagator_same_centre",
+            float(scene.model.eps))
     _kick_phases(*args, np.zeros((1, 5)))  # compile
     runs = []
     for _ in range(repeats):
@@ -255,7 +264,7 @@ def bench_kicks(d: int, L: int, sigma: float, A: float, rule: str, avalanches: i
                      "t_kick": out[:, 2].mean() / hz, "t_aval": out[:, 3].mean() / hz,
                      "per_kick": out[:, 2].sum() / out[:, 0].sum() / hz,
                      "per_event": out[:, 3].sum() / max(out[:, 1].sum(), 1) / hz})
-    core.flush_rows(r.s, r.Gd, r.rowb, r.rowc, r.sc[core.THR], -np.inf)
+    core.flush_rows(e.stress, r.params.propagator, e.row_bounds, e.row_counts, e.scalars[core.THR], -np.inf)
     res = {k: statistics.median(run[k] for run in runs) for k in runs[0]}
     res["frac"] = res["t_kick"] / (res["t_kick"] + res["t_aval"])
     return res

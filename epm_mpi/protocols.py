@@ -1,7 +1,8 @@
 """One realisation of a scene: initial state, warm-up, recording.
 
-:class:`Realisation` drives the numba engine (``engine.core.run_chunk``) in
-chunks and feeds what it returns to :class:`~epm_mpi.observables.Observables`.
+:class:`Realisation` drives the numba engine (``engine.core.run_chunk``, called
+through ``engine.interface`` with its named state and parameters) in chunks and
+feeds what it returns to :class:`~epm_mpi.observables.Observables`.
 Between chunks it is a plain set of arrays (``get_state`` /
 ``Realisation.from_state``), which is all a checkpoint needs; the random
 stream of realisation ``index`` is ``SeedSequence(run.seed,
@@ -41,7 +42,8 @@ import time as _time
 import numpy as np
 
 from . import kernels, registry
-from .engine import core, fft
+from .engine import core, fft, interface
+from .engine.interface import EngineBuffers, EngineParams, EngineState
 from .observables import Observables
 from .scene import Scene, stress_scales
 
@@ -64,6 +66,14 @@ BUFFER_ROWS = 4096
 _COUNTS = [core.EVENTS, core.AVALANCHES, core.KICKS, core.LOADS]
 
 
+# Checkpoint keys (the file format, restart.STATE_KEYS; they stay as old files have them) -> EngineState fields.
+_STATE_KEYS = {"s": "stress", "gpl": "plastic_strain", "unst": "unstable", "tree": "fenwick", "rowc": "row_counts",
+               "sc": "scalars", "ic": "int_scalars"}
+# Keys of a checkpoint's run metadata -> Realisation attributes ("mark0": the marks when recording started).
+_META_KEYS = {"stage": "stage", "gamma_start": "gamma_start", "next_px": "next_px", "window": "window",
+              "window_mark": "window_mark", "sigma_ref": "sigma_ref", "wall": "wall", "mark0": "at_record_start"}
+
+
 class EngineError(RuntimeError):
     """The dynamics could not go on (for example no avalanche after engine.max_kicks kicks)."""
 
@@ -81,34 +91,39 @@ def initial_stress(scene: Scene, rng: np.random.Generator) -> np.ndarray:
 
 
 class Realisation:
+    """One realisation: the engine's ``state`` (advanced in place), its ``params`` and ``buffers``
+    (engine/interface.py), the stage of the run, and the observables fed from them."""
+
     def __init__(self, scene: Scene, index: int, trace: int = 0, _state: dict | None = None):
         self.scene = scene
         self.index = int(index)
         d, L = scene.lattice.d, scene.lattice.L
-        self.shape3 = (1, L, L) if d == 2 else (L, L, L)
+        shape3 = (1, L, L) if d == 2 else (L, L, L)
         self.N = scene.N
-        self.Gd = kernels.engine_propagator(scene).reshape(-1)
-        self.rowc, self.rowb = core.row_arrays(self.Gd, self.N, self.shape3[2])
+        propagator = kernels.engine_propagator(scene).reshape(-1)
         self.dtype = np.dtype(scene.engine.precision)
         self.spec = registry.protocol(scene.protocol.kind)
-        self.kind = _KIND[self.spec.name]
-        self.fixed_strain = self.spec.boundary == "fixed_strain"
-        self.n_target = max(1, round(scene.protocol.fraction * self.N))
-        self.buf = np.zeros((BUFFER_ROWS, core.N_B))
         self.dynamics = scene.engine.dynamics
-        self.annealed = scene.model.kernel == "meanfield"
+        p = scene.protocol
+        self.params = EngineParams(
+            propagator=propagator, shape=shape3, protocol=_KIND[self.spec.name], kick=_KICK[p.kick],
+            kick_amplitude=p.A, eps=scene.model.eps, fixed_strain=self.spec.boundary == "fixed_strain",
+            annealed=scene.model.kernel == "meanfield", n_target=max(1, round(p.fraction * self.N)),
+            max_kicks=scene.engine.max_kicks, stepped=self.dynamics != "exact", dt=scene.engine.dt,
+            fft_threshold=0)
         # per-step yield buffers of the time-stepped dynamics (placeholders for exact)
         n_y = self.N if self.dynamics != "exact" else 1
-        self.ysite, self.ycentre, self.ydg = np.zeros(n_y, np.int64), np.zeros(n_y, np.int64), np.zeros(n_y)
-        self.fft_threshold = 0
+        self.buffers = EngineBuffers(avalanches=np.zeros((BUFFER_ROWS, core.N_B)), trace=np.zeros(trace, np.int64),
+                                     yield_site=np.zeros(n_y, np.int64), yield_dgamma=np.zeros(n_y),
+                                     yield_centre=np.zeros(n_y, np.int64))
         self.top_window = np.full(1, 0.01)  # fixed_rate FFT steps: width of the top-up's gathering (a speed hint)
+        self._row_arrays = core.row_arrays(propagator, self.N, shape3[2])  # the state's, once it is made
         if self.dynamics != "exact":
-            K = kernels.meanfield_noise(d, L, scene.model.meanfield_std, scene.run.seed) if self.annealed \
+            K = kernels.meanfield_noise(d, L, scene.model.meanfield_std, scene.run.seed) if self.params.annealed \
                 else kernels.scene_propagator(scene)
             self.conv = fft.Convolver(K, scene.engine.threads, scene.engine.fft_planning, scene.engine.precision)
-            self.fft_threshold = self._fft_threshold()
+            self.params = self.params.replace(fft_threshold=self._fft_threshold())
         self.cmask = kernels.conserved_modes(d, L, scene.model.kernel, scene.model.discretisation)
-        self.trace = np.zeros(trace, np.int64)
         self.obs = Observables(scene)
         if _state is None:
             self._fresh()
@@ -118,24 +133,20 @@ class Realisation:
     # --- state ---
     def _fresh(self):
         s = self.scene
-        self.rng = np.random.Generator(np.random.PCG64(realisation_seed(s, self.index)))
-        sigma = initial_stress(s, self.rng)
-        self.s = sigma.astype(self.dtype)
-        self.gpl = np.zeros(self.N)
-        self.unst = np.zeros(self.N, np.uint8)
-        self.tree = np.zeros(self.N + 1, np.int32)
-        self.sc = np.zeros(core.N_SC)
-        self.ic = np.zeros(core.N_IC, np.int64)
-        self.sc[core.THR] = 1.0
-        self.sc[core.DELTA] = 1e-3
-        self.sc[core.SBASE] = math.fsum(self.s.astype(np.float64)) / self.N
+        rng = np.random.Generator(np.random.PCG64(realisation_seed(s, self.index)))
+        sigma = initial_stress(s, rng)
+        self.state = EngineState.empty(sigma.astype(self.dtype), *self._row_arrays, rng)
+        sc, ic = self.state.scalars, self.state.int_scalars
+        sc[core.THR] = 1.0
+        sc[core.DELTA] = 1e-3
+        sc[core.SBASE] = math.fsum(self.state.stress.astype(np.float64)) / self.N
         self._check_finite("the initial stress field")
-        self.ic[core.NUNST] = self._rebuild(1.0)
-        if self.ic[core.NUNST] > 0:
+        ic[core.NUNST] = interface.rebuild_unstable(self.state, 1.0)
+        if ic[core.NUNST] > 0:
             # the initial relaxation is an avalanche like any other (it is never recorded, but a
             # system above Sigma_c that never stops is then reported as flowing)
-            self.ic[core.PHASE] = 1
-            self.sc[core.AV_SIGMA0] = self.sigma()
+            ic[core.IN_AVALANCHE] = 1
+            sc[core.AV_SIGMA0] = self.sigma()
         self.cmodes = self._modes()[self.cmask]
         self.next_resync = s.engine.resync_events
         self.stage = "warmup"
@@ -145,29 +156,27 @@ class Realisation:
         self.window_mark = None
         self.sigma_ref = None
         self.wall = 0.0
-        self.mark0 = [0, 0, 0, 0, 0.0]  # events, avalanches, kicks, loads, time when recording starts
-
-    def _rebuild(self, thr: float) -> int:
-        return core.rebuild_unstable(self.s, self.unst, self.tree, self.rowc, self.rowb, thr, self.s, False)
+        self.at_record_start = [0, 0, 0, 0, 0.0]  # events, avalanches, kicks, loads, time when recording starts
 
     def mean_stress(self) -> float:
         """Sigma from the field itself (not the bookkept value): what conservation tests check."""
-        return math.fsum(self.s.astype(np.float64)) / self.N + 1.0 - self.sc[core.THR]
+        return math.fsum(self.state.stress.astype(np.float64)) / self.N + 1.0 - self.state.scalars[core.THR]
 
     def sigma(self) -> float:
-        return self.sc[core.SBASE] + 1.0 - self.sc[core.THR]
+        return self.state.scalars[core.SBASE] + 1.0 - self.state.scalars[core.THR]
 
     def x(self) -> np.ndarray:
         """Distance to threshold of every site."""
-        return self.sc[core.THR] - self.s.astype(np.float64)
+        return self.state.scalars[core.THR] - self.state.stress.astype(np.float64)
 
     def stress(self) -> np.ndarray:
-        return (self.s.astype(np.float64) + (1.0 - self.sc[core.THR])).reshape((self.scene.lattice.L,) * self.scene.lattice.d)
+        shape = (self.scene.lattice.L,) * self.scene.lattice.d
+        return (self.state.stress.astype(np.float64) + (1.0 - self.state.scalars[core.THR])).reshape(shape)
 
     @property
     def strain(self) -> float:
         """Mean plastic strain per site since the start."""
-        return self.sc[core.GAMMA] / self.N
+        return self.state.scalars[core.GAMMA] / self.N
 
     @property
     def done(self) -> bool:
@@ -180,13 +189,14 @@ class Realisation:
         return 1.0 if self.done else min(1.0, self.strain / total)
 
     def get_state(self) -> dict:
-        meta = {k: getattr(self, k) for k in ("stage", "gamma_start", "next_px", "window", "window_mark",
-                                               "sigma_ref", "wall", "mark0")}
-        meta["rng"] = self.rng.bit_generator.state
+        e = self.state
+        meta = {key: getattr(self, attr) for key, attr in _META_KEYS.items()}
+        meta["rng"] = e.rng.bit_generator.state
         meta["ragged_lengths"] = {k: [len(p) for p in v] for k, v in self.obs.ragged.items()}
         meta["next_resync"] = self.next_resync
-        st = {"s": self.s, "gpl": self.gpl, "unst": self.unst, "tree": self.tree, "rowc": self.rowc,
-              "sc": self.sc, "ic": self.ic, "cmodes": self.cmodes, "meta": np.array(json.dumps(meta))}
+        # row_bounds is derived data and, by the deferral invariant, holds no pending update: not saved
+        st = {key: getattr(e, field) for key, field in _STATE_KEYS.items()}
+        st.update({"cmodes": self.cmodes, "meta": np.array(json.dumps(meta))})
         for k, v in self.obs.to_dict().items():
             st["obs/" + k] = v
         if self.obs.cycles is not None:
@@ -199,21 +209,21 @@ class Realisation:
 
     def _restore(self, st):
         meta = json.loads(str(st["meta"][()] if np.ndim(st["meta"]) == 0 else st["meta"]))
-        self.s = np.array(st["s"], dtype=self.dtype)
-        self.gpl = np.array(st["gpl"], dtype=np.float64)
-        self.unst = np.array(st["unst"], dtype=np.uint8)
-        self.tree = np.array(st["tree"], dtype=np.int32)
-        rowc = np.asarray(st["rowc"])
-        self.rowc[: rowc.shape[0]] = rowc  # [2], deferred updates, is 0 in any state outside the engine
-        self.sc = np.array(st["sc"], dtype=np.float64)
-        self.ic = np.array(st["ic"], dtype=np.int64)
-        self.cmodes = np.array(st["cmodes"], dtype=np.complex128)
         bg = np.random.PCG64()
         bg.state = meta.pop("rng")
-        self.rng = np.random.Generator(bg)
+        row_counts, row_bounds = self._row_arrays
+        saved = np.asarray(st["rowc"])
+        # a saved state holds no deferred update (the deferral invariant): an older file's fewer rows lack none
+        row_counts[: saved.shape[0]] = saved
+        self.state = EngineState(
+            stress=np.array(st["s"], dtype=self.dtype), plastic_strain=np.array(st["gpl"], dtype=np.float64),
+            unstable=np.array(st["unst"], dtype=np.uint8), fenwick=np.array(st["tree"], dtype=np.int32),
+            row_counts=row_counts, row_bounds=row_bounds, scalars=np.array(st["sc"], dtype=np.float64),
+            int_scalars=np.array(st["ic"], dtype=np.int64), rng=np.random.Generator(bg))
+        self.cmodes = np.array(st["cmodes"], dtype=np.complex128)
         lengths = meta.pop("ragged_lengths")
         for k, v in meta.items():
-            setattr(self, k, v)
+            setattr(self, _META_KEYS.get(k, k), v)
         for k in self.obs.arrays:
             self.obs.arrays[k][...] = st["obs/" + k]
         if self.obs.cycles is not None:
@@ -223,40 +233,34 @@ class Realisation:
             self.obs.ragged[k] = list(np.split(flat, np.cumsum(lengths[k])[:-1])) if lengths[k] else []
 
     # --- dynamics ---
-    def _chunk(self, rest_target: float, hard_target: float, max_events: int) -> int:
-        p = self.scene.protocol
-        self.ic[core.NBUF] = 0
-        if self.precision_resync and self.ic[core.EVENTS] >= self.next_resync:
+    def _chunk(self, rest_target: float, limit_target: float, max_events: int) -> int:
+        ic = self.state.int_scalars
+        ic[core.NBUF] = 0
+        if self.precision_resync and ic[core.EVENTS] >= self.next_resync:
             self.resync()
         if self.precision_resync:
-            max_events = max(1, min(max_events, self.next_resync - self.ic[core.EVENTS]))
-        args = (self.s, self.gpl, self.unst, self.tree, self.rowc, self.rowb, self.Gd, *self.shape3, self.sc, self.ic,
-                self.rng, self.kind, _KICK[p.kick], float(p.A), float(self.scene.model.eps), self.fixed_strain,
-                self.annealed, self.n_target, int(self.scene.engine.max_kicks), self.buf,
-                float(rest_target), float(hard_target))
-        stepped = self.dynamics != "exact"
-        dt = float(self.scene.engine.dt)
-        ev0 = self.ic[core.EVENTS]
+            max_events = max(1, min(max_events, self.next_resync - ic[core.EVENTS]))
+        ev0 = ic[core.EVENTS]
         while True:
-            left = max(1, int(max_events - (self.ic[core.EVENTS] - ev0)))
-            reason = core.run_chunk(*args, left, self.trace, stepped, dt, self.fft_threshold,
-                                    self.ysite, self.ydg, self.ycentre)
+            left = max(1, int(max_events - (ic[core.EVENTS] - ev0)))
+            reason = interface.run_chunk(self.state, self.params, self.buffers, rest_target=rest_target,
+                                         limit_target=limit_target, max_events=left)
             if reason != core.FFT_STEP:
                 break
-            self._fft_step(dt)
-            if self.ic[core.EVENTS] - ev0 >= max_events:
+            self._fft_step()
+            if ic[core.EVENTS] - ev0 >= max_events:
                 # the event budget holds for FFT steps too: chunks end, so checkpoints and signals are served
-                reason = self.ic[core.REASON] = core.MAX_EVENTS
+                reason = ic[core.REASON] = core.MAX_EVENTS
                 break
-        self._check_finite(f"the state after {int(self.ic[core.EVENTS])} events")
-        rows = self.buf[: self.ic[core.NBUF]]
+        self._check_finite(f"the state after {int(ic[core.EVENTS])} events")
+        rows = self.buffers.avalanches[: ic[core.NBUF]]
         if self.stage == "record":
             self.obs.add_avalanches(rows[rows[:, core.B_GAMMA0] >= self.gamma_start], self.gamma_start)
         if reason == core.NOT_FINITE:  # _check_finite says why; this only if a future check were weaker
             raise EngineError(f"realisation {self.index}: {core.REASONS[reason]}")
         if reason == core.KICK_LIMIT:
             raise EngineError(f"realisation {self.index}: no avalanche after engine.max_kicks = "
-                              f"{self.scene.engine.max_kicks} kicks of amplitude protocol.A = {p.A}")
+                              f"{self.scene.engine.max_kicks} kicks of amplitude protocol.A = {self.scene.protocol.A}")
         return reason
 
     def _check_finite(self, what: str) -> None:
@@ -265,22 +269,22 @@ class Realisation:
         A nan or inf stress never reaches a target strain, so a run would go on forever; validation bounds
         the stress scales (scene.stress_scale_limit), this catches whatever still gets through, once per
         chunk (one pass over the field, next to the chunk's millions of events)."""
-        if np.isfinite(self.sc).all() and np.isfinite(self.s).all():
+        sc, stress = self.state.scalars, self.state.stress
+        if np.isfinite(sc).all() and np.isfinite(stress).all():
             return
-        bad = int(np.count_nonzero(~np.isfinite(self.s)))
+        bad = int(np.count_nonzero(~np.isfinite(stress)))
         scales = ", ".join(f"{k} = {v:g}" for k, v in stress_scales(self.scene))
         raise EngineError(
             f"realisation {self.index}: {what} is not finite ({bad} of {self.N} stresses nan or inf, "
-            f"threshold {self.sc[core.THR]:.6g}, total strain {self.sc[core.GAMMA]:.6g}): the stress scales "
+            f"threshold {sc[core.THR]:.6g}, total strain {sc[core.GAMMA]:.6g}): the stress scales "
             f"{scales} (engine.precision = {self.scene.engine.precision}) are beyond what the arithmetic "
             "holds, or the state is damaged")
 
-    def _fft_step(self, dt: float) -> None:
-        ny = int(self.ic[core.NY])
-        conv = self.conv.sources(core.scatter_sources, self.ycentre, self.ydg, ny)
-        core.finish_fft_step(self.s, self.gpl, self.unst, self.tree, self.rowc, self.rowb, self.Gd, self.sc, self.ic,
-                             conv, self.ysite, self.ydg, dt, self.kind, self.fixed_strain, self.annealed,
-                             self.n_target, self.top_window)
+    def _fft_step(self) -> None:
+        b = self.buffers
+        ny = int(self.state.int_scalars[core.NY])
+        conv = self.conv.sources(core.scatter_sources, b.yield_centre, b.yield_dgamma, ny)
+        interface.finish_fft_step(self.state, self.params, b, conv, self.top_window)
 
     def _fft_threshold(self) -> int:
         e = self.scene.engine
@@ -288,27 +292,26 @@ class Realisation:
             return 1
         if e.fft_threshold > 0:
             return int(e.fft_threshold)
-        # Cost model, measured once per lattice and process on scratch copies.
-        s = np.zeros(self.N, self.dtype)
-        unst = np.zeros(self.N, np.uint8)
-        tree = np.zeros(self.N + 1, np.int32)
-        rowc = np.zeros_like(self.rowc)
-        rowb = self.rowb[:3].copy()  # no room for deferred updates: every row is updated, as in a flowing state
-        sc = np.zeros(core.N_SC)
-        ic = np.zeros(core.N_IC, np.int64)
-        sc[core.THR] = 1.0
+        # Cost model, measured once per lattice and process on a scratch state: nothing unstable, every row
+        # updated (no room for deferred updates), as in a flowing state.
+        row_counts, row_bounds = self._row_arrays
+        scratch = EngineState.empty(np.zeros(self.N, self.dtype), np.zeros_like(row_counts),
+                                    core.without_deferral(row_bounds), rng=None)  # draws nothing
+        scratch.scalars[core.THR] = 1.0
+        # a step of one yield with nothing to load afterwards (extremal, no 1/N, no noise)
+        batch_params = self.params.replace(protocol=core.EXTREMAL, fixed_strain=False, annealed=False, n_target=0,
+                                           dt=0.0)
         centre, amp = np.zeros(1, np.int64), np.full(1, 1e-12)
 
         def direct():
-            core.apply_kernel(s, unst, tree, rowc, rowb, self.Gd, *self.shape3, 0, 1e-12, 1.0, 0)
+            interface.apply_kernel(scratch, self.params, 0, 1e-12)
 
         def batch():
             conv = self.conv.sources(core.scatter_sources, centre, amp, 1)
-            core.finish_fft_step(s, np.zeros(self.N), unst, tree, rowc, rowb, self.Gd, sc, ic, conv, self.ysite,
-                                 self.ydg, 0.0, core.EXTREMAL, False, False, 0, self.top_window)
+            interface.finish_fft_step(scratch, batch_params, self.buffers, conv, self.top_window)
 
         direct(), batch()  # compile and plan before timing
-        return fft.measured_fft_threshold((self.shape3, self.dtype.str, e.threads, e.fft_planning), direct,
+        return fft.measured_fft_threshold((self.params.shape, self.dtype.str, e.threads, e.fft_planning), direct,
                                          batch)
 
     @property
@@ -317,7 +320,7 @@ class Realisation:
 
     def _modes(self) -> np.ndarray:
         L, d = self.scene.lattice.L, self.scene.lattice.d
-        return np.fft.rfftn(self.s.astype(np.float64).reshape((L,) * d), axes=tuple(range(d)))
+        return np.fft.rfftn(self.state.stress.astype(np.float64).reshape((L,) * d), axes=tuple(range(d)))
 
     def resync(self) -> None:
         """Restore the conserved modes of the stored field (float32 rounding drifts them).
@@ -329,10 +332,10 @@ class Realisation:
         L, d = self.scene.lattice.L, self.scene.lattice.d
         F = self._modes()
         F[self.cmask] = self.cmodes
-        F.flat[0] = self.sc[core.SBASE] * self.N
-        self.s[:] = np.fft.irfftn(F, s=(L,) * d, axes=tuple(range(d))).ravel()
-        self.ic[core.NUNST] = self._rebuild(self.sc[core.THR])
-        self.next_resync = int(self.ic[core.EVENTS]) + self.scene.engine.resync_events
+        F.flat[0] = self.state.scalars[core.SBASE] * self.N
+        self.state.stress[:] = np.fft.irfftn(F, s=(L,) * d, axes=tuple(range(d))).ravel()
+        self.state.int_scalars[core.NUNST] = interface.rebuild_unstable(self.state, self.state.scalars[core.THR])
+        self.next_resync = int(self.state.int_scalars[core.EVENTS]) + self.scene.engine.resync_events
 
     def _slack(self, span: float) -> float:
         return self.spec.slack(self.N, span)
@@ -348,17 +351,17 @@ class Realisation:
         if self.stage == "warmup":
             target = r.warmup_strain * N
             reason = self._chunk(target, target + self._slack(r.warmup_strain), max_events)
-            if reason in (core.REST, core.HARD):
+            if reason in (core.REST, core.STRAIN_LIMIT):
                 self._start_recording()
         else:
             end = self.gamma_start + r.strain * N
-            rest_t, hard_t = end, end + self._slack(r.strain)
+            rest_t, limit_t = end, end + self._slack(r.strain)
             if "px" in self.obs.record:
                 rest_t = min(rest_t, self.next_px)
             if "flow" in self.obs.record:
-                hard_t = min(hard_t, self._window_end())
-            reason = self._chunk(rest_t, hard_t, max_events)
-            g = self.sc[core.GAMMA]
+                limit_t = min(limit_t, self._window_end())
+            reason = self._chunk(rest_t, limit_t, max_events)
+            g = self.state.scalars[core.GAMMA]
             if reason == core.REST and "px" in self.obs.record and g >= self.next_px:
                 self.obs.add_px(self.x())
                 self.next_px = g + o.px_interval * N
@@ -366,8 +369,8 @@ class Realisation:
                 self._close_window()
             self._track_drift()
             if g >= end:
-                ends_flow = reason == core.HARD and ("flow" in self.obs.record or not self.spec.rests)
-                if reason == core.REST or ends_flow or g >= hard_t:
+                ends_flow = reason == core.STRAIN_LIMIT and ("flow" in self.obs.record or not self.spec.rests)
+                if reason == core.REST or ends_flow or g >= limit_t:
                     self._finish(reason)
         self.wall += _time.perf_counter() - t0
         if self.done:
@@ -380,18 +383,20 @@ class Realisation:
         return self.obs
 
     def _start_recording(self):
+        sc, ic = self.state.scalars, self.state.int_scalars
         self.stage = "record"
-        self.gamma_start = float(self.sc[core.GAMMA])
+        self.gamma_start = float(sc[core.GAMMA])
         self.next_px = self.gamma_start
-        self.mark0 = [int(v) for v in self.ic[_COUNTS]] + [float(self.sc[core.TIME])]
+        self.at_record_start = [int(v) for v in ic[_COUNTS]] + [float(sc[core.TIME])]
         self.window = 0
         self.window_mark = self._flow_mark()
         # the kernel without 1/N conserves the mean stress: its drift measures the arithmetic
         self.sigma_ref = self.mean_stress() if self.spec.boundary == "fixed_stress" else None
 
     def _flow_mark(self):
-        return [float(self.sc[core.TIME]), float(self.sc[core.GAMMA]), float(self.sc[core.INT_SIGMA_DT]),
-                int(self.ic[core.EVENTS])]
+        sc = self.state.scalars
+        return [float(sc[core.TIME]), float(sc[core.GAMMA]), float(sc[core.INT_SIGMA_DT]),
+                int(self.state.int_scalars[core.EVENTS])]
 
     def _window_end(self) -> float:
         w = self.scene.run.strain * self.N / self.scene.observables.flow_windows
@@ -415,13 +420,14 @@ class Realisation:
 
     def _finish(self, reason):
         a = self.obs.arrays
-        a["counts"][:] = self.ic[_COUNTS] - np.array(self.mark0[:4])
-        a["totals"][0] = (self.sc[core.GAMMA] - self.gamma_start) / self.N
-        a["totals"][1] = self.sc[core.TIME] - self.mark0[4]
+        sc, ic = self.state.scalars, self.state.int_scalars
+        a["counts"][:] = ic[_COUNTS] - np.array(self.at_record_start[:4])
+        a["totals"][0] = (sc[core.GAMMA] - self.gamma_start) / self.N
+        a["totals"][1] = sc[core.TIME] - self.at_record_start[4]
         # Flowing: the run ends inside an avalanche that has already made every site yield about once.
-        in_avalanche = self.ic[core.PHASE] == 1 and reason != core.REST
+        in_avalanche = ic[core.IN_AVALANCHE] == 1 and reason != core.REST
         a["flowing"][0] = int(not self.spec.rests or
-                              (in_avalanche and self.sc[core.GAMMA] - self.sc[core.AV_GAMMA0] >= self.N))
+                              (in_avalanche and sc[core.GAMMA] - sc[core.AV_GAMMA0] >= self.N))
         if a.get("cycle_period", [0])[0]:
             log.warning("realisation %d: periodic dynamics, the avalanche sequence repeats with period %d "
                         "(model.eps = 0 allows it; eps > 0 breaks it)", self.index, a["cycle_period"][0])

@@ -41,7 +41,9 @@ FORMAT_VERSION = 2
 
 #: What a damaged .npz raises inside numpy/zipfile (empty, truncated, garbage, bad CRC).
 _DAMAGED = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error)
-#: Arrays every saved realisation state carries (``Realisation.get_state``).
+#: Arrays every saved realisation state carries (``Realisation.get_state``). The keys are the file format and
+#: keep the engine's short names: "s" stress, "gpl" plastic strain, "unst" unstable flags, "ic" integer scalars
+#: (protocols._STATE_KEYS maps each to its EngineState field).
 STATE_KEYS = ("s", "gpl", "unst", "ic", "meta")
 
 

@@ -3,34 +3,37 @@
 Knows nothing of scenes, files or MPI: it takes arrays and numbers, advances
 one realisation, and writes one row per finished avalanche into a buffer.
 
-State (all flat, site j = (j0*n1 + j1)*n2 + j2; 2D uses n0 = 1):
+State (all flat, site j = (j0*n1 + j1)*n2 + j2; 2D uses n0 = 1). Inside the
+numba functions the arrays keep short names, defined here; Python code holds
+them in ``engine.interface.EngineState`` under the names in brackets, and
+``layout.py`` names every slot and row:
 
-* ``s``    stored stress. The physical stress is sigma_j = s_j + 1 - thr, where
+* ``s`` [stress]: stored stress. The physical stress is sigma_j = s_j + 1 - thr, where
   ``thr`` = sc[THR] is the threshold in stored units: a uniform shift of every
   stress (the extremal load, the -dgamma/N of the fixed-strain kernel) is one
   change of ``thr`` instead of a pass over the lattice. Site j is unstable iff
   x_j = thr - s_j <= 0. (x = 0 counts as unstable so that the extremal load,
   which brings the weakest site exactly to threshold, makes it unstable.)
-* ``gpl``  plastic strain per site.
-* ``unst`` 1 where the site is in the unstable set, ``tree`` a Fenwick tree
+* ``gpl`` [plastic_strain]: plastic strain per site.
+* ``unst`` [unstable]: 1 where the site is in the unstable set; ``tree`` [fenwick] a Fenwick tree
   over ``unst``: the k-th unstable site *in site order* is found in O(log N),
   so which site yields depends only on the random stream and the physics, not
   on a data-structure ordering (the numpy reference in tests relies on this).
-* ``rowc``   shape (3, rows): per row of the lattice, [0] the number of
-  unstable sites, [1] scratch for the weakest-site search (the number of
-  sites within sc[DELTA] of threshold), [2] the number of deferred updates
+* ``row_counts``, int32, rows RC_UNSTABLE, RC_NEAR, RC_DEFERRED per row of the
+  lattice: the number of unstable sites, scratch of the weakest-site search (the
+  number of sites within sc[DELTA] of threshold), the number of deferred updates
   (below). A branchy full argmax per avalanche cost as much as several
   update passes; a vectorised count per row and a scan of the few rows with
   candidates cost a fraction of one.
-* ``rowb``   shape (3 + 2P, rows), float64: [0] an upper bound on each row's
+* ``row_bounds``, float64, RB_DEFERRED + 2P rows: [RB_BOUND] an upper bound on each row's
   largest stored stress (grown by each update's largest kick, re-tightened
-  whenever a row is read anyway); [1] and [2] the largest value and the
+  whenever a row is read anyway); [RB_G_MAX] and [RB_G_ABSMAX] the largest value and the
   largest magnitude of each propagator row. A row whose bound is
   below threshold can hold no unstable site, so updates and searches skip
   its bookkeeping. Derived data, never part of a checkpoint: a restored
   state starts from +inf (unknown), which the first update of each row
   tightens.
-  [3 + 2e] and [4 + 2e], e < rowc[2]: the deferred updates of the row (the
+  From RB_DEFERRED on, in pairs: the deferred updates of the row (the
   propagator offset and the amplitude of each). Such a row (no unstable
   site, bound below threshold: most rows, most of the time) is not touched
   by an update; its updates are applied later, in event order, four per
@@ -38,10 +41,14 @@ State (all flat, site j = (j0*n1 + j1)*n2 + j2; 2D uses n0 = 1):
   of one each), so every stress is rounded exactly as by single updates.
   They are applied when the row is read (by an update whose bound reaches
   threshold, or a search), when P are waiting, and for every row before
-  ``run_chunk`` returns: outside the engine no update is pending. A rowb of
-  3 rows (P = 0) defers nothing: the choice on small lattices and short
+  ``run_chunk`` returns (the deferral invariant, layout.py). Row bounds with
+  P = 0 defer nothing: the choice on small lattices and short
   rows, where deferring was measured to cost more (``deferral_room``).
-* ``sc``/``ic`` float and integer scalars, indexed by the constants below.
+* ``sc`` [scalars] / ``ic`` [int_scalars]: float and integer scalars, indexed by
+  THR, TIME, ... and NUNST, IN_AVALANCHE, ... (layout.py).
+* ``G_doubled`` (not state): the propagator with each row stored twice
+  (kernels.engine_propagator), so that the shifted row a source at column i2
+  adds to a target row is one contiguous run.
 
 Random stream: only ``rng.random()`` is drawn, in a fixed order per step
 (waiting time, choice, eps for a yield; site for a kick; eps for a forced
@@ -56,35 +63,27 @@ import numpy as np
 from llvmlite import ir
 from numba.extending import intrinsic, overload
 
-# float scalars
-THR, TIME, GAMMA, SBASE, INT_SIGMA_DT, AV_S, AV_T0, AV_T1, AV_SIGMA0, AV_DRIVE, AV_GAMMA0, AV_TIME0, DELTA = range(13)
-N_SC = 13
-# integer scalars
-NUNST, PHASE, EVENTS, AVALANCHES, KICKS, AV_EVENTS, NBUF, REASON, LOADS, NTRACE, NY = range(11)
-N_IC = 11
+# the slots, codes and row-data layout (what each holds: layout.py)
+from .layout import (  # noqa: E402,F401
+    AV_DRIVE, AV_EVENTS, AV_GAMMA0, AV_S, AV_SIGMA0, AV_T0, AV_T1, AV_TIME0, AVALANCHES, B_DRIVE, B_EVENTS,
+    B_GAMMA0, B_S, B_SIGMA0, B_T, B_T_ONSET, B_TIME0, BUFFER_FULL, DELTA, EVENTS, EXTREMAL, FFT_STEP,
+    FIXED_RATE, FIXED_STRESS, GAMMA, IN_AVALANCHE, INT_SIGMA_DT, KICK_LIMIT, KICK_PROPAGATOR, KICK_SAME_CENTRE,
+    KICK_WEAKEST, KICKS, LOADS, MAX_EVENTS, N_B, N_IC, N_ROW_COUNTS, N_SC, NBUF, NOT_FINITE, NTRACE, NUNST, NY,
+    RB_BOUND, RB_DEFERRED, RB_G_ABSMAX, RB_G_MAX, RC_DEFERRED, RC_NEAR, RC_UNSTABLE, REASON, REST, SBASE,
+    STRAIN_LIMIT, THR, TIME)
 
-# protocol kinds and kicks
-EXTREMAL, FIXED_STRESS, FIXED_RATE = 0, 1, 2
-KICK_PROPAGATOR, KICK_WEAKEST, KICK_SAME_CENTRE = 0, 1, 2
-
-# why run_chunk returned
-REST, HARD, BUFFER_FULL, MAX_EVENTS, KICK_LIMIT = 1, 2, 3, 4, 5
-REASONS = {REST: "at rest past the strain target", HARD: "strain target reached",
+REASONS = {REST: "at rest past the strain target", STRAIN_LIMIT: "strain limit reached",
            BUFFER_FULL: "avalanche buffer full", MAX_EVENTS: "event budget of the call used",
-           KICK_LIMIT: "kick limit reached without triggering an avalanche"}
-# at rest with no stable site of finite stress to load or yield (the field holds nan): the dynamics has no next
-# step, so the call returns instead of going on with an index of -1
-NOT_FINITE = 7
-REASONS[NOT_FINITE] = "no stable site has a finite stress"
+           KICK_LIMIT: "kick limit reached without triggering an avalanche",
+           FFT_STEP: "a time step is waiting for its FFT batch update",
+           NOT_FINITE: "no stable site has a finite stress"}
 
-# avalanche buffer columns (what each holds: layout.py)
-from .layout import B_DRIVE, B_EVENTS, B_GAMMA0, B_S, B_SIGMA0, B_T, B_T_ONSET, B_TIME0, N_B  # noqa: E402,F401
 
 # Numba maps a negative signed index i to i + size, element by element. For an index it cannot
 # prove non-negative (a row offset plus k) that select turned the contiguous propagator loads of
 # every row into gathers: 2.5x slower at 2D L = 128 float64, 4x in float32. An unsigned index
-# has no wraparound, so every row loop indexes with _u(offset + k).
-_u = np.uint64
+# has no wraparound, so every row loop indexes with _unsigned(offset + k).
+_unsigned = np.uint64
 
 _opts = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
 # Reassociation only: it lets the float32 threshold count vectorise; no contraction (FMA) and no
@@ -93,11 +92,11 @@ _opts_reassoc = dict(_opts, fastmath={"reassoc"})
 # Functions run per event that allocate nothing are compiled without numba's reference counting:
 # with it, a function passing arrays on to a call paid an atomic incref/decref of each at every
 # entry and exit, even when the call sat on a branch not taken (~60 ns per call measured here).
-_lean = dict(_opts, _nrt=False)
-_lean_reassoc = dict(_opts_reassoc, _nrt=False)
+_no_refcount = dict(_opts, _nrt=False)
+_no_refcount_reassoc = dict(_opts_reassoc, _nrt=False)
 
 
-@nb.njit(**_lean)
+@nb.njit(**_no_refcount)
 def fenwick_add(tree, i, delta):
     i += 1
     n = tree.size - 1
@@ -106,7 +105,7 @@ def fenwick_add(tree, i, delta):
         i += i & (-i)
 
 
-@nb.njit(**_lean)
+@nb.njit(**_no_refcount)
 def fenwick_select(tree, k):
     """Index of the (k+1)-th set site in site order (0 <= k < total)."""
     n = tree.size - 1
@@ -124,8 +123,8 @@ def fenwick_select(tree, k):
     return pos
 
 
-@nb.njit(**_lean)
-def unstable_sites(unst, rowc, out):
+@nb.njit(**_no_refcount)
+def unstable_sites(unst, row_counts, out):
     """The unstable sites in site order (fenwick_select(tree, k) for k = 0, 1, ...) into out; returns their number.
 
     A flowing state holds hundreds of them: one select per site walks the
@@ -134,24 +133,24 @@ def unstable_sites(unst, rowc, out):
     branch-free OR. (No array is made here: a view would make every caller
     pay numba's reference counting, even where the call is not taken.)
     """
-    nrows = rowc.shape[1]
+    nrows = row_counts.shape[1]
     n2 = unst.size // nrows
     n8 = n2 - n2 % 8
     n = 0
     for row in range(nrows):
-        if rowc[0, row] == 0:
+        if row_counts[RC_UNSTABLE, row] == 0:
             continue
         o = row * n2
         for q in range(o, o + n8, 8):
-            b = _u(q)
+            b = _unsigned(q)
             if (unst[b] | unst[b + 1] | unst[b + 2] | unst[b + 3] | unst[b + 4] | unst[b + 5] | unst[b + 6]
                     | unst[b + 7]) != 0:
                 for k in range(q, q + 8):
-                    if unst[_u(k)]:
+                    if unst[_unsigned(k)]:
                         out[n] = k
                         n += 1
         for k in range(o + n8, o + n2):
-            if unst[_u(k)]:
+            if unst[_unsigned(k)]:
                 out[n] = k
                 n += 1
     return n
@@ -254,7 +253,7 @@ _bits_top = _per_dtype(np.int32(0x7FFFFFFF), np.int64(0x7FFFFFFFFFFFFFFF))
 
 @nb.njit(inline="always")
 def _row_bound(zmin, tn, u2):
-    """rowb[0] from a row's min of bits(tn - s): an upper bound on its largest stress, inf if one is unstable."""
+    """row_bounds[RB_BOUND] from a row's min of bits(tn - s): an upper bound on its largest stress, inf if one is unstable."""
     if zmin <= 0:
         return np.inf
     z = np.float64(_from_bits(zmin))
@@ -262,7 +261,8 @@ def _row_bound(zmin, tn, u2):
     return (np.float64(tn) - z) + u2 * (z + abs(np.float64(tn)))
 
 
-# deferred updates a row holds at most (rowb[3:]): with the update that applies them, four full passes
+# deferred updates a row holds at most (pairs from row_bounds[RB_DEFERRED] on): with the update that applies
+# them, four full passes
 DEFERRED = 15
 
 
@@ -277,37 +277,38 @@ def _group_pass(last):
     be regrouped, and kept a call of its own, so that the flags of a caller
     are not applied to it.
     """
-    @nb.njit(**_lean)
-    def run(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn):
+    @nb.njit(**_no_refcount)
+    def run(s, G_doubled, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn):
         b0, b1, b2, b3 = s.dtype.type(a0), s.dtype.type(a1), s.dtype.type(a2), s.dtype.type(a3)
         zmin = _bits_top(s)
         for q in range(n2):
-            v = s[_u(o + q)] + b0 * Gd[_u(g0 + q)]
-            v = v + b1 * Gd[_u(g1 + q)]
-            v = v + b2 * Gd[_u(g2 + q)]
-            v = v + b3 * Gd[_u(g3 + q)]
-            s[_u(o + q)] = v
+            v = s[_unsigned(o + q)] + b0 * G_doubled[_unsigned(g0 + q)]
+            v = v + b1 * G_doubled[_unsigned(g1 + q)]
+            v = v + b2 * G_doubled[_unsigned(g2 + q)]
+            v = v + b3 * G_doubled[_unsigned(g3 + q)]
+            s[_unsigned(o + q)] = v
             if last:
                 zmin = min(zmin, _bits(tn - v))
         return zmin
     return run
 
 
-_pass4, _pass4_last = _group_pass(False), _group_pass(True)
+# one pass applying four updates to a row; the _min one also returns the row's min of bits(tn - s)
+_four_updates, _four_updates_min = _group_pass(False), _group_pass(True)
 
 
 @nb.njit(inline="always")
-def _update(rowb, row, i, c, g, amp):
+def _update(row_bounds, row, i, c, g, amp):
     """The i-th update of a row: deferred (i < c) or the current one (g, amp)."""
     if i < c:
-        return np.int64(rowb[3 + 2 * i, row]), rowb[4 + 2 * i, row]
+        return np.int64(row_bounds[RB_DEFERRED + 2 * i, row]), row_bounds[RB_DEFERRED + 2 * i + 1, row]
     return g, amp
 
 
-@nb.njit(**_lean)
-def _apply_row(s, Gd, rowb, rowc, row, n2, g, amp, tn):
+@nb.njit(**_no_refcount)
+def _apply_row(s, G_doubled, row_bounds, row_counts, row, n2, g, amp, tn):
     """Apply the row's deferred updates and then (g, amp) (none if g < 0); returns the min of bits(tn - s) of the row."""
-    c = rowc[2, row]
+    c = row_counts[RC_DEFERRED, row]
     n = c + (1 if g >= 0 else 0)
     o = row * n2
     # groups of 4, the short one first (padded with the offset of its first update, already in cache), so
@@ -315,36 +316,36 @@ def _apply_row(s, Gd, rowb, rowc, row, n2, g, amp, tn):
     e = 0
     k = n % 4 if n % 4 else 4
     while True:
-        g0, a0 = _update(rowb, row, e, c, g, amp)
-        g1, a1 = _update(rowb, row, e + 1, c, g, amp) if k > 1 else (g0, 0.0)
-        g2, a2 = _update(rowb, row, e + 2, c, g, amp) if k > 2 else (g0, 0.0)
-        g3, a3 = _update(rowb, row, e + 3, c, g, amp) if k > 3 else (g0, 0.0)
+        g0, a0 = _update(row_bounds, row, e, c, g, amp)
+        g1, a1 = _update(row_bounds, row, e + 1, c, g, amp) if k > 1 else (g0, 0.0)
+        g2, a2 = _update(row_bounds, row, e + 2, c, g, amp) if k > 2 else (g0, 0.0)
+        g3, a3 = _update(row_bounds, row, e + 3, c, g, amp) if k > 3 else (g0, 0.0)
         e += k
         if e >= n:
-            zmin = _pass4_last(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
+            zmin = _four_updates_min(s, G_doubled, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
             break
-        _pass4(s, Gd, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
+        _four_updates(s, G_doubled, o, n2, g0, a0, g1, a1, g2, a2, g3, a3, tn)
         k = 4
-    rowc[2, row] = 0
+    row_counts[RC_DEFERRED, row] = 0
     return zmin
 
 
-@nb.njit(**_lean)
-def _flush_row(s, Gd, rowb, rowc, row, n2, thr):
+@nb.njit(**_no_refcount)
+def _flush_row(s, G_doubled, row_bounds, row_counts, row, n2, thr):
     """Apply the row's deferred updates, if any, before it is read; the pass re-tightens its bound."""
-    if rowc[2, row] > 0:
+    if row_counts[RC_DEFERRED, row] > 0:
         tn = s.dtype.type(thr)
-        rowb[0, row] = _row_bound(_apply_row(s, Gd, rowb, rowc, row, n2, -1, 0.0, tn), tn, 2.0 * _unit_roundoff(s))
+        row_bounds[RB_BOUND, row] = _row_bound(_apply_row(s, G_doubled, row_bounds, row_counts, row, n2, -1, 0.0, tn), tn, 2.0 * _unit_roundoff(s))
 
 
-@nb.njit(**_lean)
-def flush_rows(s, Gd, rowb, rowc, thr, w):
+@nb.njit(**_no_refcount)
+def flush_rows(s, G_doubled, row_bounds, row_counts, thr, w):
     """Apply the deferred updates of every row whose bound is at or above w (-inf: every row), before it is read."""
-    nrows = rowc.shape[1]
+    nrows = row_counts.shape[1]
     n2 = s.size // nrows
     for row in range(nrows):
-        if rowb[0, row] >= w:
-            _flush_row(s, Gd, rowb, rowc, row, n2, thr)
+        if row_bounds[RB_BOUND, row] >= w:
+            _flush_row(s, G_doubled, row_bounds, row_counts, row, n2, thr)
 
 
 def deferral_room(N, n2):
@@ -357,45 +358,50 @@ def deferral_room(N, n2):
     return DEFERRED if n2 >= 48 and N >= 1 << 14 else 0
 
 
-def row_arrays(Gd, N, n2, deferred=None):
-    """rowc and rowb (see the module docstring) for a lattice of N sites in rows of n2, with room for ``deferred``
-    updates (None: deferral_room)."""
+def row_arrays(G_doubled, N, n2, deferred=None):
+    """row_counts and row_bounds (see the module docstring) for a lattice of N sites in rows of n2, with room
+    for ``deferred`` updates (None: deferral_room)."""
     if deferred is None:
         deferred = deferral_room(N, n2)
     rows = N // n2
-    rowb = np.zeros((3 + 2 * deferred, rows))
-    propagator_bounds(Gd, n2, rowb)
-    rowb[0] = np.inf
-    return np.zeros((3, rows), np.int32), rowb
+    row_bounds = np.zeros((RB_DEFERRED + 2 * deferred, rows))
+    propagator_bounds(G_doubled, n2, row_bounds)
+    row_bounds[RB_BOUND] = np.inf
+    return np.zeros((N_ROW_COUNTS, rows), np.int32), row_bounds
+
+
+def without_deferral(row_bounds):
+    """A copy of row_bounds with no room for deferred updates (P = 0): every update then passes over its row."""
+    return row_bounds[:RB_DEFERRED].copy()
 
 
 @nb.njit(**_opts)
-def propagator_bounds(Gd, n2, rowb):
-    """rowb[1], rowb[2]: the largest value and the largest magnitude of each propagator row."""
-    for d in range(rowb.shape[1]):
+def propagator_bounds(G_doubled, n2, row_bounds):
+    """row_bounds[RB_G_MAX], row_bounds[RB_G_ABSMAX]: the largest value and the largest magnitude of each propagator row."""
+    for d in range(row_bounds.shape[1]):
         o = d * 2 * n2
         hi = -np.inf
         lo = np.inf
         for k in range(n2):
-            v = Gd[_u(o + k)]
+            v = G_doubled[_unsigned(o + k)]
             hi = max(hi, v)
             lo = min(lo, v)
-        rowb[1, d] = hi
-        rowb[2, d] = max(hi, -lo)
+        row_bounds[RB_G_MAX, d] = hi
+        row_bounds[RB_G_ABSMAX, d] = max(hi, -lo)
 
 
 @nb.njit(**_opts)
-def rebuild_unstable(s, unst, tree, rowc, rowb, thr, conv, add):
+def rebuild_unstable(s, unst, tree, row_counts, row_bounds, thr, conv, add):
     """Recompute the unstable set and the row bounds from scratch (initial state, FFT steps, resync).
 
     With ``add`` the field first takes ``conv`` (an FFT step's convolution), in the same pass.
     """
     none = np.zeros(0, np.int64)
-    return _rebuild(s, unst, tree, rowc, rowb, thr, conv, add, np.inf, none, s[:0])[0]
+    return _rebuild(s, unst, tree, row_counts, row_bounds, thr, conv, add, np.inf, none, s[:0])[0]
 
 
 @nb.njit(**_opts_reassoc)
-def _rebuild(s, unst, tree, rowc, rowb, thr, conv, add, w, cidx, cval):
+def _rebuild(s, unst, tree, row_counts, row_bounds, thr, conv, add, w, cidx, cval):
     """rebuild_unstable that also gathers the stable sites with s >= w into cidx/cval; returns (nunst, gathered).
 
     Rows with no unstable site (the vectorised slack says so) are cleared
@@ -404,7 +410,7 @@ def _rebuild(s, unst, tree, rowc, rowb, thr, conv, add, w, cidx, cval):
     from the flags: in O(N), or, when the unstable sites are sparse, by adding
     each one to the nodes above its own.
     """
-    nrows = rowc.shape[1]
+    nrows = row_counts.shape[1]
     n2 = s.size // nrows
     tn = s.dtype.type(thr)
     wn = s.dtype.type(w)
@@ -418,46 +424,46 @@ def _rebuild(s, unst, tree, rowc, rowb, thr, conv, add, w, cidx, cval):
         zmin = _bits_top(s)
         if add:
             for k in range(n2):
-                v = s[_u(o + k)] + conv[_u(o + k)]
-                s[_u(o + k)] = v
+                v = s[_unsigned(o + k)] + conv[_unsigned(o + k)]
+                s[_unsigned(o + k)] = v
                 zmin = min(zmin, _bits(tn - v))
         else:
             for k in range(n2):
-                zmin = min(zmin, _bits(tn - s[_u(o + k)]))
-        rowb[0, row] = _row_bound(zmin, tn, u2)
+                zmin = min(zmin, _bits(tn - s[_unsigned(o + k)]))
+        row_bounds[RB_BOUND, row] = _row_bound(zmin, tn, u2)
         c = 0
         if zmin > 0:
             for k in range(n2):
-                unst[_u(o + k)] = 0
-                tree[_u(o + k + 1)] = 0
+                unst[_unsigned(o + k)] = 0
+                tree[_unsigned(o + k + 1)] = 0
         else:
             # branch-free, so that it vectorises: nearly every row of a flowing state holds unstable sites
             for k in range(n2):
-                f = np.int32(s[_u(o + k)] >= tn)
-                unst[_u(o + k)] = f
-                tree[_u(o + k + 1)] = f
+                f = np.int32(s[_unsigned(o + k)] >= tn)
+                unst[_unsigned(o + k)] = f
+                tree[_unsigned(o + k + 1)] = f
                 c += f
-        if rowb[0, row] >= wn and m < cap:
+        if row_bounds[RB_BOUND, row] >= wn and m < cap:
             # a vectorised count of the stable sites at or above w finds the few rows to gather from
             q = _count_zero(s)
             for k in range(n2):
-                v = s[_u(o + k)]
+                v = s[_unsigned(o + k)]
                 q += _count_one(s, (v >= wn) & (v < tn))
             if q > 0:
                 for k in range(n2):
-                    v = s[_u(o + k)]
+                    v = s[_unsigned(o + k)]
                     if v >= wn and v < tn and m < cap:
                         cidx[m] = o + k
                         cval[m] = v
                         m += 1
-        rowc[0, row] = c
+        row_counts[RC_UNSTABLE, row] = c
         n += c
     mt = tree.size - 1
     if n * 32 < mt:
         # sparse (a flowing state): tree[j + 1] holds site j's flag already, so each unstable
         # site is added to the nodes above it only; cheaper than the O(N) pass's dependent chain
         cells = cidx[m:] if cidx.size - m >= n else np.empty(n, np.int64)
-        unstable_sites(unst, rowc, cells)
+        unstable_sites(unst, row_counts, cells)
         for q in range(n):
             i = cells[q] + 1
             fenwick_add(tree, i + (i & (-i)) - 1, 1)  # from the node above site j's own
@@ -469,12 +475,12 @@ def _rebuild(s, unst, tree, rowc, rowb, thr, conv, add, w, cidx, cval):
     return n, m
 
 
-@nb.njit(**_lean_reassoc)
-def apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, thr, nunst):
+@nb.njit(**_no_refcount_reassoc)
+def apply_kernel(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, site, amp, thr, nunst):
     """s_j += amp * G(j - site) for every j, in one pass that also updates the unstable set.
 
     ``thr`` is the threshold after the update. Each target row takes one
-    contiguous slice of the doubled propagator. rowb[0, row] bounds the row's
+    contiguous slice of the doubled propagator. row_bounds[RB_BOUND, row] bounds the row's
     largest stress from above; it grows by the row's largest kick (plus the
     rounding margin), and while it stays below threshold and the row holds no
     unstable site (about 85% of rows in the stationary state at L = 128) the
@@ -490,7 +496,7 @@ def apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, thr, nuns
     tn = s.dtype.type(thr)
     u2 = 2.0 * _unit_roundoff(s)
     aa = abs(amp)
-    P = (rowb.shape[0] - 3) // 2
+    P = (row_bounds.shape[0] - RB_DEFERRED) // 2
     for j0 in range(n0):
         for j1 in range(n1):
             d = _source_row(j0, j1, i0, i1, n0, n1)
@@ -499,57 +505,57 @@ def apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, thr, nuns
             o = row * n2
             # s_new = fl(s + fl(a G)) <= fl(B) <= B + u|B| + u|a G|, B = bound + largest kick (rounding is
             # monotone); amp < 0 (never a yield) takes the looser |amp| max|G|
-            m = aa * rowb[2, d]
-            B = rowb[0, row] + (amp * rowb[1, d] if amp >= 0.0 else m)
+            m = aa * row_bounds[RB_G_ABSMAX, d]
+            B = row_bounds[RB_BOUND, row] + (amp * row_bounds[RB_G_MAX, d] if amp >= 0.0 else m)
             b = B + u2 * (abs(B) + m)
-            c = rowc[2, row]
-            if b < tn and rowc[0, row] == 0:
+            c = row_counts[RC_DEFERRED, row]
+            if b < tn and row_counts[RC_UNSTABLE, row] == 0:
                 if c < P:
-                    rowb[3 + 2 * c, row] = g
-                    rowb[4 + 2 * c, row] = amp
-                    rowc[2, row] = c + 1
-                    rowb[0, row] = b
+                    row_bounds[RB_DEFERRED + 2 * c, row] = g
+                    row_bounds[RB_DEFERRED + 2 * c + 1, row] = amp
+                    row_counts[RC_DEFERRED, row] = c + 1
+                    row_bounds[RB_BOUND, row] = b
                 elif c == 0:  # P = 0
                     for k in range(n2):
-                        s[_u(o + k)] += a * Gd[_u(g + k)]
-                    rowb[0, row] = b
+                        s[_unsigned(o + k)] += a * G_doubled[_unsigned(g + k)]
+                    row_bounds[RB_BOUND, row] = b
                 else:
-                    rowb[0, row] = _row_bound(_apply_row(s, Gd, rowb, rowc, row, n2, g, amp, tn), tn, u2)
+                    row_bounds[RB_BOUND, row] = _row_bound(_apply_row(s, G_doubled, row_bounds, row_counts, row, n2, g, amp, tn), tn, u2)
                 continue
             if c == 0:
                 zmin = _bits_top(s)
                 for k in range(n2):
-                    new = s[_u(o + k)] + a * Gd[_u(g + k)]
-                    s[_u(o + k)] = new
+                    new = s[_unsigned(o + k)] + a * G_doubled[_unsigned(g + k)]
+                    s[_unsigned(o + k)] = new
                     zmin = min(zmin, _bits(tn - new))
             else:
-                zmin = _apply_row(s, Gd, rowb, rowc, row, n2, g, amp, tn)
-            rowb[0, row] = _row_bound(zmin, tn, u2)
-            if zmin > 0 and rowc[0, row] == 0:
+                zmin = _apply_row(s, G_doubled, row_bounds, row_counts, row, n2, g, amp, tn)
+            row_bounds[RB_BOUND, row] = _row_bound(zmin, tn, u2)
+            if zmin > 0 and row_counts[RC_UNSTABLE, row] == 0:
                 continue
             # most such rows hold an unstable site that stays unstable: a vectorised
             # comparison with the flags skips them before the branchy update
             mm = _count_zero(s)
             for k in range(n2):
-                mm += _count_one(s, (s[_u(o + k)] >= tn) != (unst[_u(o + k)] != 0))
+                mm += _count_one(s, (s[_unsigned(o + k)] >= tn) != (unst[_unsigned(o + k)] != 0))
             if mm == 0:
                 continue
             for k in range(n2):
-                now = 1 if s[_u(o + k)] >= tn else 0
-                if now != unst[_u(o + k)]:
-                    unst[_u(o + k)] = now
+                now = 1 if s[_unsigned(o + k)] >= tn else 0
+                if now != unst[_unsigned(o + k)]:
+                    unst[_unsigned(o + k)] = now
                     if now:
                         fenwick_add(tree, o + k, 1)
-                        rowc[0, row] += 1
+                        row_counts[RC_UNSTABLE, row] += 1
                         nunst += 1
                     else:
                         fenwick_add(tree, o + k, -1)
-                        rowc[0, row] -= 1
+                        row_counts[RC_UNSTABLE, row] -= 1
                         nunst -= 1
     return nunst
 
 
-@nb.njit(**_lean)
+@nb.njit(**_no_refcount)
 def argmax_stable(s, unst):
     """Index of the largest stored stress among stable sites (-1 if none): a full scan."""
     best = -1
@@ -561,68 +567,68 @@ def argmax_stable(s, unst):
     return best
 
 
-@nb.njit(**_lean_reassoc)
-def weakest_stable(s, unst, rowc, rowb, Gd, sc):
+@nb.njit(**_no_refcount_reassoc)
+def weakest_stable(s, unst, row_counts, row_bounds, G_doubled, sc):
     """argmax_stable, searching only the rows with a site within sc[DELTA] of threshold.
 
-    A vectorised count per row finds those rows (rows whose bound rowb[0] is
+    A vectorised count per row finds those rows (rows whose bound row_bounds[RB_BOUND] is
     below the level are skipped unread); every stable site with
     s >= thr - DELTA lies in them, so a maximum found there at or above that
     level is the global one (the same index as a full scan). DELTA doubles
     until some row qualifies and shrinks when many do.
     """
-    nrows = rowc.shape[1]
+    nrows = row_counts.shape[1]
     n2 = s.size // nrows
     thr = sc[THR]
     while True:
         w = s.dtype.type(thr - sc[DELTA])
         ncand = 0
         for row in range(nrows):
-            if rowb[0, row] < w:
-                rowc[1, row] = 0
+            if row_bounds[RB_BOUND, row] < w:
+                row_counts[RC_NEAR, row] = 0
                 continue
-            _flush_row(s, Gd, rowb, rowc, row, n2, thr)
+            _flush_row(s, G_doubled, row_bounds, row_counts, row, n2, thr)
             o = row * n2
             c = _count_zero(s)
             for k in range(n2):
-                c += _count_one(s, s[_u(o + k)] >= w)
-            rowc[1, row] = np.int32(c)
-            if c > rowc[0, row]:  # a stable candidate (unstable sites are above w too)
+                c += _count_one(s, s[_unsigned(o + k)] >= w)
+            row_counts[RC_NEAR, row] = np.int32(c)
+            if c > row_counts[RC_UNSTABLE, row]:  # a stable candidate (unstable sites are above w too)
                 ncand += 1
         if ncand > 0:
             break
         if not sc[DELTA] <= 4.0:  # also a nan DELTA (a damaged state): the full scan ends the search
-            flush_rows(s, Gd, rowb, rowc, thr, -np.inf)
+            flush_rows(s, G_doubled, row_bounds, row_counts, thr, -np.inf)
             return argmax_stable(s, unst)
         sc[DELTA] = max(sc[DELTA] * 4.0, 1e-13)  # DELTA = 0 would never grow
     best = -1
     bv = -np.inf
     for row in range(nrows):
-        if rowc[1, row] > rowc[0, row]:
+        if row_counts[RC_NEAR, row] > row_counts[RC_UNSTABLE, row]:
             o = row * n2
             mx = -np.inf
             for k in range(n2):
-                j = _u(o + k)
+                j = _unsigned(o + k)
                 mx = max(mx, s[j])
                 if unst[j] == 0 and s[j] > bv:
                     bv = s[j]
                     best = o + k
-            rowb[0, row] = mx
+            row_bounds[RB_BOUND, row] = mx
     if ncand > 4:
         sc[DELTA] = max(sc[DELTA] * 0.5, 1e-13)
     return best
 
 
-@nb.njit(**_lean)
-def _mark_unstable(unst, tree, rowc, j, ic):
+@nb.njit(**_no_refcount)
+def _mark_unstable(unst, tree, row_counts, j, ic):
     if unst[j] == 0:
         unst[j] = 1
         fenwick_add(tree, j, 1)
-        rowc[0, j // (unst.size // rowc.shape[1])] += 1
+        row_counts[RC_UNSTABLE, j // (unst.size // row_counts.shape[1])] += 1
         ic[NUNST] += 1
 
 
-@nb.njit(**_lean)
+@nb.njit(**_no_refcount)
 def _annealed_self(s, sc, site, amp):
     """The deterministic part of the meanfield event: -amp at ``site``, +amp/(N-1) at every other site.
 
@@ -635,35 +641,35 @@ def _annealed_self(s, sc, site, amp):
     sc[SBASE] -= amp / (N - 1)
 
 
-@nb.njit(**_lean)
-def _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, amp, fixed_strain, annealed):
+@nb.njit(**_no_refcount)
+def _apply_event(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, site, amp, fixed_strain, annealed):
     """Apply the propagator of an event of amplitude ``amp`` at ``site`` (a yield or a kick).
 
-    ``annealed`` (meanfield kernel): Gd holds a zero-sum random field eta; the
+    ``annealed`` (meanfield kernel): G_doubled holds a zero-sum random field eta; the
     event kernel is -1 at ``site``, +1/(N-1) at every other site, plus
     eta(r - R) for a centre R drawn per event, so each event kicks every site
     by a fresh, spatially unstructured random amount (Hebraud-Lequeux).
     """
     if annealed:
         R = int(rng.random() * s.size)
-        _flush_row(s, Gd, rowb, rowc, site // n2, n2, sc[THR])
+        _flush_row(s, G_doubled, row_bounds, row_counts, site // n2, n2, sc[THR])
         _annealed_self(s, sc, site, amp)
         site = R
     if fixed_strain:
         sc[THR] += amp / s.size
-    ic[NUNST] = apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, site, amp, sc[THR], ic[NUNST])
+    ic[NUNST] = apply_kernel(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, site, amp, sc[THR], ic[NUNST])
 
 
-@nb.njit(**_lean)
-def _plastic_event(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed, trace):
+@nb.njit(**_no_refcount)
+def _plastic_event(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed, trace):
     gpl[site] += dg
-    _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed)
+    _apply_event(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed)
     sc[GAMMA] += dg
     ic[EVENTS] += 1
     if ic[NTRACE] < trace.size:
         trace[ic[NTRACE]] = site
     ic[NTRACE] += 1
-    if ic[PHASE] == 1:
+    if ic[IN_AVALANCHE] == 1:
         if ic[AV_EVENTS] == 0:
             sc[AV_T0] = sc[TIME]
         sc[AV_T1] = sc[TIME]
@@ -671,14 +677,14 @@ def _plastic_event(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, 
         ic[AV_EVENTS] += 1
 
 
-@nb.njit(**_lean)
+@nb.njit(**_no_refcount)
 def _sigma(sc):
     return sc[SBASE] + 1.0 - sc[THR]
 
 
-@nb.njit(**_lean)
+@nb.njit(**_no_refcount)
 def _start_avalanche(sc, ic, drive):
-    ic[PHASE] = 1
+    ic[IN_AVALANCHE] = 1
     ic[AV_EVENTS] = 0
     sc[AV_S] = 0.0
     sc[AV_T0] = sc[TIME]
@@ -690,7 +696,7 @@ def _start_avalanche(sc, ic, drive):
 
 
 @nb.njit(**_opts)
-def _top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n_target):
+def _top_up(s, unst, tree, row_counts, row_bounds, G_doubled, sc, ic, n_target):
     """fixed_rate: raise Sigma until n_target sites are unstable (never lowers it).
 
     One missing site: the weakest stable site is brought to threshold. k > 1
@@ -703,11 +709,11 @@ def _top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n_target):
     if k <= 16:
         # a few single loads: each one pass, cheaper than a selection over the whole lattice
         for _ in range(k):
-            j = weakest_stable(s, unst, rowc, rowb, Gd, sc)
+            j = weakest_stable(s, unst, row_counts, row_bounds, G_doubled, sc)
             if j < 0:
                 return
             sc[THR] = s[j]
-            _mark_unstable(unst, tree, rowc, j, ic)
+            _mark_unstable(unst, tree, row_counts, j, ic)
             ic[LOADS] += 1
         return
     # k-th weakest stable site: gather the stable stresses within DELTA of threshold (a vectorised
@@ -715,17 +721,17 @@ def _top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n_target):
     # only those, instead of the whole lattice.
     thr = sc[THR]
     delta = max(sc[DELTA], 1e-12)
-    nrows = rowc.shape[1]
+    nrows = row_counts.shape[1]
     n2 = s.size // nrows
     while True:
         w = s.dtype.type(thr - delta)
-        flush_rows(s, Gd, rowb, rowc, thr, w)
+        flush_rows(s, G_doubled, row_bounds, row_counts, thr, w)
         m = 0
         for row in range(nrows):
-            if rowb[0, row] >= w:
+            if row_bounds[RB_BOUND, row] >= w:
                 o = row * n2
                 for k2 in range(n2):
-                    m += np.int32(s[_u(o + k2)] >= w)
+                    m += np.int32(s[_unsigned(o + k2)] >= w)
         m -= ic[NUNST]
         if m >= k or not delta <= 8.0:
             break
@@ -734,20 +740,20 @@ def _top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n_target):
     cval = np.empty(max(m, 1))
     m = 0
     for row in range(nrows):
-        if rowb[0, row] >= w:
+        if row_bounds[RB_BOUND, row] >= w:
             o = row * n2
             for k2 in range(n2):
-                j = _u(o + k2)
+                j = _unsigned(o + k2)
                 if unst[j] == 0 and s[j] >= w:
                     cidx[m] = o + k2
                     cval[m] = s[j]
                     m += 1
     if m > 0:
-        _load_to_kth(unst, tree, rowc, sc, ic, cidx, cval, m, min(k, m))
+        _load_to_kth(unst, tree, row_counts, sc, ic, cidx, cval, m, min(k, m))
 
 
 @nb.njit(**_opts)
-def _load_to_kth(unst, tree, rowc, sc, ic, cidx, cval, m, k):
+def _load_to_kth(unst, tree, row_counts, sc, ic, cidx, cval, m, k):
     """Raise Sigma until the k-th largest of m candidates (every stable site at or above it among them) is unstable.
 
     The same as k single loads of the weakest stable site, in one selection.
@@ -756,13 +762,13 @@ def _load_to_kth(unst, tree, rowc, sc, ic, cidx, cval, m, k):
     sc[THR] = t
     for i in range(m):
         if cval[i] >= t:
-            _mark_unstable(unst, tree, rowc, cidx[i], ic)
+            _mark_unstable(unst, tree, row_counts, cidx[i], ic)
     ic[LOADS] += k
 
 
 @nb.njit(**_opts)
-def _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain, annealed,
-             n_target, max_kicks, buf, rest_target, hard_target, trace):
+def _at_rest(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain, annealed,
+             n_target, max_kicks, buf, rest_target, limit_target, trace):
     """Nothing is unstable: close the avalanche, check the stop conditions, restart the dynamics.
 
     Returns 0 when the dynamics goes on, else the stop code.
@@ -770,14 +776,14 @@ def _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, 
     N = s.size
     if kind == FIXED_RATE:
         # the driven steady state never rests: load until the target fraction is unstable
-        if ic[PHASE] == 0:
+        if ic[IN_AVALANCHE] == 0:
             _start_avalanche(sc, ic, 0.0)
-        _top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n_target)
+        _top_up(s, unst, tree, row_counts, row_bounds, G_doubled, sc, ic, n_target)
         if ic[NUNST] == 0:
-            ic[REASON] = HARD
-            return HARD
+            ic[REASON] = STRAIN_LIMIT
+            return STRAIN_LIMIT
         return 0
-    if ic[PHASE] == 1:
+    if ic[IN_AVALANCHE] == 1:
         r = ic[NBUF]
         buf[r, B_S] = sc[AV_S]
         buf[r, B_T] = sc[AV_T1] - sc[AV_T0]
@@ -789,18 +795,18 @@ def _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, 
         buf[r, B_T_ONSET] = sc[AV_T1] - sc[AV_TIME0]
         ic[NBUF] += 1
         ic[AVALANCHES] += 1
-        ic[PHASE] = 0
+        ic[IN_AVALANCHE] = 0
     if sc[GAMMA] >= rest_target:
         ic[REASON] = REST
         return REST
-    if sc[GAMMA] >= hard_target:
-        ic[REASON] = HARD
-        return HARD
+    if sc[GAMMA] >= limit_target:
+        ic[REASON] = STRAIN_LIMIT
+        return STRAIN_LIMIT
     if ic[NBUF] >= buf.shape[0]:
         ic[REASON] = BUFFER_FULL
         return BUFFER_FULL
     if kind == EXTREMAL:
-        j = weakest_stable(s, unst, rowc, rowb, Gd, sc)
+        j = weakest_stable(s, unst, row_counts, row_bounds, G_doubled, sc)
         if j < 0:
             ic[REASON] = NOT_FINITE
             return NOT_FINITE
@@ -808,22 +814,22 @@ def _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, 
         sc[THR] = s[j]
         ic[LOADS] += 1
         _start_avalanche(sc, ic, xmin)
-        _mark_unstable(unst, tree, rowc, j, ic)
+        _mark_unstable(unst, tree, row_counts, j, ic)
     elif kick == KICK_WEAKEST:
-        j = weakest_stable(s, unst, rowc, rowb, Gd, sc)
+        j = weakest_stable(s, unst, row_counts, row_bounds, G_doubled, sc)
         if j < 0:
             ic[REASON] = NOT_FINITE
             return NOT_FINITE
         _start_avalanche(sc, ic, sc[THR] - s[j])
         e = eps * (2.0 * rng.random() - 1.0)
         dg = (s[j] + 1.0 - sc[THR]) + e
-        _plastic_event(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, j, dg, fixed_strain, annealed, trace)
+        _plastic_event(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, j, dg, fixed_strain, annealed, trace)
         ic[KICKS] += 1
     else:
         if kick == KICK_SAME_CENTRE and not annealed:
-            nk = same_centre_kicks(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, max_kicks)
+            nk = same_centre_kicks(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, A, max_kicks)
         else:
-            nk = random_kicks(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, annealed, max_kicks)
+            nk = random_kicks(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, A, annealed, max_kicks)
         if nk < 0:
             ic[REASON] = KICK_LIMIT
             return KICK_LIMIT
@@ -832,8 +838,8 @@ def _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, 
     return 0
 
 
-@nb.njit(**_lean)
-def random_kicks(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, annealed, max_kicks):
+@nb.njit(**_no_refcount)
+def random_kicks(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, A, annealed, max_kicks):
     """SPEC §2(a): kicks sigma_j += A G(r_j - r_i), each at its own uniformly random centre i, until a site is unstable.
 
     One rng.random() per kick draws its centre, before the kick (the annealed
@@ -846,13 +852,13 @@ def random_kicks(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, anne
         if nk >= max_kicks:
             return -1
         i = int(rng.random() * N)
-        _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, i, A, False, annealed)
+        _apply_event(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, i, A, False, annealed)
         nk += 1
     return nk
 
 
-@nb.njit(**_lean)
-def same_centre_kicks(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A, max_kicks):
+@nb.njit(**_no_refcount)
+def same_centre_kicks(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, A, max_kicks):
     """The variant ``kick = propagator_same_centre``: one random centre kicked again and again until a site is unstable.
 
     Not the paper's rule (docs/model.md gives its measured effect). The n
@@ -863,19 +869,19 @@ def same_centre_kicks(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, A,
     i = int(rng.random() * s.size)
     nk = 0
     passes = 0
-    flush_rows(s, Gd, rowb, rowc, sc[THR], -np.inf)
+    flush_rows(s, G_doubled, row_bounds, row_counts, sc[THR], -np.inf)
     while ic[NUNST] == 0:
-        n = kicks_needed(s, Gd, n0, n1, n2, i, A, sc[THR])
+        n = kicks_needed(s, G_doubled, n0, n1, n2, i, A, sc[THR])
         if n < 0 or passes >= max_kicks:
             return -1
-        _apply_event(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, i, n * A, False, False)
+        _apply_event(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, i, n * A, False, False)
         nk += n
         passes += 1
     return nk
 
 
-@nb.njit(**_lean)
-def kicks_needed(s, Gd, n0, n1, n2, site, A, thr):
+@nb.njit(**_no_refcount)
+def kicks_needed(s, G_doubled, n0, n1, n2, site, A, thr):
     """Smallest n such that n kicks of amplitude A at ``site`` bring some site to threshold (-1: never)."""
     i0, i1, i2 = _coords(site, n1, n2)
     best = np.inf
@@ -884,9 +890,9 @@ def kicks_needed(s, Gd, n0, n1, n2, site, A, thr):
             g = _row_slice(_source_row(j0, j1, i0, i1, n0, n1), n2, i2)
             o = (j0 * n1 + j1) * n2
             for k in range(n2):
-                G = Gd[_u(g + k)]
+                G = G_doubled[_unsigned(g + k)]
                 if G > 0:
-                    v = (thr - s[_u(o + k)]) / (A * G)
+                    v = (thr - s[_unsigned(o + k)]) / (A * G)
                     if v < best:
                         best = v
     if not best < 9.0e15:
@@ -900,12 +906,8 @@ def kicks_needed(s, Gd, n0, n1, n2, site, A, thr):
 # ``fft_threshold`` yields is handed back to Python (FFT_STEP) to be applied
 # as one convolution (engine/fft.py), then finished by ``finish_fft_step``.
 
-FFT_STEP = 6
-REASONS[FFT_STEP] = "a time step is waiting for its FFT batch update"
-
-
-@nb.njit(**_lean)
-def _select_yields(s, unst, tree, rowc, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre):
+@nb.njit(**_no_refcount)
+def _select_yields(s, unst, tree, row_counts, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre):
     """Draw the yields of one step; ``ycentre`` is the noise centre of each (annealed meanfield)."""
     n = ic[NUNST]
     N = s.size
@@ -913,9 +915,9 @@ def _select_yields(s, unst, tree, rowc, sc, ic, rng, dt, eps, annealed, ysite, y
     thr = sc[THR]
     # hundreds of unstable sites (flowing): one scan of the row counts and flag words lists them;
     # the few of a quasi-static avalanche: a select each (one step per tree level) is cheaper
-    scan = n * 16 >= rowc.shape[1] + N // 64
+    scan = n * 16 >= row_counts.shape[1] + N // 64
     if scan:
-        unstable_sites(unst, rowc, ysite)
+        unstable_sites(unst, row_counts, ysite)
     for k in range(n):
         # ny <= k: the yields are compacted into the same buffer, in site order
         j = ysite[k] if scan else fenwick_select(tree, k)
@@ -928,10 +930,10 @@ def _select_yields(s, unst, tree, rowc, sc, ic, rng, dt, eps, annealed, ysite, y
     return ny
 
 
-@nb.njit(**_lean)
+@nb.njit(**_no_refcount)
 def _step_bookkeeping(sc, ic, dt, ny, total):
     """Time and avalanche counters of a step whose ny yields (sum ``total``) are applied."""
-    if ic[PHASE] == 1 and ny > 0:
+    if ic[IN_AVALANCHE] == 1 and ny > 0:
         if ic[AV_EVENTS] == 0:
             sc[AV_T0] = sc[TIME]
         sc[AV_T1] = sc[TIME]
@@ -941,7 +943,7 @@ def _step_bookkeeping(sc, ic, dt, ny, total):
     ic[EVENTS] += ny
 
 
-@nb.njit(**_lean)
+@nb.njit(**_no_refcount)
 def _account_yields(s, gpl, sc, ysite, ydg, ny, annealed):
     """Plastic strain of a step's yields (and the meanfield self terms); returns their sum of dgamma."""
     total = 0.0
@@ -954,11 +956,11 @@ def _account_yields(s, gpl, sc, ysite, ydg, ny, annealed):
     return total
 
 
-@nb.njit(**_lean)
-def _time_step(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
+@nb.njit(**_no_refcount)
+def _time_step(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
                dt, fft_threshold, ysite, ydg, ycentre):
     """One time step; returns True (nothing applied yet) when it is left to the FFT batch."""
-    ny = _select_yields(s, unst, tree, rowc, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre)
+    ny = _select_yields(s, unst, tree, row_counts, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre)
     sc[INT_SIGMA_DT] += _sigma(sc) * dt
     if ny >= fft_threshold:
         ic[NY] = ny
@@ -967,21 +969,21 @@ def _time_step(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, eps,
     for k in range(ny):
         if fixed_strain:
             sc[THR] += ydg[k] / s.size
-        ic[NUNST] = apply_kernel(s, unst, tree, rowc, rowb, Gd, n0, n1, n2, ycentre[k], ydg[k], sc[THR], ic[NUNST])
+        ic[NUNST] = apply_kernel(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, ycentre[k], ydg[k], sc[THR], ic[NUNST])
     _step_bookkeeping(sc, ic, dt, ny, total)
     sc[TIME] += dt
     return False
 
 
 @nb.njit(**_opts)
-def run_chunk(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng,
+def run_chunk(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng,
               kind, kick, A, eps, fixed_strain, annealed, n_target, max_kicks,
-              buf, rest_target, hard_target, max_events, trace,
+              buf, rest_target, limit_target, max_events, trace,
               stepped, dt, fft_threshold, ysite, ydg, ycentre):
-    """Advance until a stop condition; return its code (REST, HARD, ...).
+    """Advance until a stop condition; return its code (REST, STRAIN_LIMIT, ...).
 
     Targets are in units of total plastic strain sum_i gamma_pl_i (= N gamma).
-    REST: at rest with GAMMA >= rest_target. HARD: GAMMA >= hard_target even
+    REST: at rest with GAMMA >= rest_target. STRAIN_LIMIT: GAMMA >= limit_target even
     mid-avalanche (flowing states never rest).
 
     ``stepped`` False: exact Gillespie dynamics (the stepped arguments are
@@ -995,16 +997,16 @@ def run_chunk(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng,
             code = MAX_EVENTS
             break
         if ic[NUNST] == 0:
-            code = _at_rest(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, kind, kick, A, eps,
-                            fixed_strain, annealed, n_target, max_kicks, buf, rest_target, hard_target, trace)
+            code = _at_rest(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, kind, kick, A, eps,
+                            fixed_strain, annealed, n_target, max_kicks, buf, rest_target, limit_target, trace)
             if code:
                 break
             continue
-        if sc[GAMMA] >= hard_target:
-            code = HARD
+        if sc[GAMMA] >= limit_target:
+            code = STRAIN_LIMIT
             break
         if stepped:
-            if _time_step(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
+            if _time_step(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
                           dt, fft_threshold, ysite, ydg, ycentre):
                 code = FFT_STEP
                 break
@@ -1017,12 +1019,12 @@ def run_chunk(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng,
             site = fenwick_select(tree, int(rng.random() * n))
             e = eps * (2.0 * rng.random() - 1.0)
             dg = (s[site] + 1.0 - sc[THR]) + e
-            _plastic_event(s, gpl, unst, tree, rowc, rowb, Gd, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed,
+            _plastic_event(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed,
                            trace)
         if kind == FIXED_RATE:
-            _top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n_target)
+            _top_up(s, unst, tree, row_counts, row_bounds, G_doubled, sc, ic, n_target)
     ic[REASON] = code
-    flush_rows(s, Gd, rowb, rowc, sc[THR], -np.inf)  # nothing is left deferred outside the engine
+    flush_rows(s, G_doubled, row_bounds, row_counts, sc[THR], -np.inf)  # the deferral invariant (layout.py)
     return code
 
 
@@ -1034,7 +1036,7 @@ def scatter_sources(field, ycentre, ydg, ny):
 
 
 @nb.njit(**_opts)
-def finish_fft_step(s, gpl, unst, tree, rowc, rowb, Gd, sc, ic, conv, ysite, ydg, dt, kind, fixed_strain, annealed,
+def finish_fft_step(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, sc, ic, conv, ysite, ydg, dt, kind, fixed_strain, annealed,
                     n_target, win):
     """Apply a step's convolution ``conv`` (= K * sources) and finish the step.
 
@@ -1051,23 +1053,23 @@ def finish_fft_step(s, gpl, unst, tree, rowc, rowb, Gd, sc, ic, conv, ysite, ydg
     sc[TIME] += dt
     ic[NY] = 0
     w = sc[THR] - win[0] if kind == FIXED_RATE else np.inf
-    n, m = _rebuild(s, unst, tree, rowc, rowb, sc[THR], conv, True, w, ysite, ydg)
+    n, m = _rebuild(s, unst, tree, row_counts, row_bounds, sc[THR], conv, True, w, ysite, ydg)
     ic[NUNST] = n
     if kind != FIXED_RATE:
         return
     k = n_target - n
     if k > 16:
         if k <= m < ysite.size:  # a full buffer may have left candidates out
-            _load_to_kth(unst, tree, rowc, sc, ic, ysite, ydg, m, k)
+            _load_to_kth(unst, tree, row_counts, sc, ic, ysite, ydg, m, k)
             if m > 16 * k:
                 win[0] *= 0.5
             return
         win[0] *= 4.0
-    _top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n_target)
+    _top_up(s, unst, tree, row_counts, row_bounds, G_doubled, sc, ic, n_target)
 
 
 @nb.njit(**_opts)
-def bare_loop(s, Gd, n0, n1, n2, sites, amp):
+def bare_loop(s, G_doubled, n0, n1, n2, sites, amp):
     """Yardstick for benchmarks: only add the shifted propagator (the engine's row walk), no dynamics or bookkeeping."""
     a = s.dtype.type(amp)
     for site in sites:
@@ -1077,4 +1079,4 @@ def bare_loop(s, Gd, n0, n1, n2, sites, amp):
                 g = _row_slice(_source_row(j0, j1, i0, i1, n0, n1), n2, i2)
                 o = (j0 * n1 + j1) * n2
                 for k in range(n2):
-                    s[_u(o + k)] += a * Gd[_u(g + k)]
+                    s[_unsigned(o + k)] += a * G_doubled[_unsigned(g + k)]

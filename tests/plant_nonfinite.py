@@ -8,25 +8,25 @@ import time
 
 import numpy as np
 
-from epm_mpi.engine import core
+from epm_mpi.engine import core, interface
 from epm_mpi.protocols import EngineError, Realisation
 from epm_mpi.scene import scene_from_dict
 
 
 def plant(r: Realisation, what: str) -> None:
     if what == "nan":  # one site
-        r.s[r.N // 2] = np.nan
+        r.state.stress[r.N // 2] = np.nan
     elif what == "inf":
-        r.s[r.N // 2] = np.inf
+        r.state.stress[r.N // 2] = np.inf
     elif what == "all_nan":  # what an overflowing projection of the conserved modes left
-        r.s[:] = np.nan
+        r.state.stress[:] = np.nan
     elif what == "threshold_nan":
-        r.sc[core.THR] = np.nan
+        r.state.scalars[core.THR] = np.nan
     elif what == "delta_zero":  # a finite, degenerate search width
-        r.sc[core.DELTA] = 0.0
+        r.state.scalars[core.DELTA] = 0.0
     else:
         raise SystemExit(f"unknown plant {what}")
-    r.ic[core.NUNST] = r._rebuild(r.sc[core.THR])
+    r.state.int_scalars[core.NUNST] = interface.rebuild_unstable(r.state, r.state.scalars[core.THR])
 
 
 def main(plants, *over):

@@ -39,11 +39,11 @@ def test_same_yields_as_numpy_reference(over):
     sc = scene(*over)
     K = 400
     r = Realisation(sc, 3, trace=K)
-    while r.ic[core.NTRACE] < K and not r.done:
+    while r.state.int_scalars[core.NTRACE] < K and not r.done:
         r.advance(max_events=K)
-    assert r.ic[core.NTRACE] >= K, "scene too short for the comparison"
+    assert r.state.int_scalars[core.NTRACE] >= K, "scene too short for the comparison"
     ref = reference_yields(sc, 3, K)
-    np.testing.assert_array_equal(r.trace, ref)
+    np.testing.assert_array_equal(r.buffers.trace, ref)
 
 
 def test_initial_field_has_no_conserved_mode_content():
@@ -80,7 +80,7 @@ def test_conserved_modes_unchanged_by_yields_and_kicks(over):
     S0 = r.mean_stress()
     while not r.done:
         r.advance()
-    assert r.ic[core.EVENTS] > 1000 and (r.ic[core.KICKS] > 0 or r.ic[core.LOADS] > 0)
+    assert r.state.int_scalars[core.EVENTS] > 1000 and (r.state.int_scalars[core.KICKS] > 0 or r.state.int_scalars[core.LOADS] > 0)
     a1, b1 = _line_sums(r)
     per_line = r.N / sc.lattice.L
     shift = (r.mean_stress() - S0) * per_line
@@ -93,9 +93,9 @@ def test_fixed_stress_conserves_sigma_over_1e5_events():
                "run.warmup_strain=0", "run.strain=1000")
     r = Realisation(sc, 0)
     S0 = r.mean_stress()
-    while r.ic[core.EVENTS] < 100_000:
+    while r.state.int_scalars[core.EVENTS] < 100_000:
         r.advance(max_events=20_000)
-    assert r.ic[core.EVENTS] >= 100_000
+    assert r.state.int_scalars[core.EVENTS] >= 100_000
     assert abs(r.mean_stress() - S0) / abs(S0) < 1e-12
     assert abs(r.sigma() - 0.55) < 1e-12
 
@@ -132,13 +132,13 @@ def test_restart_from_a_state_without_deferral_counts():
     a = Realisation(sc, 4)
     a.advance(max_events=3000)
     st = a.get_state()
-    assert st["rowc"].shape[0] == 3 and a.rowb.shape[0] > 3  # this lattice defers
+    assert st["rowc"].shape[0] == core.N_ROW_COUNTS and a.state.row_bounds.shape[0] > core.RB_DEFERRED  # this lattice defers
     old = dict(st, rowc=np.asarray(st["rowc"])[:2])
     b = Realisation.from_state(sc, 4, old)
     a.advance(max_events=3000)
     b.advance(max_events=3000)
-    np.testing.assert_array_equal(a.s, b.s)
-    assert a.ic[core.EVENTS] == b.ic[core.EVENTS]
+    np.testing.assert_array_equal(a.state.stress, b.state.stress)
+    assert a.state.int_scalars[core.EVENTS] == b.state.int_scalars[core.EVENTS]
 
 def _block_means(scene_over, n_real):
     vals = []
@@ -230,7 +230,7 @@ def test_fixed_rate_holds_the_unstable_fraction():
     seen = []
     while not r.done:
         r.advance(max_events=500)
-        seen.append(r.ic[core.NUNST])
+        seen.append(r.state.int_scalars[core.NUNST])
     assert min(seen) >= round(0.02 * 256)
     o = r.obs.to_dict()
     w = o["flow_windows"]
@@ -246,10 +246,10 @@ def test_fixed_rate_holds_the_unstable_fraction():
     r = Realisation(sc, 1)
     wn = []
     for _ in range(2000):
-        n, t, e = r.ic[core.NUNST], r.sc[core.TIME], r.ic[core.EVENTS]
+        n, t, e = r.state.int_scalars[core.NUNST], r.state.scalars[core.TIME], r.state.int_scalars[core.EVENTS]
         r.advance(max_events=1)
-        if r.ic[core.EVENTS] == e + 1 and n > 0:
-            wn.append((r.sc[core.TIME] - t) * n)
+        if r.state.int_scalars[core.EVENTS] == e + 1 and n > 0:
+            wn.append((r.state.scalars[core.TIME] - t) * n)
     assert len(wn) > 1500 and abs(np.mean(wn) - 1) < 4 / math.sqrt(len(wn))
 
 
@@ -266,8 +266,8 @@ def test_float32_engine_follows_the_float64_trajectory():
     a = Realisation(scene(*base), 0, trace=K)
     b = Realisation(scene(*base, "engine.precision=float32", "engine.resync_events=3000"), 0, trace=K)
     sa, sb = (signal_stats(r.run().to_dict()["signal_blocks"]) for r in (a, b))
-    assert b.ic[core.EVENTS] > 3 * 3000
-    np.testing.assert_array_equal(a.trace, b.trace)
+    assert b.state.int_scalars[core.EVENTS] > 3 * 3000
+    np.testing.assert_array_equal(a.buffers.trace, b.buffers.trace)
     assert abs(sa["sigma_mean"] - sb["sigma_mean"]) < 1e-5 and abs(sa["sigma_std"] - sb["sigma_std"]) < 1e-5
     assert abs(b.sigma() - b.mean_stress()) < 1e-5
 
@@ -290,20 +290,20 @@ def test_kick_limit_is_reported():
     ("lattice.L=16", "model.kernel=meanfield"),
 ])
 def test_row_bounds_hold_and_skipping_rows_changes_nothing(over):
-    """Rows skipped by their bound (rowb) give bitwise the run that reads every row, and the bounds hold."""
+    """Rows skipped by their bound (row_bounds) give bitwise the run that reads every row, and the bounds hold."""
     sc = scene(*over, "run.warmup_strain=0", "run.strain=1e9", "observables.record=S")
     fast, full = Realisation(sc, 3), Realisation(sc, 3)
-    full.rowb[1:] = np.inf  # every bound is infinite after one update: every row is read every time
+    full.state.row_bounds[core.RB_G_MAX:] = np.inf  # every bound is infinite after one update: every row is read every time
     L = sc.lattice.L
     for _ in range(6):
         fast.advance(max_events=2000)
         full.advance(max_events=2000)
-        rows = fast.s.reshape(-1, L).astype(np.float64)
-        assert np.all(fast.rowb[0] >= rows.max(axis=1))
-        np.testing.assert_array_equal(fast.unst, (fast.s >= fast.s.dtype.type(fast.sc[core.THR])).astype(np.uint8))
-    np.testing.assert_array_equal(fast.s, full.s)
-    np.testing.assert_array_equal(fast.gpl, full.gpl)
-    assert fast.ic[core.EVENTS] == full.ic[core.EVENTS] >= 6000
+        rows = fast.state.stress.reshape(-1, L).astype(np.float64)
+        assert np.all(fast.state.row_bounds[core.RB_BOUND] >= rows.max(axis=1))
+        np.testing.assert_array_equal(fast.state.unstable, (fast.state.stress >= fast.state.stress.dtype.type(fast.state.scalars[core.THR])).astype(np.uint8))
+    np.testing.assert_array_equal(fast.state.stress, full.state.stress)
+    np.testing.assert_array_equal(fast.state.plastic_strain, full.state.plastic_strain)
+    assert fast.state.int_scalars[core.EVENTS] == full.state.int_scalars[core.EVENTS] >= 6000
 
 
 DEFERRAL_CASES = [
@@ -323,9 +323,10 @@ DEFERRAL_CASES = [
 
 def _with_room(r, P):
     """r with row arrays holding P deferred updates, its per-row counts and bounds kept."""
-    rowc, rowb = core.row_arrays(r.Gd, r.N, r.shape3[2], P)
-    rowc[:2], rowb[0] = r.rowc[:2], r.rowb[0]
-    r.rowc, r.rowb = rowc, rowb
+    row_counts, row_bounds = core.row_arrays(r.params.propagator, r.N, r.params.shape[2], P)
+    row_counts[:core.RC_DEFERRED] = r.state.row_counts[:core.RC_DEFERRED]
+    row_bounds[core.RB_BOUND] = r.state.row_bounds[core.RB_BOUND]
+    r.state.row_counts, r.state.row_bounds = row_counts, row_bounds
     return r
 
 
@@ -339,14 +340,14 @@ def test_deferred_updates_change_nothing(over, P):
     for k in range(6):
         ref.advance(max_events=1500)
         fast.advance(max_events=1500)
-        deferred += int(fast.rowb[4].any())  # amplitudes of applied deferred updates stay behind
-        assert not fast.rowc[2].any()  # nothing is left pending outside the engine
+        deferred += int(fast.state.row_bounds[core.RB_DEFERRED + 1].any())  # amplitudes of applied deferred updates stay behind
+        assert not fast.state.row_counts[core.RC_DEFERRED].any()  # nothing is left pending outside the engine
         if k == 2:
             fast = _with_room(Realisation.from_state(sc, 5, fast.get_state()), P)
-        np.testing.assert_array_equal(fast.s, ref.s)
-    np.testing.assert_array_equal(fast.gpl, ref.gpl)
-    np.testing.assert_array_equal(fast.unst, ref.unst)
-    assert fast.ic[core.EVENTS] == ref.ic[core.EVENTS] >= 3000
+        np.testing.assert_array_equal(fast.state.stress, ref.state.stress)
+    np.testing.assert_array_equal(fast.state.plastic_strain, ref.state.plastic_strain)
+    np.testing.assert_array_equal(fast.state.unstable, ref.state.unstable)
+    assert fast.state.int_scalars[core.EVENTS] == ref.state.int_scalars[core.EVENTS] >= 3000
     assert deferred > 0
 
 
@@ -359,8 +360,8 @@ def test_rebuild_gives_the_fenwick_tree_and_site_order_of_single_adds(L, fractio
     s = rng.random(N)
     thr = float(np.quantile(s, 1 - fraction))
     unst, tree = np.zeros(N, np.uint8), np.zeros(N + 1, np.int32)
-    rowc, rowb = core.row_arrays(np.zeros(2 * N), N, L)
-    n = core.rebuild_unstable(s, unst, tree, rowc, rowb, thr, s, False)
+    row_counts, row_bounds = core.row_arrays(np.zeros(2 * N), N, L)
+    n = core.rebuild_unstable(s, unst, tree, row_counts, row_bounds, thr, s, False)
     sites = np.flatnonzero(s >= thr)
     assert n == sites.size > 0 and np.array_equal(np.flatnonzero(unst), sites)
     ref = np.zeros(N + 1, np.int32)
@@ -368,6 +369,6 @@ def test_rebuild_gives_the_fenwick_tree_and_site_order_of_single_adds(L, fractio
         core.fenwick_add(ref, j, 1)
     np.testing.assert_array_equal(tree, ref)
     out = np.zeros(N, np.int64)
-    assert core.unstable_sites(unst, rowc, out) == n
+    assert core.unstable_sites(unst, row_counts, out) == n
     np.testing.assert_array_equal(out[:n], sites)
     np.testing.assert_array_equal(out[:n], [core.fenwick_select(tree, k) for k in range(n)])

@@ -25,7 +25,7 @@ def test_smallest_lattices_conserve_stress(d, L):
     r = Realisation(sc, 0)
     S0 = r.mean_stress()
     r.run()
-    assert r.ic[core.EVENTS] > 100
+    assert r.state.int_scalars[core.EVENTS] > 100
     assert abs(r.mean_stress() - S0) < 1e-12 * max(1.0, abs(S0))
     # extremal on the same lattice: every load increment and every avalanche drop is accounted for,
     # sum(increments) - sum(drops) = Sigma(end) - Sigma(start) exactly
@@ -85,7 +85,7 @@ def test_stress_far_above_threshold_flows_bounded():
     sc = scene("lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=5", "run.warmup_strain=1",
                "run.strain=5", "observables.record=S,flow")
     r = Realisation(sc, 0)
-    assert r.ic[core.NUNST] == sc.N  # every site starts unstable
+    assert r.state.int_scalars[core.NUNST] == sc.N  # every site starts unstable
     o = r.run().to_dict()
     assert o["flowing"][0] == 1
     assert o["counts"][1] == 0  # no avalanche ever ended
@@ -116,7 +116,7 @@ def test_mean_stress_drift_after_1e7_events_float64():
                "run.strain=1e9", "observables.record=S")
     r = Realisation(sc, 0)
     S0 = r.mean_stress()
-    while r.ic[core.EVENTS] < 10_000_000:
+    while r.state.int_scalars[core.EVENTS] < 10_000_000:
         r.advance(max_events=1_000_000)
     assert abs(r.mean_stress() - S0) / S0 < 1e-9
 
@@ -213,4 +213,4 @@ def test_stress_scales_beyond_the_float_range_are_refused(precision):
         assert ei.value.field == field and "overflow" in str(ei.value)
     # a width just below the bound gives a finite field
     r = Realisation(scene(*base, f"model.init_width={lim * 0.99!r}"), 0)
-    assert np.all(np.isfinite(r.s))
+    assert np.all(np.isfinite(r.state.stress))

@@ -29,11 +29,12 @@ def at_rest(sc, index=1, room=None):
     r = Realisation(sc, index)
     while r.stage == "warmup":
         r.advance()
-    assert r.ic[core.NUNST] == 0 and r.sc[core.THR] == 1.0  # stored stress = sigma at fixed stress
+    assert r.state.int_scalars[core.NUNST] == 0 and r.state.scalars[core.THR] == 1.0  # stored stress = sigma at fixed stress
     if room is not None:
-        rowc, rowb = core.row_arrays(r.Gd, r.N, r.shape3[2], room)
-        rowc[:2], rowb[0] = r.rowc[:2], r.rowb[0]
-        r.rowc, r.rowb = rowc, rowb
+        row_counts, row_bounds = core.row_arrays(r.params.propagator, r.N, r.params.shape[2], room)
+        row_counts[:core.RC_DEFERRED] = r.state.row_counts[:core.RC_DEFERRED]
+        row_bounds[core.RB_BOUND] = r.state.row_bounds[core.RB_BOUND]
+        r.state.row_counts, r.state.row_bounds = row_counts, row_bounds
     return r
 
 
@@ -45,9 +46,9 @@ def copy_rng(rng):
 
 def numpy_kicks(r, A, rng, same_centre=False):
     """Kicks of plain numpy on a copy of r's field: (number of kicks, field, centres)."""
-    n0, n1, n2 = r.shape3
-    G = r.Gd.reshape(n0, n1, 2 * n2)[:, :, :n2]  # the engine's own propagator values, in its precision
-    sigma = r.s.reshape(n0, n1, n2).copy()
+    n0, n1, n2 = r.params.shape
+    G = r.params.propagator.reshape(n0, n1, 2 * n2)[:, :, :n2]  # the engine's own propagator values, in its precision
+    sigma = r.state.stress.reshape(n0, n1, n2).copy()
     a = sigma.dtype.type(A)
     centres = []
     if same_centre:  # the variant: one centre, n repeats applied as one kick of n A
@@ -66,13 +67,15 @@ def numpy_kicks(r, A, rng, same_centre=False):
 
 def relax(r):
     """Run the avalanche the kicks started, up to the next rest (the engine stops there: rest target reached)."""
-    assert r._chunk(float(r.sc[core.GAMMA]), np.inf, 10 ** 6) == core.REST and r.ic[core.NUNST] == 0
+    assert r._chunk(float(r.state.scalars[core.GAMMA]), np.inf, 10 ** 6) == core.REST and r.state.int_scalars[core.NUNST] == 0
 
 
 def engine_kicks(r, A, same_centre=False):
-    args = (r.s, r.unst, r.tree, r.rowc, r.rowb, r.Gd, *r.shape3, r.sc, r.ic, r.rng, A)
+    e = r.state
+    args = (e.stress, e.unstable, e.fenwick, e.row_counts, e.row_bounds, r.params.propagator, *r.params.shape,
+            e.scalars, e.int_scalars, e.rng, A)
     nk = core.same_centre_kicks(*args, 10 ** 6) if same_centre else core.random_kicks(*args, False, 10 ** 6)
-    core.flush_rows(r.s, r.Gd, r.rowb, r.rowc, r.sc[core.THR], -np.inf)
+    core.flush_rows(e.stress, r.params.propagator, e.row_bounds, e.row_counts, e.scalars[core.THR], -np.inf)
     return nk
 
 
@@ -95,14 +98,14 @@ def test_kicks_are_the_fields_of_single_kicks_at_new_centres(over, room):
     r = at_rest(sc, room=room)
     several = 0
     for restart_no in range(6):
-        rng = copy_rng(r.rng)
+        rng = copy_rng(r.state.rng)
         n_ref, s_ref, centres = numpy_kicks(r, A, rng)
         nk = engine_kicks(r, A)
         assert nk == n_ref
-        np.testing.assert_array_equal(r.s, s_ref)
-        np.testing.assert_array_equal(np.flatnonzero(r.unst), np.flatnonzero(s_ref >= 1.0))
-        assert r.ic[core.NUNST] == np.count_nonzero(s_ref >= 1.0) > 0
-        assert r.rng.bit_generator.state == rng.bit_generator.state  # one draw per kick, no more
+        np.testing.assert_array_equal(r.state.stress, s_ref)
+        np.testing.assert_array_equal(np.flatnonzero(r.state.unstable), np.flatnonzero(s_ref >= 1.0))
+        assert r.state.int_scalars[core.NUNST] == np.count_nonzero(s_ref >= 1.0) > 0
+        assert r.state.rng.bit_generator.state == rng.bit_generator.state  # one draw per kick, no more
         several += len(set(centres)) >= 3
         relax(r)
     if A < 1:
@@ -114,17 +117,17 @@ def test_same_centre_reuse_is_caught():
     sc = scene("lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=0.45", "protocol.A=0.1",
                "run.warmup_strain=0.5", "run.strain=1e9", "observables.record=S")
     r = at_rest(sc)
-    rng_new, rng_same = copy_rng(r.rng), copy_rng(r.rng)
+    rng_new, rng_same = copy_rng(r.state.rng), copy_rng(r.state.rng)
     n_new, s_new, centres = numpy_kicks(r, 0.1, rng_new)
     while n_new < 3:  # find a restart that needs several kicks
         engine_kicks(r, 0.1)
         relax(r)
-        rng_new, rng_same = copy_rng(r.rng), copy_rng(r.rng)
+        rng_new, rng_same = copy_rng(r.state.rng), copy_rng(r.state.rng)
         n_new, s_new, centres = numpy_kicks(r, 0.1, rng_new)
     _, s_same, _ = numpy_kicks(r, 0.1, rng_same, same_centre=True)
     assert not np.array_equal(s_new, s_same)
     assert engine_kicks(r, 0.1) == n_new
-    np.testing.assert_array_equal(r.s, s_new)
+    np.testing.assert_array_equal(r.state.stress, s_new)
 
 
 @pytest.mark.parametrize("A", [1.0, 0.1])
@@ -134,9 +137,9 @@ def test_same_centre_variant_matches_its_numpy_rule(A):
                "observables.record=S")
     r = at_rest(sc)
     for _ in range(4):
-        n_ref, s_ref, _ = numpy_kicks(r, A, copy_rng(r.rng), same_centre=True)
+        n_ref, s_ref, _ = numpy_kicks(r, A, copy_rng(r.state.rng), same_centre=True)
         assert engine_kicks(r, A, same_centre=True) == n_ref
-        np.testing.assert_array_equal(r.s, s_ref)
+        np.testing.assert_array_equal(r.state.stress, s_ref)
         relax(r)
 
 
@@ -155,18 +158,18 @@ def test_kicked_dynamics_event_by_event_as_the_numpy_reference(over):
     sc = scene(*over, "protocol.kind=fixed_stress", "run.warmup_strain=0", "run.strain=30")
     K = 400
     r = Realisation(sc, 3, trace=K)
-    while r.ic[core.NTRACE] < K and not r.done:
+    while r.state.int_scalars[core.NTRACE] < K and not r.done:
         r.advance(max_events=K)
-    assert r.ic[core.NTRACE] >= K
-    np.testing.assert_array_equal(r.trace, reference_yields(sc, 3, K))
+    assert r.state.int_scalars[core.NTRACE] >= K
+    np.testing.assert_array_equal(r.buffers.trace, reference_yields(sc, 3, K))
     if sc.protocol.kick == "propagator":
-        assert r.ic[core.KICKS] >= 2 * r.ic[core.AVALANCHES]  # restarts of several kicks are compared too
+        assert r.state.int_scalars[core.KICKS] >= 2 * r.state.int_scalars[core.AVALANCHES]  # restarts of several kicks are compared too
 
 
 def _digest(r):
     import hashlib
     h = hashlib.sha1()
-    for a in (r.s, r.gpl, r.sc, r.ic):
+    for a in (r.state.stress, r.state.plastic_strain, r.state.scalars, r.state.int_scalars):
         h.update(np.ascontiguousarray(a).tobytes())
     for k, v in sorted(r.obs.to_dict().items()):
         if k not in ("totals", "T_onset_counts", "aval_T_onset"):  # the wall time; observables added since the pin

@@ -174,9 +174,9 @@ def test_one_time_step_equals_a_numpy_step(over):
     r = Realisation(sc, 0)
     L, d, N = sc.lattice.L, sc.lattice.d, sc.N
     sigma = r.stress().copy()
-    gpl = r.gpl.copy()
+    gpl = r.state.plastic_strain.copy()
     rng = np.random.Generator(np.random.PCG64())
-    rng.bit_generator.state = r.rng.bit_generator.state
+    rng.bit_generator.state = r.state.rng.bit_generator.state
     unstable = np.flatnonzero(sigma.ravel() >= 1.0)
     assert unstable.size > 10
     G = propagator(d, L, sc.model.kernel, sc.model.discretisation)
@@ -187,10 +187,10 @@ def test_one_time_step_equals_a_numpy_step(over):
             gpl[j] += dg
             new += dg * np.roll(G, np.unravel_index(j, sigma.shape), axis=tuple(range(d)))
     r._chunk(math.inf, math.inf, 1)
-    assert r.sc[core.TIME] == sc.engine.dt  # exactly one step
+    assert r.state.scalars[core.TIME] == sc.engine.dt  # exactly one step
     np.testing.assert_allclose(r.stress(), new, atol=1e-12)
-    np.testing.assert_allclose(r.gpl, gpl, atol=1e-15)
-    assert r.rng.bit_generator.state == rng.bit_generator.state  # the same number of draws
+    np.testing.assert_allclose(r.state.plastic_strain, gpl, atol=1e-15)
+    assert r.state.rng.bit_generator.state == rng.bit_generator.state  # the same number of draws
 
 
 @pytest.mark.slow
@@ -199,9 +199,9 @@ def test_bookkept_sigma_is_the_mean_of_the_field_after_1e5_events(over):
     """Sigma = SBASE + 1 - thr (book-kept, moved by loads and the 1/N terms) against the field's own mean."""
     sc = scene(*over, "run.warmup_strain=0", "run.strain=1e9", "observables.record=S")
     r = Realisation(sc, 0)
-    while r.ic[core.EVENTS] < 100_000:
+    while r.state.int_scalars[core.EVENTS] < 100_000:
         r.advance(max_events=20_000)
-    assert r.ic[core.EVENTS] >= 100_000 and r.ic[core.LOADS] > 1000
+    assert r.state.int_scalars[core.EVENTS] >= 100_000 and r.state.int_scalars[core.LOADS] > 1000
     # rounding: ~1e-16 per event, as a random walk over 1e5 events ~ 3e-14; the field is O(1)
     assert abs(r.sigma() - r.mean_stress()) < 1e-11
     assert abs(r.sigma() - float(np.mean(r.stress()))) < 1e-11

@@ -27,30 +27,30 @@ def test_fft_batch_equals_sum_of_direct_updates(over):
     N = sc.N
     rng = np.random.default_rng(5)
     ny = 40
-    r.ysite[:ny] = rng.choice(N, ny, replace=False)
-    r.ydg[:ny] = rng.uniform(0.9, 1.1, ny)
-    r.ycentre[:ny] = rng.integers(0, N, ny) if sc.model.kernel == "meanfield" else r.ysite[:ny]
+    r.buffers.yield_site[:ny] = rng.choice(N, ny, replace=False)
+    r.buffers.yield_dgamma[:ny] = rng.uniform(0.9, 1.1, ny)
+    r.buffers.yield_centre[:ny] = rng.integers(0, N, ny) if sc.model.kernel == "meanfield" else r.buffers.yield_site[:ny]
     a = Realisation(sc, 0)
     b = Realisation(sc, 0)
     # direct: one shifted propagator per yield
     for k in range(ny):
-        if a.annealed:
-            core._annealed_self(a.s, a.sc, r.ysite[k], r.ydg[k])
-        if a.fixed_strain:
-            a.sc[core.THR] += r.ydg[k] / N
-        a.ic[core.NUNST] = core.apply_kernel(a.s, a.unst, a.tree, a.rowc, a.rowb, a.Gd, *a.shape3, r.ycentre[k],
-                                             r.ydg[k], a.sc[core.THR], a.ic[core.NUNST])
-    core.flush_rows(a.s, a.Gd, a.rowb, a.rowc, a.sc[core.THR], -np.inf)  # updates the engine deferred
+        if a.params.annealed:
+            core._annealed_self(a.state.stress, a.state.scalars, r.buffers.yield_site[k], r.buffers.yield_dgamma[k])
+        if a.params.fixed_strain:
+            a.state.scalars[core.THR] += r.buffers.yield_dgamma[k] / N
+        a.state.int_scalars[core.NUNST] = core.apply_kernel(a.state.stress, a.state.unstable, a.state.fenwick, a.state.row_counts, a.state.row_bounds, a.params.propagator, *a.params.shape, r.buffers.yield_centre[k],
+                                             r.buffers.yield_dgamma[k], a.state.scalars[core.THR], a.state.int_scalars[core.NUNST])
+    core.flush_rows(a.state.stress, a.params.propagator, a.state.row_bounds, a.state.row_counts, a.state.scalars[core.THR], -np.inf)  # updates the engine deferred
     # batch: one convolution
-    b.ysite[:], b.ydg[:], b.ycentre[:] = r.ysite, r.ydg, r.ycentre
-    b.ic[core.NY] = ny
-    b._fft_step(0.1)
+    b.buffers.yield_site[:], b.buffers.yield_dgamma[:], b.buffers.yield_centre[:] = r.buffers.yield_site, r.buffers.yield_dgamma, r.buffers.yield_centre
+    b.state.int_scalars[core.NY] = ny
+    b._fft_step()
     # float32 (single-precision transforms): 40 direct updates round 40 times at 6e-8 of |s| <~ 1
-    np.testing.assert_allclose(b.s, a.s, rtol=0, atol=1e-5 if f32 else 1e-12)
+    np.testing.assert_allclose(b.state.stress, a.state.stress, rtol=0, atol=1e-5 if f32 else 1e-12)
     assert b.conv.p.real.dtype == (np.float32 if f32 else np.float64)  # single-precision transforms for float32
-    np.testing.assert_array_equal(b.unst, a.unst)
-    np.testing.assert_array_equal(b.rowc[0], a.rowc[0])
-    assert b.ic[core.NUNST] == a.ic[core.NUNST] == a.unst.sum()
+    np.testing.assert_array_equal(b.state.unstable, a.state.unstable)
+    np.testing.assert_array_equal(b.state.row_counts[core.RC_UNSTABLE], a.state.row_counts[core.RC_UNSTABLE])
+    assert b.state.int_scalars[core.NUNST] == a.state.int_scalars[core.NUNST] == a.state.unstable.sum()
     assert abs(b.sigma() - a.sigma()) < 1e-14
 
 
@@ -93,7 +93,7 @@ def test_float32_resync_bounds_mean_stress_drift():
         r = Realisation(scene(*over, f"engine.resync_events={resync}"), 0)
         S0 = r.mean_stress()
         worst = 0.0
-        while r.ic[core.EVENTS] < 1_000_000:
+        while r.state.int_scalars[core.EVENTS] < 1_000_000:
             r.advance(max_events=50_000)
             worst = max(worst, abs(r.mean_stress() - S0) / S0)
         drift[resync] = worst
@@ -130,9 +130,9 @@ def test_fft_steps_respect_the_event_budget_of_a_chunk():
         while r.stage == "warmup":
             r.advance()
         for _ in range(5):
-            e0 = r.ic[core.EVENTS]
+            e0 = r.state.int_scalars[core.EVENTS]
             r.advance(max_events=300)
-            assert 300 <= r.ic[core.EVENTS] - e0 < 300 + 10 * per_step
+            assert 300 <= r.state.int_scalars[core.EVENTS] - e0 < 300 + 10 * per_step
     finally:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, previous)
@@ -149,9 +149,9 @@ def test_top_up_gathered_by_the_fft_pass_equals_its_own_search(precision):
     for _ in range(4):
         fast.advance(max_events=3000)
         slow.advance(max_events=3000)
-    np.testing.assert_array_equal(fast.s, slow.s)
-    np.testing.assert_array_equal(fast.unst, slow.unst)
-    assert fast.sc[core.THR] == slow.sc[core.THR]
+    np.testing.assert_array_equal(fast.state.stress, slow.state.stress)
+    np.testing.assert_array_equal(fast.state.unstable, slow.state.unstable)
+    assert fast.state.scalars[core.THR] == slow.state.scalars[core.THR]
     assert fast.top_window[0] < 1.0 and slow.top_window[0] == 0.0  # the gathered path was taken
 
 
@@ -172,16 +172,16 @@ def test_fixed_rate_top_up_loads_exactly_the_k_weakest(k):
     s = rng.uniform(-1, 1, N)
     unst = np.zeros(N, np.uint8)
     tree = np.zeros(N + 1, np.int32)
-    Gd = np.zeros(2 * N)  # unused: nothing is deferred here
-    rowc, rowb = core.row_arrays(Gd, N, L)
+    G_doubled = np.zeros(2 * N)  # unused: nothing is deferred here
+    row_counts, row_bounds = core.row_arrays(G_doubled, N, L)
     sc = np.zeros(core.N_SC)
     ic = np.zeros(core.N_IC, np.int64)
     sc[core.THR] = 0.95
     sc[core.DELTA] = 1e-3
-    ic[core.NUNST] = core.rebuild_unstable(s, unst, tree, rowc, rowb, 0.95, s, False)
+    ic[core.NUNST] = core.rebuild_unstable(s, unst, tree, row_counts, row_bounds, 0.95, s, False)
     n0 = ic[core.NUNST]
     stable = np.sort(s[s < 0.95])
-    core._top_up(s, unst, tree, rowc, rowb, Gd, sc, ic, n0 + k)
+    core._top_up(s, unst, tree, row_counts, row_bounds, G_doubled, sc, ic, n0 + k)
     assert ic[core.NUNST] == n0 + k == unst.sum() == tree_total(tree)
     assert sc[core.THR] == stable[-k]  # every stress rose until the k-th weakest stable site reached threshold
     np.testing.assert_array_equal(unst.astype(bool), s >= stable[-k])

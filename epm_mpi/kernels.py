@@ -147,20 +147,20 @@ def scene_propagator(scene: Scene, fixed_strain: bool = False) -> np.ndarray:
 
 @functools.lru_cache(maxsize=16)
 def _doubled(d, L, kernel, discretisation, meanfield_std, seed, dtype) -> np.ndarray:
-    """The engine's layout: shape (n0, n1, 2*n2) with Gd[a, b, c] = G[a, b, c mod n2].
+    """The engine's layout: shape (n0, n1, 2*n2) with G_doubled[a, b, c] = G[a, b, c mod n2].
 
     For ``meanfield`` the engine applies the noise field eta this way and the
     deterministic part as a threshold shift (see engine/core.py).
 
     A yield at column i2 then updates each target row with the contiguous slice
-    Gd[a, b, n2 - i2 : 2*n2 - i2], one vectorisable run per row. In 2D the array
+    G_doubled[a, b, n2 - i2 : 2*n2 - i2], one vectorisable run per row. In 2D the array
     is given a leading axis of length 1 so 2D and 3D share one code path.
     """
     G = _build(d, L, "meanfield_noise" if kernel == "meanfield" else kernel, discretisation, meanfield_std, seed)
     G3 = G.reshape((1,) * (3 - d) + G.shape)
-    Gd = np.ascontiguousarray(np.concatenate([G3, G3], axis=2), dtype=dtype)
-    Gd.setflags(write=False)
-    return Gd
+    G_doubled = np.ascontiguousarray(np.concatenate([G3, G3], axis=2), dtype=dtype)
+    G_doubled.setflags(write=False)
+    return G_doubled
 
 
 def engine_propagator(scene: Scene) -> np.ndarray:

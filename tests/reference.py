@@ -209,8 +209,8 @@ class Automaton:
         while self.unstable().size < self.target:
             self.load_weakest(stable_only=True)
 
-    def run_until(self, rest_target, hard_target, max_events=None):
-        """Advance as the engine's run_chunk does; return 'rest', 'hard' or 'events'."""
+    def run_until(self, rest_target, limit_target, max_events=None):
+        """Advance as the engine's run_chunk does; return 'rest', 'limit' or 'events'."""
         ev0 = self.counts["events"]
         while True:
             if max_events is not None and self.counts["events"] - ev0 >= max_events:
@@ -225,12 +225,12 @@ class Automaton:
                     self.close()
                 if self.gamma >= rest_target:
                     return "rest"
-                if self.gamma >= hard_target:
-                    return "hard"
+                if self.gamma >= limit_target:
+                    return "limit"
                 self.restart()
                 continue
-            if self.gamma >= hard_target:
-                return "hard"
+            if self.gamma >= limit_target:
+                return "limit"
             self.event()
             if self.kind == "fixed_rate":
                 self.top_up()
@@ -272,17 +272,17 @@ def reference_run(scene, index):
     window, windows = 0, []
     mark = (a.time, a.gamma, a.int_sigma_dt, a.counts["events"])
     while True:
-        hard = end + slack(r.strain)
+        limit = end + slack(r.strain)
         if flow:
-            hard = min(hard, g0 + (window + 1) * wsize)
-        why = a.run_until(end, hard)
+            limit = min(hard, g0 + (window + 1) * wsize)
+        why = a.run_until(end, limit)
         if flow and (a.gamma >= g0 + (window + 1) * wsize or a.gamma >= end):
             now = (a.time, a.gamma, a.int_sigma_dt, a.counts["events"])
             if window < sc.observables.flow_windows:
                 windows.append((now[0] - mark[0], (now[1] - mark[1]) / N, now[2] - mark[2], now[3] - mark[3]))
             window += 1
             mark = now
-        if a.gamma >= end and (why == "rest" or (why == "hard" and (flow or a.kind == "fixed_rate"))
+        if a.gamma >= end and (why == "rest" or (why == "limit" and (flow or a.kind == "fixed_rate"))
                                or a.gamma >= hard):
             break
     rows = [row for row in a.rows[rows0:] if row["gamma0"] >= g0]

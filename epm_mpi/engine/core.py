@@ -253,7 +253,8 @@ _bits_top = _per_dtype(np.int32(0x7FFFFFFF), np.int64(0x7FFFFFFFFFFFFFFF))
 
 @nb.njit(inline="always")
 def _row_bound(zmin, tn, u2):
-    """row_bounds[RB_BOUND] from a row's min of bits(tn - s): an upper bound on its largest stress, inf if one is unstable."""
+    """row_bounds[RB_BOUND] from a row's min of bits(tn - s): an upper bound on its largest stress, inf if one
+    is unstable."""
     if zmin <= 0:
         return np.inf
     z = np.float64(_from_bits(zmin))
@@ -307,7 +308,8 @@ def _update(row_bounds, row, i, c, g, amp):
 
 @nb.njit(**_no_refcount)
 def _apply_row(s, G_doubled, row_bounds, row_counts, row, n2, g, amp, tn):
-    """Apply the row's deferred updates and then (g, amp) (none if g < 0); returns the min of bits(tn - s) of the row."""
+    """Apply the row's deferred updates and then (g, amp) (none if g < 0); returns the min of bits(tn - s) of the
+    row."""
     c = row_counts[RC_DEFERRED, row]
     n = c + (1 if g >= 0 else 0)
     o = row * n2
@@ -335,7 +337,8 @@ def _flush_row(s, G_doubled, row_bounds, row_counts, row, n2, thr):
     """Apply the row's deferred updates, if any, before it is read; the pass re-tightens its bound."""
     if row_counts[RC_DEFERRED, row] > 0:
         tn = s.dtype.type(thr)
-        row_bounds[RB_BOUND, row] = _row_bound(_apply_row(s, G_doubled, row_bounds, row_counts, row, n2, -1, 0.0, tn), tn, 2.0 * _unit_roundoff(s))
+        row_bounds[RB_BOUND, row] = _row_bound(_apply_row(s, G_doubled, row_bounds, row_counts, row, n2, -1, 0.0, tn),
+                                               tn, 2.0 * _unit_roundoff(s))
 
 
 @nb.njit(**_no_refcount)
@@ -377,7 +380,8 @@ def without_deferral(row_bounds):
 
 @nb.njit(**_opts)
 def propagator_bounds(G_doubled, n2, row_bounds):
-    """row_bounds[RB_G_MAX], row_bounds[RB_G_ABSMAX]: the largest value and the largest magnitude of each propagator row."""
+    """row_bounds[RB_G_MAX], row_bounds[RB_G_ABSMAX]: the largest value and the largest magnitude of each
+    propagator row."""
     for d in range(row_bounds.shape[1]):
         o = d * 2 * n2
         hi = -np.inf
@@ -520,7 +524,8 @@ def apply_kernel(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, s
                         s[_unsigned(o + k)] += a * G_doubled[_unsigned(g + k)]
                     row_bounds[RB_BOUND, row] = b
                 else:
-                    row_bounds[RB_BOUND, row] = _row_bound(_apply_row(s, G_doubled, row_bounds, row_counts, row, n2, g, amp, tn), tn, u2)
+                    row_bounds[RB_BOUND, row] = _row_bound(
+                        _apply_row(s, G_doubled, row_bounds, row_counts, row, n2, g, amp, tn), tn, u2)
                 continue
             if c == 0:
                 zmin = _bits_top(s)
@@ -642,7 +647,8 @@ def _annealed_self(s, sc, site, amp):
 
 
 @nb.njit(**_no_refcount)
-def _apply_event(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, site, amp, fixed_strain, annealed):
+def _apply_event(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, site, amp, fixed_strain,
+                 annealed):
     """Apply the propagator of an event of amplitude ``amp`` at ``site`` (a yield or a kick).
 
     ``annealed`` (meanfield kernel): G_doubled holds a zero-sum random field eta; the
@@ -657,13 +663,16 @@ def _apply_event(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, s
         site = R
     if fixed_strain:
         sc[THR] += amp / s.size
-    ic[NUNST] = apply_kernel(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, site, amp, sc[THR], ic[NUNST])
+    ic[NUNST] = apply_kernel(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, site, amp, sc[THR],
+                             ic[NUNST])
 
 
 @nb.njit(**_no_refcount)
-def _plastic_event(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed, trace):
+def _plastic_event(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, site, dg,
+                   fixed_strain, annealed, trace):
     gpl[site] += dg
-    _apply_event(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed)
+    _apply_event(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain,
+                 annealed)
     sc[GAMMA] += dg
     ic[EVENTS] += 1
     if ic[NTRACE] < trace.size:
@@ -767,8 +776,8 @@ def _load_to_kth(unst, tree, row_counts, sc, ic, cidx, cval, m, k):
 
 
 @nb.njit(**_opts)
-def _at_rest(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain, annealed,
-             n_target, max_kicks, buf, rest_target, limit_target, trace):
+def _at_rest(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, kind, kick, A, eps,
+             fixed_strain, annealed, n_target, max_kicks, buf, rest_target, limit_target, trace):
     """Nothing is unstable: close the avalanche, check the stop conditions, restart the dynamics.
 
     Returns 0 when the dynamics goes on, else the stop code.
@@ -823,13 +832,16 @@ def _at_rest(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, 
         _start_avalanche(sc, ic, sc[THR] - s[j])
         e = eps * (2.0 * rng.random() - 1.0)
         dg = (s[j] + 1.0 - sc[THR]) + e
-        _plastic_event(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, j, dg, fixed_strain, annealed, trace)
+        _plastic_event(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, j, dg,
+                       fixed_strain, annealed, trace)
         ic[KICKS] += 1
     else:
         if kick == KICK_SAME_CENTRE and not annealed:
-            nk = same_centre_kicks(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, A, max_kicks)
+            nk = same_centre_kicks(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, A,
+                                   max_kicks)
         else:
-            nk = random_kicks(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, A, annealed, max_kicks)
+            nk = random_kicks(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, A, annealed,
+                              max_kicks)
         if nk < 0:
             ic[REASON] = KICK_LIMIT
             return KICK_LIMIT
@@ -957,8 +969,8 @@ def _account_yields(s, gpl, sc, ysite, ydg, ny, annealed):
 
 
 @nb.njit(**_no_refcount)
-def _time_step(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
-               dt, fft_threshold, ysite, ydg, ycentre):
+def _time_step(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, eps, fixed_strain,
+               annealed, dt, fft_threshold, ysite, ydg, ycentre):
     """One time step; returns True (nothing applied yet) when it is left to the FFT batch."""
     ny = _select_yields(s, unst, tree, row_counts, sc, ic, rng, dt, eps, annealed, ysite, ydg, ycentre)
     sc[INT_SIGMA_DT] += _sigma(sc) * dt
@@ -969,7 +981,8 @@ def _time_step(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2
     for k in range(ny):
         if fixed_strain:
             sc[THR] += ydg[k] / s.size
-        ic[NUNST] = apply_kernel(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, ycentre[k], ydg[k], sc[THR], ic[NUNST])
+        ic[NUNST] = apply_kernel(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, ycentre[k], ydg[k],
+                                 sc[THR], ic[NUNST])
     _step_bookkeeping(sc, ic, dt, ny, total)
     sc[TIME] += dt
     return False
@@ -997,8 +1010,8 @@ def run_chunk(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2,
             code = MAX_EVENTS
             break
         if ic[NUNST] == 0:
-            code = _at_rest(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, kind, kick, A, eps,
-                            fixed_strain, annealed, n_target, max_kicks, buf, rest_target, limit_target, trace)
+            code = _at_rest(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, kind, kick,
+                            A, eps, fixed_strain, annealed, n_target, max_kicks, buf, rest_target, limit_target, trace)
             if code:
                 break
             continue
@@ -1006,8 +1019,8 @@ def run_chunk(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2,
             code = STRAIN_LIMIT
             break
         if stepped:
-            if _time_step(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, eps, fixed_strain, annealed,
-                          dt, fft_threshold, ysite, ydg, ycentre):
+            if _time_step(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, eps,
+                          fixed_strain, annealed, dt, fft_threshold, ysite, ydg, ycentre):
                 code = FFT_STEP
                 break
         else:
@@ -1019,8 +1032,8 @@ def run_chunk(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2,
             site = fenwick_select(tree, int(rng.random() * n))
             e = eps * (2.0 * rng.random() - 1.0)
             dg = (s[site] + 1.0 - sc[THR]) + e
-            _plastic_event(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, site, dg, fixed_strain, annealed,
-                           trace)
+            _plastic_event(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, sc, ic, rng, site, dg,
+                           fixed_strain, annealed, trace)
         if kind == FIXED_RATE:
             _top_up(s, unst, tree, row_counts, row_bounds, G_doubled, sc, ic, n_target)
     ic[REASON] = code
@@ -1036,8 +1049,8 @@ def scatter_sources(field, ycentre, ydg, ny):
 
 
 @nb.njit(**_opts)
-def finish_fft_step(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, sc, ic, conv, ysite, ydg, dt, kind, fixed_strain, annealed,
-                    n_target, win):
+def finish_fft_step(s, gpl, unst, tree, row_counts, row_bounds, G_doubled, sc, ic, conv, ysite, ydg, dt, kind,
+                    fixed_strain, annealed, n_target, win):
     """Apply a step's convolution ``conv`` (= K * sources) and finish the step.
 
     fixed_rate: the top-up's candidates (stable sites within win[0] of

@@ -274,7 +274,7 @@ def reference_run(scene, index):
     while True:
         limit = end + slack(r.strain)
         if flow:
-            limit = min(hard, g0 + (window + 1) * wsize)
+            limit = min(limit, g0 + (window + 1) * wsize)
         why = a.run_until(end, limit)
         if flow and (a.gamma >= g0 + (window + 1) * wsize or a.gamma >= end):
             now = (a.time, a.gamma, a.int_sigma_dt, a.counts["events"])
@@ -283,7 +283,7 @@ def reference_run(scene, index):
             window += 1
             mark = now
         if a.gamma >= end and (why == "rest" or (why == "limit" and (flow or a.kind == "fixed_rate"))
-                               or a.gamma >= hard):
+                               or a.gamma >= limit):
             break
     rows = [row for row in a.rows[rows0:] if row["gamma0"] >= g0]
     col = {k: np.array([row[k] for row in rows]) for k in ("S", "T", "sigma0", "drive", "events")}

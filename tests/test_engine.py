@@ -372,3 +372,52 @@ def test_rebuild_gives_the_fenwick_tree_and_site_order_of_single_adds(L, fractio
     assert core.unstable_sites(unst, row_counts, out) == n
     np.testing.assert_array_equal(out[:n], sites)
     np.testing.assert_array_equal(out[:n], [core.fenwick_select(tree, k) for k in range(n)])
+
+
+def test_engine_params_are_keyword_only_and_typed():
+    """A and eps (both floats) cannot be swapped by position; each field has the type the engine is compiled for."""
+    from epm_mpi.engine.interface import EngineParams
+    r = Realisation(scene("lattice.L=8"), 0)
+    fields = dict(propagator=r.params.propagator, shape=(1, 8, 8), protocol=core.FIXED_STRESS,
+                  kick=core.KICK_PROPAGATOR, kick_amplitude=1, eps=0, fixed_strain=0, annealed=0, n_target=1.0,
+                  max_kicks=10.0, stepped=0, dt=1, fft_threshold=0.0)
+    with pytest.raises(TypeError):
+        EngineParams(*fields.values())
+    p = EngineParams(**fields)
+    assert [type(getattr(p, k)) for k in ("kick_amplitude", "eps", "dt")] == [float] * 3
+    assert [type(getattr(p, k)) for k in ("fixed_strain", "annealed", "stepped")] == [bool] * 3
+    assert [type(getattr(p, k)) for k in ("protocol", "kick", "n_target", "max_kicks", "fft_threshold")] == [int] * 5
+
+
+def test_layout_slots_are_dense_and_distinct():
+    """Every scalar slot of layout.py has its own index, and the slots fill the arrays the state is made with."""
+    from epm_mpi.engine import layout
+    floats = [layout.THR, layout.TIME, layout.GAMMA, layout.SBASE, layout.INT_SIGMA_DT, layout.AV_S, layout.AV_T0,
+              layout.AV_T1, layout.AV_SIGMA0, layout.AV_DRIVE, layout.AV_GAMMA0, layout.AV_TIME0, layout.DELTA]
+    ints = [layout.NUNST, layout.IN_AVALANCHE, layout.EVENTS, layout.AVALANCHES, layout.KICKS, layout.AV_EVENTS,
+            layout.NBUF, layout.REASON, layout.LOADS, layout.NTRACE, layout.NY]
+    assert sorted(floats) == list(range(layout.N_SC)) and sorted(ints) == list(range(layout.N_IC))
+    assert sorted([layout.RC_UNSTABLE, layout.RC_NEAR, layout.RC_DEFERRED]) == list(range(layout.N_ROW_COUNTS))
+    assert sorted([layout.RB_BOUND, layout.RB_G_MAX, layout.RB_G_ABSMAX]) == list(range(layout.RB_DEFERRED))
+    r = Realisation(scene("lattice.L=128"), 0)
+    assert r.state.scalars.shape == (layout.N_SC,) and r.state.int_scalars.shape == (layout.N_IC,)
+    assert r.state.row_counts.shape[0] == layout.N_ROW_COUNTS
+    assert (r.state.row_bounds.shape[0] - layout.RB_DEFERRED) // 2 == core.DEFERRED
+
+
+def test_checkpoint_keys_keep_the_file_format():
+    """The state's fields are saved under the keys old checkpoints have (restart.STATE_KEYS among them)."""
+    import json
+
+    from epm_mpi import restart
+    r = Realisation(scene("lattice.L=8", "run.warmup_strain=0", "run.strain=1"), 0)
+    r.advance(max_events=200)
+    st = r.get_state()
+    assert {"s", "gpl", "unst", "tree", "rowc", "sc", "ic", "cmodes", "meta"} <= set(st)
+    assert set(restart.STATE_KEYS) <= set(st)
+    np.testing.assert_array_equal(st["s"], r.state.stress)
+    np.testing.assert_array_equal(st["ic"], r.state.int_scalars)
+    meta = json.loads(str(st["meta"]))
+    assert meta["mark0"] == r.at_record_start and "at_record_start" not in meta
+    b = Realisation.from_state(r.scene, 0, st)
+    assert b.at_record_start == r.at_record_start

@@ -2,6 +2,10 @@
 
 Plain integers, no numba: the observables, the store and the tests read engine output by these names
 without compiling the engine. ``engine/core.py`` imports them from here, so a layout is defined once.
+
+numba freezes these numbers into the compiled engine, and its cache checks only core.py's own source:
+after changing a number here, touch engine/core.py (or clear NUMBA_CACHE_DIR) so that the engine is compiled
+again with it.
 """
 
 # Avalanche buffer: one row per finished avalanche, written by the engine, read by observables.add_avalanches.

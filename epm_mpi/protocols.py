@@ -117,25 +117,25 @@ class Realisation:
                                      yield_site=np.zeros(n_y, np.int64), yield_dgamma=np.zeros(n_y),
                                      yield_centre=np.zeros(n_y, np.int64))
         self.top_window = np.full(1, 0.01)  # fixed_rate FFT steps: width of the top-up's gathering (a speed hint)
-        self._row_arrays = core.row_arrays(propagator, self.N, shape3[2])  # the state's, once it is made
+        row_arrays = core.row_arrays(propagator, self.N, shape3[2])  # the state's, once it is made
         if self.dynamics != "exact":
             K = kernels.meanfield_noise(d, L, scene.model.meanfield_std, scene.run.seed) if self.params.annealed \
                 else kernels.scene_propagator(scene)
             self.conv = fft.Convolver(K, scene.engine.threads, scene.engine.fft_planning, scene.engine.precision)
-            self.params = self.params.replace(fft_threshold=self._fft_threshold())
+            self.params = self.params.replace(fft_threshold=self._fft_threshold(*row_arrays))
         self.cmask = kernels.conserved_modes(d, L, scene.model.kernel, scene.model.discretisation)
         self.obs = Observables(scene)
         if _state is None:
-            self._fresh()
+            self._fresh(*row_arrays)
         else:
-            self._restore(_state)  # the row bounds are not stored: unknown (inf) until each row is next read
+            self._restore(_state, *row_arrays)  # the row bounds are not stored: unknown (inf) until each row is next read
 
     # --- state ---
-    def _fresh(self):
+    def _fresh(self, row_counts: np.ndarray, row_bounds: np.ndarray):
         s = self.scene
         rng = np.random.Generator(np.random.PCG64(realisation_seed(s, self.index)))
         sigma = initial_stress(s, rng)
-        self.state = EngineState.empty(sigma.astype(self.dtype), *self._row_arrays, rng)
+        self.state = EngineState.empty(sigma.astype(self.dtype), row_counts, row_bounds, rng)
         sc, ic = self.state.scalars, self.state.int_scalars
         sc[core.THR] = 1.0
         sc[core.DELTA] = 1e-3
@@ -207,11 +207,10 @@ class Realisation:
     def from_state(cls, scene: Scene, index: int, state: dict) -> "Realisation":
         return cls(scene, index, _state=state)
 
-    def _restore(self, st):
+    def _restore(self, st, row_counts: np.ndarray, row_bounds: np.ndarray):
         meta = json.loads(str(st["meta"][()] if np.ndim(st["meta"]) == 0 else st["meta"]))
         bg = np.random.PCG64()
         bg.state = meta.pop("rng")
-        row_counts, row_bounds = self._row_arrays
         saved = np.asarray(st["rowc"])
         # a saved state holds no deferred update (the deferral invariant): an older file's fewer rows lack none
         row_counts[: saved.shape[0]] = saved
@@ -286,7 +285,7 @@ class Realisation:
         conv = self.conv.sources(core.scatter_sources, b.yield_centre, b.yield_dgamma, ny)
         interface.finish_fft_step(self.state, self.params, b, conv, self.top_window)
 
-    def _fft_threshold(self) -> int:
+    def _fft_threshold(self, row_counts: np.ndarray, row_bounds: np.ndarray) -> int:
         e = self.scene.engine
         if e.dynamics == "stepped":
             return 1
@@ -294,7 +293,6 @@ class Realisation:
             return int(e.fft_threshold)
         # Cost model, measured once per lattice and process on a scratch state: nothing unstable, every row
         # updated (no room for deferred updates), as in a flowing state.
-        row_counts, row_bounds = self._row_arrays
         scratch = EngineState.empty(np.zeros(self.N, self.dtype), np.zeros_like(row_counts),
                                     core.without_deferral(row_bounds), rng=None)  # draws nothing
         scratch.scalars[core.THR] = 1.0

@@ -1,9 +1,9 @@
 """The engine's interface by name: its state, its parameters, its buffers, and the calls into it.
 
-The numba functions of ``engine/core.py`` take their arrays and numbers positionally (a container
-passed into compiled code was measured no faster and made every call site of the hot loops longer).
-Python code holds them here, by name, and calls the engine only through the functions below: each
-positional call is spelled once, so an argument cannot be swapped or left out at a call site.
+The numba functions of ``engine/core.py`` keep their positional signatures, so the compiled engine is
+the code it was before the containers (the issue-15 benchmark compares them). Python code holds the
+arrays and numbers here, by name, and calls the engine only through the functions below: each positional
+call is spelled once, so an argument cannot be swapped or left out at a call site.
 
 Checklist, "add an engine argument": a field here (state, parameter or buffer), the parameter of the
 numba function, and its place in the one call below that passes it.

@@ -8,6 +8,9 @@ engine section also times, side by side in the same run, a bare loop that only
 adds the shifted propagator to the stress field: the engine/bare ratio is the
 figure to compare. Nothing here is asserted by a test.
 
+Add a fast path (docs/architecture.md): its setting in scene.py, its switch in protocols.py, its
+table here measured side by side with the exact path, its effect on the numbers in a test.
+
 * --engine   exact engine, extremal dynamics in the stationary state: events/s
              and site updates/s (events x N), 2D L = 64..256, 3D L = 16..64.
 * --fft      flowing fixed-rate scene: wall time per unit strain of the exact

@@ -31,6 +31,9 @@ mode the kernel conserves (SPEC §1: for eshelby the kx = 0 / ky = 0 axes in
 2D, every line and column sum; the kz = 0 planes' x- and y-axes in 3D) and
 its mean. Those modes are never changed by the dynamics, so this choice
 means no realisation carries a quenched bias in them.
+
+Checklists (docs/architecture.md): add a protocol -- registry.py; add an engine argument --
+engine/interface.py; add a fast path -- a scene setting, its switch here, bench.py, tests against exact.
 """
 from __future__ import annotations
 

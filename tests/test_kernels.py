@@ -176,7 +176,7 @@ def test_engine_layout_rows_are_shifted_propagator():
     L = 5
     G = kernels.propagator(2, L)
     from epm_mpi.scene import scene_from_dict
-    Gd = kernels.engine_propagator(scene_from_dict({}, ["lattice.L=5"]))
-    assert Gd.shape == (1, L, 2 * L)
+    G_doubled = kernels.engine_propagator(scene_from_dict({}, ["lattice.L=5"]))
+    assert G_doubled.shape == (1, L, 2 * L)
     for i2 in range(L):
-        np.testing.assert_array_equal(Gd[0, 2, L - i2: 2 * L - i2], np.roll(G[2], i2))
+        np.testing.assert_array_equal(G_doubled[0, 2, L - i2: 2 * L - i2], np.roll(G[2], i2))

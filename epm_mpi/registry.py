@@ -5,8 +5,9 @@ branch that runs it, the kernel boundary its rules need, which observables it re
 which it can record at all, how far a run may overshoot a strain target inside one avalanche, its own
 validation, and the role its files play in the analysis. ``scene.py`` (choices, defaults, validation),
 ``protocols.py`` (the engine call and the recording loop), ``analysis/pipeline.py`` (which estimates a
-file feeds) and the tests (parametrised over :data:`PROTOCOLS`) all read this table; nothing else names a
-protocol.
+file feeds) and the tests (parametrised over :data:`PROTOCOLS`) all read this table. (Settings that belong
+to one protocol -- the kick rule and A of fixed stress, read by ``scene.stress_scales`` and the version-1
+file rename, and the cost model's calibration scenes -- still name it where they use the setting.)
 
 Add a protocol (checklist; ``docs/architecture.md`` says more):
   1. a ``ProtocolSpec`` below, registered with :func:`register`;

@@ -381,8 +381,12 @@ def _campaign_parser() -> tuple[argparse.ArgumentParser, dict]:
                         "afterwards (needs run.first_realisation and `epm_mpi merge`; default 0: no chunks)")
     j.add_argument("--python", default="python", help="python command in the scripts (default python)")
     f = subs["fit"]
-    f.add_argument("--json", action="store_true", help="print JSON")
-    f.add_argument("--markdown", action="store_true", help="print Markdown")
+    # One fit can feed both outputs: with FILE each is written there (after the fit succeeded), without
+    # it printed; the bootstrap of a production table takes minutes, so it should not run twice.
+    f.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
+                   help="JSON, printed or written to FILE")
+    f.add_argument("--markdown", nargs="?", const="-", default=None, metavar="FILE",
+                   help="Markdown, printed or written to FILE")
     return p, subs
 
 
@@ -469,6 +473,16 @@ def _campaign_fit(cp, camp, directory, args, rest) -> int:
     from .analysis.common import AnalysisError
     from .analysis.pipeline import analyse
     from .analysis.table import to_dict
+    outputs = {k: v for k, v in (("json", args.json), ("markdown", args.markdown)) if v is not None}
+    if list(outputs.values()).count("-") > 1:
+        print("epm_mpi campaign: error: --json and --markdown both print to standard output: give at least "
+              "one of them a FILE (--json table.json --markdown table.md)", file=sys.stderr)
+        return EXIT_INPUT
+    for flag, path in outputs.items():
+        if path != "-" and (Path(path).is_dir() or not Path(path).absolute().parent.is_dir()):
+            print(f"epm_mpi campaign: error: --{flag} {path}: not a file in an existing directory",
+                  file=sys.stderr)
+            return EXIT_INPUT
     done = cp.finished_outputs(camp, directory)
     if not done:
         print(f"epm_mpi campaign: error: no finished outputs in {directory} (run `campaign run` first)",
@@ -502,11 +516,21 @@ def _campaign_fit(cp, camp, directory, args, rest) -> int:
         cp.attach_core_hours(rows, camp, directory, sub)
         parts.append({"d": d, "table": rows, "fit": to_dict(rep),
                       "stationarity": cp.stationarity(camp, directory, sub, fargs.z_max)})
-    if args.json:
-        print(json.dumps({"campaign": camp.name, "dir": str(directory), "tables": parts}, indent=1,
-                         allow_nan=False))
-    elif args.markdown:
-        sys.stdout.write(cp.format_fit_markdown(camp.name, parts))
-    else:
+    texts = {"json": lambda: json.dumps({"campaign": camp.name, "dir": str(directory), "tables": parts},
+                                        indent=1, allow_nan=False) + "\n",
+             "markdown": lambda: cp.format_fit_markdown(camp.name, parts)}
+    if not outputs:
         sys.stdout.write(cp.format_fit_text(camp.name, parts))
+    for flag, path in outputs.items():
+        if path == "-":
+            sys.stdout.write(texts[flag]())
+        else:
+            _write_atomically(Path(path), texts[flag]())
     return EXIT_OK
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    """Replace ``path`` only once the new text is wholly on disk (an old table survives a failed write)."""
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(text)
+    tmp.replace(path)

@@ -340,10 +340,14 @@ def test_smoke_campaign_killed_and_rerun_gives_the_uninterrupted_results(tmp_pat
 def test_smoke_campaign_fit_gives_the_table_with_drift_and_stationarity(uninterrupted):
     # L = 8, 16: the default tau window [10, L] would span less than a decade and be refused; set one
     win = ["--window", "S=1:"]
-    p = run(["campaign", "fit", SMOKE, "--dir", uninterrupted, "--json", "--n-resamples", "40", *win],
-            cwd=uninterrupted.parent)
-    assert p.returncode == 0, p.stderr
-    out = json.loads(p.stdout)
+    # one fit, both outputs written to files
+    jf, mf = uninterrupted.parent / "table.json", uninterrupted.parent / "table.md"
+    p = run(["campaign", "fit", SMOKE, "--dir", uninterrupted, "--json", jf, "--markdown", mf,
+             "--n-resamples", "40", *win], cwd=uninterrupted.parent)
+    assert p.returncode == 0 and p.stdout == "", p.stderr
+    md = mf.read_text()
+    assert "| quantity |" in md and "Stationarity per member" in md
+    out = json.loads(jf.read_text())
     (t,) = out["tables"]
     assert t["d"] == 2
     names = {r["name"] for r in t["table"]}
@@ -372,9 +376,16 @@ def test_smoke_campaign_fit_gives_the_table_with_drift_and_stationarity(uninterr
     q = run(["fit", *files, "--json", "--n-resamples", "40", *win], cwd=uninterrupted.parent)
     ref = json.loads(q.stdout)
     assert t["fit"]["estimates"] == ref["estimates"]
-    p = run(["campaign", "fit", SMOKE, "--dir", uninterrupted, "--markdown", "--n-resamples", "40"],
-            cwd=uninterrupted.parent)
-    assert p.returncode == 0 and "| quantity |" in p.stdout and "Stationarity per member" in p.stdout
+
+
+@pytest.mark.parametrize("outputs, named", [(["--json", "--markdown"], "both print"),
+                                            (["--json", "no/such/dir/t.json"], "--json no/such/dir/t.json"),
+                                            (["--markdown", "."], "--markdown .")])
+def test_campaign_fit_refuses_unwritable_outputs_before_fitting(tmp_path, capsys, outputs, named):
+    # the directory holds no outputs: a refusal after the outputs were read would say so instead
+    rc = cli.main(["campaign", "fit", str(SMOKE), "--dir", str(tmp_path / "empty"), *outputs])
+    err = capsys.readouterr().err
+    assert rc == 2 and named in err and "no finished outputs" not in err, err
 
 
 def test_an_output_of_another_scene_is_refused_before_any_work(tmp_path, capsys):

@@ -478,14 +478,19 @@ def format_plan(camp: Campaign, directory: Path, rows: list[dict], cache_file) -
 
 # ---------------------------------------------------------------- report
 def report_rows(camp: Campaign, directory: Path, est: dict) -> list[dict]:
+    """Per member: estimated and actual core-hours, and, over its finished runs, that ratio split in two:
+    ``events_over_estimate`` (the recorded events in the files against the model's events for the recorded
+    strain: the model's physics) and ``time_per_event_over_estimate`` (the rest: the machine's load, the
+    extrapolation of the per-event cost in N, and the kicks per event, which the short calibration runs,
+    close to their initial state, represent worst). A cluster user reads which of the two to correct."""
+    from . import store
     data = read_log(directory)
     per = {}
     for r in camp.runs:
         m = per.setdefault(r.member, {"member": r.member, "runs": 0, "done": 0, "estimate_core_hours": 0.0,
                                       "actual_core_hours": 0.0, "sessions": 0, "killed_sessions": 0,
-                                      "running_sessions": 0})
+                                      "running_sessions": 0, "_done": [0.0, 0.0, 0.0, 0.0]})
         m["runs"] += 1
-        m["done"] += status(r, directory) == "done"
         m["estimate_core_hours"] += est[r.output]["core_hours"]
         entry = data["runs"].get(r.output, {})
         m["actual_core_hours"] += actual_core_hours(entry)
@@ -493,18 +498,33 @@ def report_rows(camp: Campaign, directory: Path, est: dict) -> list[dict]:
         states = [session_state(s) for s in entry.get("sessions", [])]
         m["killed_sessions"] += sum(st == "killed" for st in states)
         m["running_sessions"] += sum(st.startswith("running") for st in states)
+        if status(r, directory) == "done":
+            m["done"] += 1
+            recorded = r.scene.run.strain / r.total_strain  # the files count the recorded part only
+            events = int(store.read_results(directory / r.output)["realisations"]["events"].sum())
+            acc = m["_done"]
+            acc[0] += est[r.output]["events"] * recorded
+            acc[1] += events
+            acc[2] += est[r.output]["core_hours"]
+            acc[3] += actual_core_hours(entry)
     for m in per.values():
         a, e = m["actual_core_hours"], m["estimate_core_hours"]
         m["actual_over_estimate"] = a / e if e > 0 and m["done"] == m["runs"] else None
+        ev_est, ev, h_est, h = m.pop("_done")
+        m["events_over_estimate"] = ev / ev_est if ev_est > 0 and ev > 0 else None
+        m["time_per_event_over_estimate"] = ((h / ev) / (h_est / ev_est)
+                                             if m["events_over_estimate"] and h_est > 0 and h > 0 else None)
     return list(per.values())
 
 
 def format_report(rows: list[dict]) -> str:
     from .cost import format_hours
-    head = ("member", "runs done", "estimated", "actual", "actual/est.", "sessions")
+    ratio = lambda x: f"{x:.2f}" if x is not None else "-"  # noqa: E731
+    head = ("member", "runs done", "estimated", "actual", "actual/est.", "events act./est.",
+            "time/event act./est.", "sessions")
     body = [(m["member"], f"{m['done']}/{m['runs']}", format_hours(m["estimate_core_hours"]),
-             format_hours(m["actual_core_hours"]),
-             f"{m['actual_over_estimate']:.2f}" if m["actual_over_estimate"] is not None else "-",
+             format_hours(m["actual_core_hours"]), ratio(m["actual_over_estimate"]),
+             ratio(m["events_over_estimate"]), ratio(m["time_per_event_over_estimate"]),
              str(m["sessions"]) + (f" ({m['killed_sessions']} killed)" if m["killed_sessions"] else "")
              + (f" ({m['running_sessions']} running)" if m["running_sessions"] else ""))
             for m in rows]

@@ -189,6 +189,10 @@ def test_cost_model_predicts_a_measured_run_within_a_factor_3(tmp_path):
     print(f"L=32: estimated {est['core_hours'] * 3600:.3g} core-s, engine {engine_hours * 3600:.3g} s "
           f"(ratio {ratio:.2f}); events recorded {events:.3g}, estimated (warm-up included) {est['events']:.3g}")
     assert 1 / 3 < ratio < 3
+    # the count of events is the exact part of the model (events per strain per site = 1/<dgamma>, nearly
+    # independent of L: 0.1-0.5% off on every production run); the time per event carries the error
+    recorded = r32.scene.run.strain / r32.total_strain
+    assert abs(events / (est["events"] * recorded) - 1) < 0.1
 
 
 # ---------------------------------------------------------------- job scripts
@@ -333,6 +337,10 @@ def test_smoke_campaign_killed_and_rerun_gives_the_uninterrupted_results(tmp_pat
     assert [m["member"] for m in rep] == camp.members()
     for m in rep:
         assert m["done"] == m["runs"] and m["actual_core_hours"] > 0 and m["estimate_core_hours"] > 0
+        # the ratio split in two: events (the model's physics) times time per event (the machine)
+        assert abs(m["events_over_estimate"] - 1) < 0.1
+        assert m["actual_over_estimate"] == pytest.approx(m["events_over_estimate"]
+                                                          * m["time_per_event_over_estimate"])
 
 
 @pytest.mark.slow  # ~20 s per fit of the 8 files on the shared 2-core machine, three fits

@@ -345,6 +345,11 @@ def actual_core_hours(entry: dict) -> float:
     return sum(s.get("core_hours", 0.0) or 0.0 for s in entry.get("sessions", []))
 
 
+def engine_core_hours(res: dict) -> float:
+    """The engine's core-hours stored in a results file: its realisations' wall times (one rank each)."""
+    return float(res["realisations"]["wall_time"].sum()) / 3600
+
+
 # ---------------------------------------------------------------- run
 class MismatchError(ValueError):
     pass
@@ -501,12 +506,16 @@ def report_rows(camp: Campaign, directory: Path, est: dict) -> list[dict]:
         if status(r, directory) == "done":
             m["done"] += 1
             recorded = r.scene.run.strain / r.total_strain  # the files count the recorded part only
-            events = int(store.read_results(directory / r.output)["realisations"]["events"].sum())
+            res = store.read_results(directory / r.output)
+            spent = actual_core_hours(entry)
+            if not entry.get("sessions"):  # run by job scripts or merged from chunks: the engine's times
+                spent = engine_core_hours(res)
+                m["actual_core_hours"] += spent
             acc = m["_done"]
             acc[0] += est[r.output]["events"] * recorded
-            acc[1] += events
+            acc[1] += int(res["realisations"]["events"].sum())
             acc[2] += est[r.output]["core_hours"]
-            acc[3] += actual_core_hours(entry)
+            acc[3] += spent
     for m in per.values():
         a, e = m["actual_core_hours"], m["estimate_core_hours"]
         m["actual_over_estimate"] = a / e if e > 0 and m["done"] == m["runs"] else None
@@ -759,10 +768,13 @@ def attach_core_hours(rows: list[dict], camp: Campaign, directory: Path, results
 
     A per-file row (tau, theta from P(x) at one L and Sigma) costs its file; beta costs every flow file;
     every other row (fits against L, collapses, moment ratios) costs the files of the members whose protocol
-    feeds the signal estimates (registry ``analysis_role = signal``). None where the log has no session."""
+    feeds the signal estimates (registry ``analysis_role = signal``). An output with no session in the log
+    (run by the job scripts, or merged from chunks run elsewhere) costs its realisations' engine wall
+    times (a lower bound: start-up and writing are not in them), so a chunked campaign still has a cost."""
     runs = {r.output: r for r in camp.runs if r.output in results}
     log = read_log(directory)["runs"]
-    cost = {o: actual_core_hours(log[o]) if o in log else None for o in runs}
+    cost = {o: actual_core_hours(log[o]) if log.get(o, {}).get("sessions") else engine_core_hours(results[o])
+            for o in runs}
 
     def total(pick) -> float | None:
         c = [cost[o] for o, r in runs.items() if pick(r)]

@@ -386,6 +386,25 @@ def test_smoke_campaign_fit_gives_the_table_with_drift_and_stationarity(uninterr
     assert t["fit"]["estimates"] == ref["estimates"]
 
 
+@pytest.mark.slow  # the smoke campaign under 2 ranks (shared fixture)
+@needs_mpirun
+def test_outputs_outside_the_log_cost_their_engine_wall_times(tmp_path, uninterrupted):
+    """Chunks run by job scripts and merged leave no session in campaign_log.json: the table's core-hours
+    fall back to the files' per-realisation wall times instead of going missing."""
+    camp = cp.load(SMOKE)
+    results = {r.output: store.read_results(uninterrupted / r.output) for r in camp.runs}
+    rows = [{"name": "nu", "sizes": "extremal, L = 8,16", "extra": {}}]
+    cp.attach_core_hours(rows, camp, tmp_path, results)  # tmp_path: no log
+    ext = sum(float(results[r.output]["realisations"]["wall_time"].sum()) for r in camp.runs
+              if r.scene.protocol.kind == "extremal") / 3600
+    assert ext > 0 and rows[0]["core_hours"] == pytest.approx(ext)
+    cp.attach_core_hours(rows, camp, uninterrupted, results)  # with the log: the sessions' core-hours
+    logged = cp.read_log(uninterrupted)["runs"]
+    assert rows[0]["core_hours"] == pytest.approx(sum(cp.actual_core_hours(logged[r.output]) for r in camp.runs
+                                                     if r.scene.protocol.kind == "extremal"))
+    assert rows[0]["core_hours"] > ext  # start-up and writing are in the sessions, not in the engine times
+
+
 @pytest.mark.parametrize("outputs, named", [(["--json", "--markdown"], "both print"),
                                             (["--json", "no/such/dir/t.json"], "--json no/such/dir/t.json"),
                                             (["--markdown", "."], "--markdown .")])

@@ -244,3 +244,24 @@ def test_help_documents_merge(capsys):
     assert "bit for bit" in out and "overlapping indices" in out and "-o ALL.h5" in out
     assert cli.main(["--help"]) == 0
     assert "merge A.h5 B.h5" in capsys.readouterr().out
+
+
+def test_a_fit_depends_on_the_ensemble_not_on_where_its_file_lies(runs, tmp_path):
+    """The bootstrap resamples a file by its scene and realisation indices: the merged file, the file of one
+    run and a copy of it elsewhere give the same intervals, bit for bit; another ensemble does not."""
+    from epm_mpi.analysis.bootstrap import Resampler
+    from epm_mpi.analysis.pipeline import analyse
+    merged = tmp_path / "AB.h5"
+    assert cli.main(["merge", str(runs["A"]), str(runs["B"]), "-o", str(merged)]) == 0
+    moved = tmp_path / "elsewhere" / "renamed.h5"
+    moved.parent.mkdir()
+    shutil.copy(runs["ALL4"], moved)
+
+    def intervals(path):
+        rep = analyse([store.read_results(path)], resampler=Resampler(n_resamples=50, min_realisations=2))
+        return [(e.name, e.value, e.lo, e.hi) for e in rep.rows]
+
+    ref = intervals(runs["ALL4"])
+    assert ref  # <Sigma>, deltaSigma, <DeltaSigma> of the signal at least
+    assert intervals(merged) == ref and intervals(moved) == ref
+    assert intervals(runs["ALL5"]) != ref

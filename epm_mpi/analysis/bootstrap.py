@@ -15,6 +15,7 @@ the correlations between estimates that use the same files.
 """
 from __future__ import annotations
 
+import hashlib
 import math
 import warnings
 import zlib
@@ -99,7 +100,10 @@ class Resampler:
     """Resample indices of realisations, per file, shared by all estimators.
 
     ``n_resamples`` replicates at ``confidence`` (e.g. 0.95); ``seed`` makes them
-    reproducible. Indices for a file depend only on (seed, file key, n)."""
+    reproducible. Indices for a file depend only on (seed, file identity, n): the identity is what
+    :meth:`identify` registered for the file's key (its scene and realisation indices, so the same
+    ensemble gets the same resamples wherever the file lies and whether it was run whole or merged
+    from chunks), else the key itself (results built in memory)."""
 
     def __init__(self, n_resamples: int = 500, confidence: float = 0.95, seed: int = 0,
                  min_realisations: int = MIN_REALISATIONS, max_failed: float = 0.2,
@@ -115,6 +119,15 @@ class Resampler:
         self.max_failed = float(max_failed)
         self.small_sample = bool(small_sample)
         self._cache: dict = {}
+        self._identity: dict[str, str] = {}
+
+    def identify(self, key: str, scene_toml: str | None, indices) -> None:
+        """Resample the file known as ``key`` (its path) by its content: scene and realisation indices."""
+        if scene_toml is None or indices is None:
+            return
+        h = hashlib.sha1(scene_toml.encode())
+        h.update(np.asarray(indices, np.int64).tobytes())
+        self._identity[str(key)] = "ensemble:" + h.hexdigest()
 
     def widening(self, n: int) -> float:
         """Factor applied to both arms of the interval when ``small_sample`` is set.
@@ -135,7 +148,8 @@ class Resampler:
         """(n_resamples, n) realisation indices for file ``key`` with ``n`` realisations."""
         ck = (key, n)
         if ck not in self._cache:
-            rng = np.random.default_rng([self.seed, zlib.crc32(str(key).encode()), n])
+            ident = self._identity.get(str(key), str(key))
+            rng = np.random.default_rng([self.seed, zlib.crc32(ident.encode()), n])
             self._cache[ck] = rng.integers(0, n, size=(self.n_resamples, n))
         return self._cache[ck]
 

@@ -519,6 +519,8 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
     if not results:
         raise AnalysisError("no result files given")
     for res in results:
+        resampler.identify(label(res), res.get("attrs", {}).get("scene_toml"),
+                           res.get("realisations", {}).get("index"))
         rep.files.append(_describe(res))
         rep.warnings.extend(stationarity_warnings(res, opt.z_max))
     rep.warnings.extend(split_ensemble_warnings(results))

@@ -345,8 +345,12 @@ def actual_core_hours(entry: dict) -> float:
     return sum(s.get("core_hours", 0.0) or 0.0 for s in entry.get("sessions", []))
 
 
-def engine_core_hours(res: dict) -> float:
-    """The engine's core-hours stored in a results file: its realisations' wall times (one rank each)."""
+def output_core_hours(entry: dict, res: dict | None) -> float:
+    """What one output cost: its logged sessions; for an output with none (run by the job scripts, or
+    merged from chunks run elsewhere) its realisations' engine wall times from the results file ``res``
+    (a lower bound: start-up and writing are not in them); 0 when neither is known."""
+    if entry.get("sessions") or res is None:
+        return actual_core_hours(entry)
     return float(res["realisations"]["wall_time"].sum()) / 3600
 
 
@@ -494,32 +498,33 @@ def report_rows(camp: Campaign, directory: Path, est: dict) -> list[dict]:
     for r in camp.runs:
         m = per.setdefault(r.member, {"member": r.member, "runs": 0, "done": 0, "estimate_core_hours": 0.0,
                                       "actual_core_hours": 0.0, "sessions": 0, "killed_sessions": 0,
-                                      "running_sessions": 0, "_done": [0.0, 0.0, 0.0, 0.0]})
+                                      "running_sessions": 0,
+                                      "_finished": dict.fromkeys(("events_estimate", "events", "hours_estimate",
+                                                                  "hours"), 0.0)})
         m["runs"] += 1
         m["estimate_core_hours"] += est[r.output]["core_hours"]
         entry = data["runs"].get(r.output, {})
-        m["actual_core_hours"] += actual_core_hours(entry)
+        done = status(r, directory) == "done"
+        res = store.read_results(directory / r.output) if done else None
+        spent = output_core_hours(entry, res)
+        m["actual_core_hours"] += spent
         m["sessions"] += len(entry.get("sessions", []))
         states = [session_state(s) for s in entry.get("sessions", [])]
         m["killed_sessions"] += sum(st == "killed" for st in states)
         m["running_sessions"] += sum(st.startswith("running") for st in states)
-        if status(r, directory) == "done":
+        if done:
             m["done"] += 1
             recorded = r.scene.run.strain / r.total_strain  # the files count the recorded part only
-            res = store.read_results(directory / r.output)
-            spent = actual_core_hours(entry)
-            if not entry.get("sessions"):  # run by job scripts or merged from chunks: the engine's times
-                spent = engine_core_hours(res)
-                m["actual_core_hours"] += spent
-            acc = m["_done"]
-            acc[0] += est[r.output]["events"] * recorded
-            acc[1] += int(res["realisations"]["events"].sum())
-            acc[2] += est[r.output]["core_hours"]
-            acc[3] += spent
+            fin = m["_finished"]
+            fin["events_estimate"] += est[r.output]["events"] * recorded
+            fin["events"] += int(res["realisations"]["events"].sum())
+            fin["hours_estimate"] += est[r.output]["core_hours"]
+            fin["hours"] += spent
     for m in per.values():
         a, e = m["actual_core_hours"], m["estimate_core_hours"]
         m["actual_over_estimate"] = a / e if e > 0 and m["done"] == m["runs"] else None
-        ev_est, ev, h_est, h = m.pop("_done")
+        fin = m.pop("_finished")
+        ev_est, ev, h_est, h = fin["events_estimate"], fin["events"], fin["hours_estimate"], fin["hours"]
         m["events_over_estimate"] = ev / ev_est if ev_est > 0 and ev > 0 else None
         m["time_per_event_over_estimate"] = ((h / ev) / (h_est / ev_est)
                                              if m["events_over_estimate"] and h_est > 0 and h > 0 else None)
@@ -768,13 +773,11 @@ def attach_core_hours(rows: list[dict], camp: Campaign, directory: Path, results
 
     A per-file row (tau, theta from P(x) at one L and Sigma) costs its file; beta costs every flow file;
     every other row (fits against L, collapses, moment ratios) costs the files of the members whose protocol
-    feeds the signal estimates (registry ``analysis_role = signal``). An output with no session in the log
-    (run by the job scripts, or merged from chunks run elsewhere) costs its realisations' engine wall
-    times (a lower bound: start-up and writing are not in them), so a chunked campaign still has a cost."""
+    feeds the signal estimates (registry ``analysis_role = signal``). Each output costs
+    :func:`output_core_hours`, so a chunked campaign still has a cost."""
     runs = {r.output: r for r in camp.runs if r.output in results}
     log = read_log(directory)["runs"]
-    cost = {o: actual_core_hours(log[o]) if log.get(o, {}).get("sessions") else engine_core_hours(results[o])
-            for o in runs}
+    cost = {o: output_core_hours(log.get(o, {}), results[o]) for o in runs}
 
     def total(pick) -> float | None:
         c = [cost[o] for o, r in runs.items() if pick(r)]

@@ -524,13 +524,7 @@ def _campaign_fit(cp, camp, directory, args, rest) -> int:
     for flag, path in outputs.items():
         if path == "-":
             sys.stdout.write(texts[flag]())
-        else:
-            _write_atomically(Path(path), texts[flag]())
+        else:  # an old table survives a failed write
+            from .restart import atomic_text
+            atomic_text(Path(path), texts[flag]())
     return EXIT_OK
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    """Replace ``path`` only once the new text is wholly on disk (an old table survives a failed write)."""
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(text)
-    tmp.replace(path)

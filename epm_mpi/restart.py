@@ -75,7 +75,7 @@ def _atomic_savez(path: Path, arrays: dict) -> None:
         raise
 
 
-def _atomic_text(path: Path, text: str) -> None:
+def atomic_text(path: Path, text: str) -> None:
     fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "w") as fh:
@@ -120,8 +120,8 @@ class Checkpoint:
         if d.exists():
             cls.discard(d)
         d.mkdir(parents=True)
-        _atomic_text(d / "scene.toml", scene.to_toml())
-        _atomic_text(d / "info.json", json.dumps({"format": FORMAT, "format_version": FORMAT_VERSION,
+        atomic_text(d / "scene.toml", scene.to_toml())
+        atomic_text(d / "info.json", json.dumps({"format": FORMAT, "format_version": FORMAT_VERSION,
                                                   "realisations": scene.run.realisations,
                                                   "first_realisation": scene.run.first_realisation}))
         return cls(d, scene)

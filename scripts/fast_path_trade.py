@@ -6,7 +6,8 @@ results files that differ only in one engine setting (float32 against float64, a
 Both sets are fitted alike (`analysis.pipeline.analyse`, default windows unless --window is given); each
 estimate the two share is printed with its 95% interval, the difference and the difference in units of the
 combined half-widths (|diff| / sqrt(h_exact^2 + h_fast^2) above ~1 is a change the intervals resolve), and
-the core-hours of each set from the campaign logs (`--log` directories holding campaign_log.json). The
+the core-hours of each set (its sessions in the campaign logs, `--log` directories holding
+campaign_log.json, else the engine wall times in the files, as `campaign report` counts them). The
 realisations of the two sets are different random histories (float32 rounding changes every avalanche
 after the first few), so the comparison is statistical. Prints the machine; asserts nothing.
 """
@@ -36,12 +37,11 @@ def _label(key) -> str:
     return name + (f" [{tags}]" if tags else "") + (f" L={L}" if L is not None else "") + (f" #{nth + 1}" if nth else "")
 
 
-def core_hours(paths: list[str], logs: list[Path]) -> float:
+def core_hours(sets: list[tuple[str, dict]], logs: list[Path]) -> float:
     runs = {}
     for d in logs:
         runs.update(cp.read_log(d)["runs"])
-    got = [cp.actual_core_hours(runs[Path(p).name]) for p in paths if Path(p).name in runs]
-    return sum(got) if len(got) == len(paths) else math.nan
+    return sum(cp.output_core_hours(runs.get(Path(p).name, {}), res) for p, res in sets)
 
 
 def main(argv=None) -> int:
@@ -54,7 +54,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     names = set(a.names.split(","))
     opt = Options(windows=dict(parse_window(w) for w in a.window))
-    reps = [analyse([store.read_results(p) for p in files], opt) for files in (a.exact, a.fast)]
+    sets = [[(p, store.read_results(p)) for p in files] for files in (a.exact, a.fast)]
+    reps = [analyse([res for _, res in s], opt) for s in sets]
     rows = []
     for r in reps:  # repeated keys (one gamma_dot per flow file) are told apart by their order
         seen: dict = {}
@@ -67,7 +68,7 @@ def main(argv=None) -> int:
         rows.append(out)
     print(f"machine: {machine()}")
     logs = [Path(d) for d in a.log]
-    print(f"core-hours: exact {core_hours(a.exact, logs):.3g}, fast {core_hours(a.fast, logs):.3g}")
+    print(f"core-hours: exact {core_hours(sets[0], logs):.3g}, fast {core_hours(sets[1], logs):.3g}")
     print("| estimate | exact [95% CI] | fast [95% CI] | fast - exact | / combined half-width |")
     print("|---|---|---|---|---|")
     for k, e in rows[0].items():

@@ -5,7 +5,8 @@
 Fits the campaign's finished outputs on the first quarter, half and all of each file's realisations
 (the first k of each file, so each subset is the ensemble a shorter campaign would have produced) and
 prints, per estimate, the value and the 95% half-width with the core-hours that subset cost (the fraction
-of each file's measured core-hours from DIR/campaign_log.json). Prints the machine; asserts nothing.
+of each file's measured core-hours: its sessions in DIR/campaign_log.json, else the engine wall times in
+the file, as `campaign report` counts them). Prints the machine; asserts nothing.
 """
 from __future__ import annotations
 
@@ -48,8 +49,7 @@ def main(argv=None) -> int:
     results, hours = [], []
     for run, path in done:
         results.append(store.read_results(path))
-        entry = log["runs"].get(run.output, {})
-        hours.append(cp.actual_core_hours(entry) if entry else math.nan)
+        hours.append(cp.output_core_hours(log["runs"].get(run.output, {}), results[-1]))
     opt = Options(windows=dict(parse_window(w) for w in a.window))
     print(f"machine: {machine()}")
     print(f"campaign {camp.name}: {len(results)} finished outputs in {directory}")

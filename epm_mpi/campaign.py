@@ -745,17 +745,33 @@ def table(report, dropped) -> list[dict]:
 
 
 def stationarity(camp: Campaign, directory: Path, results: dict, z_max: float) -> list[dict]:
-    from .analysis.stationarity import stationarity_warnings
+    """Per member: the verdict of the block-trend check (analysis.stationarity) over its finished outputs.
+
+    Only a series of strain blocks can be checked (the extremal signal, flow windows): an output that
+    records none (a fixed-stress run of S, T and P(x) histograms alone) is counted as unchecked, and a
+    member with no checked output says so instead of passing a check it never had."""
+    from .analysis.stationarity import check, stationarity_warnings
     out = []
     for m in camp.members():
-        ws, n = [], 0
+        ws, n, unchecked = [], 0, 0
         for r in camp.runs:
             if r.member == m and r.output in results:
                 n += 1
+                unchecked += not check(results[r.output], z_max)
                 ws.extend(stationarity_warnings(results[r.output], z_max))
-        out.append({"member": m, "outputs": n,
-                    "verdict": "no outputs" if n == 0 else ("stationary" if not ws else "NOT stationary"),
-                    "warnings": ws})
+        if n == 0:
+            verdict = "no outputs"
+        elif ws:
+            verdict = "NOT stationary"
+        elif unchecked == n:
+            kind = next(r.scene.protocol.kind for r in camp.runs if r.member == m)
+            series = [o for o in ("signal", "flow") if o in registry.protocol(kind).allowed_record]
+            verdict = ("not checked: no output records a series of strain blocks (add "
+                       + " or ".join(f'"{o}"' for o in series) + " to observables.record)")
+        else:
+            verdict = "stationary" + (f" ({n - unchecked} of {n} outputs checked; the others record no "
+                                      "series of strain blocks)" if unchecked else "")
+        out.append({"member": m, "outputs": n, "checked": n - unchecked, "verdict": verdict, "warnings": ws})
     return out
 
 

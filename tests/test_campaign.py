@@ -12,6 +12,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from epm_mpi import campaign as cp
@@ -343,6 +344,42 @@ def test_smoke_campaign_killed_and_rerun_gives_the_uninterrupted_results(tmp_pat
                                                           * m["time_per_event_over_estimate"])
 
 
+def _blocks(rng, n_real, blocks, fields, trend=0.0):
+    """Block sums of a stationary series (noise about 1), or one that rises by ``trend`` per block."""
+    v = 1.0 + 0.01 * rng.standard_normal((n_real, blocks, fields))
+    return v + trend * np.arange(blocks)[None, :, None]
+
+
+def test_stationarity_verdict_says_not_checked_when_no_strain_blocks_are_recorded():
+    """A member none of whose outputs records a block series gets "not checked", naming what to record,
+    never "stationary"; a trend in one output makes its member NOT stationary."""
+    from epm_mpi.observables import FLOW_FIELDS, SIGNAL_FIELDS
+    camp, rng = cp.load(SMOKE), np.random.default_rng(3)
+    results = {}
+    for r in camp.runs:
+        reals = {"S_counts": np.ones((4, 5))}
+        if r.member == "extremal":
+            reals["signal_blocks"] = _blocks(rng, 4, 4, len(SIGNAL_FIELDS))
+        if r.member == "flow":
+            reals["flow_windows"] = _blocks(rng, 4, 4, len(FLOW_FIELDS))
+        results[r.output] = {"path": r.output, "scene": r.scene, "realisations": reals}
+    verdict = {s["member"]: s for s in cp.stationarity(camp, Path("."), results, 3.0)}
+    assert verdict["extremal"]["verdict"] == "stationary" and verdict["extremal"]["checked"] == 2
+    assert verdict["flow"]["verdict"] == "stationary"
+    fs = verdict["fixed_stress"]
+    assert fs["verdict"].startswith("not checked") and '"flow"' in fs["verdict"] and fs["checked"] == 0
+    assert '"signal"' not in fs["verdict"]  # a fixed-stress scene may not record it
+    # one fixed-stress output with flow windows: checked, and the verdict says how many were
+    one = next(r.output for r in camp.runs if r.member == "fixed_stress")
+    results[one]["realisations"]["flow_windows"] = _blocks(rng, 4, 4, len(FLOW_FIELDS))
+    fs = {s["member"]: s for s in cp.stationarity(camp, Path("."), results, 3.0)}["fixed_stress"]
+    assert fs["verdict"].startswith("stationary (1 of 4 outputs checked")
+    ext = next(r.output for r in camp.runs if r.member == "extremal")
+    results[ext]["realisations"]["signal_blocks"] = _blocks(rng, 4, 4, len(SIGNAL_FIELDS), trend=0.05)
+    assert {s["member"]: s for s in cp.stationarity(camp, Path("."), results, 3.0)}["extremal"]["verdict"] \
+        == "NOT stationary"
+
+
 @pytest.mark.slow  # ~20 s per fit of the 8 files on the shared 2-core machine, three fits
 @needs_mpirun
 def test_smoke_campaign_fit_gives_the_table_with_drift_and_stationarity(uninterrupted):
@@ -365,7 +402,9 @@ def test_smoke_campaign_fit_gives_the_table_with_drift_and_stationarity(uninterr
         if r["name"] == "tau":  # per-size estimate: drift against the next smaller size
             assert r["drift_from"] == "value at L=8" and r["drift"] is not None
     assert [s["member"] for s in t["stationarity"]] == cp.load(SMOKE).members()
-    assert all(s["verdict"] in ("stationary", "NOT stationary") for s in t["stationarity"])
+    verdicts = {s["member"]: s["verdict"] for s in t["stationarity"]}
+    assert verdicts["extremal"] in ("stationary", "NOT stationary")
+    assert verdicts["fixed_stress"].startswith("not checked")  # S, T and P(x) only: no strain blocks
     # core-hours per number: its own file for a per-size row, the extremal member's files for fits over L
     camp, log = cp.load(SMOKE), cp.read_log(uninterrupted)["runs"]
     spent = {r.output: cp.actual_core_hours(log[r.output]) for r in camp.runs}

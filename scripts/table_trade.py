@@ -3,8 +3,10 @@
     python scripts/table_trade.py CAMPAIGN.toml [--dir DIR] [--fractions 0.25,0.5,1] [fit options...]
 
 Fits the campaign's finished outputs on the first quarter, half and all of each file's realisations
-(the first k of each file, so each subset is the ensemble a shorter campaign would have produced) and
-prints, per estimate, the value and the 95% half-width with the core-hours that subset cost (the fraction
+(the first k of each file, at least 3, the fewest a bootstrap interval takes; so each subset is the
+ensemble a shorter campaign would have produced) and prints, per estimate, the row `campaign fit` puts
+first in its table (for a per-size estimate such as tau: the largest L), its value and 95% half-width,
+with the core-hours that subset cost (the fraction
 of each file's measured core-hours: its sessions in DIR/campaign_log.json, else the engine wall times in
 the file, as `campaign report` counts them). Prints the machine; asserts nothing.
 """
@@ -56,13 +58,16 @@ def main(argv=None) -> int:
     print("| fraction | core-h | " + " | ".join(NAMES) + " |")
     print("|---" * (len(NAMES) + 2) + "|")
     for f in (float(x) for x in a.fractions.split(",")):
-        sub = [subset(r, max(2, math.ceil(f * len(r["realisations"]["counts"])))) for r in results]
-        rep = analyse(sub, opt)
+        n = [len(r["realisations"]["counts"]) for r in results]
+        m = [min(k, max(3, math.ceil(f * k))) for k in n]
+        sub = [subset(r, mi) for r, mi in zip(results, m)]
+        spent = sum(h * mi / k for h, mi, k in zip(hours, m, n))
+        rows = cp.table(analyse(sub, opt), None)
         cells = []
         for n in NAMES:
-            e = rep.get(n)
-            cells.append("-" if e is None else f"{e.value:.4g} ± {(e.hi - e.lo) / 2:.2g}")
-        print(f"| {f:g} | {f * sum(hours):.3g} | " + " | ".join(cells) + " |", flush=True)
+            e = next((r for r in rows if r["name"] == n and r["value"] is not None), None)
+            cells.append("-" if e is None else f"{e['value']:.4g} ± {(e['ci'][1] - e['ci'][0]) / 2:.2g}")
+        print(f"| {f:g} | {spent:.3g} | " + " | ".join(cells) + " |", flush=True)
     return 0
 
 

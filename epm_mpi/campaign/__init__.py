@@ -1,0 +1,42 @@
+"""Campaigns: many scenes (sizes L, Sigma or fractions, protocols) from one TOML file.
+
+A campaign file holds a base scene and members; every member expands into
+runs (one per size and per Sigma / fraction), each a full scene validated by
+:func:`epm_mpi.scene.validate` before anything runs. The file format is in
+docs/campaigns.md. Each run writes ``DIR/<member>_L<L>[_sigma<S>|_fraction<f>].h5``.
+
+``campaign run`` runs the members one after another, each with every rank
+(``ensemble.run_to_file``): a finished output is skipped (after checking that
+it holds the same scene), an interrupted run resumes from its checkpoint, and
+``DIR/campaign_log.json`` records wall time and core-hours per run session.
+
+One module per verb; this package re-exports their public names (``campaign.load``, ...):
+
+* :mod:`.spec` -- the campaign file and its validation (``parse``, ``load``, ``CampaignError``, ``Run``,
+  ``Campaign``, the per-size values);
+* :mod:`.plan` -- ``campaign plan``: the cost model's estimates and the plan table;
+* :mod:`.execute` -- ``campaign run`` and its log (``run_campaign``, ``status``, ``read_log``,
+  ``output_core_hours``, ...);
+* :mod:`.jobs` -- ``campaign jobs``: the batch job scripts and chunks;
+* :mod:`.fit` -- ``campaign fit``: the exponent table, drift, stationarity, core-hours per row;
+* :mod:`.report` -- ``campaign report``: estimated against actual core-hours.
+"""
+from .spec import (CAMPAIGN_KEYS, MEMBER_KEYS, OWNED, RULES, TOP_KEYS, Campaign, CampaignError, Run, load,
+                   parse)
+from .execute import (LOG_NAME, MismatchError, actual_core_hours, output_core_hours, output_mismatch, read_log,
+                      run_campaign, session_state, status, write_log)
+from .plan import estimates, families, format_plan, plan_rows
+from .report import format_report, report_rows
+from .jobs import SCHEDULERS, chunk_output, chunks, job_tasks, write_jobs
+from .fit import (TABLE_NAMES, attach_core_hours, drop_smallest, finished_outputs, format_fit_markdown,
+                  format_fit_text, stationarity, table)
+
+__all__ = ["CAMPAIGN_KEYS", "MEMBER_KEYS", "OWNED", "RULES", "TOP_KEYS", "Campaign", "CampaignError", "Run",
+           "load", "parse",
+           "LOG_NAME", "MismatchError", "actual_core_hours", "output_core_hours", "output_mismatch", "read_log",
+           "run_campaign", "session_state", "status", "write_log",
+           "estimates", "families", "format_plan", "plan_rows",
+           "format_report", "report_rows",
+           "SCHEDULERS", "chunk_output", "chunks", "job_tasks", "write_jobs",
+           "TABLE_NAMES", "attach_core_hours", "drop_smallest", "finished_outputs", "format_fit_markdown",
+           "format_fit_text", "stationarity", "table"]

@@ -1,0 +1,183 @@
+"""``campaign run`` and its log: :func:`run_campaign` runs every run not yet done, members in file order,
+each with every rank; :func:`status` / :func:`output_mismatch` say what an output or checkpoint holds;
+``DIR/campaign_log.json`` (:func:`read_log`, :func:`write_log`, :func:`session_state`) records wall time and
+core-hours per run session, and :func:`output_core_hours` says what one output cost."""
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import socket
+import time
+from pathlib import Path
+
+from .spec import Campaign, Run
+
+LOG_NAME = "campaign_log.json"
+
+
+# ---------------------------------------------------------------- status and log
+def status(run: Run, directory: Path) -> str:
+    """done | partial (k/R realisations checkpointed) | to do | mismatch (the output holds another scene)."""
+    from .. import restart
+    out = directory / run.output
+    if out.exists():
+        return "done" if not output_mismatch(run, out) else "mismatch"
+    ck = restart.default_dir(out)
+    if restart.Checkpoint.exists(ck):
+        try:
+            st = restart.Checkpoint.resume(ck, run.scene).status()
+        except restart.CheckpointError:
+            return "mismatch"
+        return f"partial ({len(st['done'])}/{run.scene.run.realisations} done, {len(st['partial'])} in progress)"
+    return "to do"
+
+
+def output_mismatch(run: Run, out: Path) -> list[str]:
+    """Differences between the scene in an existing output and the run's (empty: the same run)."""
+    from .. import restart, store
+    try:
+        res = store.read_results(out)
+    except store.ResultsError as exc:
+        return [str(exc)]
+    return restart.scene_differences(res["scene"], run.scene)
+
+
+def read_log(directory: Path) -> dict:
+    p = directory / LOG_NAME
+    if p.exists():
+        try:
+            d = json.loads(p.read_text())
+            if isinstance(d, dict) and isinstance(d.get("runs"), dict):
+                return d
+        except (OSError, ValueError):
+            pass
+    return {"runs": {}}
+
+
+def write_log(directory: Path, data: dict) -> None:
+    p = directory / LOG_NAME
+    tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+    os.replace(tmp, p)
+
+
+def _close_killed_sessions(entry: dict, ckdir: Path) -> None:
+    """A session still 'running' when a new one starts was killed: bound its wall time by its last checkpoint."""
+    for s in entry.get("sessions", []):
+        if s.get("outcome") == "running":
+            s["outcome"] = "killed"
+            last = max((f.stat().st_mtime for f in ckdir.glob("*")), default=None) if ckdir.exists() else None
+            if last is not None and last >= s["start_epoch"]:
+                s["wall"] = last - s["start_epoch"]
+                s["core_hours"] = s["wall"] * s["ranks"] / 3600.0
+                s["note"] = "killed; wall time up to its last checkpoint"
+            else:
+                s["note"] = "killed; wall time unknown"
+
+
+def session_state(s: dict) -> str:
+    """A logged session's outcome; one still logged 'running' is 'running' while its root process lives
+    (on this host), and 'killed' once it does not (a kill leaves no chance to log it)."""
+    if s.get("outcome") != "running":
+        return s.get("outcome", "unknown")
+    if s.get("host") != socket.gethostname() or "pid" not in s:
+        return "running elsewhere, or killed" if "host" in s else "killed"
+    try:
+        os.kill(int(s["pid"]), 0)
+    except ProcessLookupError:
+        return "killed"
+    except PermissionError:  # alive, another user's
+        pass
+    return "running"
+
+
+def actual_core_hours(entry: dict) -> float:
+    return sum(s.get("core_hours", 0.0) or 0.0 for s in entry.get("sessions", []))
+
+
+def output_core_hours(entry: dict, res: dict | None) -> float:
+    """What one output cost: its logged sessions; for an output with none (run by the job scripts, or
+    merged from chunks run elsewhere) its realisations' engine wall times from the results file ``res``
+    (a lower bound: start-up and writing are not in them); 0 when neither is known."""
+    if entry.get("sessions") or res is None:
+        return actual_core_hours(entry)
+    return float(res["realisations"]["wall_time"].sum()) / 3600
+
+
+# ---------------------------------------------------------------- run
+class MismatchError(ValueError):
+    pass
+
+
+def run_campaign(camp: Campaign, directory: Path, comm, checkpoint_interval: float = 60.0, log=None,
+                 max_L: int | None = None) -> None:
+    """Run every run not yet done, members in file order, each with all ranks of ``comm``.
+
+    ``max_L``: only the runs with L <= max_L (the cheap part first; a later call without it does the rest).
+
+    Raises MismatchError (before any work) when an output or checkpoint holds another scene, and
+    ensemble.Interrupted when a signal stopped the run (the checkpoint is kept)."""
+    from .. import ensemble, restart
+    root = comm.rank == 0
+    plan = None
+    if root:
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            plan = []
+            for r in camp.runs:
+                st = status(r, directory)
+                if st == "mismatch":
+                    out = directory / r.output
+                    why = output_mismatch(r, out) if out.exists() else ["its checkpoint belongs to another scene"]
+                    raise MismatchError(f"{out}: holds another scene than the campaign's run {r.label} "
+                                        f"({'; '.join(why[:3])}); move it away or fix the campaign file")
+                plan.append(st)
+            plan = ("ok", plan)
+        except (MismatchError, OSError) as exc:
+            plan = ("error", str(exc))
+    plan = comm.bcast(plan, root=0)
+    if plan[0] != "ok":
+        raise MismatchError(plan[1])
+    for r, st in zip(camp.runs, plan[1]):
+        out = directory / r.output
+        if st == "done":
+            if root and log:
+                log(f"{r.label}: {out.name} done, skipped")
+            continue
+        if max_L is not None and r.scene.lattice.L > max_L:
+            if root and log:
+                log(f"{r.label}: held back (L > --max-L {max_L})")
+            continue
+        ckdir = restart.default_dir(out)
+        resume = comm.bcast(restart.Checkpoint.exists(ckdir) if root else None, root=0)
+        start = time.time()
+        if root:
+            data = read_log(directory)
+            entry = data["runs"].setdefault(r.output, {"member": r.member, "label": r.label, "sessions": []})
+            _close_killed_sessions(entry, ckdir)
+            entry["sessions"].append({"start": _iso(start), "start_epoch": start, "ranks": comm.size,
+                                      "outcome": "running", "resumed": bool(resume),
+                                      "host": socket.gethostname(), "pid": os.getpid()})
+            write_log(directory, data)
+            if log:
+                log(f"{r.label}: {'resuming' if resume else 'running'} -> {out}")
+        outcome = "failed"
+        try:
+            ensemble.run_to_file(r.scene, out, comm, restart=resume, checkpoint_interval=checkpoint_interval,
+                                 meta={"scene_source": f"campaign {camp.name}: {r.label}"})
+            outcome = "done"
+        except ensemble.Interrupted:
+            outcome = "interrupted"
+            raise
+        finally:
+            if root:
+                wall = time.time() - start
+                data = read_log(directory)
+                s = data["runs"][r.output]["sessions"][-1]
+                s.update(outcome=outcome, wall=wall, core_hours=wall * comm.size / 3600.0)
+                write_log(directory, data)
+
+
+def _iso(t: float) -> str:
+    return datetime.datetime.fromtimestamp(t).astimezone().isoformat(timespec="seconds")

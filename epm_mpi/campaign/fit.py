@@ -1,0 +1,198 @@
+"""``campaign fit``: the exponent table over a campaign's finished outputs (:func:`finished_outputs`,
+:func:`table` with each row's finite-size drift, :func:`drop_smallest`), the stationarity verdict per member
+(:func:`stationarity`), each row's core-hours (:func:`attach_core_hours`) and the text and Markdown forms
+(:func:`format_fit_text`, :func:`format_fit_markdown`)."""
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+from .. import registry
+from .execute import output_core_hours, read_log
+from .spec import Campaign, Run
+
+# ---------------------------------------------------------------- fit
+def finished_outputs(camp: Campaign, directory: Path) -> list[tuple[Run, Path]]:
+    return [(r, directory / r.output) for r in camp.runs if (directory / r.output).exists()]
+
+
+TABLE_NAMES = ("Sigma_c", "nu", "theta", "tau", "d_f", "z", "beta", "tau (collapse)", "tau_T (collapse)")
+
+
+def _row_key(e) -> tuple:
+    kind = e.source.split(" ", 1)[0].rstrip(",")
+    sig = re.search(r"Sigma=([0-9.eE+-]+)", e.source)
+    return (e.name, e.extra.get("form"), e.extra.get("from"), kind, sig.group(1) if sig else None)
+
+
+def _is_per_size(extra: dict, source: str) -> bool:
+    """A row from one file (tau, theta from P(x) at one L), not a fit over sizes."""
+    return "L" in extra and not source.startswith("extremal,")
+
+
+def table(report, dropped) -> list[dict]:
+    """The exponent rows of ``report`` with their finite-size drift.
+
+    Global estimates (fits against L, collapses, beta): drift = value - the same estimate from ``dropped``
+    (the analysis with every member's smallest size removed). Per-size estimates (tau and theta from one
+    fixed-stress file): the row of the largest L; drift = value - the same estimate at the next smaller L."""
+    rows = []
+    prev = {}
+    by_key = {}
+    for e in report.rows:
+        if e.name not in TABLE_NAMES:
+            continue
+        by_key.setdefault(_row_key(e), []).append(e)
+    dmap = {}
+    if dropped is not None:
+        for e in dropped.rows:
+            dmap.setdefault(_row_key(e), []).append(e)
+    for key, es in by_key.items():
+        if _is_per_size(es[0].extra, es[0].source):
+            es = sorted(es, key=lambda e: e.extra["L"])
+            e = es[-1]
+            ref = es[-2] if len(es) >= 2 else None
+            rule = f"value at L={ref.extra['L']}" if ref else "only one size"
+        else:
+            e = es[0]
+            cand = dmap.get(key, [])
+            ref = cand[0] if cand else None
+            rule = "smallest size dropped" if ref else "not available with the smallest size dropped"
+        d = e.to_dict()
+        d["sizes"] = e.source
+        drift = (e.value - ref.value) if ref is not None else math.nan
+        d["drift"] = drift if math.isfinite(drift) else None
+        d["drift_from"] = rule
+        rows.append(d)
+        prev[key] = e
+    return rows
+
+
+def stationarity(camp: Campaign, directory: Path, results: dict, z_max: float) -> list[dict]:
+    """Per member: the verdict of the block-trend check (analysis.stationarity) over its finished outputs.
+
+    Only a series of strain blocks can be checked (the extremal signal, flow windows): an output that
+    records none (a fixed-stress run of S, T and P(x) histograms alone) is counted as unchecked, and a
+    member with no checked output says so instead of passing a check it never had."""
+    from ..analysis.stationarity import check, stationarity_warnings
+    out = []
+    for m in camp.members():
+        ws, n, unchecked = [], 0, 0
+        for r in camp.runs:
+            if r.member == m and r.output in results:
+                n += 1
+                unchecked += not check(results[r.output], z_max)
+                ws.extend(stationarity_warnings(results[r.output], z_max))
+        if n == 0:
+            verdict = "no outputs"
+        elif ws:
+            verdict = "NOT stationary"
+        elif unchecked == n:
+            kind = next(r.scene.protocol.kind for r in camp.runs if r.member == m)
+            series = [o for o in ("signal", "flow") if o in registry.protocol(kind).allowed_record]
+            verdict = ("not checked: no output records a series of strain blocks (add "
+                       + " or ".join(f'"{o}"' for o in series) + " to observables.record)")
+        else:
+            verdict = "stationary" + (f" ({n - unchecked} of {n} outputs checked; the others record no "
+                                      "series of strain blocks)" if unchecked else "")
+        out.append({"member": m, "outputs": n, "checked": n - unchecked, "verdict": verdict, "warnings": ws})
+    return out
+
+
+def drop_smallest(camp: Campaign, results: dict) -> list[dict]:
+    """The results without each member's smallest size (every Sigma / fraction of that size)."""
+    smallest = {}
+    for r in camp.runs:
+        if r.output in results:
+            smallest[r.member] = min(smallest.get(r.member, r.L), r.L)
+    return [results[r.output] for r in camp.runs if r.output in results and r.L != smallest[r.member]]
+
+
+def attach_core_hours(rows: list[dict], camp: Campaign, directory: Path, results: dict) -> None:
+    """Each table row's ``core_hours``: what the files behind it cost, from the campaign log.
+
+    A per-file row (tau, theta from P(x) at one L and Sigma) costs its file; beta costs every flow file;
+    every other row (fits against L, collapses, moment ratios) costs the files of the members whose protocol
+    feeds the signal estimates (registry ``analysis_role = signal``). Each output costs
+    :func:`output_core_hours`, so a chunked campaign still has a cost."""
+    runs = {r.output: r for r in camp.runs if r.output in results}
+    log = read_log(directory)["runs"]
+    cost = {o: output_core_hours(log.get(o, {}), results[o]) for o in runs}
+
+    def total(pick) -> float | None:
+        c = [cost[o] for o, r in runs.items() if pick(r)]
+        return None if not c or None in c else sum(c)
+
+    for row in rows:
+        m = re.search(r"L=(\d+) Sigma=([0-9.eE+-]+)", row["sizes"])
+        if m and _is_per_size(row["extra"], row["sizes"]):
+            L, sig = int(m.group(1)), float(m.group(2))
+            row["core_hours"] = total(lambda r: r.L == L and _role(r) == "avalanches_at_sigma"
+                                      and "flow" not in r.scene.record
+                                      and math.isclose(r.scene.protocol.sigma, sig, rel_tol=1e-9))
+        elif row["name"] == "beta":
+            row["core_hours"] = total(lambda r: "flow" in r.scene.record)
+        else:
+            row["core_hours"] = total(lambda r: _role(r) == "signal")
+
+
+def _role(r: Run) -> str:
+    return registry.protocol(r.scene.protocol.kind).analysis_role
+
+
+def _quality(row: dict) -> str:
+    g = row.get("gof") or {}
+    if not g or g.get("value") is None:
+        return "-"
+    return f"{g['statistic']} = {g['value']:.3g}" + (f", CI x{g['scale']:.3g}" if g.get("scale", 1.0) > 1 else "")
+
+
+def format_fit_markdown(name: str, parts: list[dict]) -> str:
+    out = [f"# campaign {name}: exponent table", ""]
+    for p in parts:
+        out += [f"## {p['d']}D", "", "| quantity | value | 95% CI | ± | fit quality | drift | drift from | window | "
+                "data | n_real | core-h |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in p["table"]:
+            f = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731
+            win = "; ".join(f"{k}={v}" for k, v in r["window"].items()) or "-"
+            extra = f" ({r['extra']['form']})" if r["extra"].get("form") else ""
+            extra += f" [{r['extra']['from']}]" if r["extra"].get("from") else ""
+            half = (r["ci"][1] - r["ci"][0]) / 2 if None not in r["ci"] else None
+            ch = r.get("core_hours")
+            out.append(f"| {r['name']}{extra} | {f(r['value'])} | [{f(r['ci'][0])}, {f(r['ci'][1])}] | {f(half)} | "
+                       f"{_quality(r)} | {f(r['drift'])} | {r['drift_from']} | {win} | {r['sizes']} | {r['n_real']} | "
+                       f"{'-' if ch is None else f'{ch:.2f}'} |")
+        out += ["", "**Scaling relations**", ""]
+        for s in p["fit"]["scaling_relations"]:
+            pr, me = s["predicted"], s["measured"]
+            f = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731
+            out.append(f"- {s['relation']}: predicted {f(pr['value'])} [{f(pr['ci'][0])}, {f(pr['ci'][1])}], "
+                       + (f"measured {f(me['value'])} [{f(me['ci'][0])}, {f(me['ci'][1])}]" if me else "not measured"))
+        out += ["", "**Stationarity per member**", ""]
+        for s in p["stationarity"]:
+            out.append(f"- {s['member']}: {s['verdict']} ({s['outputs']} outputs)")
+            out += [f"  - {w}" for w in s["warnings"]]
+        for title, key in (("Warnings", "warnings"), ("Errors", "errors")):
+            if p["fit"][key]:
+                out += ["", f"**{title}**", ""] + [f"- {w}" for w in p["fit"][key]]
+        out.append("")
+    return "\n".join(out)
+
+
+def format_fit_text(name: str, parts: list[dict]) -> str:
+    out = [f"campaign {name}"]
+    for p in parts:
+        out.append(f"\n{p['d']}D ({len(p['fit']['files'])} files)")
+        head = ("quantity", "value", "CI", "drift", "drift from", "data")
+        f = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731
+        body = [(r["name"] + (f" ({r['extra']['form']})" if r["extra"].get("form") else ""), f(r["value"]),
+                 f"[{f(r['ci'][0])}, {f(r['ci'][1])}]", f(r["drift"]), r["drift_from"], r["sizes"])
+                for r in p["table"]]
+        w = [max(len(x) for x in col) for col in zip(head, *body)]
+        fmt = lambda t: "  ".join(x.ljust(n) for x, n in zip(t, w)).rstrip()  # noqa: E731
+        out += [fmt(head), fmt(tuple("-" * n for n in w))] + [fmt(b) for b in body]
+        out.append("stationarity:")
+        for s in p["stationarity"]:
+            out.append(f"  {s['member']}: {s['verdict']}" + "".join(f"\n    - {w}" for w in s["warnings"]))
+    return "\n".join(out) + "\n"

@@ -1,0 +1,147 @@
+"""``campaign jobs``: batch job scripts for Slurm and PBS (:func:`write_jobs`): one array task per run or
+per chunk of realisations (:func:`chunks`, :func:`chunk_output`, :func:`job_tasks`), and the merge of the
+chunks after the array."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .spec import Campaign, Run
+
+# ---------------------------------------------------------------- jobs
+SCHEDULERS = ("slurm", "pbs")
+
+
+def chunks(realisations: int, size: int) -> list[tuple[int, int]]:
+    """(first index, count) of each chunk; one chunk when size <= 0 or the run is small enough."""
+    if size <= 0 or realisations <= size:
+        return [(0, realisations)]
+    return [(k, min(size, realisations - k)) for k in range(0, realisations, size)]
+
+
+def chunk_output(run: Run, first: int, count: int) -> str:
+    return f"chunks/{run.stem}.r{first:06d}-{first + count - 1:06d}.h5"
+
+
+def job_tasks(camp: Campaign, chunk: int) -> tuple[list[dict], list[dict]]:
+    """(array tasks, merges): a task runs one run or one chunk; a merge joins a chunked run's parts."""
+    tasks, merges = [], []
+    for r in camp.runs:
+        parts = chunks(r.scene.run.realisations, chunk)
+        scene_file = f"scenes/{r.stem}.toml"
+        if len(parts) == 1:
+            tasks.append({"run": r, "scene": scene_file, "output": r.output, "sets": []})
+            continue
+        outs = []
+        for first, count in parts:
+            o = chunk_output(r, first, count)
+            outs.append(o)
+            tasks.append({"run": r, "scene": scene_file, "output": o,
+                          "sets": [f"run.first_realisation={first}", f"run.realisations={count}"]})
+        merges.append({"run": r, "parts": outs, "output": r.output})
+    return tasks, merges
+
+
+def _q(s: str) -> str:
+    import shlex
+    return shlex.quote(s)
+
+
+def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, walltime: str, chunk: int,
+               python: str = "python") -> list[Path]:
+    """Write DIR/scenes/*.toml, DIR/jobs/{array,merge}.<scheduler>.sh and DIR/jobs/submit_<scheduler>.sh."""
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / "scenes").mkdir(exist_ok=True)
+    (directory / "jobs").mkdir(exist_ok=True)
+    tasks, merges = job_tasks(camp, chunk)
+    if any(t["sets"] for t in tasks):
+        (directory / "chunks").mkdir(exist_ok=True)
+    written = []
+    for r in camp.runs:
+        p = directory / "scenes" / f"{r.stem}.toml"
+        p.write_text(f"# campaign {camp.name}: {r.label}\n" + r.scene.to_toml())
+    slurm = scheduler == "slurm"
+    launch = "srun --kill-on-bad-exit=1" if slurm else "mpiexec"
+    cases = []
+    for i, t in enumerate(tasks):
+        sets = "".join(f" --set {s}" for s in t["sets"])
+        cases.append(f"  {i}) SCENE={_q(t['scene'])}; OUT={_q(t['output'])}; SETS={_q(sets.strip())} ;;"
+                     f"  # {t['run'].label}"
+                     + (f", realisations {t['sets'][0].split('=')[1]}..+{t['sets'][1].split('=')[1]}" if t["sets"]
+                        else ""))
+    n = len(tasks)
+    if slurm:
+        head = ["#!/bin/bash",
+                f"# campaign {camp.name}: one array task per run (or chunk of realisations), {n} tasks.",
+                "# Signals as jobs/slurm_ensemble.sh: SIGUSR1 to every rank 5 minutes before the limit (checkpoint,",
+                "# go on), SIGTERM at the limit (checkpoint, exit 3). Resubmit this script: finished outputs are",
+                "# skipped, interrupted ones resume from OUT.checkpoint with --restart.",
+                f"#SBATCH --job-name=epm-{camp.name}",
+                f"#SBATCH --array=0-{n - 1}",
+                f"#SBATCH --ntasks={ntasks}",
+                f"#SBATCH --time={walltime}",
+                "#SBATCH --signal=USR1@300",
+                "#SBATCH --output=jobs/epm-%A_%a.log",
+                "set -euo pipefail",
+                'cd "${SLURM_SUBMIT_DIR:-.}"',
+                "TASK=${SLURM_ARRAY_TASK_ID:?not an array task}"]
+    else:
+        head = ["#!/bin/bash",
+                f"# campaign {camp.name}: one array task per run (or chunk of realisations), {n} tasks (PBS Pro -J;",
+                "# Torque: qsub -t and PBS_ARRAYID). As jobs/pbs_ensemble.sh: SIGTERM at the walltime (checkpoint,",
+                "# exit 3), periodic checkpoints bound what the later SIGKILL loses. Resubmit: finished outputs are",
+                "# skipped, interrupted ones resume from OUT.checkpoint with --restart.",
+                f"#PBS -N epm-{camp.name}",
+                f"#PBS -J 0-{n - 1}",
+                f"#PBS -l select=1:ncpus={ntasks}:mpiprocs={ntasks}",
+                f"#PBS -l walltime={walltime}",
+                "set -euo pipefail",
+                'cd "${PBS_O_WORKDIR:-.}"',
+                "TASK=${PBS_ARRAY_INDEX:-${PBS_ARRAYID:?not an array task}}"]
+    body = head + [
+        "# the campaign directory: outputs, scenes/ and chunks/ are relative to it",
+        f"cd {_q(str(directory.resolve()))}",
+        "export NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.numba_cache}",
+        'case "$TASK" in'] + cases + [
+        '  *) echo "no task $TASK" >&2; exit 2 ;;',
+        "esac",
+        'if [ -e "$OUT" ]; then echo "$OUT exists: task $TASK done"; exit 0; fi',
+        'RESTART=""',
+        '[ -e "$OUT.checkpoint/info.json" ] && RESTART="--restart"',
+        f'{launch} {python} -m epm_mpi run "$SCENE" -o "$OUT" --quiet --checkpoint-interval 600 $RESTART $SETS "$@"',
+        ""]
+    arr = directory / "jobs" / f"array.{scheduler}.sh"
+    arr.write_text("\n".join(body))
+    written.append(arr)
+    if merges:
+        if slurm:
+            mhead = ["#!/bin/bash", f"# campaign {camp.name}: merge the chunks of chunked runs (after the array job)",
+                     f"#SBATCH --job-name=epm-{camp.name}-merge", "#SBATCH --ntasks=1", "#SBATCH --time=01:00:00",
+                     "#SBATCH --output=jobs/epm-merge-%j.log", "set -euo pipefail"]
+        else:
+            mhead = ["#!/bin/bash", f"# campaign {camp.name}: merge the chunks of chunked runs (after the array job)",
+                     f"#PBS -N epm-{camp.name}-merge", "#PBS -l select=1:ncpus=1", "#PBS -l walltime=01:00:00",
+                     "set -euo pipefail"]
+        mbody = mhead + [f"cd {_q(str(directory.resolve()))}"]
+        for m in merges:
+            parts = " ".join(_q(p) for p in m["parts"])
+            mbody.append(f"[ -e {_q(m['output'])} ] || {python} -m epm_mpi merge {parts} -o {_q(m['output'])}")
+        mbody.append("")
+        mp = directory / "jobs" / f"merge.{scheduler}.sh"
+        mp.write_text("\n".join(mbody))
+        written.append(mp)
+    if slurm:
+        sub = ["#!/bin/bash", "set -euo pipefail", f"cd {_q(str(directory.resolve()))}",
+               f"jid=$(sbatch --parsable jobs/array.{scheduler}.sh)", 'echo "array job $jid"']
+        if merges:
+            sub += [f"sbatch --dependency=afterok:$jid jobs/merge.{scheduler}.sh"]
+    else:
+        sub = ["#!/bin/bash", "set -euo pipefail", f"cd {_q(str(directory.resolve()))}",
+               f"jid=$(qsub jobs/array.{scheduler}.sh)", 'echo "array job $jid"']
+        if merges:
+            sub += [f"qsub -W depend=afterok:$jid jobs/merge.{scheduler}.sh"]
+    sp = directory / "jobs" / f"submit_{scheduler}.sh"
+    sp.write_text("\n".join(sub) + "\n")
+    written.append(sp)
+    for p in written:
+        p.chmod(0o755)
+    return written

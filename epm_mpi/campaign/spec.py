@@ -1,0 +1,249 @@
+"""The campaign file and its validation: :func:`parse` / :func:`load` expand a TOML campaign (a base
+scene and members) into :class:`Run` s, each a full scene validated by :func:`epm_mpi.scene.validate`;
+:class:`CampaignError` names the first bad value; :func:`_per_size` reads the per-size values (a number, a
+table keyed by L or a rule in L). The file format is in docs/campaigns.md."""
+from __future__ import annotations
+
+import dataclasses
+import re
+import tomllib
+from pathlib import Path
+
+from .. import scene as _scene
+
+TOP_KEYS = ("campaign", "base", "members")
+CAMPAIGN_KEYS = ("name", "description")
+MEMBER_KEYS = ("name", "protocol", "sizes", "sigma", "fraction", "realisations", "warmup_strain", "strain",
+               "scene")
+#: Scene settings the member keys set; a scene table may not set them too.
+OWNED = {("lattice", "L"): "sizes", ("protocol", "kind"): "protocol", ("protocol", "sigma"): "sigma",
+         ("protocol", "fraction"): "fraction", ("run", "realisations"): "realisations",
+         ("run", "warmup_strain"): "warmup_strain", ("run", "strain"): "strain",
+         ("run", "first_realisation"): "campaign jobs (chunks)"}
+RULES = ("a*L**b",)
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
+
+
+class CampaignError(ValueError):
+    """A campaign file value that cannot be run: ``field`` names it (e.g. ``members[2].sizes``)."""
+
+    def __init__(self, field_name: str, value, allowed: str):
+        self.field = field_name
+        self.value = value
+        self.allowed = allowed
+        super().__init__(f"{field_name} = {value!r} is not allowed: {allowed}")
+
+
+@dataclasses.dataclass
+class Run:
+    member: str
+    index: int            # member index in the file
+    L: int
+    param: tuple | None   # ("sigma", value) | ("fraction", value) | None
+    scene: _scene.Scene
+    output: str           # file name inside the campaign directory
+
+    @property
+    def label(self) -> str:
+        s = self.scene
+        extra = f" {self.param[0]}={self.param[1]:g}" if self.param else ""
+        return f"{self.member}: {s.lattice.d}D {s.protocol.kind} L={self.L}{extra}"
+
+    @property
+    def stem(self) -> str:
+        return self.output[:-3]
+
+    @property
+    def total_strain(self) -> float:
+        return self.scene.run.warmup_strain + self.scene.run.strain
+
+
+@dataclasses.dataclass
+class Campaign:
+    name: str
+    path: Path
+    description: str
+    runs: list
+
+    def members(self) -> list[str]:
+        out = []
+        for r in self.runs:
+            if r.member not in out:
+                out.append(r.member)
+        return out
+
+    def default_dir(self) -> Path:
+        return Path.cwd() / self.name
+
+
+# ---------------------------------------------------------------- parsing
+def _num_name(v: float) -> str:
+    return repr(float(v))  # shortest round-trip repr: distinct values give distinct names
+
+
+def _per_size(where: str, value, sizes: list[int], integer: bool) -> dict:
+    """{L: value} from a number, a table keyed by L or (strains only) a rule in L."""
+    what = "an integer" if integer else "a number"
+    forms = (f"{what} (every size), a table keyed by L (e.g. {{16 = ..., 32 = ...}})"
+             + ("" if integer else ", or a rule {rule = \"a*L**b\", a = ..., b = ...}"))
+
+    def scalar(v, field_):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not float(v).is_integer()):
+            raise CampaignError(field_, v, forms if field_ == where else what)
+        return int(v) if integer else float(v)
+
+    if isinstance(value, dict) and "rule" in value:
+        if integer:
+            raise CampaignError(where, value, f"{what} or a table keyed by L (a rule is for strains only)")
+        if value["rule"] not in RULES:
+            raise CampaignError(f"{where}.rule", value["rule"], "one of " + ", ".join(f'"{r}"' for r in RULES))
+        unknown = set(value) - {"rule", "a", "b"}
+        if unknown:
+            raise CampaignError(f"{where}.{sorted(unknown)[0]}", value[sorted(unknown)[0]],
+                                "a rule has the keys rule, a, b")
+        for k in ("a", "b"):
+            if k not in value:
+                raise CampaignError(f"{where}.{k}", None, "a number (the rule a*L**b needs a and b)")
+            scalar(value[k], f"{where}.{k}")
+        return {L: float(value["a"]) * L ** float(value["b"]) for L in sizes}
+    if isinstance(value, dict):
+        out = {}
+        for k, v in value.items():
+            try:
+                L = int(k)
+            except ValueError:
+                raise CampaignError(f"{where}.{k}", v, f"keys are sizes from members' sizes {sizes}") from None
+            if L not in sizes:
+                raise CampaignError(f"{where}.{k}", v, f"keys are the member's sizes {sizes}")
+            out[L] = scalar(v, f"{where}.{k}")
+        missing = [L for L in sizes if L not in out]
+        if missing:
+            raise CampaignError(f"{where}.{missing[0]}", None, f"a value for every size {sizes} (missing {missing})")
+        return out
+    v = scalar(value, where)
+    return {L: v for L in sizes}
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
+    for sec, vals in over.items():
+        if isinstance(vals, dict) and isinstance(out.get(sec), dict):
+            out[sec].update(vals)
+        else:
+            out[sec] = vals
+    return out
+
+
+def _refuse_owned(where: str, d: dict) -> None:
+    for (sec, key), owner in OWNED.items():
+        if isinstance(d.get(sec), dict) and key in d[sec]:
+            raise CampaignError(f"{where}.{sec}.{key}", d[sec][key],
+                                f"not settable here: the member key '{owner}' sets it" if "jobs" not in owner
+                                else "not settable in a campaign: `campaign jobs` sets it for chunks")
+
+
+def parse(d: dict, path: Path) -> Campaign:
+    """Expand and validate a campaign dict (TOML layout); :class:`CampaignError` on the first bad value."""
+    for k in d:
+        if k not in TOP_KEYS:
+            raise CampaignError(k, d[k], f"unknown key; a campaign file has {', '.join(TOP_KEYS)}")
+    head = d.get("campaign", {})
+    if not isinstance(head, dict):
+        raise CampaignError("campaign", head, "a table (name, description)")
+    for k in head:
+        if k not in CAMPAIGN_KEYS:
+            raise CampaignError(f"campaign.{k}", head[k], f"unknown key; [campaign] has {', '.join(CAMPAIGN_KEYS)}")
+    name = head.get("name", path.stem)
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise CampaignError("campaign.name", name, "letters, digits, '_' and '-' (it names the directory)")
+    base = d.get("base", {})
+    if not isinstance(base, dict):
+        raise CampaignError("base", base, "a scene table (lattice, model, protocol, run, observables, engine)")
+    _refuse_owned("base", base)
+    try:
+        _scene.scene_from_dict(base)
+    except _scene.SceneError as exc:
+        raise CampaignError(f"base.{exc.field}", exc.value, exc.allowed) from None
+    members = d.get("members")
+    if not isinstance(members, list) or not members or not all(isinstance(m, dict) for m in members):
+        raise CampaignError("members", members, "a non-empty array of tables ([[members]])")
+    runs, names, outputs = [], set(), set()
+    for i, m in enumerate(members):
+        w = f"members[{i}]"
+        for k in m:
+            if k not in MEMBER_KEYS:
+                raise CampaignError(f"{w}.{k}", m[k], f"unknown key; a member has {', '.join(MEMBER_KEYS)}")
+        mname = m.get("name")
+        if not isinstance(mname, str) or not _NAME.match(mname):
+            raise CampaignError(f"{w}.name", mname, "letters, digits, '_' and '-' (it names the output files)")
+        if mname in names:
+            raise CampaignError(f"{w}.name", mname, "a name no other member has")
+        names.add(mname)
+        kind = m.get("protocol")
+        if kind not in _scene.PROTOCOLS:
+            raise CampaignError(f"{w}.protocol", kind, "one of " + ", ".join(_scene.PROTOCOLS))
+        sizes = m.get("sizes")
+        if (not isinstance(sizes, list) or not sizes
+                or not all(isinstance(L, int) and not isinstance(L, bool) and L >= 2 for L in sizes)):
+            raise CampaignError(f"{w}.sizes", sizes, "a non-empty list of integers L >= 2")
+        if len(set(sizes)) != len(sizes):
+            raise CampaignError(f"{w}.sizes", sizes, "each size at most once")
+        params = [None]
+        for pname, allowed_kind in (("sigma", "fixed_stress"), ("fraction", "fixed_rate")):
+            if pname not in m:
+                if kind == allowed_kind == "fixed_stress":
+                    raise CampaignError(f"{w}.sigma", None, "a list of Sigma values (a fixed_stress member needs it)")
+                continue
+            if kind != allowed_kind:
+                raise CampaignError(f"{w}.{pname}", m[pname], f"only for protocol = \"{allowed_kind}\" members")
+            vals = m[pname]
+            if (not isinstance(vals, list) or not vals
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals)):
+                raise CampaignError(f"{w}.{pname}", vals, "a non-empty list of numbers")
+            if len(set(map(float, vals))) != len(vals):
+                raise CampaignError(f"{w}.{pname}", vals, "each value at most once")
+            params = [(pname, float(v)) for v in vals]
+        per = {}
+        for key, integer in (("realisations", True), ("warmup_strain", False), ("strain", False)):
+            if key not in m:
+                raise CampaignError(f"{w}.{key}", None, "required (a value per size: " +
+                                    ("an integer or a table keyed by L)" if integer else
+                                     "a number, a table keyed by L or a rule in L)"))
+            per[key] = _per_size(f"{w}.{key}", m[key], sizes, integer)
+        over = m.get("scene", {})
+        if not isinstance(over, dict):
+            raise CampaignError(f"{w}.scene", over, "a scene table (lattice, model, protocol, ...)")
+        _refuse_owned(f"{w}.scene", over)
+        tmpl = _merge(base, over)
+        for L in sizes:
+            for prm in params:
+                sd = _merge(tmpl, {"lattice": {"L": L}, "protocol": {"kind": kind},
+                                   "run": {"realisations": per["realisations"][L],
+                                           "warmup_strain": per["warmup_strain"][L], "strain": per["strain"][L]}})
+                if prm is not None:
+                    sd = _merge(sd, {"protocol": {prm[0]: prm[1]}})
+                at = f"{w} (L={L}" + (f", {prm[0]}={prm[1]:g}" if prm else "") + ")"
+                try:
+                    scene = _scene.scene_from_dict(sd)
+                except _scene.SceneError as exc:
+                    raise CampaignError(f"{at}: {exc.field}", exc.value, exc.allowed) from None
+                out = f"{mname}_L{L}" + (f"_{prm[0]}{_num_name(prm[1])}" if prm else "") + ".h5"
+                if out in outputs:
+                    raise CampaignError(f"{w}.name", mname, f"output names must be distinct ({out} twice)")
+                outputs.add(out)
+                runs.append(Run(mname, i, L, prm, scene, out))
+    desc = head.get("description", "")
+    return Campaign(name, path, desc if isinstance(desc, str) else str(desc), runs)
+
+
+def load(path) -> Campaign:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise CampaignError("campaign file", str(p), f"a readable file ({exc.strerror})") from None
+    try:
+        d = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise CampaignError("campaign file", str(p), f"valid TOML ({exc})") from None
+    return parse(d, p)

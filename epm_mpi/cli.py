@@ -19,7 +19,7 @@ from . import scene as _scene
 
 DEFAULT_OUTPUT = "epm_results.h5"
 EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 3
-COMMANDS = ("run", "summary", "merge", "scene", "fit", "plot", "bench", "campaign")
+COMMANDS = ("run", "equilibrate", "summary", "merge", "scene", "fit", "plot", "bench", "campaign")
 
 log = logging.getLogger("epm_mpi")
 
@@ -101,6 +101,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="how realisation indices are dealt to ranks (results do not depend on it)")
     r.add_argument("--no-mpio", action="store_true",
                    help="always gather to the root rank for writing, even if h5py has MPI")
+    _equilibrate_parser(sub, fmt)
     for name, what in (("fit", "critical exponents with bootstrap errors (see `fit --help`)"),
                        ("plot", "figures from results files (see `plot --help`)"),
                        ("bench", "engine benchmarks (see `bench --help`)"),
@@ -176,6 +177,8 @@ def main(argv=None) -> int:
         return int(exc.code or 0)
     if args.command == "summary":
         return _summary(args)
+    if args.command == "equilibrate":
+        return _equilibrate(args)
     if args.command == "merge":
         return _merge(args)
     if args.command == "scene":
@@ -187,6 +190,74 @@ def main(argv=None) -> int:
         sys.stdout.write(sc.to_toml())
         return EXIT_OK
     return _run(args)
+
+
+def _equilibrate_parser(sub, fmt):
+    import dataclasses
+    from .branching import Rule
+    e = sub.add_parser("equilibrate", formatter_class=fmt, epilog=settings_help(),
+                       help="warm one fresh field up until stationary and save its state (for run.branch_from)",
+                       description=_wrap("Warm one fresh field of the scene up until the block rule says "
+                                         "stationary (epm_mpi.branching: no trend beyond z_max in the last half "
+                                         "of the run, split into sub_blocks pieces) and write its state, with the "
+                                         "stationarity record, to STATE.h5. Realisations branch from it with "
+                                         "--set run.branch_from=STATE.h5. One realisation: one process. Exit 1 "
+                                         "(the state is still written) when max_strain is reached first."))
+    _scene_args(e)
+    e.add_argument("-o", "--output", required=True, metavar="STATE.h5", help="state file to write")
+    e.add_argument("--overwrite", action="store_true", help="replace an existing state file")
+    e.add_argument("--quiet", "-q", action="store_true", help="warnings only")
+    for f in dataclasses.fields(Rule):
+        e.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
+                       help=f"{f.metadata['doc']} (default {_fmt(f.default)})")
+
+
+def _equilibrate(args) -> int:
+    import dataclasses
+    from . import branching, ensemble
+    _setup_logging(0, 1, args.quiet)
+    if ensemble.launched_by_mpi() and ensemble._launcher_size() > 1:
+        print("epm_mpi: error: equilibrate runs one realisation: start it as one process, not under mpirun -n "
+              f"{ensemble._launcher_size()}", file=sys.stderr)
+        return EXIT_INPUT
+    try:
+        scene = load(args.scene, args.overrides)
+        if scene.run.branch_from:
+            raise _scene.SceneError("run.branch_from", scene.run.branch_from,
+                                    "empty for an equilibration (it starts from a fresh field)")
+        rule = branching.Rule(**{f.name: getattr(args, f.name) for f in dataclasses.fields(branching.Rule)})
+        rule.validate(scene.lattice.L)
+    except _scene.SceneError as exc:
+        print(f"epm_mpi: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    out = Path(args.output)
+    if out.exists() and not args.overwrite:
+        print(f"epm_mpi: error: {out} exists; pass --overwrite to replace it (it is left untouched)", file=sys.stderr)
+        return EXIT_INPUT
+    if not out.parent.is_dir():
+        print(f"epm_mpi: error: {out.parent}: output directory does not exist", file=sys.stderr)
+        return EXIT_INPUT
+
+    def report(r):
+        last = r["last"]
+        if last is not None:
+            log.info("strain %.4g (%d blocks): trend in the last half %s", r["strain"], r["blocks"],
+                     ", ".join(f"{k} {v:.2f} sigma" for k, v in last["z"].items()))
+    try:
+        real, record = branching.equilibrate(scene, rule, report=None if args.quiet else report)
+        digest = branching.write_state(out, scene, real, record)
+    except Exception as exc:  # noqa: BLE001 - one clear line
+        log.debug("traceback", exc_info=True)
+        print(f"epm_mpi: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_FAIL
+    verdict = "stationary" if record["stationary"] else "NOT stationary"
+    log.info("wrote %s (digest %s): %s after strain %.4g, %d events, %.1f s", out, digest[:12], verdict,
+             record["strain"], record["events"], record["wall"])
+    if not record["stationary"]:
+        print(f"epm_mpi: error: {out}: not stationary by max_strain = {record['strain_cap']:g} (the state is "
+              f"written, but run.branch_from refuses it): raise --max-strain", file=sys.stderr)
+        return EXIT_FAIL
+    return EXIT_OK
 
 
 def _run(args) -> int:
@@ -374,7 +445,10 @@ def _campaign_parser() -> tuple[argparse.ArgumentParser, dict]:
                                   "for the rest)")
     j = subs["jobs"]
     j.add_argument("--scheduler", choices=("slurm", "pbs"), required=True)
-    j.add_argument("--ntasks", type=int, default=32, help="MPI ranks per array task (default 32)")
+    j.add_argument("--ntasks", type=int, default=32, metavar="N",
+                   help="the most MPI ranks an array task asks for (default 32): each task asks for "
+                        "min(N, its realisations), one rank per realisation, so --chunk 4 asks for 4; tasks of "
+                        "different rank counts go to separate arrays, all submitted by jobs/submit_<scheduler>.sh")
     j.add_argument("--time", default="24:00:00", metavar="HH:MM:SS", help="time limit per task (default 24:00:00)")
     j.add_argument("--chunk", type=int, default=0, metavar="M",
                    help="split runs of more than M realisations into chunks of M, one array task each, merged "

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from .protocols import Realisation
-from .scene import Scene
+from .scene import Scene, SceneError
 
 log = logging.getLogger("epm_mpi")
 
@@ -296,7 +296,7 @@ class _Progress:
 
 def run_ensemble(scene: Scene, comm=None, *, distribute: str = "round_robin", checkpoint=None,
                  checkpoint_interval: float = 0.0, progress: bool = False, abort_on_error: bool = True,
-                 report_interval: float = 0.5, log_interval: float = 0.0) -> dict:
+                 report_interval: float = 0.5, log_interval: float = 0.0, branch=None) -> dict:
     """Run this rank's share of the realisations; return ``{index: observables dict}`` for them.
 
     ``checkpoint``: a :class:`epm_mpi.restart.Checkpoint` (or None). Finished
@@ -304,14 +304,19 @@ def run_ensemble(scene: Scene, comm=None, *, distribute: str = "round_robin", ch
     saved state. ``checkpoint_interval`` (seconds, 0 = only on signals).
     ``progress``: show a tqdm bar on the root rank; otherwise, with ``log_interval`` > 0,
     the root logs a progress line (INFO) every ``log_interval`` seconds. Raises
-    :class:`Interrupted` on every rank after a SIGTERM/SIGINT on any rank.
+    :class:`Interrupted` on every rank after a SIGTERM/SIGINT on any rank. ``branch``: the
+    :class:`epm_mpi.branching.Branch` every realisation starts from (``run.branch_from``; loaded here when
+    not given).
     """
     comm = comm or SerialComm()
+    if branch is None and scene.run.branch_from:
+        from . import branching
+        branch = branching.load(scene)
     sig = _Signals().install()
     where: dict = {}
     try:
         return _run(scene, comm, distribute, checkpoint, checkpoint_interval, progress, report_interval, sig,
-                    log_interval, where)
+                    log_interval, where, branch)
     except Interrupted:
         raise
     except BaseException as exc:
@@ -325,7 +330,7 @@ def run_ensemble(scene: Scene, comm=None, *, distribute: str = "round_robin", ch
         sig.restore()
 
 
-def _run(scene, comm, distribute, ckpt, interval, show, report_interval, sig, log_interval, where):
+def _run(scene, comm, distribute, ckpt, interval, show, report_interval, sig, log_interval, where, branch):
     mine = assign(scene.run.realisations, comm.size, comm.rank, distribute, scene.run.first_realisation)
     root = comm.rank == 0
     bar = _Progress(scene, comm, show, log_interval) if root else None
@@ -404,7 +409,7 @@ def _run(scene, comm, distribute, ckpt, interval, show, report_interval, sig, lo
                                       f"(damaged or foreign: {type(exc).__name__}: {exc})") from None
             log.info("rank %d: resuming realisation %d at strain %.4g", comm.rank, i, real.strain)
         else:
-            real = Realisation(scene, i)
+            real = Realisation(scene, i, branch=branch)
         state["current"] = real
         while not real.advance():
             tick()
@@ -488,12 +493,15 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
     t0 = time.time()
 
     # --- pre-flight on the root, verdict shared with every rank ---
-    verdict = None
+    verdict, branch = None, None
     if comm.rank == 0:
         try:
-            verdict = ("ok", _preflight(scene, out, ckdir, overwrite, restart))
+            branch = _load_branch(scene)
+            verdict = ("ok", _preflight(scene, out, ckdir, overwrite, restart, branch))
         except (FileExistsError, CheckpointError, SetupError) as exc:
             verdict = (type(exc).__name__, str(exc))
+        except SceneError as exc:  # run.branch_from: bad input, named
+            verdict = ("SetupError", str(exc))
         except OSError as exc:
             verdict = ("SetupError", str(exc))
         except Exception as exc:  # noqa: BLE001 - every rank must learn of it, or they would wait for ever
@@ -506,10 +514,15 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
     ckpt = Checkpoint(ckdir, scene)
     if comm.rank == 0 and verdict[1]:
         log.info("resuming from %s: %s", ckdir, verdict[1])
+    if scene.run.branch_from:
+        branch = comm.bcast(branch, root=0)
 
     local = run_ensemble(scene, comm, distribute=distribute, checkpoint=ckpt,
-                         checkpoint_interval=checkpoint_interval, progress=progress, log_interval=log_interval)
+                         checkpoint_interval=checkpoint_interval, progress=progress, log_interval=log_interval,
+                         branch=branch)
     meta = dict(meta or {})
+    if branch is not None:
+        meta.update(branch.provenance())
     meta.update(n_ranks=comm.size, distribute=distribute, run_wall_time=None)
     tmp = comm.bcast(str(out.with_name(f".{out.name}.tmp-{os.getpid()}")) if comm.rank == 0 else None, root=0)
     replaced = False
@@ -570,7 +583,14 @@ def _usable_dir(d: Path, what: str) -> None:
         raise SetupError(f"{d}: directory is not writable ({what})")
 
 
-def _preflight(scene, out: Path, ckdir: Path, overwrite: bool, restart: bool) -> str:
+def _load_branch(scene):
+    if not scene.run.branch_from:
+        return None
+    from . import branching
+    return branching.load(scene)
+
+
+def _preflight(scene, out: Path, ckdir: Path, overwrite: bool, restart: bool, branch=None) -> str:
     from .restart import Checkpoint, CheckpointError
     if out.is_dir():
         raise FileExistsError(f"{out} is a directory, not a results file name")
@@ -584,7 +604,7 @@ def _preflight(scene, out: Path, ckdir: Path, overwrite: bool, restart: bool) ->
         _usable_dir(anc, f"checkpoint location of {ckdir}")
     if Checkpoint.exists(ckdir):
         if restart:
-            ck = Checkpoint.resume(ckdir, scene)
+            ck = Checkpoint.resume(ckdir, scene, branch_digest=branch.digest if branch is not None else None)
             st = ck.status()
             return f"{len(st['done'])} realisations done, {len(st['partial'])} partial"
         if not overwrite:
@@ -596,5 +616,5 @@ def _preflight(scene, out: Path, ckdir: Path, overwrite: bool, restart: bool) ->
                                  + "it is left untouched: move it away or give --checkpoint-dir")
     elif restart:
         log.warning("--restart: no checkpoint in %s, starting from scratch", ckdir)
-    Checkpoint.create(ckdir, scene)
+    Checkpoint.create(ckdir, scene, branch_digest=branch.digest if branch is not None else None)
     return ""

@@ -38,11 +38,15 @@ from .scene import Scene
 
 #: The settings that only say which part of an ensemble a file holds.
 INDEX_RANGE = ("run.first_realisation", "run.realisations")
+#: Root attributes of a branched run (branching.Branch.provenance): the state file's digest, not its path,
+#: says which state the parts started from.
+BRANCH_ATTRS = ("branch_digest", "branch_equilibration")
 
 
 def ensemble_differences(a: Scene, b: Scene, labels=("first", "second")) -> list[str]:
-    """The settings in which two scenes differ beyond the index range: empty for parts of one ensemble."""
-    return scene_differences(a, b, labels=labels, ignore=INDEX_RANGE)
+    """The settings in which two scenes differ beyond the index range (and where the branch state file
+    lies: its digest is compared instead): empty for parts of one ensemble."""
+    return scene_differences(a, b, labels=labels, ignore=INDEX_RANGE + ("run.branch_from",))
 
 
 class MergeError(ValueError):
@@ -93,6 +97,12 @@ def plan(paths) -> tuple[Scene, list[Part], list[str]]:
         if diff:
             raise MergeError(f"{p.path} is not part of the ensemble of {ref.path}: their scenes differ beyond "
                              f"the index range; " + "; ".join(diff))
+        da, db = ref.res["attrs"].get("branch_digest"), p.res["attrs"].get("branch_digest")
+        if da != db:
+            what = {None: "a fresh field"}
+            raise MergeError(f"{p.path} is not part of the ensemble of {ref.path}: they start from different "
+                             f"states ({what.get(da, 'branch state ' + str(da)[:12])} in {ref.path}, "
+                             f"{what.get(db, 'branch state ' + str(db)[:12])} in {p.path})")
         for group in ("realisations", "ragged"):
             a, b = set(ref.res[group]), set(p.res[group])
             if a != b:
@@ -160,6 +170,10 @@ def merge_files(paths, output) -> tuple[Path, list[str]]:
     walls = [j.get("run_wall_time") for j in jobs]
     meta = {"n_ranks": max(int(j.get("n_ranks", 1)) for j in jobs), "writer": "merge", "merged_from": jobs,
             "run_wall_time": float(sum(walls)) if all(isinstance(w, (int, float)) for w in walls) else None}
+    for k in BRANCH_ATTRS:
+        if k in parts[0].res["attrs"]:
+            v = parts[0].res["attrs"][k]
+            meta[k] = json.loads(v) if k == "branch_equilibration" else v
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     try:
         store.write_results(tmp, scene, dicts, indices, meta)

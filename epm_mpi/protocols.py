@@ -74,7 +74,8 @@ _STATE_KEYS = {"s": "stress", "gpl": "plastic_strain", "unst": "unstable", "tree
                "sc": "scalars", "ic": "int_scalars"}
 # Keys of a checkpoint's run metadata -> Realisation attributes ("mark0": the marks when recording started).
 _META_KEYS = {"stage": "stage", "gamma_start": "gamma_start", "next_px": "next_px", "window": "window",
-              "window_mark": "window_mark", "sigma_ref": "sigma_ref", "wall": "wall", "mark0": "at_record_start"}
+              "window_mark": "window_mark", "sigma_ref": "sigma_ref", "wall": "wall", "mark0": "at_record_start",
+              "warmup_span": "warmup_span", "gamma_origin": "gamma_origin"}
 
 
 class EngineError(RuntimeError):
@@ -97,7 +98,7 @@ class Realisation:
     """One realisation: the engine's ``state`` (advanced in place), its ``params`` and ``buffers``
     (engine/interface.py), the stage of the run, and the observables fed from them."""
 
-    def __init__(self, scene: Scene, index: int, trace: int = 0, _state: dict | None = None):
+    def __init__(self, scene: Scene, index: int, trace: int = 0, _state: dict | None = None, branch=None):
         self.scene = scene
         self.index = int(index)
         d, L = scene.lattice.d, scene.lattice.L
@@ -128,7 +129,9 @@ class Realisation:
             self.params = self.params.replace(fft_threshold=self._fft_threshold(*row_arrays))
         self.cmask = kernels.conserved_modes(d, L, scene.model.kernel, scene.model.discretisation)
         self.obs = Observables(scene)
-        if _state is None:
+        if _state is None and branch is not None:
+            self._branched(branch, *row_arrays)
+        elif _state is None:
             self._fresh(*row_arrays)
         else:
             self._restore(_state, *row_arrays)  # the row bounds are not stored: unknown (inf) until each row is next read
@@ -151,8 +154,30 @@ class Realisation:
             ic[core.IN_AVALANCHE] = 1
             sc[core.AV_SIGMA0] = self.sigma()
         self.cmodes = self._modes()[self.cmask]
-        self.next_resync = s.engine.resync_events
+        self._start_run(s.run.warmup_strain)
+
+    def _branched(self, branch, row_counts: np.ndarray, row_bounds: np.ndarray):
+        """Start from an equilibrated state (``branching.Branch``) with this realisation's own random stream,
+        and discard run.decorrelation_strain before recording."""
+        st = branch.arrays
+        saved = np.asarray(st["rowc"])
+        row_counts[: saved.shape[0]] = saved
+        rng = np.random.Generator(np.random.PCG64(realisation_seed(self.scene, self.index)))
+        self.state = EngineState(
+            stress=np.array(st["s"], dtype=self.dtype), plastic_strain=np.array(st["gpl"], dtype=np.float64),
+            unstable=np.array(st["unst"], dtype=np.uint8), fenwick=np.array(st["tree"], dtype=np.int32),
+            row_counts=row_counts, row_bounds=row_bounds, scalars=np.array(st["sc"], dtype=np.float64),
+            int_scalars=np.array(st["ic"], dtype=np.int64), rng=rng)
+        self.cmodes = np.array(st["cmodes"], dtype=np.complex128)
+        g = float(self.state.scalars[core.GAMMA])
+        self._start_run(branch.decorrelation_strain(self.scene), origin=g)
+
+    def _start_run(self, warmup_span: float, origin: float = 0.0):
+        """The run's bookkeeping before its warm-up (fresh) or decorrelation (branched)."""
+        self.next_resync = int(self.state.int_scalars[core.EVENTS]) + self.scene.engine.resync_events
         self.stage = "warmup"
+        self.gamma_origin = origin  # total plastic strain (sum units) when this run started
+        self.warmup_span = warmup_span  # strain per site of its warm-up (fresh) or decorrelation (branched)
         self.gamma_start = 0.0  # total plastic strain (sum units) when recording starts
         self.next_px = 0.0
         self.window = 0
@@ -187,9 +212,8 @@ class Realisation:
 
     @property
     def progress(self) -> float:
-        r = self.scene.run
-        total = r.warmup_strain + r.strain
-        return 1.0 if self.done else min(1.0, self.strain / total)
+        total = self.warmup_span + self.scene.run.strain
+        return 1.0 if self.done else min(1.0, (self.strain - self.gamma_origin / self.N) / total)
 
     def get_state(self) -> dict:
         e = self.state
@@ -224,6 +248,8 @@ class Realisation:
             int_scalars=np.array(st["ic"], dtype=np.int64), rng=np.random.Generator(bg))
         self.cmodes = np.array(st["cmodes"], dtype=np.complex128)
         lengths = meta.pop("ragged_lengths")
+        # checkpoints made before branching existed: a fresh field, warm-up from strain 0
+        self.warmup_span, self.gamma_origin = self.scene.run.warmup_strain, 0.0
         for k, v in meta.items():
             setattr(self, _META_KEYS.get(k, k), v)
         for k in self.obs.arrays:
@@ -350,8 +376,8 @@ class Realisation:
         max_events = max_events or self.scene.engine.chunk_events
         N = self.N
         if self.stage == "warmup":
-            target = r.warmup_strain * N
-            reason = self._chunk(target, target + self._slack(r.warmup_strain), max_events)
+            target = self.gamma_origin + self.warmup_span * N
+            reason = self._chunk(target, target + self._slack(self.warmup_span), max_events)
             if reason in (core.REST, core.STRAIN_LIMIT):
                 self._start_recording()
         else:
@@ -377,6 +403,25 @@ class Realisation:
         if self.done:
             self.obs.arrays["totals"][2] = self.wall
         return self.done
+
+    def drive(self, rest_target: float, limit_target: float) -> tuple[int, np.ndarray]:
+        """Unrecorded dynamics (an equilibration's) until rest with the total plastic strain (summed units)
+        at least ``rest_target``, or until it reaches ``limit_target`` mid-avalanche: (reason, the rows of
+        the avalanches finished on the way)."""
+        rows = []
+        while True:
+            reason = self._chunk(rest_target, limit_target, self.scene.engine.chunk_events)
+            rows.append(self.buffers.avalanches[: self.state.int_scalars[core.NBUF]].copy())
+            if reason in (core.REST, core.STRAIN_LIMIT):
+                return reason, np.concatenate(rows)
+
+    def branch_arrays(self) -> dict:
+        """The engine state a branch starts from (``branching.BRANCH_KEYS``): no run metadata, no
+        observables, no random stream (each branch draws its own)."""
+        e = self.state
+        st = {key: getattr(e, field) for key, field in _STATE_KEYS.items()}
+        st["cmodes"] = self.cmodes
+        return {k: np.array(v, copy=True) for k, v in st.items()}
 
     def run(self) -> Observables:
         while not self.advance():

@@ -23,6 +23,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable
 
+from .errors import SceneError
+
 if TYPE_CHECKING:
     from .scene import Scene
 
@@ -105,8 +107,6 @@ def protocol(name: str) -> ProtocolSpec:
 # --- the protocols of SPEC §2 ---
 
 def _validate_fixed_rate(s: "Scene") -> None:
-    from .scene import SceneError
-
     p = s.protocol
     if round(p.fraction * s.N) < 1:
         raise SceneError("protocol.fraction", p.fraction, f"at least one unstable site: fraction >= 1/N = "

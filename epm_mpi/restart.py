@@ -92,7 +92,7 @@ def atomic_text(path: Path, text: str) -> None:
 def scene_differences(a: Scene, b: Scene, labels=("checkpoint", "now"), ignore=()) -> list[str]:
     """``section.key: a (labels[0]) vs b (labels[1])`` for every setting that differs, but those in
     ``ignore`` (``section.key`` names)."""
-    da, db = a.to_dict(), b.to_dict()
+    da, db = a.to_dict(every=True), b.to_dict(every=True)
     out = []
     for sec in da:
         for k, va in da[sec].items():
@@ -114,20 +114,23 @@ class Checkpoint:
 
     # --- life cycle (root only) ---
     @classmethod
-    def create(cls, directory, scene: Scene) -> "Checkpoint":
-        """Start a fresh checkpoint (an existing one in ``directory`` is discarded)."""
+    def create(cls, directory, scene: Scene, branch_digest: str | None = None) -> "Checkpoint":
+        """Start a fresh checkpoint (an existing one in ``directory`` is discarded). ``branch_digest``: the
+        state file's digest of a branched run, checked again on resume."""
         d = Path(directory)
         if d.exists():
             cls.discard(d)
         d.mkdir(parents=True)
         atomic_text(d / "scene.toml", scene.to_toml())
-        atomic_text(d / "info.json", json.dumps({"format": FORMAT, "format_version": FORMAT_VERSION,
-                                                  "realisations": scene.run.realisations,
-                                                  "first_realisation": scene.run.first_realisation}))
+        info = {"format": FORMAT, "format_version": FORMAT_VERSION, "realisations": scene.run.realisations,
+                "first_realisation": scene.run.first_realisation}
+        if branch_digest is not None:
+            info["branch_digest"] = branch_digest
+        atomic_text(d / "info.json", json.dumps(info))
         return cls(d, scene)
 
     @classmethod
-    def resume(cls, directory, scene: Scene) -> "Checkpoint":
+    def resume(cls, directory, scene: Scene, branch_digest: str | None = None) -> "Checkpoint":
         """Open an existing checkpoint for ``scene``; CheckpointError if it belongs to another scene."""
         d = Path(directory)
         if not d.is_dir():
@@ -163,6 +166,11 @@ class Checkpoint:
                         "centre per kick, needs a fresh run)")
             raise CheckpointError(f"{d}: checkpoint was written for a different scene; "
                                   + "; ".join(diff) + hint)
+        if info.get("branch_digest") != branch_digest:
+            raise CheckpointError(f"{d}: checkpoint was started from the branch state of digest "
+                                  f"{str(info.get('branch_digest'))[:12]}, but run.branch_from = "
+                                  f"{scene.run.branch_from!r} now holds {str(branch_digest)[:12]}: the state file "
+                                  f"changed; run again without --restart")
         if ver < 2 and "T" in scene.record:
             raise CheckpointError(f"{d}: checkpoint format_version 1 was made before durations from the onset "
                                   f"(T_onset_counts) were recorded; its partial histograms cannot be completed: "

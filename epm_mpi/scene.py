@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from . import registry
+from .errors import SceneError  # noqa: F401 - re-exported: scene.SceneError
 
 KERNELS = ("eshelby", "laplacian", "meanfield")
 DISCRETISATIONS = ("continuum", "lattice")
@@ -45,16 +46,6 @@ def kick_rule_of_old_files(scene: "Scene") -> "Scene":
     if p.kind == "fixed_stress" and p.kick == "propagator" and scene.model.kernel != "meanfield":
         return dataclasses.replace(scene, protocol=dataclasses.replace(p, kick="propagator_same_centre"))
     return scene
-
-
-class SceneError(ValueError):
-    """A scene value that cannot be run. ``field`` is ``section.key``."""
-
-    def __init__(self, field_name: str, value: Any, allowed: str):
-        self.field = field_name
-        self.value = value
-        self.allowed = allowed
-        super().__init__(f"{field_name} = {value!r} is not allowed: {allowed}")
 
 
 def _f(default, doc, **extra):
@@ -109,6 +100,14 @@ class Run:
     warmup_strain: float = _f(10.0, "plastic strain per site discarded before recording (grows with L)")
     strain: float = _f(20.0, "plastic strain per site recorded after the warm-up")
     blocks: int = _f(10, "strain blocks of the recorded part, for stationarity checks")
+    # Branching (docs/campaigns.md): written into files only when set, so runs without it write what they did.
+    branch_from: str = _f("", "state file of an equilibration run (`python -m epm_mpi equilibrate`): every "
+                          "realisation starts from that stationary state instead of a fresh field, runs "
+                          "run.decorrelation_strain with its own random stream (replacing run.warmup_strain), "
+                          "then records; empty = a fresh field", omit_unset=True)
+    decorrelation_strain: float = _f(math.nan, "with run.branch_from: plastic strain per site run after the branch "
+                                     "and discarded; nan = the measured default of the protocol and dimension "
+                                     "(branching.DECORRELATION_STRAIN)", omit_unset=True)
 
 
 @dataclass
@@ -174,12 +173,14 @@ class Scene:
             return self.protocol.sigma if self.protocol.kind == "fixed_stress" else 0.0
         return self.model.init_sigma
 
-    def to_dict(self) -> dict:
+    def to_dict(self, every: bool = False) -> dict:
+        """Every setting by section; a setting declared ``omit_unset`` is left out while it has its default
+        (unless ``every``), so that files of runs that do not use it stay as they were."""
         out = {}
         for name in SECTIONS:
             sec = getattr(self, name)
             out[name] = {f.name: (list(v) if isinstance(v := getattr(sec, f.name), tuple) else v)
-                         for f in fields(sec)}
+                         for f in fields(sec) if every or not _unset(f, getattr(sec, f.name))}
         return out
 
     def to_toml(self) -> str:
@@ -194,6 +195,13 @@ class Scene:
 
     def replace(self, **sections) -> "Scene":
         return dataclasses.replace(self, **sections)
+
+
+def _unset(f, value) -> bool:
+    if not f.metadata.get("omit_unset"):
+        return False
+    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    return value == default or (isinstance(value, float) and math.isnan(value) and math.isnan(default))
 
 
 def settings():
@@ -437,6 +445,11 @@ def validate(s: Scene) -> None:
     _finite("run.strain", r.strain, lo=0.0, lo_open=True, what="a finite strain budget > 0")
     if r.blocks < 1:
         raise SceneError("run.blocks", r.blocks, "an integer >= 1")
+    if not math.isnan(r.decorrelation_strain):
+        if not r.branch_from:
+            raise SceneError("run.decorrelation_strain", r.decorrelation_strain,
+                             "only with run.branch_from (a fresh field warms up for run.warmup_strain)")
+        _finite("run.decorrelation_strain", r.decorrelation_strain, lo=0.0)
     o = s.observables
     for name in o.record:
         _choice("observables.record", name, OBSERVABLES)

@@ -446,3 +446,92 @@ def summarize(res: dict) -> dict:
                          "density": [float(v) for v in _obs.density(m[key], e[ek])],
                          "underflow": int(m[key][0]), "overflow": int(m[key][-1])}
     return out
+
+
+# ---------------------------------------------------------------- state files (branching)
+STATE_FORMAT = "epm_mpi-state"
+STATE_FORMAT_VERSION = 1
+
+
+class StateFileError(ValueError):
+    """A state file that cannot be read: missing, damaged, not an epm_mpi state file, digest mismatch."""
+
+
+def state_digest(arrays: dict) -> str:
+    """sha256 over the state arrays (name, dtype, shape and bytes, in name order): what a branch starts from."""
+    import hashlib
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(k.encode() + b"\0" + a.dtype.str.encode() + repr(a.shape).encode() + a.tobytes())
+    return h.hexdigest()
+
+
+def write_state_file(path, scene: Scene, arrays: dict, record: dict) -> str:
+    """Write an equilibrated state (``arrays``: name -> array) with the scene that made it and its
+    ``record`` (JSON-able: the stationarity record of the equilibration); atomically (temporary name, then
+    rename). Returns the digest."""
+    import h5py
+    p = Path(path)
+    digest = state_digest(arrays)
+    tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format"] = STATE_FORMAT
+            f.attrs["format_version"] = STATE_FORMAT_VERSION
+            f.attrs["epm_mpi_version"] = package_version()
+            f.attrs["scene_toml"] = scene.to_toml()
+            f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+            f.attrs["digest"] = digest
+            f.attrs["record"] = json.dumps(record)
+            g = f.create_group("state")
+            for k, v in arrays.items():
+                g.create_dataset(k, data=np.asarray(v))
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return digest
+
+
+def read_state_file(path) -> dict:
+    """``{'path', 'scene', 'arrays', 'digest', 'record', 'attrs'}`` of a state file; StateFileError naming the
+    file and the problem (the digest is recomputed: a damaged or edited state is refused)."""
+    import h5py
+    p = Path(path)
+    if not p.exists():
+        raise StateFileError(f"{p}: no such file")
+    if p.is_dir():
+        raise StateFileError(f"{p}: is a directory, not a state file")
+    try:
+        f = h5py.File(p, "r")
+    except OSError as exc:
+        raise StateFileError(f"{p}: not a readable HDF5 file ({exc})") from None
+    try:
+        with f:
+            attrs = {k: _plain(v) for k, v in f.attrs.items()}
+            if attrs.get("format") != STATE_FORMAT:
+                what = "a results file" if attrs.get("format") == FORMAT else f"format {attrs.get('format')!r}"
+                raise StateFileError(f"{p}: not an epm_mpi state file ({what}; expected format {STATE_FORMAT!r}, "
+                                     f"written by `python -m epm_mpi equilibrate`)")
+            ver = attrs.get("format_version")
+            if not isinstance(ver, (int, np.integer)) or not 1 <= ver <= STATE_FORMAT_VERSION:
+                raise StateFileError(f"{p}: state format_version {ver!r} not supported (this epm_mpi reads "
+                                     f"1..{STATE_FORMAT_VERSION})")
+            if "state" not in f:
+                raise StateFileError(f"{p}: group /state is missing (incomplete file)")
+            arrays = {k: f["state"][k][()] for k in f["state"]}
+            scene = scene_from_toml(attrs.get("scene_toml", ""))
+            record = json.loads(attrs.get("record", "{}"))
+    except StateFileError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError, SceneError) as exc:
+        raise StateFileError(f"{p}: damaged state file ({type(exc).__name__}: {exc})") from None
+    digest = state_digest(arrays)
+    if digest != attrs.get("digest"):
+        raise StateFileError(f"{p}: the state's digest {digest[:12]} differs from the one written "
+                             f"({str(attrs.get('digest'))[:12]}): the file is damaged or was edited")
+    return {"path": str(p), "scene": scene, "arrays": arrays, "digest": digest, "record": record, "attrs": attrs}

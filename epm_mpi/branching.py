@@ -1,0 +1,238 @@
+"""Equilibrate once, branch many.
+
+A fresh random field creeps towards the stationary state for a strain that grows with L (SPEC §2), and
+every realisation of a table used to pay that warm-up again. A stationary state forgets a perturbation
+much faster (docs/campaigns.md, "Branching": the field overlap of two branches and the per-realisation
+observables, measured). So one *equilibration* run per scene warms a fresh field up until a stated block
+rule says stationary and saves its engine state (a state file, :func:`epm_mpi.store.write_state_file`);
+each realisation of the ensemble then starts from that state (``run.branch_from``) with its own random
+stream ``SeedSequence(run.seed, spawn_key=(i,))``, discards ``run.decorrelation_strain`` and records. A
+realisation is then determined by (scene, index, branch state), whichever rank runs it.
+
+The equilibration rule (:class:`Rule`): run blocks of ``block`` strain; after each block, split the last
+half of the run so far into ``sub_blocks`` equal pieces and fit a straight line to each block series
+against the piece index (least squares); stop once no series trends by more than ``z_max`` standard
+errors of the slope, and the run is at least ``min_blocks`` blocks long. The series: the mean stress at the
+onset of the avalanches (extremal), the strain rate and the mean avalanche size (fixed stress), the strain
+rate and the flow stress (fixed rate). Testing the last half, rather than a fixed number of recent blocks,
+keeps the window growing with the run, so a slow creep is not hidden by a window too short to see it.
+The stationarity record (every block's sums, each check's z) goes into the state file.
+
+This module knows nothing of MPI; files go through :mod:`epm_mpi.store`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import registry, store
+from .engine import core
+from .scene import Scene, SceneError
+
+#: The arrays of a state file (protocols._STATE_KEYS and the conserved modes).
+BRANCH_KEYS = ("s", "gpl", "unst", "tree", "rowc", "sc", "ic", "cmodes")
+#: The equilibration draws from SeedSequence(run.seed, spawn_key=(EQUILIBRATION_INDEX,)): no realisation
+#: index (at most 2^62, scene.validate) shares its stream.
+EQUILIBRATION_INDEX = 2 ** 63 - 1
+#: run.decorrelation_strain when unset (nan), per (protocol, d): the rule of docs/campaigns.md ("Branching")
+#: applied to the measured decorrelation of branches.
+DECORRELATION_STRAIN = {("extremal", 2): 2.0, ("extremal", 3): 2.0, ("fixed_stress", 2): 2.0,
+                        ("fixed_stress", 3): 2.0, ("fixed_rate", 2): 2.0, ("fixed_rate", 3): 2.0}
+#: Settings a branch may change from its equilibration: those of the initial field (the branch does not
+#: use one), and every run, observables and engine setting (what is recorded, and how it is computed).
+FREE = ("model.init", "model.init_width", "model.init_sigma")
+SHARED_SECTIONS = ("lattice", "model", "protocol")
+
+
+def default_decorrelation(scene: Scene) -> float:
+    return DECORRELATION_STRAIN[(scene.protocol.kind, scene.lattice.d)]
+
+
+def decorrelation_strain(scene: Scene) -> float:
+    r = scene.run.decorrelation_strain
+    return default_decorrelation(scene) if math.isnan(r) else r
+
+
+@dataclass
+class Rule:
+    """When an equilibration is stationary (module docstring)."""
+
+    block: float = field(default=math.nan, metadata={"doc": "strain per site of one block; nan = max(0.25, L/256)"})
+    sub_blocks: int = field(default=10, metadata={"doc": "pieces of the last half of the run tested for a trend"})
+    z_max: float = field(default=2.0, metadata={"doc": "largest trend allowed, in standard errors of the slope"})
+    min_blocks: int = field(default=20, metadata={"doc": "blocks run before the first test"})
+    max_strain: float = field(default=math.nan, metadata={"doc": "give up (not stationary) past this strain per "
+                                                                 "site; nan = 8 L + 40"})
+
+    def block_strain(self, L: int) -> float:
+        return max(0.25, L / 256) if math.isnan(self.block) else self.block
+
+    def strain_cap(self, L: int) -> float:
+        return 8.0 * L + 40.0 if math.isnan(self.max_strain) else self.max_strain
+
+    def validate(self, L: int) -> None:
+        b, cap = self.block_strain(L), self.strain_cap(L)
+        if not (math.isfinite(b) and b > 0):
+            raise SceneError("equilibration.block", self.block, "a strain > 0 (or nan: max(0.25, L/256))")
+        if self.sub_blocks < 3:
+            raise SceneError("equilibration.sub_blocks", self.sub_blocks, "an integer >= 3 (a line through "
+                             "fewer points has no error)")
+        if not (math.isfinite(self.z_max) and self.z_max > 0):
+            raise SceneError("equilibration.z_max", self.z_max, "a number > 0")
+        if self.min_blocks < 2 * self.sub_blocks:
+            raise SceneError("equilibration.min_blocks", self.min_blocks,
+                             f"at least 2 sub_blocks = {2 * self.sub_blocks} (the last half is split into them)")
+        if not (math.isfinite(cap) and cap >= self.min_blocks * b):
+            raise SceneError("equilibration.max_strain", self.max_strain,
+                             f"a strain >= min_blocks * block = {self.min_blocks * b:g}")
+
+
+def _series_names(kind: str) -> tuple[str, ...]:
+    return {"extremal": ("onset stress <Sigma>",), "fixed_stress": ("strain rate", "mean avalanche size"),
+            "fixed_rate": ("strain rate", "flow stress <Sigma>")}[kind]
+
+
+def _block_sums(kind: str, rows: np.ndarray, mark0: list, mark1: list, N: int) -> list[list[float]]:
+    """(numerator, denominator) of each series over one block, from the engine's marks (time, summed
+    strain, integral of Sigma dt) before and after it and the avalanches finished in it."""
+    dt, dg, dint = mark1[0] - mark0[0], (mark1[1] - mark0[1]) / N, mark1[2] - mark0[2]
+    n = float(rows.shape[0])
+    if kind == "extremal":
+        return [[float(rows[:, core.B_SIGMA0].sum()), n]]
+    if kind == "fixed_stress":
+        return [[dg, dt], [float(rows[:, core.B_S].sum()), n]]
+    return [[dg, dt], [dint, dt]]
+
+
+def _trend(sums: np.ndarray, pieces: int) -> float:
+    """|slope| / its standard error of num/den over ``pieces`` equal pieces of the blocks ``sums``
+    ((blocks, 2)); nan when a piece has no denominator (a series the run does not have, e.g. no
+    avalanche ends in a flowing state)."""
+    from .analysis.stationarity import block_trend
+    parts = np.array_split(sums, pieces)
+    num = np.array([p[:, 0].sum() for p in parts])
+    den = np.array([p[:, 1].sum() for p in parts])
+    if not (den > 0).all():
+        return math.nan
+    slope, err, _ = block_trend(num / den)
+    if not math.isfinite(slope):
+        return math.nan
+    if err == 0:
+        return 0.0 if slope == 0 else math.inf
+    return abs(slope) / err
+
+
+def equilibrate(scene: Scene, rule: Rule | None = None, report=None):
+    """Warm a fresh field up until ``rule`` says stationary: (the Realisation, its stationarity record).
+
+    ``report(record)`` is called after every block (progress). The run goes on to rest where the protocol
+    rests, so that branches start at rest."""
+    from .protocols import Realisation
+    rule = rule or Rule()
+    L, N = scene.lattice.L, scene.N
+    rule.validate(L)
+    b, cap = rule.block_strain(L), rule.strain_cap(L)
+    kind = scene.protocol.kind
+    names = _series_names(kind)
+    real = Realisation(scene, EQUILIBRATION_INDEX)
+    t0 = time.perf_counter()
+    blocks: list[list[list[float]]] = []
+    checks: list[dict] = []
+    stationary = False
+    while True:
+        mark0 = real._flow_mark()
+        target = real.state.scalars[core.GAMMA] + b * N
+        _, rows = real.drive(target, target)  # a block ends at its strain, mid-avalanche or not
+        blocks.append(_block_sums(kind, rows, mark0, real._flow_mark(), N))
+        if len(blocks) >= rule.min_blocks:
+            half = np.asarray(blocks[len(blocks) // 2:], float)  # (blocks, series, 2)
+            z = {nm: _trend(half[:, k, :], rule.sub_blocks) for k, nm in enumerate(names)}
+            tested = {k: v for k, v in z.items() if math.isfinite(v) or v == math.inf}
+            checks.append({"strain": real.strain, "z": z})
+            stationary = bool(tested) and all(v <= rule.z_max for v in tested.values())
+        if report is not None:
+            report({"strain": real.strain, "blocks": len(blocks), "last": checks[-1] if checks else None})
+        if stationary or real.strain >= cap:
+            break
+    if registry.protocol(kind).rests:
+        g = real.state.scalars[core.GAMMA]
+        real.drive(g, g + 0.5 * N)  # to rest, unless it flows
+    record = {"rule": dataclasses.asdict(rule), "block_strain": b, "strain_cap": cap, "series": list(names),
+              "blocks": blocks, "checks": checks, "stationary": stationary, "strain": real.strain,
+              "events": int(real.state.int_scalars[core.EVENTS]), "wall": time.perf_counter() - t0,
+              "at_rest": int(real.state.int_scalars[core.NUNST]) == 0}
+    return real, record
+
+
+def write_state(path, scene: Scene, real, record: dict) -> str:
+    """Save an equilibration's state and record; returns the digest."""
+    eq = scene.replace(run=dataclasses.replace(scene.run, realisations=1, first_realisation=0))
+    return store.write_state_file(path, eq, real.branch_arrays(), record)
+
+
+@dataclass
+class Branch:
+    """An equilibrated state that realisations start from."""
+
+    path: str  # the state file
+    scene: Scene  # the equilibration's scene
+    arrays: dict  # BRANCH_KEYS -> array
+    digest: str  # sha256 of the arrays (store.state_digest)
+    record: dict  # the equilibration's stationarity record
+
+    def decorrelation_strain(self, scene: Scene) -> float:
+        return decorrelation_strain(scene)
+
+    def provenance(self) -> dict:
+        """What a results file records of its branch state (root attributes)."""
+        r = self.record
+        return {"branch_digest": self.digest,
+                "branch_equilibration": {"path": self.path, "scene_toml": self.scene.to_toml(),
+                                         "strain": r.get("strain"), "events": r.get("events"),
+                                         "wall": r.get("wall"), "stationary": r.get("stationary"),
+                                         "rule": r.get("rule"), "last_check": (r.get("checks") or [None])[-1]}}
+
+
+def differences(eq: Scene, scene: Scene) -> list[str]:
+    """The settings in which a branch's scene departs from its equilibration where it must not."""
+    a, b = eq.to_dict(every=True), scene.to_dict(every=True)
+    out = []
+    for sec in SHARED_SECTIONS:
+        for k, va in a[sec].items():
+            if f"{sec}.{k}" in FREE:
+                continue
+            vb = b[sec][k]
+            if not (va == vb or (isinstance(va, float) and isinstance(vb, float) and va != va and vb != vb)):
+                out.append(f"{sec}.{k} = {va!r} in the state file, {vb!r} here")
+    return out
+
+
+def load(scene: Scene) -> Branch | None:
+    """The branch state of ``scene`` (None without run.branch_from); SceneError naming run.branch_from when
+    the file is missing, is not a state file, or was equilibrated with another lattice, model or protocol."""
+    path = scene.run.branch_from
+    if not path:
+        return None
+    try:
+        st = store.read_state_file(path)
+    except store.StateFileError as exc:
+        raise SceneError("run.branch_from", path, f"must be a state file written by `equilibrate` ({exc})") \
+            from None
+    missing = [k for k in BRANCH_KEYS if k not in st["arrays"]]
+    if missing:
+        raise SceneError("run.branch_from", path, f"a state file lacking {', '.join(missing)} cannot be branched")
+    diff = differences(st["scene"], scene)
+    if diff:
+        raise SceneError("run.branch_from", path, "a state equilibrated with this scene's lattice, model and "
+                         "protocol; it differs in " + "; ".join(diff))
+    if not st["record"].get("stationary", False):
+        raise SceneError("run.branch_from", path, f"a stationary state; its equilibration stopped at strain "
+                         f"{st['record'].get('strain')} by max_strain without passing the block rule: equilibrate "
+                         f"again with a larger --max-strain")
+    if st["arrays"]["s"].size != scene.N:
+        raise SceneError("run.branch_from", path, f"a state of N = {scene.N} sites (it has {st['arrays']['s'].size})")
+    return Branch(path=str(path), scene=st["scene"], arrays=st["arrays"], digest=st["digest"], record=st["record"])

@@ -209,8 +209,9 @@ def _task_lines(path):
 def test_job_writer_directives_tasks_chunks_and_merge(tmp_path, scheduler, prefix, launcher):
     camp = cp.load(_write(tmp_path, GOOD.replace("realisations = 4", "realisations = 5")))
     d = tmp_path / "dir"
+    # --ntasks 1: every task (chunks of 2 and 1) asks for one rank, so one array holds them all
     rc = cli.main(["campaign", "jobs", str(_write(tmp_path, GOOD.replace("realisations = 4", "realisations = 5"))),
-                   "--scheduler", scheduler, "--dir", str(d), "--ntasks", "8", "--time", "02:00:00",
+                   "--scheduler", scheduler, "--dir", str(d), "--ntasks", "1", "--time", "02:00:00",
                    "--chunk", "2"])
     assert rc == 0
     arr = d / "jobs" / f"array.{scheduler}.sh"
@@ -219,12 +220,12 @@ def test_job_writer_directives_tasks_chunks_and_merge(tmp_path, scheduler, prefi
     # ext L8, L16: 5 realisations in chunks of 2 -> 3 tasks each; fs: 3 realisations -> 2 tasks each
     assert len(tasks) == 3 + 3 + 2 + 2
     if scheduler == "slurm":
-        assert "--array=0-9" in dirs and "--ntasks=8" in dirs and "--time=02:00:00" in dirs
+        assert "--array=0-9" in dirs and "--ntasks=1" in dirs and "--time=02:00:00" in dirs
         assert "--signal=USR1@300" in dirs  # as jobs/slurm_ensemble.sh: the ranks, not only the shell
         assert re.search(r"^srun --kill-on-bad-exit=1 python -m epm_mpi run", arr.read_text(), re.M)
     else:
         assert "-J 0-9" in dirs and "-l walltime=02:00:00" in dirs
-        assert any("mpiprocs=8" in x for x in dirs)
+        assert "-l select=1:ncpus=1:mpiprocs=1" in dirs
     for x in dirs:
         assert "#" not in x
     assert "SCENE=scenes/ext_L8.toml; OUT=chunks/ext_L8.r000004-000004.h5; " \
@@ -267,9 +268,57 @@ def test_job_writer_directives_tasks_chunks_and_merge(tmp_path, scheduler, prefi
 def test_jobs_without_chunks_run_each_run_whole(tmp_path):
     f = _write(tmp_path, GOOD)
     assert cli.main(["campaign", "jobs", str(f), "--scheduler", "slurm", "--dir", str(tmp_path / "d")]) == 0
-    arr = tmp_path / "d" / "jobs" / "array.slurm.sh"
-    assert len(_task_lines(arr)) == 4 and "first_realisation" not in arr.read_text()
+    # ext: 4 realisations a run -> 4 ranks; fs: 3 -> 3 ranks (not the default 32 of --ntasks)
+    arrs = {n: tmp_path / "d" / "jobs" / f"array.{n}ranks.slurm.sh" for n in (4, 3)}
+    assert [len(_task_lines(a)) for a in arrs.values()] == [2, 2]
+    assert all("first_realisation" not in a.read_text() for a in arrs.values())
     assert not (tmp_path / "d" / "jobs" / "merge.slurm.sh").exists()
+
+
+@pytest.mark.parametrize("scheduler,prefix,launcher", [("slurm", "#SBATCH", "srun"), ("pbs", "#PBS", "mpiexec")])
+def test_each_job_task_asks_for_the_ranks_its_realisations_can_use(tmp_path, scheduler, prefix, launcher):
+    """--chunk 4 of 7 realisations: chunks of 4 and 3 ask for 4 and 3 ranks (not --ntasks, 32 by default:
+    an ensemble spreads realisations over ranks, so a rank beyond the chunk's realisations idles); a run of
+    3 realisations, unchunked, asks for 3; --ntasks caps them all."""
+    f = _write(tmp_path, GOOD.replace("realisations = 4", "realisations = 7"))
+    d = tmp_path / "d"
+    assert cli.main(["campaign", "jobs", str(f), "--scheduler", scheduler, "--dir", str(d), "--chunk", "4"]) == 0
+    jobs = d / "jobs"
+    assert not (jobs / f"array.{scheduler}.sh").exists()
+    want = {4: ["chunks/ext_L8.r000000-000003.h5", "chunks/ext_L16.r000000-000003.h5"],
+            3: ["chunks/ext_L8.r000004-000006.h5", "chunks/ext_L16.r000004-000006.h5", "fs_L8_sigma0.45.h5",
+                "fs_L8_sigma0.5.h5"]}
+    arrs = {}
+    for n, outs in want.items():
+        arr = arrs[n] = jobs / f"array.{n}ranks.{scheduler}.sh"
+        dirs = _directives(arr, prefix)
+        assert [re.search(r"OUT=(\S+);", t).group(1) for t in _task_lines(arr)] == outs
+        if scheduler == "slurm":
+            assert f"--ntasks={n}" in dirs and f"--array=0-{len(outs) - 1}" in dirs
+            assert not any(x.startswith("--ntasks=") and x != f"--ntasks={n}" for x in dirs)
+        else:
+            assert f"-l select=1:ncpus={n}:mpiprocs={n}" in dirs and f"-J 0-{len(outs) - 1}" in dirs
+    sub = (jobs / f"submit_{scheduler}.sh").read_text()
+    submit = "sbatch --parsable" if scheduler == "slurm" else "qsub"
+    assert f"jid4=$({submit} jobs/array.4ranks.{scheduler}.sh)" in sub
+    assert f"jid3=$({submit} jobs/array.3ranks.{scheduler}.sh)" in sub
+    assert ("--dependency=afterok:$jid4:$jid3 " if scheduler == "slurm" else "-W depend=afterok:$jid4:$jid3 ") in sub
+    if BASH is not None:  # task 0 of the 3-rank array is the remainder chunk of ext L8
+        bindir = tmp_path / "bin"
+        bindir.mkdir()
+        (bindir / launcher).write_text('#!/bin/sh\nprintf "%s\\n" "$@" > "$STUB_ARGS"\n')
+        (bindir / launcher).chmod(0o755)
+        envx = dict(os.environ, PATH=f"{bindir}{os.pathsep}{os.environ['PATH']}", STUB_ARGS=str(tmp_path / "args"),
+                    SLURM_ARRAY_TASK_ID="0", PBS_ARRAY_INDEX="0")
+        p = subprocess.run([BASH, str(arrs[3])], cwd=tmp_path, env=envx, capture_output=True, text=True, timeout=60)
+        assert p.returncode == 0, p.stderr
+        args = (tmp_path / "args").read_text().splitlines()
+        assert args[args.index("-o") + 1] == "chunks/ext_L8.r000004-000006.h5" and "run.realisations=3" in args
+    # --ntasks is a maximum: with 2, every task asks for 2 ranks, all in one array
+    assert cli.main(["campaign", "jobs", str(f), "--scheduler", scheduler, "--dir", str(tmp_path / "d2"),
+                     "--chunk", "4", "--ntasks", "2"]) == 0
+    dirs = _directives(tmp_path / "d2" / "jobs" / f"array.{scheduler}.sh", prefix)
+    assert ("--ntasks=2" if scheduler == "slurm" else "-l select=1:ncpus=2:mpiprocs=2") in dirs
 
 
 # ---------------------------------------------------------------- the smoke campaign, end to end

@@ -27,7 +27,7 @@ from .execute import (LOG_NAME, MismatchError, actual_core_hours, output_core_ho
                       run_campaign, session_state, status, write_log)
 from .plan import estimates, families, format_plan, plan_rows
 from .report import format_report, report_rows
-from .jobs import SCHEDULERS, chunk_output, chunks, job_tasks, write_jobs
+from .jobs import SCHEDULERS, chunk_output, chunks, job_tasks, task_ranks, write_jobs
 from .fit import (TABLE_NAMES, attach_core_hours, drop_smallest, finished_outputs, format_fit_markdown,
                   format_fit_text, stationarity, table)
 
@@ -37,6 +37,6 @@ __all__ = ["CAMPAIGN_KEYS", "MEMBER_KEYS", "OWNED", "RULES", "TOP_KEYS", "Campai
            "run_campaign", "session_state", "status", "write_log",
            "estimates", "families", "format_plan", "plan_rows",
            "format_report", "report_rows",
-           "SCHEDULERS", "chunk_output", "chunks", "job_tasks", "write_jobs",
+           "SCHEDULERS", "chunk_output", "chunks", "job_tasks", "task_ranks", "write_jobs",
            "TABLE_NAMES", "attach_core_hours", "drop_smallest", "finished_outputs", "format_fit_markdown",
            "format_fit_text", "stationarity", "table"]

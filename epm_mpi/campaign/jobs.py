@@ -1,6 +1,7 @@
 """``campaign jobs``: batch job scripts for Slurm and PBS (:func:`write_jobs`): one array task per run or
-per chunk of realisations (:func:`chunks`, :func:`chunk_output`, :func:`job_tasks`), and the merge of the
-chunks after the array."""
+per chunk of realisations (:func:`chunks`, :func:`chunk_output`, :func:`job_tasks`), each asking for a rank
+per realisation up to ``--ntasks`` (:func:`task_ranks`; one array per rank count), and the merge of the
+chunks after the arrays."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -23,20 +24,23 @@ def chunk_output(run: Run, first: int, count: int) -> str:
 
 
 def job_tasks(camp: Campaign, chunk: int) -> tuple[list[dict], list[dict]]:
-    """(array tasks, merges): a task runs one run or one chunk; a merge joins a chunked run's parts."""
+    """(array tasks, merges): a task runs one run or one chunk (``realisations`` of them); a merge joins a
+    chunked run's parts."""
     tasks, merges = [], []
     for r in camp.runs:
         parts = chunks(r.scene.run.realisations, chunk)
         scene_file = f"scenes/{r.stem}.toml"
         if len(parts) == 1:
-            tasks.append({"run": r, "scene": scene_file, "output": r.output, "sets": []})
+            tasks.append({"run": r, "scene": scene_file, "output": r.output, "sets": [],
+                          "realisations": r.scene.run.realisations})
             continue
         outs = []
         for first, count in parts:
             o = chunk_output(r, first, count)
             outs.append(o)
             tasks.append({"run": r, "scene": scene_file, "output": o,
-                          "sets": [f"run.first_realisation={first}", f"run.realisations={count}"]})
+                          "sets": [f"run.first_realisation={first}", f"run.realisations={count}"],
+                          "realisations": count})
         merges.append({"run": r, "parts": outs, "output": r.output})
     return tasks, merges
 
@@ -46,9 +50,21 @@ def _q(s: str) -> str:
     return shlex.quote(s)
 
 
+def task_ranks(task: dict, ntasks: int) -> int:
+    """The MPI ranks a task asks for: one per realisation, at most ``ntasks`` (a rank without a realisation
+    would idle: the ensemble spreads realisations, not sites, over ranks)."""
+    return min(ntasks, task["realisations"])
+
+
 def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, walltime: str, chunk: int,
                python: str = "python") -> list[Path]:
-    """Write DIR/scenes/*.toml, DIR/jobs/{array,merge}.<scheduler>.sh and DIR/jobs/submit_<scheduler>.sh."""
+    """Write DIR/scenes/*.toml, the array job scripts, DIR/jobs/merge.<scheduler>.sh and
+    DIR/jobs/submit_<scheduler>.sh.
+
+    Each task asks for :func:`task_ranks` ranks (``ntasks`` is a maximum). The tasks of one rank count form
+    one array, since an array's tasks share one resource request: DIR/jobs/array.<scheduler>.sh when every
+    task asks for the same, else DIR/jobs/array.<N>ranks.<scheduler>.sh per count N (largest first). The
+    submit script submits every array, then the merge after all of them."""
     directory.mkdir(parents=True, exist_ok=True)
     (directory / "scenes").mkdir(exist_ok=True)
     (directory / "jobs").mkdir(exist_ok=True)
@@ -61,57 +77,18 @@ def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, wal
         p.write_text(f"# campaign {camp.name}: {r.label}\n" + r.scene.to_toml())
     slurm = scheduler == "slurm"
     launch = "srun --kill-on-bad-exit=1" if slurm else "mpiexec"
-    cases = []
-    for i, t in enumerate(tasks):
-        sets = "".join(f" --set {s}" for s in t["sets"])
-        cases.append(f"  {i}) SCENE={_q(t['scene'])}; OUT={_q(t['output'])}; SETS={_q(sets.strip())} ;;"
-                     f"  # {t['run'].label}"
-                     + (f", realisations {t['sets'][0].split('=')[1]}..+{t['sets'][1].split('=')[1]}" if t["sets"]
-                        else ""))
-    n = len(tasks)
-    if slurm:
-        head = ["#!/bin/bash",
-                f"# campaign {camp.name}: one array task per run (or chunk of realisations), {n} tasks.",
-                "# Signals as jobs/slurm_ensemble.sh: SIGUSR1 to every rank 5 minutes before the limit (checkpoint,",
-                "# go on), SIGTERM at the limit (checkpoint, exit 3). Resubmit this script: finished outputs are",
-                "# skipped, interrupted ones resume from OUT.checkpoint with --restart.",
-                f"#SBATCH --job-name=epm-{camp.name}",
-                f"#SBATCH --array=0-{n - 1}",
-                f"#SBATCH --ntasks={ntasks}",
-                f"#SBATCH --time={walltime}",
-                "#SBATCH --signal=USR1@300",
-                "#SBATCH --output=jobs/epm-%A_%a.log",
-                "set -euo pipefail",
-                'cd "${SLURM_SUBMIT_DIR:-.}"',
-                "TASK=${SLURM_ARRAY_TASK_ID:?not an array task}"]
-    else:
-        head = ["#!/bin/bash",
-                f"# campaign {camp.name}: one array task per run (or chunk of realisations), {n} tasks (PBS Pro -J;",
-                "# Torque: qsub -t and PBS_ARRAYID). As jobs/pbs_ensemble.sh: SIGTERM at the walltime (checkpoint,",
-                "# exit 3), periodic checkpoints bound what the later SIGKILL loses. Resubmit: finished outputs are",
-                "# skipped, interrupted ones resume from OUT.checkpoint with --restart.",
-                f"#PBS -N epm-{camp.name}",
-                f"#PBS -J 0-{n - 1}",
-                f"#PBS -l select=1:ncpus={ntasks}:mpiprocs={ntasks}",
-                f"#PBS -l walltime={walltime}",
-                "set -euo pipefail",
-                'cd "${PBS_O_WORKDIR:-.}"',
-                "TASK=${PBS_ARRAY_INDEX:-${PBS_ARRAYID:?not an array task}}"]
-    body = head + [
-        "# the campaign directory: outputs, scenes/ and chunks/ are relative to it",
-        f"cd {_q(str(directory.resolve()))}",
-        "export NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.numba_cache}",
-        'case "$TASK" in'] + cases + [
-        '  *) echo "no task $TASK" >&2; exit 2 ;;',
-        "esac",
-        'if [ -e "$OUT" ]; then echo "$OUT exists: task $TASK done"; exit 0; fi',
-        'RESTART=""',
-        '[ -e "$OUT.checkpoint/info.json" ] && RESTART="--restart"',
-        f'{launch} {python} -m epm_mpi run "$SCENE" -o "$OUT" --quiet --checkpoint-interval 600 $RESTART $SETS "$@"',
-        ""]
-    arr = directory / "jobs" / f"array.{scheduler}.sh"
-    arr.write_text("\n".join(body))
-    written.append(arr)
+    groups = {}
+    for t in tasks:
+        groups.setdefault(task_ranks(t, ntasks), []).append(t)
+    arrays = []  # (ranks, script name)
+    for ranks in sorted(groups, reverse=True):
+        name = f"array.{scheduler}.sh" if len(groups) == 1 else f"array.{ranks}ranks.{scheduler}.sh"
+        job = f"epm-{camp.name}" if len(groups) == 1 else f"epm-{camp.name}-{ranks}ranks"
+        arr = directory / "jobs" / name
+        arr.write_text("\n".join(_array_body(camp, directory, scheduler, groups[ranks], ranks, len(tasks), job,
+                                             walltime, launch, python)))
+        written.append(arr)
+        arrays.append((ranks, name))
     if merges:
         if slurm:
             mhead = ["#!/bin/bash", f"# campaign {camp.name}: merge the chunks of chunked runs (after the array job)",
@@ -129,19 +106,76 @@ def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, wal
         mp = directory / "jobs" / f"merge.{scheduler}.sh"
         mp.write_text("\n".join(mbody))
         written.append(mp)
-    if slurm:
-        sub = ["#!/bin/bash", "set -euo pipefail", f"cd {_q(str(directory.resolve()))}",
-               f"jid=$(sbatch --parsable jobs/array.{scheduler}.sh)", 'echo "array job $jid"']
-        if merges:
-            sub += [f"sbatch --dependency=afterok:$jid jobs/merge.{scheduler}.sh"]
-    else:
-        sub = ["#!/bin/bash", "set -euo pipefail", f"cd {_q(str(directory.resolve()))}",
-               f"jid=$(qsub jobs/array.{scheduler}.sh)", 'echo "array job $jid"']
-        if merges:
-            sub += [f"qsub -W depend=afterok:$jid jobs/merge.{scheduler}.sh"]
+    sub = ["#!/bin/bash", "set -euo pipefail", f"cd {_q(str(directory.resolve()))}"]
+    jids = []
+    for ranks, name in arrays:
+        jid = "jid" if len(arrays) == 1 else f"jid{ranks}"
+        jids.append(f"${jid}")
+        sub += [f"{jid}=$(sbatch --parsable jobs/{name})" if slurm else f"{jid}=$(qsub jobs/{name})",
+                f'echo "array job ${jid}' + ('"' if len(arrays) == 1 else f' ({ranks} ranks per task)"')]
+    if merges:
+        sub += [f"sbatch --dependency=afterok:{':'.join(jids)} jobs/merge.{scheduler}.sh" if slurm
+                else f"qsub -W depend=afterok:{':'.join(jids)} jobs/merge.{scheduler}.sh"]
     sp = directory / "jobs" / f"submit_{scheduler}.sh"
     sp.write_text("\n".join(sub) + "\n")
     written.append(sp)
     for p in written:
         p.chmod(0o755)
     return written
+
+
+def _array_body(camp: Campaign, directory: Path, scheduler: str, tasks: list[dict], ranks: int, n_all: int,
+                job: str, walltime: str, launch: str, python: str) -> list[str]:
+    """The lines of one array job script: ``tasks`` (numbered 0.. in this array), ``ranks`` ranks each."""
+    slurm = scheduler == "slurm"
+    cases = []
+    for i, t in enumerate(tasks):
+        sets = "".join(f" --set {s}" for s in t["sets"])
+        cases.append(f"  {i}) SCENE={_q(t['scene'])}; OUT={_q(t['output'])}; SETS={_q(sets.strip())} ;;"
+                     f"  # {t['run'].label}"
+                     + (f", realisations {t['sets'][0].split('=')[1]}..+{t['sets'][1].split('=')[1]}" if t["sets"]
+                        else ""))
+    n = len(tasks)
+    about = [f"# campaign {camp.name}: one array task per run (or chunk of realisations), {n} tasks of {ranks} "
+             "ranks", "# (a rank per realisation, at most --ntasks)."]
+    if n != n_all:
+        about[-1] += f" The campaign's other {n_all - n} tasks ask for other rank counts:"
+        about.append(f"# the other jobs/array.*ranks.{scheduler}.sh; jobs/submit_{scheduler}.sh submits them all.")
+    if slurm:
+        head = ["#!/bin/bash"] + about + [
+                "# Signals as jobs/slurm_ensemble.sh: SIGUSR1 to every rank 5 minutes before the limit (checkpoint,",
+                "# go on), SIGTERM at the limit (checkpoint, exit 3). Resubmit this script: finished outputs are",
+                "# skipped, interrupted ones resume from OUT.checkpoint with --restart.",
+                f"#SBATCH --job-name={job}",
+                f"#SBATCH --array=0-{n - 1}",
+                f"#SBATCH --ntasks={ranks}",
+                f"#SBATCH --time={walltime}",
+                "#SBATCH --signal=USR1@300",
+                "#SBATCH --output=jobs/epm-%A_%a.log",
+                "set -euo pipefail",
+                'cd "${SLURM_SUBMIT_DIR:-.}"',
+                "TASK=${SLURM_ARRAY_TASK_ID:?not an array task}"]
+    else:
+        head = ["#!/bin/bash"] + about + [
+                "# PBS Pro -J (Torque: qsub -t and PBS_ARRAYID). As jobs/pbs_ensemble.sh: SIGTERM at the walltime",
+                "# (checkpoint, exit 3), periodic checkpoints bound what the later SIGKILL loses. Resubmit: finished",
+                "# outputs are skipped, interrupted ones resume from OUT.checkpoint with --restart.",
+                f"#PBS -N {job}",
+                f"#PBS -J 0-{n - 1}",
+                f"#PBS -l select=1:ncpus={ranks}:mpiprocs={ranks}",
+                f"#PBS -l walltime={walltime}",
+                "set -euo pipefail",
+                'cd "${PBS_O_WORKDIR:-.}"',
+                "TASK=${PBS_ARRAY_INDEX:-${PBS_ARRAYID:?not an array task}}"]
+    return head + [
+        "# the campaign directory: outputs, scenes/ and chunks/ are relative to it",
+        f"cd {_q(str(directory.resolve()))}",
+        "export NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.numba_cache}",
+        'case "$TASK" in'] + cases + [
+        '  *) echo "no task $TASK" >&2; exit 2 ;;',
+        "esac",
+        'if [ -e "$OUT" ]; then echo "$OUT exists: task $TASK done"; exit 0; fi',
+        'RESTART=""',
+        '[ -e "$OUT.checkpoint/info.json" ] && RESTART="--restart"',
+        f'{launch} {python} -m epm_mpi run "$SCENE" -o "$OUT" --quiet --checkpoint-interval 600 $RESTART $SETS "$@"',
+        ""]

@@ -383,21 +383,25 @@ class Realisation:
         else:
             end = self.gamma_start + r.strain * N
             rest_t, limit_t = end, end + self._slack(r.strain)
+            run_limit = limit_t
             if "px" in self.obs.record:
                 rest_t = min(rest_t, self.next_px)
-            if "flow" in self.obs.record:
+            # flow windows close at their strain, mid-avalanche or not; after the last one the run ends as it
+            # would without them (at rest, or flowing past the slack), so "flow" changes no other observable
+            windows_open = "flow" in self.obs.record and self.window < o.flow_windows
+            if windows_open:
                 limit_t = min(limit_t, self._window_end())
             reason = self._chunk(rest_t, limit_t, max_events)
             g = self.state.scalars[core.GAMMA]
             if reason == core.REST and "px" in self.obs.record and g >= self.next_px:
                 self.obs.add_px(self.x())
                 self.next_px = g + o.px_interval * N
-            if "flow" in self.obs.record and (g >= self._window_end() or g >= end):
+            if windows_open and (g >= self._window_end() or g >= end):
                 self._close_window()
             self._track_drift()
             if g >= end:
-                ends_flow = reason == core.STRAIN_LIMIT and ("flow" in self.obs.record or not self.spec.rests)
-                if reason == core.REST or ends_flow or g >= limit_t:
+                ends_flow = reason == core.STRAIN_LIMIT and not self.spec.rests
+                if reason == core.REST or ends_flow or g >= run_limit:
                     self._finish(reason)
         self.wall += _time.perf_counter() - t0
         if self.done:

@@ -421,3 +421,22 @@ def test_checkpoint_keys_keep_the_file_format():
     assert meta["mark0"] == r.at_record_start and "at_record_start" not in meta
     b = Realisation.from_state(r.scene, 0, st)
     assert b.at_record_start == r.at_record_start
+
+
+@pytest.mark.parametrize("sigma", [0.50, 0.60])  # quiescent (rests between avalanches) and flowing
+def test_a_flow_recording_ends_as_the_run_without_it(sigma):
+    """Recording "flow" closes its windows at their strain, mid-avalanche, but the run still ends at rest
+    (or, flowing, past the slack) as without it: the same avalanches, events, strain and time."""
+    from epm_mpi import run_realisation, scene_from_dict
+    base = {"lattice": {"L": 32}, "protocol": {"kind": "fixed_stress", "sigma": sigma},
+            "run": {"warmup_strain": 10.0, "strain": 10.0}, "observables": {"record": ["S", "T", "px"]}}
+    a = run_realisation(scene_from_dict(base), 0)
+    base["observables"]["record"] = ["S", "T", "px", "flow"]
+    b = run_realisation(scene_from_dict(base), 0)
+    assert np.array_equal(a["counts"], b["counts"])
+    assert np.array_equal(a["totals"][:2], b["totals"][:2])
+    assert np.array_equal(a["S_counts"], b["S_counts"]) and np.array_equal(a["px_counts"], b["px_counts"])
+    assert a["flowing"][0] == b["flowing"][0] == int(sigma > 0.55)
+    # the windows cover the recorded strain and no more
+    assert b["flow_windows"].shape[0] == 10
+    assert b["flow_windows"][:, 1].sum() == pytest.approx(10.0, rel=1e-3)

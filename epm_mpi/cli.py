@@ -454,6 +454,11 @@ def _campaign_parser() -> tuple[argparse.ArgumentParser, dict]:
                    help="split runs of more than M realisations into chunks of M, one array task each, merged "
                         "afterwards (needs run.first_realisation and `epm_mpi merge`; default 0: no chunks)")
     j.add_argument("--python", default="python", help="python command in the scripts (default python)")
+    j.add_argument("--equilibration-time", default=None, metavar="HH:MM:SS",
+                   help="time limit of each equilibration task of branched members (default: from the plan, 3x "
+                        "the largest estimated equilibration and at least 10 minutes; calibrates the cost model "
+                        "where its cache lacks it)")
+    j.add_argument("--cost-cache", default=None, metavar="PATH", help="cost model cache (as for plan)")
     f = subs["fit"]
     # One fit can feed both outputs: with FILE each is written there (after the fit succeeded), without
     # it printed; the bootstrap of a production table takes minutes, so it should not run twice.
@@ -486,7 +491,13 @@ def _campaign(argv) -> int:
         if args.ntasks < 1 or args.chunk < 0:
             print("epm_mpi campaign: error: --ntasks must be >= 1 and --chunk >= 0", file=sys.stderr)
             return EXIT_INPUT
-        for path in cp.write_jobs(camp, directory, args.scheduler, args.ntasks, args.time, args.chunk, args.python):
+        eq_time = args.equilibration_time
+        if eq_time is None and any(r.branched for r in camp.runs):
+            from . import cost
+            est = cp.estimates(camp, cost.Cache(args.cost_cache), log=lambda m: print(m, file=sys.stderr))
+            eq_time = cp.walltime_of(max(est[r.state_file]["core_hours"] for r in camp.runs if r.branched))
+        for path in cp.write_jobs(camp, directory, args.scheduler, args.ntasks, args.time, args.chunk, args.python,
+                                  equilibration_walltime=eq_time):
             print(path)
         return EXIT_OK
     if args.action == "fit":

@@ -75,6 +75,13 @@ BAD = [
     ('[base.lattice]\nd = 2', '[base.lattice]\nd = 2\nL = 32', "base.lattice.L"),
     ('strain = 4.0', 'strain = 4.0\n[members.scene.model]\neps = 5.0', "members[1] (L=8, sigma=0.45): model.eps"),
     ('strain = 4.0', 'strain = 4.0\n[members.scene.run]\nrealisations = 9', "members[1].scene.run.realisations"),
+    ('strain = 4.0', 'strain = 4.0\n[members.scene.run]\nbranch_from = "x.h5"', "members[1].scene.run.branch_from"),
+    ('strain = 5.0', 'strain = 5.0\nbranch = "yes"', "members[0].branch"),
+    ('strain = 5.0', 'strain = 5.0\n[members.equilibration]\nz_max = 2.0', "members[0].equilibration"),
+    ('strain = 5.0', 'strain = 5.0\nbranch = true\n[members.equilibration]\nzmax = 2.0',
+     "members[0].equilibration.zmax"),
+    ('strain = 5.0', 'strain = 5.0\nbranch = true\n[members.equilibration]\nsub_blocks = 2',
+     "members[0] (L=8): members[0].equilibration.sub_blocks"),
 ]
 
 
@@ -544,3 +551,72 @@ def test_a_session_logged_running_is_running_while_its_process_lives_and_killed_
     assert cp.session_state({"outcome": "running"}) == "killed"  # logged before hosts were recorded
     assert cp.session_state({"outcome": "running", "host": host + "-other", "pid": 1}).startswith("running")
     assert cp.session_state({"outcome": "done", "host": host, "pid": os.getpid()}) == "done"
+
+
+# ---------------------------------------------------------------- branched members (epm_mpi.branching)
+BRANCHED = GOOD.replace('strain = 5.0', 'strain = 5.0\nbranch = true', 1).replace(
+    'strain = 4.0', 'strain = 4.0\nbranch = true\n[members.equilibration]\nz_max = 2.5', 1)
+
+
+def test_a_branched_member_equilibrates_once_per_run_and_its_files_name_the_state(tmp_path):
+    from epm_mpi.ensemble import SerialComm
+    camp = cp.load(_write(tmp_path, BRANCHED))
+    assert all(r.branched for r in camp.runs)
+    assert camp.runs[2].rule.z_max == 2.5 and camp.runs[0].rule.z_max == 2.0
+    assert camp.runs[0].scene.run.branch_from == "equilibration/ext_L8.state.h5"
+    d = tmp_path / "dir"
+    assert [cp.status(r, d) for r in camp.runs] == ["to do (equilibration first)"] * 4
+    lines = []
+    cp.run_campaign(camp, d, SerialComm(), log=lines.append)
+    assert sum("equilibrating" in m for m in lines) == 4
+    for r in camp.runs:
+        st = store.read_state_file(d / r.state_file)
+        assert st["record"]["stationary"]
+        res = store.read_results(d / r.output)
+        assert res["attrs"]["branch_digest"] == st["digest"]
+        assert cp.status(r, d) == "done"
+        assert cp.equilibration_core_hours(r, d) > 0
+    log = cp.read_log(d)["runs"]
+    assert all(log[r.state_file]["sessions"][0]["ranks"] == 1 for r in camp.runs)
+    lines.clear()
+    cp.run_campaign(camp, d, SerialComm(), log=lines.append)
+    assert not any("equilibrating" in m for m in lines) and sum("skipped" in m for m in lines) == 4
+    # a state file replaced after the run: its outputs no longer count as the campaign's
+    r = camp.runs[1]
+    (d / r.state_file).rename(d / "old.h5")
+    (d / r.state_file).write_bytes((d / camp.runs[0].state_file).read_bytes())  # L = 8's state: another lattice
+    assert cp.status(r, d) == "mismatch"
+
+
+def test_the_plan_prints_equilibrations_beside_branches_and_the_saving(tmp_path, capsys, monkeypatch):
+    camp = cp.load(_write(tmp_path, BRANCHED))
+    est = {}
+    for r in camp.runs:
+        est[r.output] = {"events": 1e6, "core_hours": 1.0, "measured": True, "independent_core_hours": 3.0}
+        est[r.state_file] = {"events": 2e5, "core_hours": 0.5, "measured": True}
+    rows = cp.plan_rows(camp, tmp_path / "nowhere", est)
+    assert [row["stage"] for row in rows] == ["equilibration", "branches"] * 4
+    text = cp.format_plan(camp, tmp_path / "nowhere", rows, "cache")
+    assert "4 equilibrations 2 core-h" in text and "branches 4 core-h = 6 core-h, against 12 core-h" in text
+    assert "saves 6 core-h" in text
+
+
+@pytest.mark.parametrize("scheduler, dep", [("slurm", "--dependency=afterok:$jeq"), ("pbs", "-W depend=afterok:$jeq")])
+def test_jobs_equilibrate_first_on_one_rank_and_the_arrays_wait_for_it(tmp_path, scheduler, dep):
+    camp = cp.load(_write(tmp_path, BRANCHED))
+    d = tmp_path / "dir"
+    cp.write_jobs(camp, d, scheduler, 32, "01:00:00", 0, equilibration_walltime="00:20:00")
+    eq = (d / "jobs" / f"equilibrate.{scheduler}.sh").read_text()
+    assert ("#SBATCH --ntasks=1" in eq and "#SBATCH --time=00:20:00" in eq and "#SBATCH --array=0-3" in eq) \
+        if scheduler == "slurm" else ("select=1:ncpus=1" in eq and "walltime=00:20:00" in eq and "-J 0-3" in eq)
+    assert "epm_mpi equilibrate" in eq and "--z-max 2.5" in eq
+    sub = (d / "jobs" / f"submit_{scheduler}.sh").read_text().splitlines()
+    first = next(i for i, line in enumerate(sub) if "equilibrate" in line)
+    arrays = [line for line in sub if "array" in line and ("sbatch" in line or "qsub" in line)]
+    assert arrays and all(dep in line for line in arrays)
+    assert all(sub.index(line) > first for line in arrays)
+    sc = scene_from_toml((d / "scenes" / "ext_L8.equilibration.toml").read_text())
+    assert sc.run.realisations == 1 and not sc.run.branch_from
+    assert scene_from_toml((d / "scenes" / "ext_L8.toml").read_text()).run.branch_from == \
+        "equilibration/ext_L8.state.h5"
+    assert cp.walltime_of(0.5) == "01:30:00" and cp.walltime_of(1e-4) == "00:10:00"

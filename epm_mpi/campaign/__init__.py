@@ -8,7 +8,9 @@ docs/campaigns.md. Each run writes ``DIR/<member>_L<L>[_sigma<S>|_fraction<f>].h
 ``campaign run`` runs the members one after another, each with every rank
 (``ensemble.run_to_file``): a finished output is skipped (after checking that
 it holds the same scene), an interrupted run resumes from its checkpoint, and
-``DIR/campaign_log.json`` records wall time and core-hours per run session.
+``DIR/campaign_log.json`` records wall time and core-hours per run session. A member with ``branch = true``
+equilibrates once per size and Sigma (``DIR/equilibration/<run>.state.h5``, epm_mpi.branching) and its
+realisations branch from that state.
 
 One module per verb; this package re-exports their public names (``campaign.load``, ...):
 
@@ -21,22 +23,25 @@ One module per verb; this package re-exports their public names (``campaign.load
 * :mod:`.fit` -- ``campaign fit``: the exponent table, drift, stationarity, core-hours per row;
 * :mod:`.report` -- ``campaign report``: estimated against actual core-hours.
 """
-from .spec import (CAMPAIGN_KEYS, MEMBER_KEYS, OWNED, RULES, TOP_KEYS, Campaign, CampaignError, Run, load,
-                   parse)
-from .execute import (LOG_NAME, MismatchError, actual_core_hours, output_core_hours, output_mismatch, read_log,
-                      run_campaign, session_state, status, write_log)
+from .spec import (CAMPAIGN_KEYS, EQUILIBRATION_DIR, MEMBER_KEYS, OWNED, RULES, TOP_KEYS, Campaign, CampaignError,
+                   Run, load, parse)
+from .execute import (LOG_NAME, MismatchError, actual_core_hours, equilibration_core_hours, equilibration_status,
+                      output_core_hours, output_mismatch, read_log, run_campaign, run_equilibrations,
+                      session_state, status, write_log)
 from .plan import estimates, families, format_plan, plan_rows
 from .report import format_report, report_rows
-from .jobs import SCHEDULERS, chunk_output, chunks, job_tasks, task_ranks, write_jobs
+from .jobs import (SCHEDULERS, chunk_output, chunks, equilibration_tasks, job_tasks, task_ranks, walltime_of,
+                   write_jobs)
 from .fit import (TABLE_NAMES, attach_core_hours, drop_smallest, finished_outputs, format_fit_markdown,
                   format_fit_text, stationarity, table)
 
-__all__ = ["CAMPAIGN_KEYS", "MEMBER_KEYS", "OWNED", "RULES", "TOP_KEYS", "Campaign", "CampaignError", "Run",
+__all__ = ["CAMPAIGN_KEYS", "EQUILIBRATION_DIR", "MEMBER_KEYS", "OWNED", "RULES", "TOP_KEYS", "Campaign", "CampaignError", "Run",
            "load", "parse",
-           "LOG_NAME", "MismatchError", "actual_core_hours", "output_core_hours", "output_mismatch", "read_log",
+           "LOG_NAME", "MismatchError", "actual_core_hours", "equilibration_core_hours", "equilibration_status",
+           "run_equilibrations", "output_core_hours", "output_mismatch", "read_log",
            "run_campaign", "session_state", "status", "write_log",
            "estimates", "families", "format_plan", "plan_rows",
            "format_report", "report_rows",
-           "SCHEDULERS", "chunk_output", "chunks", "job_tasks", "task_ranks", "write_jobs",
+           "SCHEDULERS", "chunk_output", "chunks", "equilibration_tasks", "walltime_of", "job_tasks", "task_ranks", "write_jobs",
            "TABLE_NAMES", "attach_core_hours", "drop_smallest", "finished_outputs", "format_fit_markdown",
            "format_fit_text", "stationarity", "table"]

@@ -18,29 +18,69 @@ LOG_NAME = "campaign_log.json"
 
 # ---------------------------------------------------------------- status and log
 def status(run: Run, directory: Path) -> str:
-    """done | partial (k/R realisations checkpointed) | to do | mismatch (the output holds another scene)."""
+    """done | partial (k/R realisations checkpointed) | to do | to do (equilibration first) | mismatch (the
+    output, its checkpoint or its state file holds another scene)."""
     from .. import restart
     out = directory / run.output
     if out.exists():
         return "done" if not output_mismatch(run, out) else "mismatch"
+    digest = None
+    if run.branched:
+        eq = equilibration_status(run, directory)
+        if eq == "mismatch":
+            return "mismatch"
+        if eq != "done":
+            return "to do (equilibration first)"
+        digest = state_digest(run, directory)
     ck = restart.default_dir(out)
     if restart.Checkpoint.exists(ck):
         try:
-            st = restart.Checkpoint.resume(ck, run.scene).status()
+            st = restart.Checkpoint.resume(ck, run.resolved_scene(directory), branch_digest=digest).status()
         except restart.CheckpointError:
             return "mismatch"
         return f"partial ({len(st['done'])}/{run.scene.run.realisations} done, {len(st['partial'])} in progress)"
     return "to do"
 
 
+def equilibration_status(run: Run, directory: Path) -> str:
+    """A branched run's state file: done | to do | mismatch (another scene, or not a state file)."""
+    from .. import branching, store
+    p = directory / run.state_file
+    if not p.exists():
+        return "to do"
+    try:
+        st = store.read_state_file(p)
+    except store.StateFileError:
+        return "mismatch"
+    return "mismatch" if branching.differences(st["scene"], run.scene) else "done"
+
+
+def state_digest(run: Run, directory: Path) -> str | None:
+    from .. import store
+    try:
+        return store.read_state_file(directory / run.state_file)["digest"]
+    except store.StateFileError:
+        return None
+
+
 def output_mismatch(run: Run, out: Path) -> list[str]:
-    """Differences between the scene in an existing output and the run's (empty: the same run)."""
+    """Differences between the scene in an existing output and the run's (empty: the same run). A branched
+    run's file names its state file by an absolute path: the state's digest is compared instead."""
     from .. import restart, store
     try:
         res = store.read_results(out)
     except store.ResultsError as exc:
         return [str(exc)]
-    return restart.scene_differences(res["scene"], run.scene)
+    diff = restart.scene_differences(res["scene"], run.scene, ignore=("run.branch_from",))
+    if run.branched:
+        have, want = res["attrs"].get("branch_digest"), state_digest(run, out.parent)
+        if have is None:
+            diff.append("it was not branched from an equilibrated state")
+        elif want is not None and have != want:
+            diff.append(f"it was branched from the state of digest {have[:12]}, {run.state_file} holds {want[:12]}")
+    elif res["scene"].run.branch_from:
+        diff.append("it was branched from an equilibrated state, the campaign's run is not")
+    return diff
 
 
 def read_log(directory: Path) -> dict:
@@ -139,6 +179,10 @@ def run_campaign(camp: Campaign, directory: Path, comm, checkpoint_interval: flo
     plan = comm.bcast(plan, root=0)
     if plan[0] != "ok":
         raise MismatchError(plan[1])
+    todo = [r for r, st in zip(camp.runs, plan[1]) if st == "to do (equilibration first)"
+            and (max_L is None or r.scene.lattice.L <= max_L)]
+    if todo:
+        run_equilibrations(camp, directory, todo, comm, log)
     for r, st in zip(camp.runs, plan[1]):
         out = directory / r.output
         if st == "done":
@@ -164,7 +208,8 @@ def run_campaign(camp: Campaign, directory: Path, comm, checkpoint_interval: flo
                 log(f"{r.label}: {'resuming' if resume else 'running'} -> {out}")
         outcome = "failed"
         try:
-            ensemble.run_to_file(r.scene, out, comm, restart=resume, checkpoint_interval=checkpoint_interval,
+            ensemble.run_to_file(r.resolved_scene(directory), out, comm, restart=resume,
+                                 checkpoint_interval=checkpoint_interval,
                                  meta={"scene_source": f"campaign {camp.name}: {r.label}"})
             outcome = "done"
         except ensemble.Interrupted:
@@ -177,6 +222,60 @@ def run_campaign(camp: Campaign, directory: Path, comm, checkpoint_interval: flo
                 s = data["runs"][r.output]["sessions"][-1]
                 s.update(outcome=outcome, wall=wall, core_hours=wall * comm.size / 3600.0)
                 write_log(directory, data)
+
+
+def run_equilibrations(camp: Campaign, directory: Path, runs: list[Run], comm, log=None) -> None:
+    """Equilibrate the state of each of ``runs`` (one realisation each: rank k takes runs k, k + size, ...,
+    so they run side by side), then log every one (root) as a session of one rank. An equilibration is not
+    checkpointed: a killed one starts again."""
+    from .. import branching
+    if comm.rank == 0:
+        (directory / runs[0].state_file).parent.mkdir(parents=True, exist_ok=True)
+    comm.barrier()
+    done = []
+    for r in runs[comm.rank::comm.size]:
+        if log:
+            log(f"{r.label}: equilibrating (rank {comm.rank}) -> {directory / r.state_file}")
+        start = time.time()
+        try:
+            real, record = branching.equilibrate(r.equilibration_scene, r.rule)
+            branching.write_state(directory / r.state_file, r.equilibration_scene, real, record)
+        except Exception as exc:
+            if comm.size > 1:  # the other ranks would wait for ever in the gather below
+                import logging
+                logging.getLogger("epm_mpi").critical("rank %d: the equilibration of %s failed, aborting the job: "
+                                                      "%s: %s", comm.rank, r.label, type(exc).__name__, exc)
+                comm.abort(1)
+            raise
+        done.append({"state": r.state_file, "label": r.label, "start": _iso(start), "start_epoch": start,
+                     "wall": time.time() - start, "stationary": record["stationary"], "strain": record["strain"]})
+        if log:
+            log(f"{r.label}: {'stationary' if record['stationary'] else 'NOT stationary'} after strain "
+                f"{record['strain']:.4g} ({done[-1]['wall']:.0f} s)")
+    parts = comm.gather(done, root=0)
+    if comm.rank == 0:
+        data = read_log(directory)
+        for d in (x for p in parts for x in p):
+            entry = data["runs"].setdefault(d["state"], {"member": "equilibration", "label": d["label"],
+                                                         "sessions": []})
+            entry["sessions"].append({"start": d["start"], "start_epoch": d["start_epoch"], "ranks": 1,
+                                      "outcome": "done", "wall": d["wall"], "core_hours": d["wall"] / 3600.0,
+                                      "host": socket.gethostname(), "stationary": d["stationary"],
+                                      "strain": d["strain"]})
+        write_log(directory, data)
+    comm.barrier()
+
+
+def equilibration_core_hours(run: Run, directory: Path) -> float | None:
+    """What a branched run's equilibration cost: its logged sessions, else the wall time in its state file."""
+    from .. import store
+    entry = read_log(directory)["runs"].get(run.state_file, {})
+    if entry.get("sessions"):
+        return actual_core_hours(entry)
+    try:
+        return float(store.read_state_file(directory / run.state_file)["record"]["wall"]) / 3600.0
+    except (store.StateFileError, KeyError, TypeError, ValueError):
+        return None
 
 
 def _iso(t: float) -> str:

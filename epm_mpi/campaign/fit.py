@@ -9,7 +9,7 @@ import re
 from pathlib import Path
 
 from .. import registry
-from .execute import output_core_hours, read_log
+from .execute import equilibration_core_hours, output_core_hours, read_log
 from .spec import Campaign, Run
 
 # ---------------------------------------------------------------- fit
@@ -118,7 +118,9 @@ def attach_core_hours(rows: list[dict], camp: Campaign, directory: Path, results
     :func:`output_core_hours`, so a chunked campaign still has a cost."""
     runs = {r.output: r for r in camp.runs if r.output in results}
     log = read_log(directory)["runs"]
-    cost = {o: output_core_hours(log.get(o, {}), results[o]) for o in runs}
+    # a branched file costs its realisations and the equilibration they started from
+    cost = {o: output_core_hours(log.get(o, {}), results[o])
+            + ((equilibration_core_hours(r, directory) or 0.0) if r.branched else 0.0) for o, r in runs.items()}
 
     def total(pick) -> float | None:
         c = [cost[o] for o, r in runs.items() if pick(r)]

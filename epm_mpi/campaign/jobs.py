@@ -56,15 +56,31 @@ def task_ranks(task: dict, ntasks: int) -> int:
     return min(ntasks, task["realisations"])
 
 
+def equilibration_tasks(camp: Campaign) -> list[dict]:
+    """One task per branched run: its equilibration, one rank, writing its state file."""
+    return [{"run": r, "scene": f"scenes/{r.stem}.equilibration.toml", "output": r.state_file}
+            for r in camp.runs if r.branched]
+
+
+def walltime_of(core_hours: float, factor: float = 3.0, floor_minutes: float = 10.0) -> str:
+    """HH:MM:SS for a one-rank task of ``core_hours`` (estimated): ``factor`` times it, at least
+    ``floor_minutes``: a queue kills a task at its limit, and an equilibration is not checkpointed."""
+    sec = max(floor_minutes * 60.0, factor * core_hours * 3600.0)
+    h, rem = divmod(int(sec + 59) // 60 * 60, 3600)
+    return f"{h:02d}:{rem // 60:02d}:00"
+
+
 def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, walltime: str, chunk: int,
-               python: str = "python") -> list[Path]:
+               python: str = "python", equilibration_walltime: str | None = None) -> list[Path]:
     """Write DIR/scenes/*.toml, the array job scripts, DIR/jobs/merge.<scheduler>.sh and
     DIR/jobs/submit_<scheduler>.sh.
 
     Each task asks for :func:`task_ranks` ranks (``ntasks`` is a maximum). The tasks of one rank count form
     one array, since an array's tasks share one resource request: DIR/jobs/array.<scheduler>.sh when every
     task asks for the same, else DIR/jobs/array.<N>ranks.<scheduler>.sh per count N (largest first). The
-    submit script submits every array, then the merge after all of them."""
+    submit script submits every array, then the merge after all of them. Branched runs (member key ``branch``)
+    first need their equilibrations: DIR/jobs/equilibrate.<scheduler>.sh, one array task of one rank each
+    (``equilibration_walltime``, from the plan), and every array depends on it (afterok)."""
     directory.mkdir(parents=True, exist_ok=True)
     (directory / "scenes").mkdir(exist_ok=True)
     (directory / "jobs").mkdir(exist_ok=True)
@@ -75,6 +91,17 @@ def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, wal
     for r in camp.runs:
         p = directory / "scenes" / f"{r.stem}.toml"
         p.write_text(f"# campaign {camp.name}: {r.label}\n" + r.scene.to_toml())
+    eq_tasks = equilibration_tasks(camp)
+    for t in eq_tasks:
+        r = t["run"]
+        (directory / t["scene"]).write_text(f"# campaign {camp.name}: the equilibration of {r.label}\n"
+                                            + r.equilibration_scene.to_toml())
+    if eq_tasks:
+        (directory / eq_tasks[0]["output"]).parent.mkdir(exist_ok=True)
+        ep = directory / "jobs" / f"equilibrate.{scheduler}.sh"
+        ep.write_text("\n".join(_equilibration_body(camp, directory, scheduler, eq_tasks,
+                                                    equilibration_walltime or walltime, python)))
+        written.append(ep)
     slurm = scheduler == "slurm"
     launch = "srun --kill-on-bad-exit=1" if slurm else "mpiexec"
     groups = {}
@@ -107,11 +134,17 @@ def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, wal
         mp.write_text("\n".join(mbody))
         written.append(mp)
     sub = ["#!/bin/bash", "set -euo pipefail", f"cd {_q(str(directory.resolve()))}"]
+    after = ""
+    if eq_tasks:
+        sub += [f"jeq=$(sbatch --parsable jobs/equilibrate.{scheduler}.sh)" if slurm
+                else f"jeq=$(qsub jobs/equilibrate.{scheduler}.sh)",
+                'echo "equilibration array job $jeq (the arrays below wait for it)"']
+        after = " --dependency=afterok:$jeq" if slurm else " -W depend=afterok:$jeq"
     jids = []
     for ranks, name in arrays:
         jid = "jid" if len(arrays) == 1 else f"jid{ranks}"
         jids.append(f"${jid}")
-        sub += [f"{jid}=$(sbatch --parsable jobs/{name})" if slurm else f"{jid}=$(qsub jobs/{name})",
+        sub += [f"{jid}=$(sbatch --parsable{after} jobs/{name})" if slurm else f"{jid}=$(qsub{after} jobs/{name})",
                 f'echo "array job ${jid}' + ('"' if len(arrays) == 1 else f' ({ranks} ranks per task)"')]
     if merges:
         sub += [f"sbatch --dependency=afterok:{':'.join(jids)} jobs/merge.{scheduler}.sh" if slurm
@@ -122,6 +155,43 @@ def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, wal
     for p in written:
         p.chmod(0o755)
     return written
+
+
+def _equilibration_body(camp: Campaign, directory: Path, scheduler: str, tasks: list[dict], walltime: str,
+                        python: str) -> list[str]:
+    """The equilibration array: one task per branched run, one rank, ``epm_mpi equilibrate`` with the
+    member's rule."""
+    import dataclasses
+    slurm = scheduler == "slurm"
+    cases = []
+    for i, t in enumerate(tasks):
+        rule = t["run"].rule
+        flags = " ".join(f"--{f.name.replace('_', '-')} {getattr(rule, f.name)!r}"
+                         for f in dataclasses.fields(rule))
+        cases.append(f"  {i}) SCENE={_q(t['scene'])}; OUT={_q(t['output'])}; RULE={_q(flags)} ;;  # {t['run'].label}")
+    n = len(tasks)
+    about = [f"# campaign {camp.name}: one equilibration per branched run, {n} tasks of one rank (one fresh",
+             "# realisation warmed up until its block rule says stationary; not checkpointed: resubmit to redo",
+             "# a killed one). The run arrays of jobs/submit_*.sh start after this array succeeded."]
+    if slurm:
+        head = ["#!/bin/bash"] + about + [f"#SBATCH --job-name=epm-{camp.name}-equilibrate",
+                                          f"#SBATCH --array=0-{n - 1}", "#SBATCH --ntasks=1",
+                                          f"#SBATCH --time={walltime}", "#SBATCH --output=jobs/epm-eq-%A_%a.log",
+                                          "set -euo pipefail", "TASK=${SLURM_ARRAY_TASK_ID:?not an array task}"]
+    else:
+        head = ["#!/bin/bash"] + about + [f"#PBS -N epm-{camp.name}-equilibrate", f"#PBS -J 0-{n - 1}",
+                                          "#PBS -l select=1:ncpus=1", f"#PBS -l walltime={walltime}",
+                                          "set -euo pipefail",
+                                          "TASK=${PBS_ARRAY_INDEX:-${PBS_ARRAYID:?not an array task}}"]
+    return head + [
+        f"cd {_q(str(directory.resolve()))}",
+        "export NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.numba_cache}",
+        'case "$TASK" in'] + cases + [
+        '  *) echo "no task $TASK" >&2; exit 2 ;;',
+        "esac",
+        'if [ -e "$OUT" ]; then echo "$OUT exists: task $TASK done"; exit 0; fi',
+        f'{python} -m epm_mpi equilibrate "$SCENE" -o "$OUT" --quiet $RULE "$@"',
+        ""]
 
 
 def _array_body(camp: Campaign, directory: Path, scheduler: str, tasks: list[dict], ranks: int, n_all: int,

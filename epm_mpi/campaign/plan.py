@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..branching import decorrelation_strain
 from .execute import status
 from .spec import Campaign
 
@@ -17,24 +18,44 @@ def families(camp: Campaign) -> dict:
 
 
 def estimates(camp: Campaign, cache, force: bool = False, log=None) -> dict:
-    """output -> {'events', 'core_hours', 'measured'} from the calibrated cost model."""
+    """output -> {'events', 'core_hours', 'measured'} from the calibrated cost model. A branched run also
+    has its equilibration (key: its state file; one realisation, the member's warm-up strain as the estimate
+    of the strain the rule will need) and ``independent_core_hours``, what its realisations would cost with
+    a warm-up each."""
     from .. import cost
     out = {}
     for runs in families(camp).values():
         model = cost.model_for(runs[0].scene, [r.L for r in runs], cache, force=force, log=log)
         for r in runs:
-            out[r.output] = model.estimate(r.L, r.scene.run.realisations, r.total_strain)
+            R, warm = r.scene.run.realisations, r.scene.run.warmup_strain
+            out[r.output] = model.estimate(r.L, R, r.total_strain)
+            if r.branched:
+                out[r.state_file] = model.estimate(r.L, 1, warm)
+                out[r.output]["independent_core_hours"] = model.estimate(r.L, R, warm + r.scene.run.strain)[
+                    "core_hours"]
     cache.save()
     return out
 
 
 def plan_rows(camp: Campaign, directory: Path, est: dict) -> list[dict]:
+    """One row per run, and before each branched run the row of its equilibration (``stage``)."""
+    from .execute import equilibration_status
     rows = []
     for r in camp.runs:
         e = est[r.output]
-        rows.append({"member": r.member, "label": r.label, "output": str(directory / r.output),
-                     "realisations": r.scene.run.realisations, "warmup_strain": r.scene.run.warmup_strain,
+        if r.branched:
+            q = est[r.state_file]
+            rows.append({"member": r.member, "stage": "equilibration", "label": r.label + " (equilibration)",
+                         "output": str(directory / r.state_file), "realisations": 1,
+                         "warmup_strain": r.scene.run.warmup_strain, "strain": 0.0, "events": q["events"],
+                         "core_hours": q["core_hours"], "calibrated_size": q["measured"],
+                         "status": equilibration_status(r, directory) if directory.exists() else "to do"})
+        warm = decorrelation_strain(r.scene) if r.branched else r.scene.run.warmup_strain
+        rows.append({"member": r.member, "stage": "branches" if r.branched else "independent", "label": r.label,
+                     "output": str(directory / r.output),
+                     "realisations": r.scene.run.realisations, "warmup_strain": warm,
                      "strain": r.scene.run.strain, "events": e["events"], "core_hours": e["core_hours"],
+                     "independent_core_hours": e.get("independent_core_hours", e["core_hours"]),
                      "calibrated_size": e["measured"],
                      "status": status(r, directory) if directory.exists() else "to do"})
     return rows
@@ -57,4 +78,13 @@ def format_plan(camp: Campaign, directory: Path, rows: list[dict], cache_file) -
     left = sum(r["core_hours"] for r in rows if r["status"] != "done")
     lines += ["", f"total: {tot_ev:.3g} events, {format_hours(tot_h)} ({format_hours(left)} not done yet); "
                   f"wall time ~ cost / ranks"]
+    eq = [r for r in rows if r.get("stage") == "equilibration"]
+    if eq:
+        br = [r for r in rows if r.get("stage") == "branches"]
+        eq_h, br_h = sum(r["core_hours"] for r in eq), sum(r["core_hours"] for r in br)
+        indep = sum(r["independent_core_hours"] for r in br)
+        lines += [f"branched runs: {len(eq)} equilibrations {format_hours(eq_h)} (one rank each, side by side "
+                  f"over the ranks) + branches {format_hours(br_h)} = {format_hours(eq_h + br_h)}, against "
+                  f"{format_hours(indep)} with a warm-up per realisation (saves {format_hours(indep - eq_h - br_h)}; "
+                  f"the equilibrations' strain is the member's warm-up, the rule decides the actual)"]
     return "\n".join(lines) + "\n"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .execute import output_core_hours, read_log, session_state, status
+from .execute import equilibration_core_hours, output_core_hours, read_log, session_state, status
 from .spec import Campaign
 
 # ---------------------------------------------------------------- report
@@ -20,11 +20,18 @@ def report_rows(camp: Campaign, directory: Path, est: dict) -> list[dict]:
     for r in camp.runs:
         m = per.setdefault(r.member, {"member": r.member, "runs": 0, "done": 0, "estimate_core_hours": 0.0,
                                       "actual_core_hours": 0.0, "sessions": 0, "killed_sessions": 0,
-                                      "running_sessions": 0,
+                                      "running_sessions": 0, "equilibration_estimate": 0.0,
+                                      "equilibration_actual": 0.0,
                                       "_finished": dict.fromkeys(("events_estimate", "events", "hours_estimate",
                                                                   "hours"), 0.0)})
         m["runs"] += 1
         m["estimate_core_hours"] += est[r.output]["core_hours"]
+        if r.branched:  # the equilibration is part of what the member costs
+            eq_est, eq_act = est[r.state_file]["core_hours"], equilibration_core_hours(r, directory) or 0.0
+            m["estimate_core_hours"] += eq_est
+            m["actual_core_hours"] += eq_act
+            m["equilibration_estimate"] += eq_est
+            m["equilibration_actual"] += eq_act
         entry = data["runs"].get(r.output, {})
         done = status(r, directory) == "done"
         res = store.read_results(directory / r.output) if done else None
@@ -56,14 +63,18 @@ def report_rows(camp: Campaign, directory: Path, est: dict) -> list[dict]:
 def format_report(rows: list[dict]) -> str:
     from ..cost import format_hours
     ratio = lambda x: f"{x:.2f}" if x is not None else "-"  # noqa: E731
-    head = ("member", "runs done", "estimated", "actual", "actual/est.", "events act./est.",
-            "time/event act./est.", "sessions")
+    head = ("member", "runs done", "estimated", "actual", "of which equilibration est./act.", "actual/est.",
+            "events act./est.", "time/event act./est.", "sessions")
     body = [(m["member"], f"{m['done']}/{m['runs']}", format_hours(m["estimate_core_hours"]),
-             format_hours(m["actual_core_hours"]), ratio(m["actual_over_estimate"]),
+             format_hours(m["actual_core_hours"]),
+             (f"{format_hours(m['equilibration_estimate'])} / {format_hours(m['equilibration_actual'])}"
+              if m["equilibration_estimate"] else "-"), ratio(m["actual_over_estimate"]),
              ratio(m["events_over_estimate"]), ratio(m["time_per_event_over_estimate"]),
              str(m["sessions"]) + (f" ({m['killed_sessions']} killed)" if m["killed_sessions"] else "")
              + (f" ({m['running_sessions']} running)" if m["running_sessions"] else ""))
             for m in rows]
     w = [max(len(x) for x in col) for col in zip(head, *body)]
     fmt = lambda t: "  ".join(x.ljust(n) for x, n in zip(t, w)).rstrip()  # noqa: E731
-    return "\n".join([fmt(head), fmt(tuple("-" * n for n in w))] + [fmt(b) for b in body]) + "\n"
+    tot = sum(m["actual_core_hours"] for m in rows), sum(m["estimate_core_hours"] for m in rows)
+    return "\n".join([fmt(head), fmt(tuple("-" * n for n in w))] + [fmt(b) for b in body]
+                     + ["", f"total: {format_hours(tot[0])} actual, {format_hours(tot[1])} estimated"]) + "\n"

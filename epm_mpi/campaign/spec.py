@@ -14,12 +14,14 @@ from .. import scene as _scene
 TOP_KEYS = ("campaign", "base", "members")
 CAMPAIGN_KEYS = ("name", "description")
 MEMBER_KEYS = ("name", "protocol", "sizes", "sigma", "fraction", "realisations", "warmup_strain", "strain",
-               "scene")
+               "scene", "branch", "equilibration")
+#: Where a branched run's equilibrated state lives, relative to the campaign directory.
+EQUILIBRATION_DIR = "equilibration"
 #: Scene settings the member keys set; a scene table may not set them too.
 OWNED = {("lattice", "L"): "sizes", ("protocol", "kind"): "protocol", ("protocol", "sigma"): "sigma",
          ("protocol", "fraction"): "fraction", ("run", "realisations"): "realisations",
          ("run", "warmup_strain"): "warmup_strain", ("run", "strain"): "strain",
-         ("run", "first_realisation"): "campaign jobs (chunks)"}
+         ("run", "first_realisation"): "campaign jobs (chunks)", ("run", "branch_from"): "branch"}
 RULES = ("a*L**b",)
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
 
@@ -42,6 +44,30 @@ class Run:
     param: tuple | None   # ("sigma", value) | ("fraction", value) | None
     scene: _scene.Scene
     output: str           # file name inside the campaign directory
+    rule: object = None   # branching.Rule of its equilibration (member key branch = true), else None
+
+    @property
+    def branched(self) -> bool:
+        return self.rule is not None
+
+    @property
+    def state_file(self) -> str:
+        """The equilibrated state a branched run starts from, relative to the campaign directory."""
+        return f"{EQUILIBRATION_DIR}/{self.stem}.state.h5"
+
+    @property
+    def equilibration_scene(self) -> _scene.Scene:
+        """The scene its equilibration runs: one fresh realisation of the run's lattice, model and protocol."""
+        run = dataclasses.replace(self.scene.run, branch_from="", decorrelation_strain=float("nan"),
+                                  realisations=1, first_realisation=0)
+        return self.scene.replace(run=run)
+
+    def resolved_scene(self, directory: Path) -> _scene.Scene:
+        """The scene as it runs: a branched run's state file found inside ``directory``."""
+        if not self.branched:
+            return self.scene
+        return self.scene.replace(run=dataclasses.replace(self.scene.run,
+                                                          branch_from=str(Path(directory) / self.state_file)))
 
     @property
     def label(self) -> str:
@@ -55,6 +81,10 @@ class Run:
 
     @property
     def total_strain(self) -> float:
+        """Strain per site of each realisation: warm-up (a branch: its decorrelation) and recording."""
+        if self.branched:
+            from ..branching import decorrelation_strain
+            return decorrelation_strain(self.scene) + self.scene.run.strain
         return self.scene.run.warmup_strain + self.scene.run.strain
 
 
@@ -210,6 +240,7 @@ def parse(d: dict, path: Path) -> Campaign:
                                     ("an integer or a table keyed by L)" if integer else
                                      "a number, a table keyed by L or a rule in L)"))
             per[key] = _per_size(f"{w}.{key}", m[key], sizes, integer)
+        rule = _rule(w, m)
         over = m.get("scene", {})
         if not isinstance(over, dict):
             raise CampaignError(f"{w}.scene", over, "a scene table (lattice, model, protocol, ...)")
@@ -222,18 +253,50 @@ def parse(d: dict, path: Path) -> Campaign:
                                            "warmup_strain": per["warmup_strain"][L], "strain": per["strain"][L]}})
                 if prm is not None:
                     sd = _merge(sd, {"protocol": {prm[0]: prm[1]}})
+                stem = f"{mname}_L{L}" + (f"_{prm[0]}{_num_name(prm[1])}" if prm else "")
+                if rule is not None:
+                    sd = _merge(sd, {"run": {"branch_from": f"{EQUILIBRATION_DIR}/{stem}.state.h5"}})
                 at = f"{w} (L={L}" + (f", {prm[0]}={prm[1]:g}" if prm else "") + ")"
                 try:
                     scene = _scene.scene_from_dict(sd)
                 except _scene.SceneError as exc:
                     raise CampaignError(f"{at}: {exc.field}", exc.value, exc.allowed) from None
-                out = f"{mname}_L{L}" + (f"_{prm[0]}{_num_name(prm[1])}" if prm else "") + ".h5"
+                out = stem + ".h5"
                 if out in outputs:
                     raise CampaignError(f"{w}.name", mname, f"output names must be distinct ({out} twice)")
                 outputs.add(out)
-                runs.append(Run(mname, i, L, prm, scene, out))
+                if rule is not None:
+                    try:
+                        rule.validate(L)
+                    except _scene.SceneError as exc:
+                        raise CampaignError(f"{at}: {w}.{exc.field}", exc.value, exc.allowed) from None
+                runs.append(Run(mname, i, L, prm, scene, out, rule))
     desc = head.get("description", "")
     return Campaign(name, path, desc if isinstance(desc, str) else str(desc), runs)
+
+
+def _rule(w: str, m: dict):
+    """The member's equilibration rule (branching.Rule) when ``branch = true``, else None."""
+    from ..branching import Rule
+    branch = m.get("branch", False)
+    if not isinstance(branch, bool):
+        raise CampaignError(f"{w}.branch", branch, "true or false (true: equilibrate once per size and Sigma, "
+                            "then branch every realisation from that state)")
+    eq = m.get("equilibration", {})
+    if eq and not branch:
+        raise CampaignError(f"{w}.equilibration", eq, "only with branch = true")
+    if not isinstance(eq, dict):
+        raise CampaignError(f"{w}.equilibration", eq, "a table of the equilibration rule's keys")
+    fields = {f.name: f for f in dataclasses.fields(Rule)}
+    vals = {}
+    for k, v in eq.items():
+        if k not in fields:
+            raise CampaignError(f"{w}.equilibration.{k}", v, f"unknown key; the rule has {', '.join(fields)}")
+        want = type(fields[k].default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or (want is int and not float(v).is_integer()):
+            raise CampaignError(f"{w}.equilibration.{k}", v, "an integer" if want is int else "a number")
+        vals[k] = want(v)
+    return Rule(**vals) if branch else None
 
 
 def load(path) -> Campaign:

@@ -1,0 +1,109 @@
+"""Are branched realisations as independent as fresh ones? (issue 21, "Independence, measured", part (b))
+
+    python scripts/branch_independence.py BRANCHED.h5 INDEPENDENT.h5 [BRANCHED2.h5 INDEPENDENT2.h5 ...]
+        [--json OUT.json] [--px-window 1e-3 0.1]
+
+Each pair is one scene run twice: realisations branched from one equilibrated state (``run.branch_from``)
+and independent realisations (a fresh field and a warm-up each). Per realisation it computes the
+observables the table rests on -- extremal: <Sigma>, deltaSigma (std of the stress signal), <S> and
+<DeltaSigma>; fixed stress: <S>, the strain rate (recorded strain over recorded time) and the P(x) slope
+(theta of x^theta by maximum likelihood on --px-window) -- and compares their between-realisation
+variances: the ratio var(branched) / var(independent), the F-test probability of a ratio that small or
+smaller if both came from one distribution (p_low: small means the branches are *more alike*, what a shared
+slow variable would do), the two-sided F-test probability, and a bootstrap 90% interval of the ratio over
+realisations. It also gives the difference of the means in units of its standard error: a branch state
+that is not stationary shifts every branch alike.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import sys
+
+import numpy as np
+from scipy import stats
+
+from epm_mpi import store
+from epm_mpi.analysis import fits
+from epm_mpi.observables import signal_stats
+
+
+def per_realisation(res: dict, px_window) -> dict:
+    """name -> array over realisations."""
+    R = res["realisations"]
+    N = res["scene"].N
+    strain, time = R["totals"][:, 0], R["totals"][:, 1]
+    aval = R["counts"][:, 1].astype(float)
+    out = {"<S>": np.where(aval > 0, strain * N / np.maximum(aval, 1), np.nan)}
+    if "signal_blocks" in R:
+        st = [signal_stats(b) for b in R["signal_blocks"]]
+        out["<Sigma>"] = np.array([s["sigma_mean"] for s in st])
+        out["deltaSigma"] = np.array([s["sigma_std"] for s in st])
+        out["<DeltaSigma>"] = np.array([s["mean_increment"] for s in st])
+    if res["scene"].protocol.kind == "fixed_stress":
+        out["strain rate"] = strain / time
+    if "px_counts" in R:
+        out["P(x) slope"] = np.array([fits.fit_px_power(c, res["edges"]["x"], tuple(px_window))["theta"]
+                                      for c in R["px_counts"]])
+    return out
+
+
+def compare(b: np.ndarray, f: np.ndarray, rng: np.random.Generator, n_boot: int = 2000) -> dict:
+    b, f = b[np.isfinite(b)], f[np.isfinite(f)]
+    vb, vf = np.var(b, ddof=1), np.var(f, ddof=1)
+    ratio = vb / vf
+    d1, d2 = b.size - 1, f.size - 1
+    p_low = float(stats.f.cdf(ratio, d1, d2))
+    p_two = float(2 * min(p_low, 1 - p_low))
+    boots = []
+    for _ in range(n_boot):
+        bb, ff = rng.choice(b, b.size), rng.choice(f, f.size)
+        vf_ = np.var(ff, ddof=1)
+        if vf_ > 0:
+            boots.append(np.var(bb, ddof=1) / vf_)
+    lo, hi = np.percentile(boots, [5, 95])
+    se = math.sqrt(vb / b.size + vf / f.size)
+    return {"n_branched": int(b.size), "n_independent": int(f.size), "mean_branched": float(b.mean()),
+            "mean_independent": float(f.mean()), "mean_diff_sigma": float((b.mean() - f.mean()) / se) if se else 0.0,
+            "var_ratio": float(ratio), "ratio_90": [float(lo), float(hi)], "p_low": p_low, "p_two_sided": p_two}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("files", nargs="+", help="pairs: BRANCHED.h5 INDEPENDENT.h5 ...")
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--px-window", nargs=2, type=float, default=(1e-3, 0.1), metavar=("XMIN", "XMAX"))
+    ap.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    a = ap.parse_args(argv)
+    if len(a.files) % 2:
+        ap.error("files come in pairs (branched, independent)")
+    rng = np.random.default_rng(a.seed)
+    out = {"machine": platform.processor() or platform.machine(), "px_window": list(a.px_window), "pairs": []}
+    for bpath, fpath in zip(a.files[::2], a.files[1::2]):
+        rb, rf = store.read_results(bpath), store.read_results(fpath)
+        if not rb["attrs"].get("branch_digest") or rf["attrs"].get("branch_digest"):
+            print(f"{bpath} must be branched and {fpath} not", file=sys.stderr)
+            return 2
+        ob, of = per_realisation(rb, a.px_window), per_realisation(rf, a.px_window)
+        s = rb["scene"]
+        name = f"{s.lattice.d}D {s.protocol.kind} L={s.lattice.L}" + (
+            f" Sigma={s.protocol.sigma:g}" if s.protocol.kind == "fixed_stress" else "")
+        rows = {k: compare(ob[k], of[k], rng) for k in ob if k in of}
+        out["pairs"].append({"name": name, "branched": bpath, "independent": fpath, "observables": rows})
+        print(f"\n{name}: {bpath} ({rows[next(iter(rows))]['n_branched']} branched) vs {fpath} "
+              f"({rows[next(iter(rows))]['n_independent']} independent)")
+        print(f"  {'observable':13s} {'var ratio':>9s} {'90% (boot.)':>15s} {'p_low':>7s} {'p_2side':>7s} "
+              f"{'mean diff/se':>12s}")
+        for k, r in rows.items():
+            print(f"  {k:13s} {r['var_ratio']:9.3f} [{r['ratio_90'][0]:6.2f}, {r['ratio_90'][1]:6.2f}] "
+                  f"{r['p_low']:7.3f} {r['p_two_sided']:7.3f} {r['mean_diff_sigma']:+12.2f}")
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(out, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -132,7 +132,15 @@ def test_collapse_that_does_not_collapse_is_refused_and_moments_reported():
     (msg,) = [m for m in rep.errors if "rho(S, L)" in m]
     assert "refused" in msg and "--window Scollapse=10:" in msg and "--window L=32:" in msg
     assert "moment ratios" in msg
-    assert {x.extra["from"] for x in rep.rows if x.name == "d_f"} == {"moments k=1", "moments k=2"}
+    # the refused collapse is shown, marked, with its value and chi2, and is not what d_f means elsewhere
+    assert {x.extra["from"] for x in rep.rows if x.name == "d_f"} == {"collapse (refused)", "moments k=1",
+                                                                       "moments k=2"}
+    (shown,) = [x for x in rep.rows if x.name == "d_f" and x.refused]
+    assert shown.gof["statistic"] == "chi2/pt" and shown.gof["value"] > 10 and "--max-collapse-chi2" in shown.extra["refused"]
+    assert rep.get("d_f").extra["from"] == "moments k=1" and rep.get("d_f", include_refused=True) is shown
+    assert "d_f [collapse (refused)]" in to_markdown(rep)
+    assert [r["status"] for r in to_dict(rep)["by_exponent"] if r["estimate"] and r["estimate"]["extra"].get(
+        "from") == "collapse (refused)"] == ["refused", "refused"]  # d_f and tau (collapse)
     # accepted when the user raises the threshold; then widened by sqrt(chi2/pt)
     acc = analyse(files, Options(max_collapse_chi2=1e9), Resampler(20))
     e = [x for x in acc.rows if x.name == "d_f" and x.extra.get("from") == "collapse"][0]

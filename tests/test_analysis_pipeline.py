@@ -206,3 +206,36 @@ def test_each_estimate_is_a_function_with_a_typed_result(tiny):
     # durations from the onset, when every file has them
     assert pl.counts_of(pl.DURATION_AXIS, [res["ext8"], res["ext16"]]) == "T_onset_counts"
     assert pl.counts_of(pl.SIZE_AXIS, [res["ext8"], res["ext16"]]) == "S_counts"
+    # the estimates measured as the model paper measures them (issue 22)
+    with pytest.raises(Refused, match="one size only"):
+        pl.tau_from_overlap([res["fs16"]], wide, Resampler(30, 0.9, 0))
+    _paper_estimates_alone(pl)
+
+
+def _paper_estimates_alone(pl):
+    """tau_from_overlap, collapse_tau_fixed, beta_near_sigma_c and flow_collapse alone give analyse's rows
+    (synthetic data large enough for each to give a number; their inputs are analyse's own estimates)."""
+    from analysis_synth import S_EDGES, collapsing_histograms, extremal_files, fixed_stress_sizes, flow_files
+    rng = np.random.default_rng(21)
+    fs = fixed_stress_sizes(rng, [128, 256], 1.3, 1.5, n_real=8, n=20000)
+    ext = extremal_files(rng, [16, 32, 64, 128], 1.2, 0.52)
+    for r, h in zip(ext, collapsing_histograms(rng, [16, 32, 64, 128], 1.3, 1.3, n_real=12, n_per_real=6000)):
+        r["realisations"]["S_counts"] = h
+        r["edges"]["S"] = S_EDGES
+    flows = flow_files(rng, [64, 128, 256], [0.003, 0.006, 0.012, 0.025, 0.05], 0.52, 1.6, 1.2)
+    opt, seed = pl.Options(), (40, 0.9, 0)
+    rep = analyse(ext + fs + flows, opt, Resampler(*seed))
+
+    def same(a, b):
+        assert isinstance(a, pl.Estimate) and (a.name, a.value, a.lo, a.hi) == (b.name, b.value, b.lo, b.hi)
+
+    tau = pl.tau_from_overlap(fs, opt, Resampler(*seed))
+    same(tau, rep.paper["tau"])
+    d_f = pl.collapse_tau_fixed(ext, rep.paper["tau"], opt, Resampler(*seed))
+    same(d_f, rep.paper["d_f"])
+    points = pl.FlowPoints(windows=[r["realisations"]["flow_windows"] for r in flows], keys=[r["path"] for r in flows],
+                           Ls=np.array([r["scene"].lattice.L for r in flows], float))
+    nu, sigma_c = rep.get("nu"), rep.get("Sigma_c")
+    same(pl.beta_near_sigma_c(points, sigma_c, opt, Resampler(*seed), nu), rep.paper["beta"])
+    same(pl.flow_collapse(points, nu, sigma_c, opt, Resampler(*seed)),
+         next(e for e in rep.rows if e.extra.get("from") == "flow collapse"))

@@ -65,6 +65,18 @@ class Estimate:
             if self.replicates is not None:
                 self.replicates = v + s * (self.replicates - v)
 
+    def mark_refused(self, reason: str) -> None:
+        """Keep the estimate in the table but flag it: its ``from`` gains "(refused)" (so every table that
+        prints the row says so) and ``extra['refused']`` says why. A refused estimate is never an input of
+        another estimate (``Report.get`` skips it)."""
+        self.extra["refused"] = reason
+        base = self.extra.get("from")
+        self.extra["from"] = f"{base} (refused)" if base else "refused"
+
+    @property
+    def refused(self) -> bool:
+        return bool(self.extra.get("refused"))
+
     @property
     def err(self) -> float:
         """Half-width of the interval (a symmetric summary for the text table)."""
@@ -157,21 +169,29 @@ class Resampler:
         a = (1 - self.confidence) / 2
         return float(np.quantile(reps, a)), float(np.quantile(reps, 1 - a))
 
-    def run(self, name: str, stat: Callable[[list], float | Sequence[float]],
-            groups: Sequence[tuple[str, int]], **info) -> Estimate | list[Estimate]:
+    def run(self, name: str, stat: Callable[..., float | Sequence[float]],
+            groups: Sequence[tuple[str, int]], paired: Sequence[Estimate] = (), **info) -> Estimate | list[Estimate]:
         """Bootstrap ``stat(list_of_index_arrays)`` over ``groups`` = [(file key, n_real), ...].
 
         ``stat`` returns one number, or a tuple of numbers when ``name`` is a
         tuple of names (several estimates from one fit, sharing replicates).
-        Replicates whose fit fails are dropped and counted; more than
+        ``paired``: estimates this one takes as inputs (e.g. tau fixed in a collapse, nu and Sigma_c in
+        the flow-curve collapse); ``stat`` is then called as ``stat(idx, *values)`` with their values for
+        the point estimate and their replicate r in replicate r. Replicate r of every estimate is one
+        resample of the whole data set, so this carries the inputs' uncertainty (and their widening, see
+        ``apply_scale_factor``) into the output, with the correlations of shared files kept.
+        Replicates whose fit fails (or whose paired input failed) are dropped and counted; more than
         ``max_failed`` of them failing raises AnalysisError."""
         if not groups:
             raise AnalysisError(f"{name}: no data")
         for key, n in groups:
             check_realisations(n, f"{name} from {key}", self.min_realisations)
+        for p in paired:
+            if p.replicates is None or len(p.replicates) != self.n_resamples:
+                raise AnalysisError(f"{name}: the input {p.name} has no replicates of this resampler")
         names = (name,) if isinstance(name, str) else tuple(name)
         full = [np.arange(n) for _, n in groups]
-        value = np.atleast_1d(np.asarray(stat(full), dtype=float))
+        value = np.atleast_1d(np.asarray(stat(full, *[p.value for p in paired]), dtype=float))
         if value.size != len(names):
             raise AnalysisError(f"internal: statistic returned {value.size} values for {names}")
         idx = [self.indices(k, n) for k, n in groups]
@@ -179,8 +199,11 @@ class Resampler:
         with warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore")
             for r in range(self.n_resamples):
+                vals = [float(p.replicates[r]) for p in paired]
+                if not all(math.isfinite(v) for v in vals):
+                    continue
                 try:
-                    reps[r] = stat([i[r] for i in idx])
+                    reps[r] = stat([i[r] for i in idx], *vals)
                 except _REPLICATE_ERRORS:
                     pass
         out = []

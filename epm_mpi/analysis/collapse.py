@@ -188,6 +188,33 @@ def collapse_estimate(hists: list[np.ndarray], edges, Ls, resampler: Resampler, 
     return ests
 
 
+def collapse_estimate_tau_fixed(hists: list[np.ndarray], edges, Ls, resampler: Resampler, keys: list[str],
+                                tau: Estimate, window: Window = Window(), min_count: int = MIN_COUNT,
+                                what: str = "S", name: str = "d_f") -> Estimate:
+    """d_f (or z) of the collapse L^(d_f tau) rho(S, L) vs S / L^d_f with tau fixed to the estimate ``tau``
+    (the paper takes it from fixed stress at Sigma_c); only the cut-off exponent is fitted.
+
+    Bootstrap: replicate r resamples the realisations of every histogram *and* takes replicate r of
+    ``tau`` (``Resampler.run(paired=...)``), so the interval carries the uncertainty of tau. The chi^2 per
+    overlapping point at the point estimate is ``extra['quality']``; the caller decides on refusal."""
+    hists = [np.asarray(h, float) for h in hists]
+    point = fit_collapse([h.sum(axis=0) for h in hists], edges, Ls, window, min_count, tau=tau.value, what=what)
+    start = (point["exponent"],)
+
+    def stat(idx, tau_r):
+        return fit_collapse([h[i].sum(axis=0) for h, i in zip(hists, idx)], edges, Ls, window, min_count,
+                            tau=tau_r, start=start, what=what)["exponent"]
+
+    e = resampler.run(name, stat, list(zip(keys, [h.shape[0] for h in hists])), paired=[tau],
+                      method=f"collapse L^({name} tau) rho({what},L) vs {what}/L^{name}, tau fixed to "
+                             f"{tau.value:.4g} [{tau.lo:.4g}, {tau.hi:.4g}] (replicate by replicate), "
+                             f"min chi2/pt = {point['quality']:.3g}",
+                      window={what: [window.lo, window.hi], "min_count": min_count},
+                      source="L = " + ",".join(str(int(v)) for v in Ls))
+    e.extra.update({"quality": point["quality"], "tau_fixed": tau.value, "tau_fixed_ci": [tau.lo, tau.hi]})
+    return e
+
+
 # --- d_f and z from moment ratios ------------------------------------------------------------
 
 MOMENT_POWERS = 4  # sums of S^0 .. S^3 per realisation: ratios <S^(k+1)>/<S^k> for k = 1, 2

@@ -26,7 +26,14 @@ class AnalysisError(ValueError):
 
 class Refused(AnalysisError):
     """The data give a number, but one the analysis will not report (the fit does not describe the data,
-    or the default window is too narrow); the message names the window or option to change."""
+    or the default window is too narrow); the message names the window or option to change.
+
+    ``shown``: estimates that were computed before the refusal and are to be shown anyway, marked refused
+    (a collapse whose chi2 is too large keeps its value and chi2 in the table; nothing reads it as a result)."""
+
+    def __init__(self, message: str, shown: list | None = None):
+        super().__init__(message)
+        self.shown = list(shown or [])
 
 
 class NotApplicable(AnalysisError):

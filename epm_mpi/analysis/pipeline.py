@@ -37,9 +37,11 @@ from typing import Callable
 import numpy as np
 
 from .. import registry
-from ..observables import FLOW_FIELDS, signal_stats
+from ..observables import FLOW_FIELDS, bin_counts, signal_stats
 from . import collapse as col
 from . import fits
+from . import flow as fl
+from . import overlap as ov
 from .bootstrap import Estimate, Resampler
 from .common import (MICROSCOPIC, AnalysisError, NotApplicable, Refused, Window, label, n_realisations, need,
                      need_ragged)
@@ -53,9 +55,17 @@ WINDOW_NAMES = {
     "Tcollapse": f"T range used in the rho(T, L) collapse (default [{MICROSCOPIC:g}, inf))",
     "L": "extremal sizes used in the fits against L (nu, Sigma_c, theta from <DeltaSigma>) and in the "
          "collapses (default all)",
-    "flow": "Sigma - Sigma_c range of the Herschel-Bulkley fit (default all Sigma > Sigma_c)",
+    "flow": "Sigma - Sigma_c range of the Herschel-Bulkley fit at the largest L (default all Sigma > Sigma_c)",
+    "Soverlap": f"S range of tau from the overlap of sizes: a given end bounds the rule's scan (default from "
+                f"S = {MICROSCOPIC:g} up), both ends given: used as given",
+    "flownear": f"Sigma - Sigma_c range of the Herschel-Bulkley fit near Sigma_c over every size (default "
+                f"(0, {fl.NEAR_HI:g}])",
+    "flowcollapse": f"Sigma - Sigma_c range of the flow-curve collapse (default (0, {fl.NEAR_HI:g}])",
 }
 FEW_REALISATIONS = 10  # below this, a warning that bootstrap intervals undercover
+#: (Sigma - Sigma_c) L^(1/nu) below which beta near Sigma_c warns of finite-size rounding: the scaling
+#: variable of order one is where the size of the system, not the distance to Sigma_c, sets the rate.
+ROUNDING_X = 1.0
 MAX_COLLAPSE_CHI2 = 10.0  # chi2 per overlapping point above which a collapse is refused (default)
 POOR_FIT = 4.0         # chi2/dof of a fit against L above which it is flagged
 TAU_MIN_SPAN = 10.0    # the default tau window must span a decade, else tau is refused
@@ -90,9 +100,13 @@ class Report:
     files: list = field(default_factory=list)
     data: dict = field(default_factory=dict)          # what the plots need
 
-    def get(self, name: str, source_contains: str = "") -> Estimate | None:
+    paper: dict = field(default_factory=dict)          # exponent -> its estimate by the paper's method (or why none)
+
+    def get(self, name: str, source_contains: str = "", include_refused: bool = False) -> Estimate | None:
+        """The first row called ``name`` (whose source contains ``source_contains``); refused rows, shown in the
+        table with their value and chi2, are not results and are skipped unless ``include_refused``."""
         for e in self.rows:
-            if e.name == name and source_contains in e.source:
+            if e.name == name and source_contains in e.source and (include_refused or not e.refused):
                 return e
         return None
 
@@ -122,11 +136,18 @@ def split_ensemble_warnings(results: list[dict]) -> list[str]:
     return out
 
 
-def _try(report: Report, what: str, fn):
+def _try(report: Report, what: str, fn, shown: list | None = None):
+    """``fn()``, or None with the reason recorded. A refusal carrying estimates (``Refused.shown``: a
+    collapse whose chi2 is too large) puts them in the table marked refused, and in ``shown`` if given."""
     try:
         return fn()
     except Refused as exc:
         report.errors.append(f"{what}: refused: {exc}")
+        for e in exc.shown:
+            e.mark_refused(str(exc))
+            report.rows.append(e)
+            if shown is not None:
+                shown.append(e)
     except NotApplicable as exc:
         report.skipped.append(f"{what}: {exc}")
     except AnalysisError as exc:
@@ -236,6 +257,10 @@ class Exponents:
     beta: Estimate | None = None
     tau_per_file: list = field(default_factory=list)   # tau of each fixed-stress file
     theta_px: list = field(default_factory=list)       # theta from P(x), each file and form
+    tau: Estimate | None = None              # tau from the overlap of the two largest sizes, Sigma nearest Sigma_c
+    d_f_tau_fixed: Estimate | None = None    # d_f of the rho(S, L) collapse with tau fixed to the fixed-stress tau
+    beta_near: Estimate | None = None        # beta from Herschel-Bulkley near Sigma_c, every size
+    beta_collapse: Estimate | None = None    # beta from the flow-curve collapse
 
 
 # ---------------------------------------------------------------- the estimates
@@ -306,13 +331,17 @@ def collapse(files: list[dict], axis: CollapseAxis, opt: Options, resampler: Res
     exponent, tau = col.collapse_estimate(hs, edges, Ls, resampler, [label(r) for r in files], window=w,
                                           what=what, names=(axis.exponent, axis.tau_name))
     q = exponent.extra["quality"]
-    if q > opt.max_collapse_chi2:
+    for e in (exponent, tau):
+        e.apply_scale_factor("chi2/pt", q)
+        e.extra["from"] = "collapse"
+        e.source += f" ({_data_of(axis, counts)})"
+    if q > opt.max_collapse_chi2:  # shown in the table, marked refused (_try), never used
         raise Refused(f"the rho({what}, L) collapse gives {axis.exponent} = {exponent.value:.4g} at chi2 per "
                       f"overlapping point {q:.3g} > {opt.max_collapse_chi2:g} (--max-collapse-chi2): the "
                       f"curves do not collapse within their errors and the minimum may be spurious; "
                       f"raise the lower end of --window {axis.window}={w.lo:g}: or drop the smallest L "
                       f"(--window L={int(sorted(set(Ls))[1])}:); {axis.exponent} from moment ratios is "
-                      f"reported instead")
+                      f"reported instead", shown=[exponent, tau])
     moved = {}
     lo2 = 2 * w.lo
     if w.hi is None or lo2 < w.hi:
@@ -321,10 +350,6 @@ def collapse(files: list[dict], axis: CollapseAxis, opt: Options, resampler: Res
                                                        Window(lo2, w.hi), what=what)["exponent"]
         except AnalysisError as exc:
             moved[axis.min_doubled] = f"no fit ({exc})"
-    for e in (exponent, tau):
-        e.apply_scale_factor("chi2/pt", q)
-        e.extra["from"] = "collapse"
-        e.source += f" ({_data_of(axis, counts)})"
     exponent.extra["window_moved"] = moved
     return Collapse(exponent=exponent, tau=tau)
 
@@ -394,6 +419,9 @@ def tau_of_file(res: dict, opt: Options, resampler: Resampler) -> Estimate:
             moved[name] = f"no fit ({exc})"
     e.extra["window_moved"] = moved
     e.extra["L"] = L
+    e.extra["sigma"] = scene.protocol.sigma
+    # the second, named estimate of tau: the paper's compares sizes (tau_from_overlap)
+    e.extra["from"] = "single size"
     return e
 
 
@@ -410,6 +438,168 @@ def theta_from_px(res: dict, form: str, resampler: Resampler, window: Window) ->
 def _fixed_stress_source(res: dict) -> str:
     scene = res["scene"]
     return f"fixed_stress L={scene.lattice.L} Sigma={scene.protocol.sigma:g}"
+
+
+# ---------------------------------------------------------------- tau from the overlap of sizes
+def _size_data(res: dict) -> ov.SizeData:
+    """A fixed-stress file as the overlap rule reads it: its S histograms (binned from aval_S when only the
+    raw sizes were recorded) and the raw sizes, from which tau is then fitted."""
+    key, L = label(res), res["scene"].lattice.L
+    edges = np.asarray(res["edges"]["S"], float)
+    raw = res.get("ragged", {}).get("aval_S")
+    samples = [np.asarray(x, float) for x in raw] if raw is not None else None
+    if "S_counts" in res.get("realisations", {}):
+        counts = np.asarray(res["realisations"]["S_counts"], float)
+    elif samples is not None:
+        counts = np.stack([bin_counts(x, edges) for x in samples]).astype(float)
+    else:
+        raise NotApplicable(f"{key}: no S_counts or aval_S recorded (needed for tau)")
+    return ov.SizeData(L=L, key=key, counts=counts, edges=edges, samples=samples)
+
+
+def same_sigma_groups(files: list[dict]) -> list[tuple[float, list[dict]]]:
+    """Fixed-stress files grouped by Sigma (equal to 1e-6 relative), in increasing Sigma, each group by L."""
+    groups: list[tuple[float, list[dict]]] = []
+    for r in sorted(files, key=lambda r: (r["scene"].protocol.sigma, r["scene"].lattice.L)):
+        sigma = r["scene"].protocol.sigma
+        if groups and math.isclose(groups[-1][0], sigma, rel_tol=1e-6):
+            groups[-1][1].append(r)
+        else:
+            groups.append((sigma, [r]))
+    return groups
+
+
+def tau_from_overlap(files: list[dict], opt: Options, resampler: Resampler) -> Estimate:
+    """tau at one Sigma where rho(S, L) of the two largest sizes among ``files`` agree (``overlap``: the rule),
+    fitted on the larger. Refused with one size, or when the overlap spans less than a decade."""
+    sigma = files[0]["scene"].protocol.sigma
+    if not all(math.isclose(r["scene"].protocol.sigma, sigma, rel_tol=1e-6) for r in files):
+        raise AnalysisError("tau from the overlap of sizes compares files at one Sigma, got Sigma = "
+                            f"{sorted({r['scene'].protocol.sigma for r in files})}")
+    by_L: dict[int, dict] = {}
+    for r in files:
+        L = r["scene"].lattice.L
+        if L in by_L:
+            raise AnalysisError(f"two fixed-stress files at L = {L}, Sigma = {sigma:g} ({label(by_L[L])} and "
+                                f"{label(r)}): merge them first (python -m epm_mpi merge ... -o ALL.h5)")
+        by_L[L] = r
+    Ls = sorted(by_L)
+    if len(Ls) < 2:
+        raise Refused(f"tau from the overlap of sizes at Sigma = {sigma:g}: fixed-stress files at one size only "
+                      f"(L = {Ls[0]}); the rule compares rho(S, L) of the two largest sizes: add a fixed-stress "
+                      f"run at another L at this Sigma (the single-size tau is reported beside)")
+    small, large = by_L[Ls[-2]], by_L[Ls[-1]]
+    e = ov.tau_overlap_estimate(_size_data(small), _size_data(large), resampler, opt.window("Soverlap"),
+                                source=f"fixed_stress L={Ls[-1]} Sigma={sigma:g}, in the overlap with L={Ls[-2]}")
+    e.extra.update({"sigma": sigma, "path": label(large)})
+    return e
+
+
+def _tau_overlaps(rep: Report, files: list[dict], opt: Options, resampler: Resampler, exps: Exponents) -> None:
+    """tau from the overlap of sizes at every Sigma with 2 or more sizes. The two largest sizes give the row
+    (an error when it cannot be given); each pair below gives one more row, for the drift with L (a warning
+    when it cannot). The paper's tau is that of the Sigma nearest Sigma_c."""
+    rows = []
+    for sigma, group in same_sigma_groups(files):
+        Ls = sorted({r["scene"].lattice.L for r in group})
+        if len(Ls) < 2:
+            rep.skipped.append(f"tau from the overlap of sizes at Sigma={sigma:g}: one size only (L={Ls[0]}); "
+                               f"add fixed-stress files at another L at this Sigma")
+            continue
+        for k in range(2, len(Ls)):
+            sub = [r for r in group if r["scene"].lattice.L <= Ls[k - 1]]
+            try:
+                rep.rows.append(tau_from_overlap(sub, opt, resampler))
+            except AnalysisError as exc:
+                rep.warnings.append(f"tau from the overlap of L={Ls[k - 2]} and L={Ls[k - 1]} at Sigma={sigma:g} "
+                                    f"(a pair below the two largest, for the drift with L): {exc}")
+        e = _try(rep, f"tau from the overlap of sizes at Sigma={sigma:g}",
+                 partial(tau_from_overlap, group, opt, resampler))
+        if e:
+            rep.rows.append(e)
+            rows.append(e)
+    if rows:
+        ref = exps.sigma_c.value if exps.sigma_c is not None else opt.sigma_c
+        # without Sigma_c: the largest Sigma, the nearest to Sigma_c from below where avalanches stop
+        exps.tau = (min(rows, key=lambda e: abs(e.extra["sigma"] - ref)) if ref is not None
+                    else max(rows, key=lambda e: e.extra["sigma"]))
+
+
+def _tau_for_collapse(exps: Exponents, opt: Options) -> Estimate | None:
+    """The fixed-stress tau the paper's collapse fixes: from the overlap of sizes, else the single-size tau of
+    the largest L at the Sigma nearest Sigma_c (largest Sigma without Sigma_c)."""
+    if exps.tau is not None:
+        return exps.tau
+    if not exps.tau_per_file:
+        return None
+    ref = exps.sigma_c.value if exps.sigma_c is not None else opt.sigma_c
+
+    def key(e):
+        sig = float(e.extra.get("sigma", math.nan))
+        return (abs(sig - ref) if ref is not None else -sig, -e.extra["L"])
+    return min(exps.tau_per_file, key=key)
+
+
+def collapse_tau_fixed(files: list[dict], tau: Estimate, opt: Options, resampler: Resampler) -> Estimate:
+    """d_f from the rho(S, L) collapse of the extremal files with tau fixed to the fixed-stress ``tau`` (the
+    paper's collapse); refused above --max-collapse-chi2, and then shown marked refused."""
+    axis = SIZE_AXIS
+    hs = [need(r, axis.counts, "the rho(S, L) collapse") for r in files]
+    Ls = [r["scene"].lattice.L for r in files]
+    if len(set(Ls)) < 2:
+        raise NotApplicable(f"rho(S, L) collapse needs extremal files at 2 or more sizes, got L = {Ls}")
+    given = opt.window(axis.window)
+    w = given.resolve(MICROSCOPIC, None) if given.lo is None else given
+    edges = [r["edges"]["S"] for r in files]
+    e = col.collapse_estimate_tau_fixed(hs, edges, Ls, resampler, [label(r) for r in files], tau, window=w,
+                                        what="S", name=axis.exponent)
+    q = e.extra["quality"]
+    e.apply_scale_factor("chi2/pt", q)
+    e.extra["from"] = "collapse, tau fixed"
+    e.extra["tau_from"] = f"tau [{tau.extra.get('from', '')}] {tau.source}"
+    e.source += f" ({axis.counts}; tau from {tau.source})"
+    if q > opt.max_collapse_chi2:
+        raise Refused(f"the rho(S, L) collapse with tau fixed to {tau.value:.4g} gives d_f = {e.value:.4g} at chi2 "
+                      f"per overlapping point {q:.3g} > {opt.max_collapse_chi2:g} (--max-collapse-chi2): the "
+                      f"curves do not collapse with this tau; raise the lower end of --window "
+                      f"{axis.window}={w.lo:g}: or drop the smallest L (--window L={int(sorted(set(Ls))[1])}:)",
+                      shown=[e])
+    summed = [h.sum(axis=0) for h in hs]
+    moved, tau_moved = {}, {}
+    if w.hi is None or 2 * w.lo < w.hi:
+        try:
+            moved[axis.min_doubled] = col.fit_collapse(summed, edges, Ls, Window(2 * w.lo, w.hi), tau=tau.value,
+                                                       what="S")["exponent"]
+        except AnalysisError as exc:
+            moved[axis.min_doubled] = f"no fit ({exc})"
+    for name, t in (("tau lo", tau.lo), ("tau hi", tau.hi)):  # what the uncertainty of tau does to d_f
+        try:
+            tau_moved[f"{name} = {t:.4g}"] = col.fit_collapse(summed, edges, Ls, w, tau=t, what="S")["exponent"]
+        except AnalysisError as exc:
+            tau_moved[f"{name} = {t:.4g}"] = f"no fit ({exc})"
+    e.extra["window_moved"] = {**moved, **tau_moved}
+    return e
+
+
+def _paper_d_f(rep: Report, files: list[dict], opt: Options, resampler: Resampler, exps: Exponents) -> None:
+    """The collapse with tau fixed: the d_f of the scaling relations when accepted."""
+    tau = _tau_for_collapse(exps, opt)
+    if tau is None:
+        rep.skipped.append("collapse of rho(S, L) with tau fixed: no fixed-stress tau")
+        return
+    shown: list = []
+    e = _try(rep, "collapse of rho(S, L) with tau fixed",
+             partial(collapse_tau_fixed, files, tau, opt, resampler), shown)
+    if e:
+        rep.rows.append(e)
+        exps.d_f_tau_fixed = exps.d_f = e
+    rep.paper["d_f"] = e or (shown[0] if shown else None)
+    m = next((x for x in rep.rows if x.name == "d_f" and x.extra.get("from") == "moments k=2"), None)
+    if e and m and abs(e.value - m.value) > math.hypot(e.err, m.err):
+        rep.warnings.append(f"d_f: the rho(S, L) collapse with tau fixed ({e.value:.4g} [{e.lo:.4g}, {e.hi:.4g}]) "
+                            f"and the moment ratio <S^3>/<S^2> ({m.value:.4g} [{m.lo:.4g}, {m.hi:.4g}]) disagree "
+                            f"beyond their intervals: the tau of fixed stress may not be the tau of the extremal "
+                            f"files, or a size is not yet in its scaling regime")
 
 
 @dataclass
@@ -457,6 +647,7 @@ def beta_of_flow(curve: FlowCurve, sigma_c: Estimate | None, resampler: Resample
     else:
         sigma_c_point = sigma_c.value if curve.sigma_c_mode == "extremal" else None
     e.extra.update(col.fit_herschel_bulkley(p[:, 0], p[:, 1], sigma_c_point, wf))
+    e.extra["from"] = "HB, largest L"  # the first beta of the package; the paper's is beta_near_sigma_c
     e.window = {"Sigma-Sigma_c": [wf.lo, wf.hi], "points used": e.extra["used"]}
     return e
 
@@ -472,6 +663,142 @@ def flow_point(key: str, L: int, fw: np.ndarray, resampler: Resampler) -> list[E
 
 def _flow_point_of_first(fw: np.ndarray, idx) -> tuple[float, float]:
     return _flow_point(fw, idx[0])
+
+
+@dataclass
+class FlowPoints:
+    """Every flow-curve point (one file each) of every size: what beta near Sigma_c and the collapse read."""
+
+    windows: list           # flow_windows (n_real, windows, fields) per point
+    keys: list              # file labels
+    Ls: np.ndarray          # the size of each point
+
+    @property
+    def groups(self) -> list[tuple[str, int]]:
+        return [(k, fw.shape[0]) for k, fw in zip(self.keys, self.windows)]
+
+    def points(self, idx) -> np.ndarray:
+        """(n_points, 2): Sigma and gamma_dot from the resampled realisations ``idx`` of every file."""
+        return np.array([_flow_point(fw, i) for fw, i in zip(self.windows, idx)])
+
+    def log_rate_errors(self, resampler: Resampler) -> np.ndarray:
+        """Bootstrap standard deviation of log gamma_dot per point (nan where it cannot be formed)."""
+        out = []
+        for (key, n), fw in zip(self.groups, self.windows):
+            reps = []
+            for i in resampler.indices(key, n):
+                g = _flow_point(fw, i)[1]
+                if g > 0:
+                    reps.append(math.log(g))
+            out.append(float(np.std(reps, ddof=1)) if len(reps) > 1 else math.nan)
+        return np.array(out)
+
+
+def _sigma_c_input(sigma_c) -> tuple[list, float, str]:
+    """(paired estimates, point value, how) of a Sigma_c given by hand (a number) or fitted (an Estimate)."""
+    if isinstance(sigma_c, Estimate):
+        return [sigma_c], sigma_c.value, "from the extremal extrapolation (replicate by replicate)"
+    return [], float(sigma_c), "given (--sigma-c)"
+
+
+def beta_near_sigma_c(points: FlowPoints, sigma_c, opt: Options, resampler: Resampler,
+                      nu: Estimate | None = None) -> Estimate:
+    """beta from Sigma = Sigma_c + A gamma_dot^(1/beta) on the points of every size with Sigma - Sigma_c in
+    --window flownear (default (0, 0.05]); ``sigma_c`` an Estimate (its replicates are used) or a number.
+    With the scan of the upper end, beta per size, and (given ``nu``) the smallest (Sigma - Sigma_c) L^(1/nu)
+    used: finite-size rounding bends the curve where it is of order 1."""
+    given = opt.window("flownear")
+    w = given.resolve(None, fl.NEAR_HI)
+    rule = "given (--window flownear)" if given.hi is not None else f"default: Sigma - Sigma_c <= {fl.NEAR_HI:g}"
+    paired, sc0, how = _sigma_c_input(sigma_c)
+    err = points.log_rate_errors(resampler)
+    p = points.points([np.arange(fw.shape[0]) for fw in points.windows])
+    try:
+        point = fl.fit_hb_near(p[:, 0], p[:, 1], sc0, w, err)
+    except AnalysisError as exc:
+        if given.hi is None:
+            raise Refused(f"{exc}; run flow points closer to Sigma_c, or widen the window with --window "
+                          f"flownear=:HI (far from Sigma_c the curve bends: see the scan)") from None
+        raise
+
+    def stat(idx, *sc):
+        q = points.points(idx)
+        return fl.fit_hb_near(q[:, 0], q[:, 1], sc[0] if sc else sc0, w)["beta"]
+
+    Ls = sorted({int(v) for v in points.Ls})
+    e = resampler.run("beta", stat, points.groups, paired=paired,
+                      method=f"Herschel-Bulkley Sigma = Sigma_c + A gamma_dot^(1/beta) near Sigma_c, LSQ of "
+                             f"log(Sigma - Sigma_c) on log gamma_dot over every size; Sigma_c {how}",
+                      window={"Sigma-Sigma_c": [w.lo, w.hi]},
+                      source=f"flow L={','.join(map(str, Ls))}, {point['n']} of {len(points.keys)} points")
+    e.apply_scale_factor("chi2/dof", point["chi2_dof"])
+    scan, moved = fl.hb_window_scan(p[:, 0], p[:, 1], sc0, w)
+    per_L = {}
+    for L in Ls:
+        m = points.Ls == L
+        try:
+            per_L[str(L)] = fl.fit_hb_near(p[m, 0], p[m, 1], sc0, w)["beta"]
+        except AnalysisError as exc:
+            per_L[str(L)] = f"no fit ({exc})"
+    e.window = {"Sigma-Sigma_c": [w.lo, w.hi], "points used": point["used"]}
+    e.extra.update({"from": "HB near Sigma_c", "A": point["A"], "A_sigma": point["A_sigma"], "sigma_c": sc0,
+                    "n": point["n"], "used": point["used"], "window_rule": rule, "window_scan": scan,
+                    "window_moved": moved, "beta_per_L": per_L, "sigma_c_from": how})
+    if nu is not None:
+        used = point["mask"]
+        e.extra["x_min"] = float(np.min((p[used, 0] - sc0) * points.Ls[used] ** (1 / nu.value)))
+    return e
+
+
+def flow_collapse(points: FlowPoints, nu: Estimate, sigma_c, opt: Options, resampler: Resampler) -> Estimate:
+    """beta from the collapse gamma_dot L^(beta/nu) vs (Sigma - Sigma_c) L^(1/nu) of every size, nu (and
+    Sigma_c, an Estimate or a number) from the extremal fit, replicate by replicate: the interval carries
+    theirs. With beta refitted at the ends of the intervals of nu and Sigma_c (``extra``). Refused above
+    --max-collapse-chi2, and then shown marked refused."""
+    if np.unique(points.Ls).size < 2:
+        raise NotApplicable(f"the flow-curve collapse needs flow points at 2 or more sizes, got L = "
+                            f"{sorted({int(v) for v in points.Ls})}")
+    given = opt.window("flowcollapse")
+    w = given.resolve(None, fl.NEAR_HI)
+    paired_sc, sc0, how = _sigma_c_input(sigma_c)
+    var = points.log_rate_errors(resampler) ** 2
+    p = points.points([np.arange(fw.shape[0]) for fw in points.windows])
+    # a point without an error cannot be weighed: left out (its rate set to nan)
+    rate = np.where(np.isfinite(var) & (var > 0), p[:, 1], np.nan)
+    point = fl.fit_flow_collapse(points.Ls, p[:, 0], rate, var, sc0, nu.value, w)
+
+    def stat(idx, nu_r, *sc):
+        q = points.points(idx)
+        return fl.fit_flow_collapse(points.Ls, q[:, 0], np.where(np.isfinite(rate), q[:, 1], np.nan), var,
+                                    sc[0] if sc else sc0, nu_r, w, start=(point["beta"],))["beta"]
+
+    Ls = sorted({int(v) for v in points.Ls})
+    e = resampler.run("beta", stat, points.groups, paired=[nu] + paired_sc,
+                      method=f"collapse gamma_dot L^(beta/nu) vs (Sigma - Sigma_c) L^(1/nu), nu = {nu.value:.4g} "
+                             f"[{nu.lo:.4g}, {nu.hi:.4g}] from the extremal fit and Sigma_c {how}, "
+                             f"min chi2/pt = {point['quality']:.3g}",
+                      window={"Sigma-Sigma_c": [w.lo, w.hi]},
+                      source=f"flow L={','.join(map(str, Ls))}, {point['n_points']} points")
+    q = point["quality"]
+    e.apply_scale_factor("chi2/pt", q)
+    moved = {}
+    ends = [(f"nu lo = {nu.lo:.4g}", nu.lo, sc0), (f"nu hi = {nu.hi:.4g}", nu.hi, sc0)]
+    if paired_sc:
+        ends += [(f"Sigma_c lo = {sigma_c.lo:.4g}", nu.value, sigma_c.lo),
+                 (f"Sigma_c hi = {sigma_c.hi:.4g}", nu.value, sigma_c.hi)]
+    for k, nu_v, sc_v in ends:
+        try:
+            moved[k] = fl.fit_flow_collapse(points.Ls, p[:, 0], rate, var, sc_v, nu_v, w)["beta"]
+        except AnalysisError as exc:
+            moved[k] = f"no fit ({exc})"
+    e.extra.update({"from": "flow collapse", "quality": q, "nu": nu.value, "sigma_c": sc0, "sigma_c_from": how,
+                    "n_points": point["n_points"], "window_moved": moved})
+    if q > opt.max_collapse_chi2:
+        raise Refused(f"the flow-curve collapse gives beta = {e.value:.4g} at chi2 per overlapping point {q:.3g} > "
+                      f"{opt.max_collapse_chi2:g} (--max-collapse-chi2): the curves do not collapse with nu = "
+                      f"{nu.value:.4g} and Sigma_c = {sc0:.4g}; narrow --window flowcollapse=:HI (the curve bends "
+                      f"far from Sigma_c) or drop the smallest L", shown=[e])
+    return e
 
 
 # ---------------------------------------------------------------- the table
@@ -537,10 +864,35 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
         _cutoff_exponent(rep, files.extremal_fit, SIZE_AXIS, opt, resampler, exps)
         _cutoff_exponent(rep, files.extremal_fit, DURATION_AXIS, opt, resampler, exps)
     _fixed_stress(rep, files.fixed_stress, opt, resampler, exps)
+    if len({r["scene"].lattice.L for r in files.extremal_fit}) >= 2:
+        _paper_d_f(rep, files.extremal_fit, opt, resampler, exps)
     flow_rows = _flow(rep, files.flow, sizes, opt, resampler, exps) if files.flow else []
     _predictions(rep, resampler, exps, files.d, opt)
+    _paper_rows(rep, exps, opt)
     rep.rows.extend(flow_rows)
     return rep
+
+
+#: Each exponent as the model paper (Lin, Lerner, Rosso, Wyart, PNAS 2014; SPEC §4) measures it.
+PAPER_METHODS = {
+    "theta": "P(x) ~ x^theta at fixed stress, largest L (offset form first)",
+    "tau": "fixed stress at Sigma_c: ML fit where rho(S) of the two largest sizes overlap",
+    "d_f": "collapse of rho(S, L) (extremal) with tau fixed to the fixed-stress tau",
+    "z": "collapse of rho(T, L) (extremal)",
+    "nu": "deltaSigma(L) ~ L^(-1/nu) (extremal)",
+    "Sigma_c": "<Sigma>(L) extrapolated to deltaSigma -> 0 (extremal)",
+    "beta": "Herschel-Bulkley Sigma = Sigma_c + A gamma_dot^(1/beta) near Sigma_c, several sizes",
+}
+
+
+def _paper_rows(rep: Report, exps: Exponents, opt: Options) -> None:
+    """``rep.paper``: per exponent, the row measured the paper's way (accepted, or shown refused), or None."""
+    z = next((e for e in rep.rows if e.name == "z" and e.extra.get("from", "").startswith("collapse")), None)
+    found = {"theta": _pick_theta(exps, opt) if exps.theta_px else None, "tau": exps.tau, "z": z,
+             "nu": exps.nu, "Sigma_c": exps.sigma_c}
+    for k in PAPER_METHODS:
+        if k not in rep.paper or rep.paper[k] is None:
+            rep.paper[k] = found.get(k)
 
 
 def _extremal(rep: Report, files: _Files, resampler: Resampler, exps: Exponents) -> ExtremalSizes | None:
@@ -614,6 +966,10 @@ def _fixed_stress(rep: Report, files: list[dict], opt: Options, resampler: Resam
             if theta:
                 rep.rows.append(theta)
                 exps.theta_px.append(theta)
+    with_sizes = [r for r in files if (set(r.get("realisations", {})) | set(r.get("ragged", {})))
+                  & {"S_counts", "aval_S"}]
+    if with_sizes:
+        _tau_overlaps(rep, with_sizes, opt, resampler, exps)
 
 
 def _flow(rep: Report, files: list[dict], sizes: ExtremalSizes | None, opt: Options, resampler: Resampler,
@@ -634,6 +990,7 @@ def _flow(rep: Report, files: list[dict], sizes: ExtremalSizes | None, opt: Opti
     if beta:
         exps.beta = beta
         rep.rows.append(beta)
+    _beta_near(rep, pts, opt, resampler, exps)
     allp, flow_rows = [], []
     for k, L, fw in sorted(pts, key=lambda p: (p[1], p[0])):
         try:
@@ -645,6 +1002,36 @@ def _flow(rep: Report, files: list[dict], sizes: ExtremalSizes | None, opt: Opti
     rep.data["flow"] = np.array(allp, float).reshape(-1, 3)
     rep.data["flow_rows"] = flow_rows
     return flow_rows
+
+
+def _beta_near(rep: Report, pts: list, opt: Options, resampler: Resampler, exps: Exponents) -> None:
+    """beta near Sigma_c (the paper's row) and from the flow-curve collapse, over every size."""
+    points = FlowPoints(windows=[fw for _, _, fw in pts], keys=[k for k, _, _ in pts],
+                        Ls=np.array([L for _, L, _ in pts], float))
+    sigma_c = opt.sigma_c if opt.sigma_c is not None else exps.sigma_c
+    if sigma_c is None:
+        rep.skipped.append("beta near Sigma_c and the flow-curve collapse: no Sigma_c (give extremal files or "
+                           "--sigma-c)")
+        return
+    near = _try(rep, "beta near Sigma_c", partial(beta_near_sigma_c, points, sigma_c, opt, resampler, exps.nu))
+    if near:
+        rep.rows.append(near)
+        exps.beta_near = near
+        x = near.extra.get("x_min")
+        if x is not None and x < ROUNDING_X:
+            rep.warnings.append(f"beta near Sigma_c: its window reaches (Sigma - Sigma_c) L^(1/nu) = {x:.3g} (< "
+                                f"{ROUNDING_X:g}), where a finite system's flow curve is rounded off and "
+                                f"Herschel-Bulkley does not hold: raise the lower end (--window flownear=LO:) or "
+                                f"compare with the flow-curve collapse, which describes the rounding")
+    rep.paper["beta"] = near
+    if exps.nu is None:
+        rep.skipped.append("flow-curve collapse: no nu (it takes nu from the extremal files)")
+        return
+    shown: list = []
+    c = _try(rep, "flow-curve collapse", partial(flow_collapse, points, exps.nu, sigma_c, opt, resampler), shown)
+    if c:
+        rep.rows.append(c)
+        exps.beta_collapse = c
 
 
 def _goodness_of_L_fits(rep: Report, Ls: np.ndarray, exps: Exponents) -> None:
@@ -710,12 +1097,13 @@ class ScalingRelation:
 def scaling_relations(exps: Exponents, d: int, opt: Options) -> list[ScalingRelation]:
     theta = _pick_theta(exps, opt)
     taus = exps.tau_per_file
-    tau_measured = max(taus, key=lambda e: e.extra["L"]) if taus else exps.d_f_tau
+    tau_measured = exps.tau or (max(taus, key=lambda e: e.extra["L"]) if taus else exps.d_f_tau)
+    beta_measured = exps.beta_near or exps.beta
     return [
         ScalingRelation("tau = 2 - theta/(theta+1) d/d_f", "tau (predicted)", (("theta", theta), ("d_f", exps.d_f)),
                         partial(_tau_relation, d=d), tau_measured),
         ScalingRelation("beta = 1 + z/(d-d_f)", "beta (predicted)", (("z", exps.z), ("d_f", exps.d_f)),
-                        partial(_beta_relation, d=d), exps.beta),
+                        partial(_beta_relation, d=d), beta_measured),
         ScalingRelation("nu = 1/(d-d_f)", "nu (predicted)", (("d_f", exps.d_f),), partial(_nu_relation, d=d), exps.nu),
     ]
 

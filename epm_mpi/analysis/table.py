@@ -9,6 +9,10 @@ import json
 from .bootstrap import Estimate
 
 _HEAD = ("quantity", "value", "CI", "fit quality", "window", "window moved", "method", "data", "n_real")
+_BY_HEAD = ("exponent", "estimator", "value", "CI", "status", "fit quality", "window", "window moved", "data")
+#: The rows that estimate each exponent (Estimate.name), for the by-exponent table.
+EXPONENT_ROWS = {"theta": ("theta",), "tau": ("tau", "tau (collapse)"), "d_f": ("d_f",), "z": ("z",),
+                 "nu": ("nu",), "Sigma_c": ("Sigma_c",), "beta": ("beta",)}
 
 
 def _fmt(v) -> str:
@@ -56,6 +60,45 @@ def _row(e: Estimate) -> tuple:
             e.method, e.source, e.n_real or "-")
 
 
+def _status(e: Estimate) -> str:
+    return "refused" if e.refused else "accepted"
+
+
+def by_exponent(report) -> list[dict]:
+    """Per exponent: the paper's method first (``report.paper``; "not measured" when missing), then every
+    other estimator of it, refused ones included and marked, then the scaling-relation prediction."""
+    out = []
+    paper = getattr(report, "paper", {}) or {}
+    from .pipeline import PAPER_METHODS
+    for exp, names in EXPONENT_ROWS.items():
+        p = paper.get(exp)
+        out.append({"exponent": exp, "role": "paper", "method": PAPER_METHODS.get(exp, ""),
+                    "estimate": p, "status": _status(p) if p is not None else "not measured"})
+        for e in report.rows:
+            if e.name in names and e is not p:
+                out.append({"exponent": exp, "role": "other", "method": e.method, "estimate": e,
+                            "status": _status(e)})
+        for rel, pred, _ in report.predictions:
+            if pred.name == f"{exp} (predicted)":
+                out.append({"exponent": exp, "role": "scaling relation", "method": rel, "estimate": pred,
+                            "status": "predicted"})
+    return out
+
+
+def _by_row(r: dict) -> tuple:
+    e = r["estimate"]
+    if r["role"] == "paper":
+        label = "paper: " + r["method"]
+    else:
+        label = r["role"] + (": " + e.name + (f" [{e.extra['from']}]" if e.extra.get("from") else "")
+                             if r["role"] == "other" else ": " + r["method"])
+    if e is None:
+        return (r["exponent"], label, "-", "-", r["status"], "-", "-", "-", "-")
+    failed = f" ({e.n_failed} failed)" if e.n_failed else ""
+    return (r["exponent"], label, _fmt(e.value), f"[{_fmt(e.lo)}, {_fmt(e.hi)}]{failed}", r["status"],
+            _quality(e), _window(e), _moved(e), e.source)
+
+
 def _pred_rows(report) -> list[tuple]:
     out = []
     for rel, p, m in report.predictions:
@@ -98,6 +141,10 @@ def format_text(report) -> str:
         out.append("scaling relations (prediction from the independent exponents vs measured):")
         out.extend("  " + s for s in _grid(("relation", "predicted [CI]", "measured [CI]", "from", "measured in"),
                                            _pred_rows(report)))
+    if report.rows:
+        out.append("")
+        out.append("by exponent (the paper's method first, the other estimators beside it):")
+        out.extend("  " + s for s in _grid(_BY_HEAD, [_by_row(r) for r in by_exponent(report)]))
     for title, items in (("warnings", report.warnings), ("errors", report.errors), ("skipped", report.skipped)):
         if items:
             out.append("")
@@ -113,6 +160,9 @@ def to_dict(report) -> dict:
         "scaling_relations": [{"relation": rel, "predicted": p.to_dict(),
                                "measured": m.to_dict() if m is not None else None}
                               for rel, p, m in report.predictions],
+        "by_exponent": [{"exponent": r["exponent"], "role": r["role"], "method": r["method"], "status": r["status"],
+                         "estimate": r["estimate"].to_dict() if r["estimate"] is not None else None}
+                        for r in by_exponent(report)],
         "warnings": report.warnings, "errors": report.errors, "skipped": report.skipped,
     }
 
@@ -138,6 +188,11 @@ def to_markdown(report) -> str:
         out.append("**Scaling relations**")
         out.append("")
         out.extend(_md(_pred_rows(report), ("relation", "predicted [CI]", "measured [CI]", "from", "measured in")))
+    if report.rows:
+        out.append("")
+        out.append("**By exponent** (the paper's method first, the other estimators beside it)")
+        out.append("")
+        out.extend(_md([_by_row(r) for r in by_exponent(report)], _BY_HEAD))
     for title, items in (("Warnings", report.warnings), ("Errors", report.errors), ("Skipped", report.skipped)):
         if items:
             out.append("")

@@ -784,8 +784,8 @@ def flow_collapse(points: FlowPoints, nu: Estimate, sigma_c, opt: Options, resam
     moved = {}
     ends = [(f"nu lo = {nu.lo:.4g}", nu.lo, sc0), (f"nu hi = {nu.hi:.4g}", nu.hi, sc0)]
     if paired_sc:
-        ends += [(f"Sigma_c lo = {sigma_c.lo:.4g}", nu.value, sigma_c.lo),
-                 (f"Sigma_c hi = {sigma_c.hi:.4g}", nu.value, sigma_c.hi)]
+        ends += [(f"Sigma_c lo = {sigma_c.lo:.5g}", nu.value, sigma_c.lo),
+                 (f"Sigma_c hi = {sigma_c.hi:.5g}", nu.value, sigma_c.hi)]
     for k, nu_v, sc_v in ends:
         try:
             moved[k] = fl.fit_flow_collapse(points.Ls, p[:, 0], rate, var, sc_v, nu_v, w)["beta"]

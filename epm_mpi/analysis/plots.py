@@ -138,16 +138,21 @@ def plot_tau(results, report, outdir, paths):
         x, y = c
         line, = ax.loglog(x, y, "o", ms=3, label=f"L={scene.lattice.L}, $\\Sigma$={scene.protocol.sigma:g}")
         drew = True
-        e = next((e for e in report.rows if e.name == "tau" and e.source.startswith("fixed_stress")
-                  and f"L={scene.lattice.L} Sigma={scene.protocol.sigma:g}" in e.source), None)
-        if e is not None:
+        here = f"L={scene.lattice.L} Sigma={scene.protocol.sigma:g}"
+        fitted = [e for e in report.rows if e.name == "tau" and e.source.startswith("fixed_stress")
+                  and here in e.source and e.extra.get("from") in ("single size", None)][:1]
+        # tau from the overlap of sizes is fitted on the larger size of its pair: drawn dashed on that file
+        fitted += [e for e in report.rows if e.name == "tau" and e.extra.get("from") == "overlap"
+                   and e.extra.get("path") == r.get("path")]
+        for e in fitted:
             lo, hi = e.window["S"]
             m = (x >= lo) & (x <= hi)
             if m.any():
                 amp = np.exp(np.mean(np.log(y[m]) + e.value * np.log(x[m])))
                 xx = np.geomspace(lo, hi, 50)
-                ax.loglog(xx, amp * xx ** -e.value, "-", color=line.get_color(),
-                          label=rf"$\tau$ = {e.value:.3g} [{e.lo:.3g}, {e.hi:.3g}], S in [{lo:g}, {hi:g}]")
+                how = "" if e.extra.get("from") != "overlap" else f" (overlap with L={e.extra['L_pair'][0]})"
+                ax.loglog(xx, amp * xx ** -e.value, "-" if not how else "--", color=line.get_color(),
+                          label=rf"$\tau$ = {e.value:.3g} [{e.lo:.3g}, {e.hi:.3g}], S in [{lo:.3g}, {hi:.3g}]{how}")
     if not drew:
         _plt().close(fig)
         return
@@ -237,9 +242,16 @@ def plot_flow(report, outdir, paths):
     if pts is None or not len(pts):
         return
     plt = _plt()
-    beta, nu = report.get("beta"), report.get("nu")
+    # the paper's beta (near Sigma_c, every size) when measured, else the fit at the largest L; the collapse
+    # panel rescales with the flow-curve collapse's beta when it was fitted
+    paper = getattr(report, "paper", {}) or {}
+    beta, nu = paper.get("beta") or report.get("beta"), report.get("nu")
+    if beta is not None and beta.refused:
+        beta = None
     sigma_c = beta.extra.get("sigma_c") if beta is not None else None
     two = beta is not None and nu is not None and sigma_c is not None
+    collapsed = next((e for e in report.rows if e.name == "beta" and e.extra.get("from") == "flow collapse"), None)
+    beta_c = collapsed if collapsed is not None else beta
     fig, axes = plt.subplots(1, 2 if two else 1, figsize=(11 if two else 6, 4.2), squeeze=False)
     ax = axes[0, 0]
     for L in sorted(set(pts[:, 0])):
@@ -261,11 +273,12 @@ def plot_flow(report, outdir, paths):
             if not len(p):
                 continue
             o = np.argsort(p[:, 1])
-            ax.loglog((p[o, 1] - sigma_c) * L ** (1 / nu.value), p[o, 2] * L ** (beta.value / nu.value), "o-", ms=4,
-                      label=f"L={int(L)}")
+            ax.loglog((p[o, 1] - sigma_c) * L ** (1 / nu.value), p[o, 2] * L ** (beta_c.value / nu.value), "o-",
+                      ms=4, label=f"L={int(L)}")
         ax.set_xlabel(r"$(\Sigma - \Sigma_c)\,L^{1/\nu}$")
         ax.set_ylabel(r"$\dot\gamma\,L^{\beta/\nu}$")
-        ax.set_title(rf"collapse ($\beta$ = {beta.value:.3g}, $\nu$ = {nu.value:.3g})", fontsize=9)
+        what = "fitted" if collapsed is not None else "not fitted"
+        ax.set_title(rf"collapse ({what}: $\beta$ = {beta_c.value:.3g}, $\nu$ = {nu.value:.3g})", fontsize=9)
         ax.legend(fontsize=8)
     _save(fig, outdir, "flow.png", paths)
 

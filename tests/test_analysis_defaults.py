@@ -136,7 +136,8 @@ def test_collapse_that_does_not_collapse_is_refused_and_moments_reported():
     assert {x.extra["from"] for x in rep.rows if x.name == "d_f"} == {"collapse (refused)", "moments k=1",
                                                                        "moments k=2"}
     (shown,) = [x for x in rep.rows if x.name == "d_f" and x.refused]
-    assert shown.gof["statistic"] == "chi2/pt" and shown.gof["value"] > 10 and "--max-collapse-chi2" in shown.extra["refused"]
+    assert shown.gof["statistic"] == "chi2/pt" and shown.gof["value"] > 10
+    assert "--max-collapse-chi2" in shown.extra["refused"]
     assert rep.get("d_f").extra["from"] == "moments k=1" and rep.get("d_f", include_refused=True) is shown
     assert "d_f [collapse (refused)]" in to_markdown(rep)
     assert [r["status"] for r in to_dict(rep)["by_exponent"] if r["estimate"] and r["estimate"]["extra"].get(

@@ -313,3 +313,14 @@ def test_paired_replicates_carry_an_input_through():
     assert b.value == pytest.approx(3 * a.value) and np.allclose(b.replicates, 3 * a.replicates)
     a.replicates[:5] = np.nan  # a failed input replicate is a failed replicate here
     assert r.run("c", lambda idx, av: av, [("g", 5)], paired=[a]).n_failed == 5
+
+
+def test_the_new_windows_are_command_line_windows():
+    from epm_mpi.analysis import main
+    p = main._Parser(prog="fit")
+    main._common(p)
+    args = p.parse_args(["x.h5", "--window", "Soverlap=10:200", "--window", "flownear=:0.08",
+                         "--window", "flowcollapse=0.004:0.06"])
+    opt, _ = main._setup(args)
+    assert opt.windows == {"Soverlap": Window(10.0, 200.0), "flownear": Window(None, 0.08),
+                           "flowcollapse": Window(0.004, 0.06)}

@@ -161,14 +161,18 @@ def fit_flow_collapse(Ls, sigma, rate, var_log_rate, sigma_c: float | None, nu: 
             raise AnalysisError(f"flow-curve collapse: fewer than 2 sizes have 2 or more flow points with "
                                 f"Sigma - Sigma_c in {window} above Sigma_c = {sigma_c:.4g}")
         f = lambda b: flow_collapse_quality(curves, np.log(kept), b, nu)  # noqa: E731
-        if start is None:
-            grid = np.linspace(*BETA_RANGE, 117)
-            b0 = grid[int(np.argmin([f(b) for b in grid]))]
-            step = grid[1] - grid[0]
-        else:
-            b0, step = start[0], 0.25
-        lo, hi = max(BETA_RANGE[0], b0 - step), min(BETA_RANGE[1], b0 + step)
-        r = minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": 1e-5})
+        grid = np.linspace(*BETA_RANGE, 117)
+
+        def around(b0, step):
+            lo, hi = max(BETA_RANGE[0], b0 - step), min(BETA_RANGE[1], b0 + step)
+            res = minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": 1e-5})
+            at_lo = lo > BETA_RANGE[0] and res.x <= lo + 1e-3 * step
+            at_hi = hi < BETA_RANGE[1] and res.x >= hi - 1e-3 * step
+            return res, not (at_lo or at_hi)
+
+        r, inner = (None, False) if start is None else around(start[0], 0.25)
+        if not inner:  # no start (the point estimate), or a replicate's minimum beyond its bracket: the grid
+            r, _ = around(grid[int(np.argmin([f(b) for b in grid]))], grid[1] - grid[0])
         beta, q, nu_f, sc_f = float(r.x), float(r.fun), float(nu), float(sigma_c)
         n_points = sum(c[0].size for c in curves)
     else:

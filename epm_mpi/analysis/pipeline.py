@@ -888,7 +888,8 @@ PAPER_METHODS = {
 def _paper_rows(rep: Report, exps: Exponents, opt: Options) -> None:
     """``rep.paper``: per exponent, the row measured the paper's way (accepted, or shown refused), or None."""
     z = next((e for e in rep.rows if e.name == "z" and e.extra.get("from", "").startswith("collapse")), None)
-    found = {"theta": _pick_theta(exps, opt) if exps.theta_px else None, "tau": exps.tau, "z": z,
+    # theta the paper's way is P(x) whatever --theta-from picks for the tau relation
+    found = {"theta": _pick_theta(exps, Options(theta_from="px")) if exps.theta_px else None, "tau": exps.tau, "z": z,
              "nu": exps.nu, "Sigma_c": exps.sigma_c}
     for k in PAPER_METHODS:
         if k not in rep.paper or rep.paper[k] is None:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import signal
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -223,23 +224,70 @@ def test_signal_to_one_rank_stops_the_whole_job(tmp_path, reference, when):
         assert res["realisations"]["index"].tolist() == [0, 1, 2]
 
 
+def _task_states(pid) -> list[str]:
+    """The state letter (R, S, D, T, t, Z, ...) of every thread of ``pid`` ([] when it is gone)."""
+    out = []
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return out
+    for t in tasks:
+        try:
+            out.append((t / "stat").read_text().rsplit(")", 1)[1].split()[0])
+        except (OSError, IndexError):
+            pass
+    return out
+
+
+def _stopped(pid) -> bool:
+    """Every thread of ``pid`` sits in a stop (SIGSTOP delivered): it makes no more system calls."""
+    states = _task_states(pid)
+    return bool(states) and all(s in "Tt" for s in states)
+
+
+def _gone(pid) -> bool:
+    states = _task_states(pid)
+    return not states or all(s in "ZX" for s in states)
+
+
 @needs_mpirun
 def test_sigkill_of_one_rank_ends_the_job_then_restart_is_identical(tmp_path, reference):
     """SIGKILL of rank 1 only, mid-run: the launcher ends the job (rank 0 too) within a bounded time with a
     non-zero exit and a message naming the killed process; no hang, no results file; --restart from the last
-    checkpoint (one realisation finished, others partly done) gives the uninterrupted run's results."""
+    checkpoint (one realisation finished, others partly done) gives the uninterrupted run's results.
+
+    Rank 1 is frozen (SIGSTOP) before it is killed, and killed only once the frozen checkpoint holds a finished
+    realisation and an unfinished one of rank 1's own: a stopped rank writes nothing more, so that partial state
+    survives whatever rank 0 does until the launcher kills it. (Killing a running rank 1 as soon as *some*
+    done and state files were seen was flaky: rank 0 could finish its realisation -- save_done unlinks its state
+    file -- in the few ms before hydra killed it, while rank 1 had just started a realisation it had not saved
+    yet, leaving no partial realisation at all.)"""
     import os
     import time
+    from epm_mpi.ensemble import assign
     from mpi_helpers import rank_pids
     f = _scene_file(tmp_path)
     out = tmp_path / "o.h5"
     ck = restart.default_dir(out)
+    rank1_owns = set(assign(tomllib.loads(LONG)["run"]["realisations"], 2, 1))  # round robin, the default
     p = start(["run", f, "-o", out, "-q", "--checkpoint-interval", "0.2"], n=2, cwd=tmp_path)
     try:
         wait_for(lambda: len(rank_pids(p.pid)) == 2, 60, "two ranks", p)
-        wait_for(lambda: _files(ck, "done-*.npz") and _files(ck, "state-*.npz"), 120,
-                 "a finished and a partial realisation in the checkpoint", p)
         pids = rank_pids(p.pid)
+
+        def rank1_frozen_mid_run():
+            if not (_files(ck, "done-*.npz") and _files(ck, "state-*.npz")):
+                return False
+            os.kill(pids[1], signal.SIGSTOP)
+            wait_for(lambda: _stopped(pids[1]), 30, "rank 1 stopped by SIGSTOP", p)
+            st = restart.Checkpoint(ck, None).status()
+            if st["done"] and (set(st["partial"]) & rank1_owns) - set(st["done"]):
+                return True
+            os.kill(pids[1], signal.SIGCONT)  # between two realisations of rank 1: let it save the next one
+            return False
+
+        wait_for(rank1_frozen_mid_run, 120, "a finished realisation and a partial one of rank 1 in the checkpoint",
+                 p, poll=0.05)
         t0 = time.monotonic()
         os.kill(pids[1], signal.SIGKILL)
         out_text, err = p.communicate(timeout=60)  # bounded: a hang fails here
@@ -252,7 +300,7 @@ def test_sigkill_of_one_rank_ends_the_job_then_restart_is_identical(tmp_path, re
     # MPICH's hydra: "BAD TERMINATION ... KILLED BY SIGNAL: 9"/"Killed (signal 9)"; Open MPI: "... signal 9 (Killed)"
     assert "signal 9" in both.lower() or "killed" in both.lower(), both
     for pid in pids.values():  # rank 0 did not survive its partner
-        assert not os.path.exists(f"/proc/{pid}") or "zombie" in open(f"/proc/{pid}/status").read().lower()
+        assert _gone(pid), f"pid {pid} still running after the launcher ended"
     assert not out.exists() and not list(tmp_path.glob(".o.h5.tmp*"))
     st = restart.Checkpoint(ck, None).status()
     assert st["done"] and st["partial"] and len(st["done"]) < 4, st

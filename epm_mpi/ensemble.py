@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import branching
 from .protocols import Realisation
 from .scene import Scene, SceneError
 
@@ -309,8 +310,7 @@ def run_ensemble(scene: Scene, comm=None, *, distribute: str = "round_robin", ch
     not given).
     """
     comm = comm or SerialComm()
-    if branch is None and scene.run.branch_from:
-        from . import branching
+    if branch is None:
         branch = branching.load(scene)
     sig = _Signals().install()
     where: dict = {}
@@ -496,7 +496,7 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
     verdict, branch = None, None
     if comm.rank == 0:
         try:
-            branch = _load_branch(scene)
+            branch = branching.load(scene)
             verdict = ("ok", _preflight(scene, out, ckdir, overwrite, restart, branch))
         except (FileExistsError, CheckpointError, SetupError) as exc:
             verdict = (type(exc).__name__, str(exc))
@@ -581,13 +581,6 @@ def _usable_dir(d: Path, what: str) -> None:
         raise SetupError(f"{d}: is not a directory ({what})")
     if not os.access(d, os.W_OK | os.X_OK):
         raise SetupError(f"{d}: directory is not writable ({what})")
-
-
-def _load_branch(scene):
-    if not scene.run.branch_from:
-        return None
-    from . import branching
-    return branching.load(scene)
 
 
 def _preflight(scene, out: Path, ckdir: Path, overwrite: bool, restart: bool, branch=None) -> str:

@@ -46,6 +46,8 @@ def test_overlap_window_recovers_tau_with_three_sizes(three_sizes):
     inside = (pulls[:, 0] >= lo * (1 - 1e-9)) & (pulls[:, 1] <= hi * (1 + 1e-9))
     assert np.sum(np.abs(pulls[inside, 2]) >= 2) <= 2 and np.all(np.abs(pulls[pulls[:, 0] > 2 * 1448, 2]) > 2)
     assert "bootstrap" in e.extra["pull_errors"] and "Poisson" in e.extra["pull_errors"]
+    held = e.extra["window_norm_held"]  # the window with rho normalised per avalanche only, for comparison
+    assert isinstance(held, str) or held[0] >= lo
     # the scan of the window ends, beside the value: every end moved, each fit near the truth here
     assert set(e.extra["window_moved"]) == {"S_min/2", "S_min x2", "S_max/2", "S_max x2"}
     assert len(e.extra["window_scan"]) == 8 and all(abs(s["tau"] - TAU) < 0.05 for s in e.extra["window_scan"])

@@ -264,6 +264,15 @@ def tau_overlap_estimate(small: SizeData, large: SizeData, resampler: Resampler,
             f"the run with the bulk of L={large.L}")
     e.method = f"{e.method}; window: {rule}"
     e.window = {"S": e.window["S"]}
+    held = None
+    if free_norm and not ov["given"]:  # what the window would be with rho normalised per avalanche alone
+        try:
+            h = overlap_window(small, large, resampler.indices(small.key, small.n_real),
+                               resampler.indices(large.key, large.n_real), window, pull_max, min_count, False,
+                               run_break)
+            held = [h["lo"], h["hi"]]
+        except AnalysisError as exc:
+            held = f"none ({exc})"
     scan, moved = window_scan(large, *e.window["S"])
     try:
         tau_small = _tau_point(small, Window(*e.window["S"]))
@@ -274,6 +283,6 @@ def tau_overlap_estimate(small: SizeData, large: SizeData, resampler: Resampler,
         "window_scan": scan, "tau_smaller_L": tau_small, "window_rule": rule,
         "pull_errors": "bootstrap over realisations, floored by Poisson 1/count",
         "pull_max": pull_max, "min_bin_count": min_count, "free_norm": free_norm, "run_break": run_break,
-        "pulls": ov["pulls"], "runs": ov["runs"], "norm_ratio": ov["norm_ratio"],
+        "pulls": ov["pulls"], "runs": ov["runs"], "norm_ratio": ov["norm_ratio"], "window_norm_held": held,
         "outliers_inside": ov["outliers_inside"], "counts_in_window": ov["counts_in_window"]})
     return e

@@ -1,7 +1,9 @@
 """Post-processing: critical exponents with bootstrap intervals, scaling relations, figures.
 
 Modules: :mod:`.bootstrap` (resampling of realisations), :mod:`.fits` (theta,
-tau), :mod:`.collapse` (d_f, z, nu, Sigma_c, beta, scaling relations),
+tau), :mod:`.overlap` (tau from the overlap of sizes), :mod:`.collapse` (d_f, z,
+nu, Sigma_c, beta, scaling relations), :mod:`.flow` (beta near Sigma_c, the
+flow-curve collapse),
 :mod:`.stationarity`, :mod:`.pipeline` (results files -> estimates),
 :mod:`.table` (text / JSON / Markdown), :mod:`.plots` (PNG figures),
 :mod:`.main` (``fit`` and ``plot`` command lines). See docs/analysis.md.

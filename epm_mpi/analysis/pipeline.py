@@ -6,19 +6,30 @@ Files are classified by protocol and size:
   per file; nu and Sigma_c; theta from <DeltaSigma>(L); d_f and z from the
   collapses of S_counts and T_counts;
 * fixed-stress files: tau (raw ``aval_S`` samples if recorded, else the S
-  histogram) and theta from P(x), per file;
+  histogram) and theta from P(x), per file; tau from the overlap of the two
+  largest sizes at each Sigma (the model paper's tau); d_f from the rho(S, L)
+  collapse of the extremal files with that tau fixed (the paper's d_f);
 * files with ``flow_windows``: one flow-curve point (Sigma, gamma_dot) each;
-  beta from the Herschel-Bulkley fit at the largest L, given Sigma_c.
+  beta from the Herschel-Bulkley fit at the largest L, given Sigma_c; beta
+  near Sigma_c over every size (the paper's beta) and from the flow-curve
+  collapse with nu and Sigma_c from the extremal fit.
+
+``Report.paper`` names, per exponent, the row measured the paper's way
+(``PAPER_METHODS``); the table puts it first (``table.by_exponent``).
 
 Each estimate is one function (``signal_statistics``, ``nu_and_sigma_c``,
 ``theta_from_increment``, ``collapse``, ``moment_ratios``, ``tau_of_file``,
-``theta_from_px``, ``beta_of_flow``, ``flow_point``, ``scaling_relations``)
+``tau_from_overlap``, ``collapse_tau_fixed``, ``theta_from_px``,
+``beta_of_flow``, ``beta_near_sigma_c``, ``flow_collapse``, ``flow_point``,
+``scaling_relations``)
 returning an :class:`~.bootstrap.Estimate` (value, interval, window, sizes,
 method, failed replicates) or a small dataclass of them. It refuses by
 raising: :class:`NotApplicable` when its data are absent (*skipped*: listed,
 not an error), :class:`Refused` or :class:`AnalysisError` when they are
 present but unusable (window outside the data, too few realisations, a fit
-that does not describe them: listed under *errors* with the reason).
+that does not describe them: listed under *errors* with the reason). A
+refused collapse carries its estimates (``Refused.shown``): ``_try`` puts
+them in the table marked refused, and nothing reads them.
 :func:`analyse` calls them in table order through ``_try``, which records
 the refusals, and keeps in :class:`Exponents` the estimates others read.
 

@@ -487,6 +487,15 @@ def _campaign(argv) -> int:
     directory = Path(args.dir) if args.dir else camp.default_dir()
     if args.action == "run":
         return _campaign_run(cp, camp, directory, args)
+    try:  # Sigma relative to a Sigma_c fitted from the campaign's extremal member, once its outputs are done
+        camp = cp.resolve_sigma_c(camp, directory, log=lambda m: print(m, file=sys.stderr))
+    except cp.CampaignError as exc:
+        print(f"epm_mpi campaign: error: {args.file}: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    if camp.waiting and args.action == "jobs":
+        print(f"epm_mpi campaign: warning: {len(camp.waiting)} runs wait for Sigma_c (extremal member "
+              f"{', '.join(sorted({r.sigma_from for r in camp.waiting}))} not done): no scene or task written for "
+              "them; run `campaign jobs` again once its outputs are done", file=sys.stderr)
     if args.action == "jobs":
         if args.ntasks < 1 or args.chunk < 0:
             print("epm_mpi campaign: error: --ntasks must be >= 1 and --chunk >= 0", file=sys.stderr)
@@ -510,7 +519,8 @@ def _campaign(argv) -> int:
         if args.json:
             print(json.dumps({"campaign": camp.name, "dir": str(directory), "cost_cache": str(cache.path),
                               "machine": cost.machine(), "runs": rows,
-                              "total_core_hours": sum(r["core_hours"] for r in rows)}, indent=1))
+                              "total_core_hours": sum(r["core_hours"] for r in rows if r["core_hours"] is not None),
+                              "waiting": len(camp.waiting)}, indent=1))
         else:
             sys.stdout.write(cp.format_plan(camp, directory, rows, cache.path))
         return EXIT_OK
@@ -535,8 +545,10 @@ def _campaign_run(cp, camp, directory, args) -> int:
             print(f"epm_mpi campaign: error: {msg}", file=sys.stderr)
         return code
     try:
-        cp.run_campaign(camp, directory, comm, checkpoint_interval=args.checkpoint_interval, log=log.info,
-                        max_L=args.max_L)
+        camp = cp.run_campaign(camp, directory, comm, checkpoint_interval=args.checkpoint_interval, log=log.info,
+                               max_L=args.max_L)
+    except cp.CampaignError as exc:
+        return fail(f"{args.file}: {exc}", EXIT_INPUT)
     except (cp.MismatchError, FileExistsError, CheckpointError, ensemble.SetupError) as exc:
         return fail(exc, EXIT_INPUT)
     except ensemble.Interrupted as exc:
@@ -546,8 +558,9 @@ def _campaign_run(cp, camp, directory, args) -> int:
         return fail(f"{type(exc).__name__}: {exc}", EXIT_FAIL)
     if root:
         held = args.max_L is not None and any(r.scene.lattice.L > args.max_L for r in camp.runs)
-        log.info("campaign %s: every run%s done in %s", camp.name,
-                 f" with L <= {args.max_L}" if held else "", directory)
+        log.info("campaign %s: every run%s done in %s%s", camp.name,
+                 f" with L <= {args.max_L}" if held else "", directory,
+                 f"; {len(camp.waiting)} runs still wait for Sigma_c" if camp.waiting else "")
     return EXIT_OK
 
 

@@ -82,6 +82,13 @@ BAD = [
      "members[0].equilibration.zmax"),
     ('strain = 5.0', 'strain = 5.0\nbranch = true\n[members.equilibration]\nsub_blocks = 2',
      "members[0] (L=8): members[0].equilibration.sub_blocks"),
+    # Sigma relative to Sigma_c (issue 22): only "Sigma_c", "Sigma_c - D", "Sigma_c + D"
+    *[('sigma = [0.45, 0.5]', f'sigma = [{bad}]', "members[1].sigma")
+      for bad in ('"Sigma_c - x"', '"sigma_c"', '"Sigma_c * 0.9"', '"Sigma_c - -0.01"', '"0.5"', '" Sigma_c"',
+                  '"Sigma_c - 0.01 "', '"Sigma_c-"', '"Sigma_c - 1e"', 'true', '"Sigma_c - 0.01", "Sigma_c-0.01"',
+                  '"Sigma_c", "Sigma_c + 0"', '[0.5]')],
+    ('[base.lattice]\nd = 2', '[campaign]\nsigma_c = "0.52"\n[base.lattice]\nd = 2', "campaign.sigma_c"),
+    ('[base.lattice]\nd = 2', '[campaign]\nsigma_c = nan\n[base.lattice]\nd = 2', "campaign.sigma_c"),
 ]
 
 
@@ -620,3 +627,180 @@ def test_jobs_equilibrate_first_on_one_rank_and_the_arrays_wait_for_it(tmp_path,
     assert scene_from_toml((d / "scenes" / "ext_L8.toml").read_text()).run.branch_from == \
         "equilibration/ext_L8.state.h5"
     assert cp.walltime_of(0.5) == "01:30:00" and cp.walltime_of(1e-4) == "00:10:00"
+
+
+# ---------------------------------------------------------------- Sigma relative to Sigma_c (issue 22)
+FS_ONLY = """
+[campaign]
+sigma_c = 0.5219
+[base.lattice]
+d = 2
+[[members]]
+name = "fs"
+protocol = "fixed_stress"
+sizes = [8]
+sigma = ["Sigma_c - 0.01", 0.45, "Sigma_c + 0.003", "Sigma_c"]
+realisations = 2
+warmup_strain = 0.5
+strain = 0.5
+"""
+
+
+def test_sigma_c_by_hand_resolves_relative_sigma_in_the_scene_and_the_written_file(tmp_path):
+    from epm_mpi.ensemble import SerialComm
+    camp = cp.load(_write(tmp_path, FS_ONLY))
+    assert not camp.waiting and camp.sigma_c == 0.5219
+    assert [r.output for r in camp.runs] == ["fs_L8_sigmaSigma_c-0.01.h5", "fs_L8_sigma0.45.h5",
+                                             "fs_L8_sigmaSigma_c+0.003.h5", "fs_L8_sigmaSigma_c.h5"]
+    want = [0.5219 - 0.01, 0.45, 0.5219 + 0.003, 0.5219]
+    assert [r.scene.protocol.sigma for r in camp.runs] == pytest.approx(want, abs=1e-12)
+    assert camp.runs[0].scene.protocol.sigma == 0.5119  # rounded: no float noise in the scene
+    assert camp.runs[0].label.endswith("sigma=Sigma_c-0.01=0.5119")
+    d = tmp_path / "dir"
+    only = dataclasses.replace(camp, runs=camp.runs[:1])  # one tiny run is enough for the file
+    cp.run_campaign(only, d, SerialComm())
+    res = store.read_results(d / "fs_L8_sigmaSigma_c-0.01.h5")
+    assert res["scene"].protocol.sigma == 0.5119 and cp.status(camp.runs[0], d) == "done"
+    assert not (d / cp.SIGMA_C_RECORD).exists()  # nothing fitted, nothing recorded
+    # another campaign.sigma_c: the same name now holds another scene
+    other = cp.load(_write(tmp_path, FS_ONLY.replace("0.5219", "0.53"), "o.toml"))
+    assert cp.status(other.runs[0], d) == "mismatch"
+    # resolved values are validated and must stay distinct
+    for text, field in ((FS_ONLY.replace('"Sigma_c"]', '"Sigma_c + 11"]'),
+                         "members[0] (L=8, sigma=Sigma_c+11.0=11.5219): protocol.sigma"),
+                        (FS_ONLY.replace("0.5219", "0.46"), "members[0].sigma")):  # Sigma_c - 0.01 = 0.45
+        with pytest.raises(cp.CampaignError) as ei:
+            cp.load(_write(tmp_path, text, "bad.toml"))
+        assert ei.value.field == field, ei.value
+
+
+FS_NO_SIGMA_C = FS_ONLY.replace("sigma_c = 0.5219", "")
+EXT_MEMBER = "[[members]]" + GOOD.split("[[members]]")[1]  # GOOD's extremal member, L = 8, 16
+
+
+@pytest.mark.parametrize("text, why", [
+    (FS_NO_SIGMA_C, "no extremal member of d = 2"),
+    # an extremal member of another dimension, or of another model, cannot give this member its Sigma_c
+    (FS_NO_SIGMA_C + EXT_MEMBER + "[members.scene.lattice]\nd = 3\n", "no extremal member of d = 2"),
+    (FS_NO_SIGMA_C + EXT_MEMBER + "[members.scene.model]\neps = 0.05\n", "have another model"),
+    (FS_NO_SIGMA_C + EXT_MEMBER.replace("sizes = [8, 16]", "sizes = [8]"), "has one size"),
+    (FS_NO_SIGMA_C + EXT_MEMBER + EXT_MEMBER.replace('"ext"', '"ext2"'), "could each give it"),
+], ids=["none", "other d", "other model", "one size", "two members"])
+def test_relative_sigma_without_sigma_c_or_an_extremal_member_is_refused_naming_the_field(tmp_path, capsys,
+                                                                                          text, why):
+    f = _write(tmp_path, text)
+    d = tmp_path / "dir"
+    for action in ("plan", "run"):
+        rc = cli.main(["campaign", action, str(f), "--dir", str(d)])
+        err = capsys.readouterr().err
+        assert rc == 2 and "members[0].sigma" in err and why in err and "campaign.sigma_c" in err, err
+        assert not d.exists()
+    with pytest.raises(cp.CampaignError) as ei:
+        cp.load(f)
+    assert ei.value.field == "members[0].sigma"
+
+
+LAZY = """
+[base.lattice]
+d = 2
+[[members]]
+name = "fs"
+protocol = "fixed_stress"
+sizes = [8]
+sigma = ["Sigma_c - 0.02", 0.45]
+realisations = 3
+warmup_strain = 0.5
+strain = 0.5
+branch = true
+[[members]]
+name = "ext"
+protocol = "extremal"
+sizes = [8, 16]
+realisations = 4
+warmup_strain = 1.0
+strain = 3.0
+"""
+
+
+def test_relative_sigma_waits_for_the_extremal_fit_then_resolves_to_the_analysed_sigma_c(tmp_path, capsys,
+                                                                                         monkeypatch):
+    """No campaign.sigma_c: the relative run waits (plan, jobs) until the campaign's extremal member is done;
+    `campaign run` then fits Sigma_c (the Sigma_c of `analyse` on those files, rounded to 5 decimals), records
+    it in DIR/sigma_c.json, equilibrates and runs the branched relative run; later calls read the record."""
+    from epm_mpi.analysis.pipeline import analyse
+    from epm_mpi.campaign import sigma_c as sc
+    from epm_mpi.ensemble import SerialComm
+    f = _write(tmp_path, LAZY)
+    camp = cp.load(f)
+    assert [r.output for r in camp.waiting] == ["fs_L8_sigmaSigma_c-0.02.h5"]
+    assert [r.output for r in camp.runs] == ["fs_L8_sigma0.45.h5", "ext_L8.h5", "ext_L16.h5"]
+    (w,) = camp.waiting
+    assert w.waiting and w.sigma_from == "ext" and math.isnan(w.scene.protocol.sigma)
+    d = tmp_path / "dir"
+    # before the extremal outputs exist: the plan says waiting, costs nothing for it, writes nothing
+    cache = _fake_cache(tmp_path, camp)
+    rc = cli.main(["campaign", "plan", str(f), "--dir", str(d), "--cost-cache", str(cache.path), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["waiting"] == 1 and not d.exists()
+    row = next(r for r in out["runs"] if r["output"].endswith("fs_L8_sigmaSigma_c-0.02.h5"))
+    assert row["status"] == "waiting for Sigma_c (extremal member ext)" and row["core_hours"] is None
+    rc = cli.main(["campaign", "plan", str(f), "--dir", str(d), "--cost-cache", str(cache.path)])
+    text = capsys.readouterr().out
+    assert rc == 0 and "waiting for Sigma_c (extremal member ext)" in text and "1 runs wait for Sigma_c" in text
+    # jobs: the waiting run gets no scene and no task, and the user is told to come back
+    assert cli.main(["campaign", "jobs", str(f), "--scheduler", "slurm", "--dir", str(tmp_path / "jobs"),
+                     "--equilibration-time", "00:10:00"]) == 0
+    assert "1 runs wait for Sigma_c" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "jobs" / "scenes").glob("fs_*.toml")) == [
+        "fs_L8_sigma0.45.equilibration.toml", "fs_L8_sigma0.45.toml"]
+    # --max-L 8: ext L = 16 held back, so Sigma_c cannot be fitted and the relative run still waits
+    lines = []
+    part = cp.run_campaign(camp, d, SerialComm(), log=lines.append, max_L=8)
+    assert [r.output for r in part.waiting] == [w.output] and not (d / w.output).exists()
+    assert any("waiting for Sigma_c" in m for m in lines) and not (d / cp.SIGMA_C_RECORD).exists()
+    # the rest: the extremal member first, then the fit, then the relative run
+    lines.clear()
+    done = cp.run_campaign(camp, d, SerialComm(), log=lines.append)
+    assert not done.waiting
+    fit_at = next(i for i, m in enumerate(lines) if m.startswith("Sigma_c = "))
+    ext_at = next(i for i, m in enumerate(lines) if "running" in m and m.endswith("ext_L16.h5"))
+    rel_at = next(i for i, m in enumerate(lines) if "running" in m and m.endswith(w.output))
+    assert ext_at < fit_at < rel_at
+    ref = analyse([store.read_results(d / o) for o in ("ext_L8.h5", "ext_L16.h5")]).get("Sigma_c")
+    sigma_c = round(ref.value, sc.DIGITS)
+    rec = json.loads((d / cp.SIGMA_C_RECORD).read_text())["ext"]
+    assert rec["value"] == sigma_c and rec["fitted"] == ref.value and rec["ci"] == [ref.lo, ref.hi]
+    assert sorted(rec["files"]) == ["ext_L16.h5", "ext_L8.h5"] and rec["error"] > 0
+    (rel,) = [r for r in done.runs if r.output == w.output]
+    assert rel.scene.protocol.sigma == round(sigma_c - 0.02, 10)
+    res = store.read_results(d / w.output)
+    assert res["scene"].protocol.sigma == rel.scene.protocol.sigma  # a plain number in the file's scene
+    assert store.read_state_file(d / rel.state_file)["scene"].protocol.sigma == rel.scene.protocol.sigma
+    assert [r.output for r in done.runs] == ["fs_L8_sigmaSigma_c-0.02.h5", "fs_L8_sigma0.45.h5", "ext_L8.h5",
+                                             "ext_L16.h5"]  # file order once resolved
+    # later calls take the recorded value, without fitting again; plan shows it done
+    monkeypatch.setattr(sc, "fit", lambda *a: pytest.fail("fitted again"))
+    again = cp.resolve_sigma_c(cp.load(f), d)
+    assert not again.waiting and all(cp.status(r, d) == "done" for r in again.runs)
+    rc = cli.main(["campaign", "plan", str(f), "--dir", str(d), "--cost-cache", str(cache.path), "--json"])
+    assert rc == 0 and json.loads(capsys.readouterr().out)["waiting"] == 0
+    lines.clear()
+    cp.run_campaign(cp.load(f), d, SerialComm(), log=lines.append)
+    assert sum("done, skipped" in m for m in lines) == 4
+    # an extremal output replaced since: the record no longer matches, refused with what to do
+    (d / "ext_L8.h5").write_bytes((d / "ext_L8.h5").read_bytes() + b"\0")
+    rc = cli.main(["campaign", "plan", str(f), "--dir", str(d), "--cost-cache", str(cache.path)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "sigma_c.json" in err and "ext_L8.h5" in err and "move the record away" in err, err
+
+
+def test_relative_sigma_whose_extremal_fit_fails_is_refused_naming_the_field(tmp_path, capsys):
+    """Two extremal realisations a size: too few to bootstrap Sigma_c, so `campaign run` runs the extremal
+    member, then refuses the relative run (exit 2, its field and the fit's reason named, nothing recorded)."""
+    f = _write(tmp_path, LAZY.replace("realisations = 4", "realisations = 2").replace("branch = true\n", ""))
+    d = tmp_path / "dir"
+    rc = cli.main(["campaign", "run", str(f), "--dir", str(d), "-q"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "members[0].sigma" in err and "the fit over its outputs failed" in err, err
+    assert (d / "ext_L16.h5").exists() and not (d / "fs_L8_sigmaSigma_c-0.02.h5").exists()
+    assert not (d / cp.SIGMA_C_RECORD).exists()

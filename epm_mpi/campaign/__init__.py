@@ -21,7 +21,9 @@ One module per verb; this package re-exports their public names (``campaign.load
   ``output_core_hours``, ...);
 * :mod:`.jobs` -- ``campaign jobs``: the batch job scripts and chunks;
 * :mod:`.fit` -- ``campaign fit``: the exponent table, drift, stationarity, core-hours per row;
-* :mod:`.report` -- ``campaign report``: estimated against actual core-hours.
+* :mod:`.report` -- ``campaign report``: estimated against actual core-hours;
+* :mod:`.sigma_c` -- Sigma relative to Sigma_c: the waiting runs resolved from the campaign's extremal
+  member (``resolve_sigma_c``, the record ``DIR/sigma_c.json``).
 """
 from .spec import (CAMPAIGN_KEYS, EQUILIBRATION_DIR, MEMBER_KEYS, OWNED, RULES, TOP_KEYS, Campaign, CampaignError,
                    Run, load, parse)
@@ -32,6 +34,8 @@ from .plan import estimates, families, format_plan, plan_rows
 from .report import format_report, report_rows
 from .jobs import (SCHEDULERS, chunk_output, chunks, equilibration_tasks, job_tasks, task_ranks, walltime_of,
                    write_jobs)
+from .sigma_c import RECORD_NAME as SIGMA_C_RECORD
+from .sigma_c import resolve as resolve_sigma_c
 from .fit import (TABLE_NAMES, attach_core_hours, drop_smallest, finished_outputs, format_fit_markdown,
                   format_fit_text, stationarity, table)
 
@@ -44,4 +48,4 @@ __all__ = ["CAMPAIGN_KEYS", "EQUILIBRATION_DIR", "MEMBER_KEYS", "OWNED", "RULES"
            "format_report", "report_rows",
            "SCHEDULERS", "chunk_output", "chunks", "equilibration_tasks", "walltime_of", "job_tasks", "task_ranks", "write_jobs",
            "TABLE_NAMES", "attach_core_hours", "drop_smallest", "finished_outputs", "format_fit_markdown",
-           "format_fit_text", "stationarity", "table"]
+           "format_fit_text", "stationarity", "table", "SIGMA_C_RECORD", "resolve_sigma_c"]

@@ -11,7 +11,7 @@ import socket
 import time
 from pathlib import Path
 
-from .spec import Campaign, Run
+from .spec import Campaign, CampaignError, Run
 
 LOG_NAME = "campaign_log.json"
 
@@ -150,14 +150,55 @@ class MismatchError(ValueError):
     pass
 
 
+def _resolve(camp: Campaign, directory: Path, comm, log=None) -> Campaign:
+    """``sigma_c.resolve`` on the root (it reads and fits the files, and writes the record), its values
+    broadcast so that every rank resolves alike; a CampaignError is raised on every rank."""
+    from . import sigma_c
+    if not camp.waiting:
+        return camp
+    got = None
+    if comm.rank == 0:
+        try:
+            got = ("ok", sigma_c.values(camp, directory, log=log))
+        except CampaignError as exc:
+            got = ("error", (exc.field, exc.value, exc.allowed))
+    got = comm.bcast(got, root=0)
+    if got[0] != "ok":
+        raise CampaignError(*got[1])
+    return sigma_c.apply(camp, got[1])
+
+
 def run_campaign(camp: Campaign, directory: Path, comm, checkpoint_interval: float = 60.0, log=None,
-                 max_L: int | None = None) -> None:
+                 max_L: int | None = None) -> Campaign:
     """Run every run not yet done, members in file order, each with all ranks of ``comm``.
+
+    Runs whose Sigma is relative to a Sigma_c still to be fitted (``camp.waiting``) run last: once the
+    extremal member they take it from is done, Sigma_c is fitted (``sigma_c.resolve``, recorded in
+    DIR/sigma_c.json) and they run. Returns the campaign as resolved at the end (its ``waiting``: what is
+    still held back, e.g. by ``max_L``).
 
     ``max_L``: only the runs with L <= max_L (the cheap part first; a later call without it does the rest).
 
-    Raises MismatchError (before any work) when an output or checkpoint holds another scene, and
-    ensemble.Interrupted when a signal stopped the run (the checkpoint is kept)."""
+    Raises MismatchError (before any work; for the runs resolved after the fit, before any of theirs) when an
+    output or checkpoint holds another scene, CampaignError when Sigma_c cannot be fitted or its record does
+    not match the outputs, and ensemble.Interrupted when a signal stopped the run (the checkpoint is kept)."""
+    root = comm.rank == 0
+    camp = _resolve(camp, directory, comm, log)
+    _run_runs(camp, camp.runs, directory, comm, checkpoint_interval, log, max_L)
+    if camp.waiting:
+        done = {r.output for r in camp.runs}
+        camp = _resolve(camp, directory, comm, log)
+        new = [r for r in camp.runs if r.output not in done]
+        if new:
+            _run_runs(camp, new, directory, comm, checkpoint_interval, log, max_L)
+        if root and log:
+            for r in camp.waiting:
+                log(f"{r.label}: held back, waiting for Sigma_c (extremal member {r.sigma_from} not done)")
+    return camp
+
+
+def _run_runs(camp: Campaign, runs: list, directory: Path, comm, checkpoint_interval: float, log,
+              max_L: int | None) -> None:
     from .. import ensemble, restart
     root = comm.rank == 0
     plan = None
@@ -165,7 +206,7 @@ def run_campaign(camp: Campaign, directory: Path, comm, checkpoint_interval: flo
         try:
             directory.mkdir(parents=True, exist_ok=True)
             plan = []
-            for r in camp.runs:
+            for r in runs:
                 st = status(r, directory)
                 if st == "mismatch":
                     out = directory / r.output
@@ -179,11 +220,11 @@ def run_campaign(camp: Campaign, directory: Path, comm, checkpoint_interval: flo
     plan = comm.bcast(plan, root=0)
     if plan[0] != "ok":
         raise MismatchError(plan[1])
-    todo = [r for r, st in zip(camp.runs, plan[1]) if st == "to do (equilibration first)"
+    todo = [r for r, st in zip(runs, plan[1]) if st == "to do (equilibration first)"
             and (max_L is None or r.scene.lattice.L <= max_L)]
     if todo:
         run_equilibrations(camp, directory, todo, comm, log)
-    for r, st in zip(camp.runs, plan[1]):
+    for r, st in zip(runs, plan[1]):
         out = directory / r.output
         if st == "done":
             if root and log:

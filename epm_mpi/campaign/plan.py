@@ -38,10 +38,22 @@ def estimates(camp: Campaign, cache, force: bool = False, log=None) -> dict:
 
 
 def plan_rows(camp: Campaign, directory: Path, est: dict) -> list[dict]:
-    """One row per run, and before each branched run the row of its equilibration (``stage``)."""
+    """One row per run, and before each branched run the row of its equilibration (``stage``). A run whose
+    Sigma waits for Sigma_c (``camp.waiting``) has a row of stage ``waiting``, status "waiting for Sigma_c
+    (extremal member M)" and no estimate (events and core_hours None): its Sigma, which sets its cost, is
+    not known yet."""
     from .execute import equilibration_status
     rows = []
-    for r in camp.runs:
+    for r in sorted(camp.runs + camp.waiting, key=lambda r: r.pos):
+        if r.waiting:
+            rows.append({"member": r.member, "stage": "waiting", "label": r.label,
+                         "output": str(directory / r.output),
+                         "realisations": r.scene.run.realisations,
+                         "warmup_strain": decorrelation_strain(r.scene) if r.branched else r.scene.run.warmup_strain,
+                         "strain": r.scene.run.strain, "events": None, "core_hours": None,
+                         "independent_core_hours": None, "calibrated_size": None,
+                         "status": f"waiting for Sigma_c (extremal member {r.sigma_from})"})
+            continue
         e = est[r.output]
         if r.branched:
             q = est[r.state_file]
@@ -68,16 +80,24 @@ def format_plan(camp: Campaign, directory: Path, rows: list[dict], cache_file) -
              f"machine; '*' = extrapolated in L, see docs/campaigns.md)", ""]
     head = ("run", "output", "real.", "warm-up+strain", "est. events", "est. cost", "status")
     body = [(r["label"], Path(r["output"]).name, str(r["realisations"]),
-             f"{r['warmup_strain']:g}+{r['strain']:g}", f"{r['events']:.3g}",
+             f"{r['warmup_strain']:g}+{r['strain']:g}", "-" if r["events"] is None else f"{r['events']:.3g}",
+             "-" if r["core_hours"] is None else
              format_hours(r["core_hours"]) + ("" if r["calibrated_size"] else " *"), r["status"]) for r in rows]
     w = [max(len(x) for x in col) for col in zip(head, *body)]
     fmt = lambda t: "  ".join(x.ljust(n) for x, n in zip(t, w)).rstrip()  # noqa: E731
     lines += [fmt(head), fmt(tuple("-" * n for n in w))] + [fmt(b) for b in body]
-    tot_ev = sum(r["events"] for r in rows)
-    tot_h = sum(r["core_hours"] for r in rows)
-    left = sum(r["core_hours"] for r in rows if r["status"] != "done")
+    costed = [r for r in rows if r["core_hours"] is not None]
+    tot_ev = sum(r["events"] for r in costed)
+    tot_h = sum(r["core_hours"] for r in costed)
+    left = sum(r["core_hours"] for r in costed if r["status"] != "done")
     lines += ["", f"total: {tot_ev:.3g} events, {format_hours(tot_h)} ({format_hours(left)} not done yet); "
                   f"wall time ~ cost / ranks"]
+    waiting = [r for r in rows if r.get("stage") == "waiting"]
+    if waiting:
+        src = ", ".join(sorted({r["status"].split("member ", 1)[1].rstrip(")") for r in waiting}))
+        lines += [f"{len(waiting)} runs wait for Sigma_c, fitted from the extremal member {src} once its outputs "
+                  f"are done (`campaign run` does so once it has run them): not in the total; their output names "
+                  f"are final"]
     eq = [r for r in rows if r.get("stage") == "equilibration"]
     if eq:
         br = [r for r in rows if r.get("stage") == "branches"]

@@ -1,10 +1,16 @@
 """The campaign file and its validation: :func:`parse` / :func:`load` expand a TOML campaign (a base
 scene and members) into :class:`Run` s, each a full scene validated by :func:`epm_mpi.scene.validate`;
 :class:`CampaignError` names the first bad value; :func:`_per_size` reads the per-size values (a number, a
-table keyed by L or a rule in L). The file format is in docs/campaigns.md."""
+table keyed by L or a rule in L). The file format is in docs/campaigns.md.
+
+A fixed-stress member's ``sigma`` may hold Sigma_c expressions (``"Sigma_c"``, ``"Sigma_c - 0.01"``,
+``"Sigma_c + 0.003"``, :data:`SIGMA_EXPR`): with ``campaign.sigma_c`` given they are resolved here; without
+it their runs wait in :attr:`Campaign.waiting` (never in :attr:`Campaign.runs`, so nothing runs a placeholder)
+until :func:`epm_mpi.campaign.sigma_c.resolve` fits Sigma_c from the campaign's extremal member."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import tomllib
 from pathlib import Path
@@ -12,7 +18,7 @@ from pathlib import Path
 from .. import scene as _scene
 
 TOP_KEYS = ("campaign", "base", "members")
-CAMPAIGN_KEYS = ("name", "description")
+CAMPAIGN_KEYS = ("name", "description", "sigma_c")
 MEMBER_KEYS = ("name", "protocol", "sizes", "sigma", "fraction", "realisations", "warmup_strain", "strain",
                "scene", "branch", "equilibration")
 #: Where a branched run's equilibrated state lives, relative to the campaign directory.
@@ -24,6 +30,16 @@ OWNED = {("lattice", "L"): "sizes", ("protocol", "kind"): "protocol", ("protocol
          ("run", "first_realisation"): "campaign jobs (chunks)", ("run", "branch_from"): "branch"}
 RULES = ("a*L**b",)
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
+#: A Sigma relative to Sigma_c in a member's ``sigma``: "Sigma_c", "Sigma_c - D" or "Sigma_c + D", D a
+#: non-negative decimal number (spaces around the sign optional, nothing else).
+SIGMA_EXPR = re.compile(r"^Sigma_c(?: ?([+-]) ?((?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?))?$")
+SIGMA_FORMS = ('a number, or a string "Sigma_c", "Sigma_c - D" or "Sigma_c + D" with D a non-negative decimal '
+               'number (e.g. "Sigma_c - 0.01")')
+#: Decimals to which a relative Sigma (Sigma_c + offset) is rounded: float noise off the scene's number.
+SIGMA_DECIMALS = 10
+#: The model settings an extremal member must share with a fixed-stress member to give it Sigma_c
+#: (with lattice.d): Sigma_c is not universal, these move it.
+SIGMA_C_MODEL = ("kernel", "discretisation", "eps", "meanfield_std")
 
 
 class CampaignError(ValueError):
@@ -45,6 +61,15 @@ class Run:
     scene: _scene.Scene
     output: str           # file name inside the campaign directory
     rule: object = None   # branching.Rule of its equilibration (member key branch = true), else None
+    sigma_expr: str | None = None  # a Sigma given relative to Sigma_c: "Sigma_c-0.01" (normalised), else None
+    sigma_from: str | None = None  # where its Sigma_c comes from: "campaign.sigma_c" or an extremal member
+    offset: float | None = None    # Sigma - Sigma_c of a relative Sigma
+    pos: int = 0                   # position in the file's expansion (members, sizes, Sigma)
+
+    @property
+    def waiting(self) -> bool:
+        """A relative Sigma not resolved yet: its scene's protocol.sigma is nan and it must not run."""
+        return self.sigma_expr is not None and not math.isfinite(self.scene.protocol.sigma)
 
     @property
     def branched(self) -> bool:
@@ -73,6 +98,8 @@ class Run:
     def label(self) -> str:
         s = self.scene
         extra = f" {self.param[0]}={self.param[1]:g}" if self.param else ""
+        if self.sigma_expr is not None:
+            extra = f" sigma={self.sigma_expr}" + ("" if self.waiting else f"={s.protocol.sigma:g}")
         return f"{self.member}: {s.lattice.d}D {s.protocol.kind} L={self.L}{extra}"
 
     @property
@@ -94,10 +121,12 @@ class Campaign:
     path: Path
     description: str
     runs: list
+    waiting: list = dataclasses.field(default_factory=list)  # relative-Sigma runs whose Sigma_c is not fitted yet
+    sigma_c: float | None = None                             # campaign.sigma_c (by hand), else None
 
     def members(self) -> list[str]:
         out = []
-        for r in self.runs:
+        for r in sorted(self.runs + self.waiting, key=lambda r: r.pos):
             if r.member not in out:
                 out.append(r.member)
         return out
@@ -109,6 +138,33 @@ class Campaign:
 # ---------------------------------------------------------------- parsing
 def _num_name(v: float) -> str:
     return repr(float(v))  # shortest round-trip repr: distinct values give distinct names
+
+
+def expr_name(offset: float) -> str:
+    """The normalised expression of Sigma_c + offset, as in labels and output names: Sigma_c-0.01."""
+    if offset == 0:
+        return "Sigma_c"
+    return "Sigma_c" + ("+" if offset > 0 else "-") + _num_name(abs(offset))
+
+
+def relative_sigma(sigma_c: float, offset: float) -> float:
+    """protocol.sigma of Sigma_c + offset (rounded to SIGMA_DECIMALS decimals: no float noise in the scene)."""
+    return round(float(sigma_c) + float(offset), SIGMA_DECIMALS)
+
+
+def _sigma_entry(where: str, v):
+    """A member's sigma entry: (number, None) or (None, offset) for a Sigma_c expression."""
+    if isinstance(v, str):
+        m = SIGMA_EXPR.match(v)
+        if not m:
+            raise CampaignError(where, v, SIGMA_FORMS)
+        off = float(m.group(2)) if m.group(2) else 0.0
+        if not math.isfinite(off):
+            raise CampaignError(where, v, SIGMA_FORMS)
+        return None, (-off if m.group(1) == "-" else off) + 0.0
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise CampaignError(where, v, SIGMA_FORMS)
+    return float(v), None
 
 
 def _per_size(where: str, value, sizes: list[int], integer: bool) -> dict:
@@ -183,6 +239,11 @@ def parse(d: dict, path: Path) -> Campaign:
     for k in head:
         if k not in CAMPAIGN_KEYS:
             raise CampaignError(f"campaign.{k}", head[k], f"unknown key; [campaign] has {', '.join(CAMPAIGN_KEYS)}")
+    sigma_c = head.get("sigma_c")
+    if sigma_c is not None and (isinstance(sigma_c, bool) or not isinstance(sigma_c, (int, float))
+                                or not math.isfinite(sigma_c)):
+        raise CampaignError("campaign.sigma_c", sigma_c, "a number: Sigma_c for the members' Sigma_c expressions "
+                            "(leave it out to fit it from the campaign's extremal member)")
     name = head.get("name", path.stem)
     if not isinstance(name, str) or not _NAME.match(name):
         raise CampaignError("campaign.name", name, "letters, digits, '_' and '-' (it names the directory)")
@@ -227,6 +288,20 @@ def parse(d: dict, path: Path) -> Campaign:
             if kind != allowed_kind:
                 raise CampaignError(f"{w}.{pname}", m[pname], f"only for protocol = \"{allowed_kind}\" members")
             vals = m[pname]
+            if pname == "sigma":
+                if not isinstance(vals, list) or not vals:
+                    raise CampaignError(f"{w}.sigma", vals, "a non-empty list, each entry " + SIGMA_FORMS)
+                entries = [_sigma_entry(f"{w}.sigma", v) for v in vals]
+                nums = [a for a, _ in entries if a is not None]
+                offs = [b for _, b in entries if b is not None]
+                if len(set(nums)) != len(nums) or len(set(offs)) != len(offs):
+                    raise CampaignError(f"{w}.sigma", vals, "each value at most once")
+                if offs and sigma_c is not None and len({*nums, *(relative_sigma(sigma_c, o) for o in offs)}) \
+                        != len(vals):
+                    raise CampaignError(f"{w}.sigma", vals, f"each value at most once (with campaign.sigma_c = "
+                                        f"{sigma_c!r} an expression gives another entry's Sigma)")
+                params = [("sigma", a) if a is not None else ("sigma_c", b) for a, b in entries]
+                continue
             if (not isinstance(vals, list) or not vals
                     or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals)):
                 raise CampaignError(f"{w}.{pname}", vals, "a non-empty list of numbers")
@@ -251,16 +326,31 @@ def parse(d: dict, path: Path) -> Campaign:
                 sd = _merge(tmpl, {"lattice": {"L": L}, "protocol": {"kind": kind},
                                    "run": {"realisations": per["realisations"][L],
                                            "warmup_strain": per["warmup_strain"][L], "strain": per["strain"][L]}})
+                rel = {}
+                if prm is not None and prm[0] == "sigma_c":  # Sigma_c + offset: resolved now, or waiting
+                    off, expr = prm[1], expr_name(prm[1])
+                    rel = {"sigma_expr": expr, "offset": off}
+                    if sigma_c is not None:
+                        rel["sigma_from"] = "campaign.sigma_c"
+                        prm = ("sigma", relative_sigma(sigma_c, off))
+                    else:  # validated at a placeholder Sigma, then set to nan until Sigma_c is fitted
+                        prm = ("sigma", 0.5)
+                    stem = f"{mname}_L{L}_sigma{expr}"
+                    at = f"{w} (L={L}, sigma={expr}" + (f"={prm[1]:g}" if sigma_c is not None else "") + ")"
+                else:
+                    stem = f"{mname}_L{L}" + (f"_{prm[0]}{_num_name(prm[1])}" if prm else "")
+                    at = f"{w} (L={L}" + (f", {prm[0]}={prm[1]:g}" if prm else "") + ")"
                 if prm is not None:
                     sd = _merge(sd, {"protocol": {prm[0]: prm[1]}})
-                stem = f"{mname}_L{L}" + (f"_{prm[0]}{_num_name(prm[1])}" if prm else "")
                 if rule is not None:
                     sd = _merge(sd, {"run": {"branch_from": f"{EQUILIBRATION_DIR}/{stem}.state.h5"}})
-                at = f"{w} (L={L}" + (f", {prm[0]}={prm[1]:g}" if prm else "") + ")"
                 try:
                     scene = _scene.scene_from_dict(sd)
                 except _scene.SceneError as exc:
                     raise CampaignError(f"{at}: {exc.field}", exc.value, exc.allowed) from None
+                if rel and sigma_c is None:
+                    scene = scene.replace(protocol=dataclasses.replace(scene.protocol, sigma=math.nan))
+                    prm = ("sigma", math.nan)
                 out = stem + ".h5"
                 if out in outputs:
                     raise CampaignError(f"{w}.name", mname, f"output names must be distinct ({out} twice)")
@@ -270,9 +360,47 @@ def parse(d: dict, path: Path) -> Campaign:
                         rule.validate(L)
                     except _scene.SceneError as exc:
                         raise CampaignError(f"{at}: {w}.{exc.field}", exc.value, exc.allowed) from None
-                runs.append(Run(mname, i, L, prm, scene, out, rule))
+                runs.append(Run(mname, i, L, prm, scene, out, rule, pos=len(runs), **rel))
+    for r in runs:
+        if r.waiting:
+            r.sigma_from = _sigma_source(r, runs, members)
     desc = head.get("description", "")
-    return Campaign(name, path, desc if isinstance(desc, str) else str(desc), runs)
+    return Campaign(name, path, desc if isinstance(desc, str) else str(desc),
+                    [r for r in runs if not r.waiting], [r for r in runs if r.waiting],
+                    None if sigma_c is None else float(sigma_c))
+
+
+def sigma_c_model(scene: _scene.Scene) -> tuple:
+    """What Sigma_c depends on, of a scene: lattice.d and the model settings SIGMA_C_MODEL."""
+    return (scene.lattice.d,) + tuple(getattr(scene.model, k) for k in SIGMA_C_MODEL)
+
+
+def _sigma_source(run: Run, runs: list, members: list) -> str:
+    """The extremal member whose Sigma_c a waiting run takes: the one member of a signal protocol with the
+    run's dimension and model (SIGMA_C_MODEL) and at least two sizes; CampaignError naming its sigma if none
+    or several."""
+    from .. import registry
+    w = f"members[{run.index}].sigma"
+    ext = {}
+    for r in runs:
+        if registry.protocol(r.scene.protocol.kind).analysis_role == "signal":
+            ext.setdefault(r.member, []).append(r)
+    want = sigma_c_model(run.scene)
+    same_d = [m for m, rs in ext.items() if rs[0].scene.lattice.d == run.scene.lattice.d]
+    match = [m for m in same_d if sigma_c_model(ext[m][0].scene) == want]
+    how = ("give campaign.sigma_c (a number), or add an extremal member of the same lattice.d and model ("
+           + ", ".join(f"model.{k}" for k in SIGMA_C_MODEL) + ") to fit it from")
+    if not match:
+        why = (f"the campaign has no extremal member of d = {run.scene.lattice.d}" if not same_d else
+               f"the extremal member(s) of d = {run.scene.lattice.d} ({', '.join(same_d)}) have another model")
+        raise CampaignError(w, run.sigma_expr, f"a Sigma_c expression needs a Sigma_c: {why}; {how}")
+    if len(match) > 1:
+        raise CampaignError(w, run.sigma_expr, f"a Sigma_c expression needs one Sigma_c: the extremal members "
+                            f"{', '.join(match)} could each give it; give campaign.sigma_c (a number)")
+    if len({r.L for r in ext[match[0]]}) < 2:
+        raise CampaignError(w, run.sigma_expr, f"a Sigma_c expression needs Sigma_c fitted against L: the "
+                            f"extremal member {match[0]} has one size; give it two or more, or campaign.sigma_c")
+    return match[0]
 
 
 def _rule(w: str, m: dict):

@@ -5,7 +5,8 @@ centres drawn from a copy of the realisation's Generator (one rng.random()
 per kick, before it), each kick added to the whole field, until a site is
 unstable. Then the old checkpoints and results files, which ran the
 same-centre rule under the name ``propagator``, are checked to be named by
-the rule they ran.
+the rule they ran. Last, what the kick amplitude A changes (SPEC §2(a)): smaller A triggers smaller
+avalanches and needs more kicks per avalanche, and every kick conserves the mean stress at any A.
 """
 import json
 
@@ -255,18 +256,73 @@ def test_version_1_results_are_named_by_the_rule_they_ran(tmp_path, over, kick):
     assert store.read_results(p)["scene"].protocol.kick == kick
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="SPEC §2 says A = 0.1 gives the avalanche statistics of A = 1; under the "
-                   "paper's rule (a new centre per kick) they were measured to differ (docs/model.md: <S> 25.7 "
-                   "against 7.1 at L = 32, Sigma = 0.5). Strict: if the two ever agree, this fails and the "
-                   "record in docs/model.md must be revisited.")
-def test_kick_amplitudes_01_and_1_give_the_same_avalanche_sizes():
-    """Two-sample Kolmogorov-Smirnov test on S, 4 realisations per amplitude, 2D L = 32 at Sigma = 0.5."""
-    from scipy.stats import ks_2samp
-    sizes = {}
-    for A in (1.0, 0.1):
-        sc = scene("lattice.L=32", "protocol.kind=fixed_stress", "protocol.sigma=0.5", f"protocol.A={A}",
-                   "run.warmup_strain=5", "run.strain=5", "observables.record=S,avalanches")
-        sizes[A] = np.concatenate([run_realisation(sc, i)["aval_S"] for i in range(4)])
-    assert min(map(len, sizes.values())) > 1000
-    assert ks_2samp(sizes[1.0], sizes[0.1]).pvalue > 0.01
+# What the kick amplitude changes (SPEC §2(a); docs/model.md, "What the kick amplitude A changes"). Measured on
+# this scene (2D, L = 16, Sigma = 0.52 near Sigma_c, warm-up 5, recorded strain 50, one realisation) for
+# run.seed = 1..10 (344-372 avalanches per seed at A = 1, 1114-1191 at A = 0.1): <S> 34.5-37.3 at A = 1,
+# 15.4-17.2 at A = 0.3, 10.8-11.5 at A = 0.1 (ratio A = 1 / A = 0.1 3.08-3.27 per seed); the fraction of
+# avalanches with S < 2 0.070-0.119 at A = 1 and 0.335-0.382 at A = 0.1 (difference 0.24-0.30 per seed);
+# kicks per avalanche 1.23-1.31 (A = 1), 4.26-4.54 (A = 0.3), 19.7-21.6 (A = 0.1) (ratios 3.24-3.67 and
+# 4.46-4.92 per seed). The thresholds below sit well inside those ranges; the seed is fixed (run.seed = 1).
+# Whether tau agrees between amplitudes (what the paper reports, at Sigma_c, L = 256) is a production
+# measurement, not a test.
+AMPLITUDES = (1.0, 0.3, 0.1)
+
+
+@pytest.fixture(scope="module")
+def by_amplitude():
+    """A -> (avalanche sizes, kicks per avalanche) on the scene above."""
+    out = {}
+    for A in AMPLITUDES:
+        sc = scene("lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=0.52", f"protocol.A={A}",
+                   "run.seed=1", "run.warmup_strain=5", "run.strain=50", "observables.record=S,avalanches")
+        o = run_realisation(sc, 0)
+        assert o["flowing"][0] == 0 and o["counts"][1] == o["aval_S"].size > 300
+        out[A] = (o["aval_S"], o["counts"][2] / o["counts"][1])
+    return out
+
+
+def test_smaller_kicks_trigger_smaller_avalanches(by_amplitude):
+    """SPEC §2(a): smaller A triggers smaller avalanches at small S (<S> 3-4x smaller at A = 0.1)."""
+    (S1, _), (S01, _) = by_amplitude[1.0], by_amplitude[0.1]
+    assert S1.mean() > 2.0 * S01.mean()  # measured 3.08-3.27 over ten seeds
+    assert np.mean(S01 < 2) > np.mean(S1 < 2) + 0.15  # measured differences 0.24-0.30
+    mean_S = [by_amplitude[A][0].mean() for A in AMPLITUDES]
+    assert mean_S[0] > mean_S[1] > mean_S[2]
+
+
+def test_kicks_per_avalanche_grow_as_the_amplitude_shrinks(by_amplitude):
+    k1, k03, k01 = (by_amplitude[A][1] for A in AMPLITUDES)
+    assert k1 >= 1.0  # an avalanche is started by at least one kick
+    assert k03 > 2.0 * k1 and k01 > 3.0 * k03  # measured ratios 3.24-3.67 and 4.46-4.92
+
+
+@pytest.mark.parametrize("A", [1.0, 0.3, 0.1, 0.01])
+def test_every_kick_conserves_the_mean_stress(A):
+    """One kick at a time (core.random_kicks with max_kicks = 1): the field's own mean is unchanged by each kick, at
+    every amplitude, and each kick lowers its centre by exactly A (G(0) = -1) and moves the field."""
+    sc = scene("lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=0.52", f"protocol.A={A}",
+               "run.warmup_strain=1", "run.strain=1e9", "observables.record=S")
+    r = at_rest(sc)
+    e = r.state
+    sigma0 = r.mean_stress()
+    assert abs(sigma0 - 0.52) < 1e-12
+    kicks = 0
+    for restart_no in range(3):
+        while True:
+            before, mean_before = r.stress().ravel().copy(), r.mean_stress()
+            rng = copy_rng(e.rng)
+            centre = int(rng.random() * r.N)  # the centre the engine draws next (one rng.random() per kick)
+            nk = core.random_kicks(e.stress, e.unstable, e.fenwick, e.row_counts, e.row_bounds, r.params.propagator,
+                                   *r.params.shape, e.scalars, e.int_scalars, e.rng, A, False, 1)
+            core.flush_rows(e.stress, r.params.propagator, e.row_bounds, e.row_counts, e.scalars[core.THR], -np.inf)
+            kicks += 1
+            after = r.stress().ravel()
+            assert abs(r.mean_stress() - mean_before) < 1e-14, f"kick {kicks}"
+            assert after[centre] - before[centre] == pytest.approx(-A, rel=1e-12, abs=1e-15)
+            assert np.abs(after - before).max() == pytest.approx(A, rel=1e-12)  # |G| is largest on the centre
+            if nk == 1:  # a site is unstable: this restart is over
+                break
+            assert nk == -1 and e.int_scalars[core.NUNST] == 0
+        relax(r)  # the avalanche conserves it too
+        assert abs(r.mean_stress() - sigma0) < 1e-12
+    assert kicks >= 3 and (A == 1.0 or kicks >= 10)

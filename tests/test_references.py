@@ -16,7 +16,7 @@ from epm_mpi.observables import scene_edges, signal_stats
 from epm_mpi.protocols import Realisation, run_realisation
 from epm_mpi.scene import scene_from_dict
 
-from reference import propagator, reference_run
+from reference import Automaton, propagator, reference_run
 
 REC = "observables.record=S,T,signal,avalanches"
 REC_FS = "observables.record=S,T,avalanches"  # the stress signal is an extremal observable
@@ -155,6 +155,78 @@ def test_px_counts_sum_to_N_per_snapshot():
     n = out["px_snapshots"][0]
     assert n >= 16  # one snapshot per px_interval of strain, at rest
     assert out["px_counts"].sum() == sc.N * n
+
+
+PX_CASES = {
+    "fixed_stress-propagator": ("lattice.L=4", "protocol.kind=fixed_stress", "protocol.sigma=0.45"),
+    "fixed_stress-propagator-A0.1": ("lattice.L=4", "protocol.kind=fixed_stress", "protocol.sigma=0.45",
+                                     "protocol.A=0.1"),
+    "fixed_stress-weakest": ("lattice.L=4", "protocol.kind=fixed_stress", "protocol.kick=weakest",
+                             "protocol.sigma=0.5"),
+    "fixed_stress-lattice": ("lattice.L=5", "protocol.kind=fixed_stress", "protocol.sigma=0.45",
+                             "model.discretisation=lattice"),
+    "fixed_stress-3d": ("lattice.d=3", "lattice.L=3", "protocol.kind=fixed_stress", "protocol.sigma=0.4"),
+    "extremal": ("lattice.L=4",),  # the stored threshold moves: x = thr - stored stress
+    "underflow": ("lattice.L=4", "protocol.kind=fixed_stress", "protocol.sigma=0.45",
+                  "observables.px_xmin=1e-2"),  # x < px_xmin does occur: the underflow bin is compared too
+}
+
+
+def px_histogram(x, edges):
+    """np.histogram on the edges, with an explicit underflow (x < edges[0]) and overflow (x >= edges[-1])."""
+    x = np.asarray(x)
+    inside = (x >= edges[0]) & (x < edges[-1])
+    inner, _ = np.histogram(x[inside], bins=edges)
+    return np.concatenate([[np.count_nonzero(x < edges[0])], inner, [np.count_nonzero(x >= edges[-1])]])
+
+
+def reference_px_snapshots(sc, index):
+    """x = sigma_th - sigma of every site of the reference automaton at the rests P(x) is taken at.
+
+    As protocols.py documents: warm-up to the first rest past run.warmup_strain; then a snapshot at the
+    first rest (recording starts at one), and after that at the first rest once observables.px_interval
+    of strain has passed since the last snapshot, until the first rest past run.strain."""
+    N = sc.N
+    a = Automaton(sc, index)
+    W = sc.run.warmup_strain * N
+    assert a.run_until(W, W + N * max(2.0, 0.1 * sc.run.warmup_strain)) == "rest"
+    g0 = a.gamma
+    end = g0 + sc.run.strain * N
+    limit = end + N * max(2.0, 0.1 * sc.run.strain)
+    next_px, snaps = g0, []
+    while True:
+        why = a.run_until(min(end, next_px), limit)
+        assert why == "rest", "a scene of this test must rest"
+        if a.gamma >= next_px:
+            snaps.append(1.0 - a.sigma.ravel())  # sigma_th = 1
+            next_px = a.gamma + sc.observables.px_interval * N
+        if a.gamma >= end:
+            return snaps
+
+
+@pytest.mark.parametrize("name", list(PX_CASES))
+def test_px_counts_are_the_histogram_of_the_reference_x_at_the_same_rests(name):
+    """The values binned into P(x): the engine's x at each snapshot is the reference's x at the same rest,
+    and px_counts is, bin by bin, the reference's own histogram of those x (not ``bin_counts``)."""
+    sc = scene(*PX_CASES[name], "run.warmup_strain=2", "run.strain=25", "observables.record=px",
+               "observables.px_interval=0.3")
+    edges = scene_edges(sc)["x"]
+    r = Realisation(sc, 1)
+    seen, add_px = [], r.obs.add_px
+    r.obs.add_px = lambda x: (seen.append(np.array(x, copy=True)), add_px(x))[1]  # what the engine bins
+    out = r.run().to_dict()
+    ref = reference_px_snapshots(sc, 1)
+    assert out["px_snapshots"][0] == len(seen) == len(ref) >= 40
+    for k, (xe, xr) in enumerate(zip(seen, ref)):
+        np.testing.assert_allclose(xe, xr, rtol=0, atol=1e-11, err_msg=f"snapshot {k}")
+        np.testing.assert_array_equal(px_histogram(xe, edges), px_histogram(xr, edges), err_msg=f"snapshot {k}")
+    expected = sum(px_histogram(x, edges) for x in ref)
+    np.testing.assert_array_equal(out["px_counts"], expected)
+    assert expected.sum() == sc.N * len(ref)
+    inner = expected[1:-1]
+    assert np.count_nonzero(inner) >= 10  # many bins are compared, not only one or two
+    assert expected[-1] == 0 and (np.concatenate(ref) > 0).all()  # at rest every site is stable and x < 10
+    assert (expected[0] > 0) == (name == "underflow")
 
 
 @pytest.mark.parametrize("over", [

@@ -89,10 +89,12 @@ def test_stress_far_above_threshold_flows_bounded():
     o = r.run().to_dict()
     assert o["flowing"][0] == 1
     assert o["counts"][1] == 0  # no avalanche ever ended
-    # stopped at the strain budget, by the first event past it: the check comes before every event and one
-    # event adds dgamma / N = (sigma_i + eps) / N of strain; sigma_i <= max of the field, eps <= 0.1
+    # a flowing run never rests: it stops at the strain budget plus the protocol's slack (registry:
+    # max(2, 0.1 * strain) = 2 here), recording "flow" or not, by the first event past it: the check comes
+    # before every event and one event adds dgamma / N = (sigma_i + eps) / N of strain (sigma_i <= max of the
+    # field, eps <= 0.1)
     overshoot = (r.stress().max() + 0.1) / sc.N
-    assert 5 <= o["totals"][0] < 5 + 2 * overshoot
+    assert 7 <= o["totals"][0] < 7 + 2 * overshoot
     assert abs(r.mean_stress() - 5) < 1e-11
     w = o["flow_windows"]
     assert np.all(w[:, 1] / w[:, 0] > 1)  # fast flow: gamma_dot ~ Sigma

@@ -31,7 +31,7 @@ import numpy as np
 
 from . import registry, store
 from .engine import core
-from .scene import Scene, SceneError
+from .scene import Scene, SceneError, settings
 
 #: The arrays of a state file (protocols._STATE_KEYS and the conserved modes).
 BRANCH_KEYS = ("s", "gpl", "unst", "tree", "rowc", "sc", "ic", "cmodes")
@@ -199,16 +199,9 @@ class Branch:
 
 def differences(eq: Scene, scene: Scene) -> list[str]:
     """The settings in which a branch's scene departs from its equilibration where it must not."""
-    a, b = eq.to_dict(every=True), scene.to_dict(every=True)
-    out = []
-    for sec in SHARED_SECTIONS:
-        for k, va in a[sec].items():
-            if f"{sec}.{k}" in FREE:
-                continue
-            vb = b[sec][k]
-            if not (va == vb or (isinstance(va, float) and isinstance(vb, float) and va != va and vb != vb)):
-                out.append(f"{sec}.{k} = {va!r} in the state file, {vb!r} here")
-    return out
+    from .restart import scene_differences
+    free = FREE + tuple(f"{sec}.{k}" for sec, k, *_ in settings() if sec not in SHARED_SECTIONS)
+    return scene_differences(eq, scene, labels=("state file", "here"), ignore=free)
 
 
 def load(scene: Scene) -> Branch | None:

@@ -283,6 +283,19 @@ def _dicts_from(stacked, ragged, n):
     return out
 
 
+def _open_for_reading(p: Path, error, what: str):
+    """The open h5py file ``p``, or ``error`` naming it: missing, a directory, not HDF5."""
+    import h5py
+    if not p.exists():
+        raise error(f"{p}: no such file")
+    if p.is_dir():
+        raise error(f"{p}: is a directory, not {what}")
+    try:
+        return h5py.File(p, "r")
+    except OSError as exc:
+        raise error(f"{p}: not a readable HDF5 file (truncated, corrupt or another format): {exc}") from None
+
+
 def read_results(path) -> dict:
     """Read a results file into plain numpy arrays.
 
@@ -292,16 +305,8 @@ def read_results(path) -> dict:
     'edges' {'S', 'T', 'x'}}``. Raises :class:`ResultsError` naming the file
     and the problem when it is missing, truncated, corrupt or not ours.
     """
-    import h5py
     p = Path(path)
-    if not p.exists():
-        raise ResultsError(f"{p}: no such file")
-    if p.is_dir():
-        raise ResultsError(f"{p}: is a directory, not a results file")
-    try:
-        f = h5py.File(p, "r")
-    except OSError as exc:
-        raise ResultsError(f"{p}: not a readable HDF5 file (truncated, corrupt or another format): {exc}") from None
+    f = _open_for_reading(p, ResultsError, "a results file")
     try:
         with f:
             attrs = {k: _plain(v) for k, v in f.attrs.items()}
@@ -500,16 +505,8 @@ def write_state_file(path, scene: Scene, arrays: dict, record: dict) -> str:
 def read_state_file(path) -> dict:
     """``{'path', 'scene', 'arrays', 'digest', 'record', 'attrs'}`` of a state file; StateFileError naming the
     file and the problem (the digest is recomputed: a damaged or edited state is refused)."""
-    import h5py
     p = Path(path)
-    if not p.exists():
-        raise StateFileError(f"{p}: no such file")
-    if p.is_dir():
-        raise StateFileError(f"{p}: is a directory, not a state file")
-    try:
-        f = h5py.File(p, "r")
-    except OSError as exc:
-        raise StateFileError(f"{p}: not a readable HDF5 file ({exc})") from None
+    f = _open_for_reading(p, StateFileError, "a state file")
     try:
         with f:
             attrs = {k: _plain(v) for k, v in f.attrs.items()}

@@ -159,9 +159,9 @@ def test_merge_refuses_parts_from_two_branch_states(state_file, tmp_path):
 
 
 @pytest.mark.parametrize("setting, value, says", [
-    ("lattice.L", "8", "lattice.L = 16 in the state file, 8 here"),
-    ("lattice.d", "3", "lattice.d = 2 in the state file, 3 here"),
-    ("protocol.kind", "fixed_stress", "protocol.kind = 'extremal' in the state file"),
+    ("lattice.L", "8", "lattice.L: 16 (state file) vs 8 (here)"),
+    ("lattice.d", "3", "lattice.d: 2 (state file) vs 3 (here)"),
+    ("protocol.kind", "fixed_stress", "protocol.kind: 'extremal' (state file)"),
     ("model.eps", "0.05", "model.eps"),
 ])
 def test_a_state_of_another_scene_is_refused_with_exit_2(state_file, tmp_path, setting, value, says):
@@ -177,7 +177,7 @@ def test_a_state_at_another_sigma_is_refused(tmp_path):
     q = run(["equilibrate", "--set", "lattice.L=16", "--set", "protocol.kind=fixed_stress",
              "--set", "protocol.sigma=0.4", "-o", str(p), "-q"])
     assert q.returncode == 0, q.stderr
-    with pytest.raises(SceneError, match="protocol.sigma = 0.4 in the state file, 0.45 here"):
+    with pytest.raises(SceneError, match=r"protocol.sigma: 0.4 \(state file\) vs 0.45 \(here\)"):
         branching.load(scene_from_dict({"lattice": {"L": 16}, "protocol": {"kind": "fixed_stress", "sigma": 0.45},
                                         "run": {"branch_from": str(p)}}))
 

@@ -10,12 +10,14 @@ stream ``SeedSequence(run.seed, spawn_key=(i,))``, discards ``run.decorrelation_
 realisation is then determined by (scene, index, branch state), whichever rank runs it.
 
 The equilibration rule (:class:`Rule`): run blocks of ``block`` strain; after each block, split the last
-half of the run so far into ``sub_blocks`` equal pieces and fit a straight line to each block series
-against the piece index (least squares); stop once no series trends by more than ``z_max`` standard
+``tested`` = 3/4 of the run so far into ``sub_blocks`` equal pieces and fit a straight line to each block
+series against the piece index (least squares); stop once no series trends by more than ``z_max`` standard
 errors of the slope, and the run is at least ``min_blocks`` blocks long. The series: the mean stress at the
-onset of the avalanches (extremal), the strain rate and the mean avalanche size (fixed stress), the strain
-rate and the flow stress (fixed rate). Testing the last half, rather than a fixed number of recent blocks,
-keeps the window growing with the run, so a slow creep is not hidden by a window too short to see it.
+onset of the avalanches (extremal), the strain rate and the mean of ln S over the avalanches (fixed stress:
+the mean of S itself is too heavy-tailed to show the creep), the strain rate and the flow stress (fixed
+rate). Testing a fixed fraction of the run, rather than a fixed number of recent blocks, keeps the window
+growing with the run, so a slow creep is not hidden by a window too short to see it; with the last half
+only, fixed-stress states at L = 128 stopped at strain 20-30 while still creeping (docs/campaigns.md).
 The stationarity record (every block's sums, each check's z) goes into the state file.
 
 This module knows nothing of MPI; files go through :mod:`epm_mpi.store`.
@@ -62,7 +64,8 @@ class Rule:
     """When an equilibration is stationary (module docstring)."""
 
     block: float = field(default=math.nan, metadata={"doc": "strain per site of one block; nan = max(0.25, L/256)"})
-    sub_blocks: int = field(default=10, metadata={"doc": "pieces of the last half of the run tested for a trend"})
+    sub_blocks: int = field(default=10, metadata={"doc": "pieces of the tested part of the run, fitted for a trend"})
+    tested: float = field(default=0.75, metadata={"doc": "the tested part: this last fraction of the run so far"})
     z_max: float = field(default=2.0, metadata={"doc": "largest trend allowed, in standard errors of the slope"})
     min_blocks: int = field(default=20, metadata={"doc": "blocks run before the first test"})
     max_strain: float = field(default=math.nan, metadata={"doc": "give up (not stationary) past this strain per "
@@ -83,16 +86,19 @@ class Rule:
                              "fewer points has no error)")
         if not (math.isfinite(self.z_max) and self.z_max > 0):
             raise SceneError("equilibration.z_max", self.z_max, "a number > 0")
-        if self.min_blocks < 2 * self.sub_blocks:
+        if not 0 < self.tested <= 1:
+            raise SceneError("equilibration.tested", self.tested, "a fraction in (0, 1]")
+        if self.min_blocks * self.tested < self.sub_blocks:
             raise SceneError("equilibration.min_blocks", self.min_blocks,
-                             f"at least 2 sub_blocks = {2 * self.sub_blocks} (the last half is split into them)")
+                             f"at least sub_blocks / tested = {self.sub_blocks / self.tested:g} (the tested part is split into "
+                             "sub_blocks pieces)")
         if not (math.isfinite(cap) and cap >= self.min_blocks * b):
             raise SceneError("equilibration.max_strain", self.max_strain,
                              f"a strain >= min_blocks * block = {self.min_blocks * b:g}")
 
 
 def _series_names(kind: str) -> tuple[str, ...]:
-    return {"extremal": ("onset stress <Sigma>",), "fixed_stress": ("strain rate", "mean avalanche size"),
+    return {"extremal": ("onset stress <Sigma>",), "fixed_stress": ("strain rate", "mean log avalanche size"),
             "fixed_rate": ("strain rate", "flow stress <Sigma>")}[kind]
 
 
@@ -103,8 +109,8 @@ def _block_sums(kind: str, rows: np.ndarray, mark0: list, mark1: list, N: int) -
     n = float(rows.shape[0])
     if kind == "extremal":
         return [[float(rows[:, core.B_SIGMA0].sum()), n]]
-    if kind == "fixed_stress":
-        return [[dg, dt], [float(rows[:, core.B_S].sum()), n]]
+    if kind == "fixed_stress":  # ln S: the mean of a heavy-tailed S is too noisy to show the creep
+        return [[dg, dt], [float(np.log(np.maximum(rows[:, core.B_S], 1e-300)).sum()), n]]
     return [[dg, dt], [dint, dt]]
 
 
@@ -149,7 +155,7 @@ def equilibrate(scene: Scene, rule: Rule | None = None, report=None):
         _, rows = real.drive(target, target)  # a block ends at its strain, mid-avalanche or not
         blocks.append(_block_sums(kind, rows, mark0, real._flow_mark(), N))
         if len(blocks) >= rule.min_blocks:
-            half = np.asarray(blocks[len(blocks) // 2:], float)  # (blocks, series, 2)
+            half = np.asarray(blocks[int(len(blocks) * (1 - rule.tested)):], float)  # (blocks, series, 2)
             z = {nm: _trend(half[:, k, :], rule.sub_blocks) for k, nm in enumerate(names)}
             tested = {k: v for k, v in z.items() if math.isfinite(v) or v == math.inf}
             checks.append({"strain": real.strain, "z": z})

@@ -27,6 +27,7 @@ from scipy import stats
 
 from epm_mpi import store
 from epm_mpi.analysis import fits
+from epm_mpi.analysis.common import Window
 from epm_mpi.observables import signal_stats
 
 
@@ -45,8 +46,8 @@ def per_realisation(res: dict, px_window) -> dict:
     if res["scene"].protocol.kind == "fixed_stress":
         out["strain rate"] = strain / time
     if "px_counts" in R:
-        out["P(x) slope"] = np.array([fits.fit_px_power(c, res["edges"]["x"], tuple(px_window))["theta"]
-                                      for c in R["px_counts"]])
+        w = Window(*px_window)
+        out["P(x) slope"] = np.array([fits.fit_px_power(c, res["edges"]["x"], w)["theta"] for c in R["px_counts"]])
     return out
 
 

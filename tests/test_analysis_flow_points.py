@@ -115,3 +115,18 @@ def test_fit_json_reports_the_same_points_from_files(points, tmp_path, capsys):
         assert got["gamma_dot"] == pytest.approx(rw[:, :, DGAMMA].sum() / T, rel=1e-10)
         assert got["Sigma (flow)"] == pytest.approx(rw[:, :, INT_SIGMA_DT].sum() / T, rel=1e-10)
         assert got["Sigma (flow)"] == pytest.approx(s, abs=1e-12)
+
+
+def test_a_file_that_rests_between_avalanches_is_no_flow_point(points):
+    """Fixed stress below Sigma_c recording flow windows (for the stationarity check of its recorded part):
+    its realisations rest, so its windows are not a flow-curve point; the flowing files still are."""
+    quiet = scene_from_dict({}, ["lattice.L=8", "protocol.kind=fixed_stress", "protocol.sigma=0.3",
+                                 "run.warmup_strain=1", "run.strain=3", f"run.realisations={N_REAL}",
+                                 "observables.record=S,flow", "observables.flow_windows=4"])
+    outs = [run_realisation(quiet, i) for i in range(N_REAL)]
+    assert all(o["flowing"][0] == 0 for o in outs)
+    res = [results_from_realisations(sc, o, f"fs{s}") for s, (sc, o, _) in points.items()]
+    rep = analyse(res + [results_from_realisations(quiet, outs, "quiet")], Options(), Resampler(20, 0.9, 0))
+    assert rep.data["flow"].shape == (len(SIGMAS), 3)
+    assert 0.3 not in set(rep.data["flow"][:, 1].round(6))
+    assert any("do not flow" in w for w in rep.warnings)

@@ -827,6 +827,15 @@ def _classify(results: list[dict], rep: Report, opt: Options) -> _Files:
     ext = [r for r in results if role[id(r)] == "signal"]
     fxs = [r for r in results if role[id(r)] == "avalanches_at_sigma"]
     flows = [r for r in results if "flow_windows" in r.get("realisations", {})]
+    # A file whose realisations rest between avalanches (fixed stress below Sigma_c) records flow windows for
+    # the stationarity check of its recorded part: its "strain rate" is not a flow-curve point.
+    quiet = [r for r in flows if registry.protocol(r["scene"].protocol.kind).rests
+             and np.mean(np.asarray(r["realisations"].get("flowing", [[1]]))) < 0.5]
+    if quiet:
+        flows = [r for r in flows if not any(r is q for q in quiet)]
+        rep.warnings.append(f"{len(quiet)} file(s) record flow windows but do not flow (most realisations rest "
+                            f"between avalanches, e.g. {label(quiet[0])}): their windows check stationarity and "
+                            "are not flow-curve points")
     for r in results:
         if role[id(r)] == "flow_only" and r not in flows:
             rep.warnings.append(f"{label(r)}: protocol {r['scene'].protocol.kind} files feed only the flow curve, "

@@ -3,8 +3,8 @@ half-width? (issue 21, "Walk it": the 2D table rerun with branching against the 
 
     python scripts/compare_tables.py OLD.json NEW.json [--markdown]
 
-Both files are `campaign fit --json` output, fitted by the same code. Rows are paired by their name and data
-(``name``, ``sizes``): the same estimate on the same member, size and Sigma. For each pair: the two values,
+Both files are `campaign fit --json` output, fitted by the same code. Rows are paired by their name, data and form
+(``name``, ``sizes``, ``extra.form``, ``extra.from``): the same estimate on the same member, size and Sigma. For each pair: the two values,
 the difference, the combined half-width sqrt(hw_old^2 + hw_new^2) (hw: half the 95% interval), and whether
 |difference| <= combined half-width. A row in one table only is listed as such.
 """
@@ -21,7 +21,8 @@ def rows(path: str) -> dict:
     out = {}
     for t in d["tables"]:
         for r in t["table"]:
-            out[(t["d"], r["name"], r["sizes"])] = r
+            ex = r.get("extra", {})
+            out[(t["d"], r["name"], r["sizes"], ex.get("form"), ex.get("from"))] = r
     return out
 
 
@@ -34,7 +35,7 @@ def compare(old: dict, new: dict) -> list[dict]:
     out = []
     for key in list(old) + [k for k in new if k not in old]:
         o, n = old.get(key), new.get(key)
-        row = {"d": key[0], "name": key[1], "data": key[2]}
+        row = {"d": key[0], "name": key[1] + "".join(f" [{k}]" for k in key[3:] if k), "data": key[2]}
         if o is None or n is None:
             row["only_in"] = "new" if o is None else "old"
             out.append(row)

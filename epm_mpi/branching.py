@@ -12,7 +12,8 @@ realisation is then determined by (scene, index, branch state), whichever rank r
 The equilibration rule (:class:`Rule`): run blocks of ``block`` strain; after each block, split the last
 ``tested`` = 3/4 of the run so far into ``sub_blocks`` equal pieces and fit a straight line to each block
 series against the piece index (least squares); stop once no series trends by more than ``z_max`` standard
-errors of the slope, and the run is at least ``min_blocks`` blocks long. The series: the mean stress at the
+errors of the slope, and the run is at least ``min_blocks`` blocks and ``min_strain_per_L`` L of strain long
+(a floor: the fresh-field warm-up the 2D table's block check found enough at every L). The series: the mean stress at the
 onset of the avalanches (extremal), the strain rate and the mean of ln S over the avalanches (fixed stress:
 the mean of S itself is too heavy-tailed to show the creep), the strain rate and the flow stress (fixed
 rate). Testing a fixed fraction of the run, rather than a fixed number of recent blocks, keeps the window
@@ -68,6 +69,9 @@ class Rule:
     tested: float = field(default=0.75, metadata={"doc": "the tested part: this last fraction of the run so far"})
     z_max: float = field(default=2.0, metadata={"doc": "largest trend allowed, in standard errors of the slope"})
     min_blocks: int = field(default=20, metadata={"doc": "blocks run before the first test"})
+    min_strain_per_L: float = field(default=1.0, metadata={
+        "doc": "and strain run before the first test, per unit of L: 1.0 = the fresh-field warm-up that the 2D "
+               "table's block check found enough at every L (0.25 L was not); the trend test decides beyond it"})
     max_strain: float = field(default=math.nan, metadata={"doc": "give up (not stationary) past this strain per "
                                                                  "site; nan = 8 L + 40"})
 
@@ -92,9 +96,12 @@ class Rule:
             raise SceneError("equilibration.min_blocks", self.min_blocks,
                              f"at least sub_blocks / tested = {self.sub_blocks / self.tested:g} (the tested part is split into "
                              "sub_blocks pieces)")
-        if not (math.isfinite(cap) and cap >= self.min_blocks * b):
+        if not (math.isfinite(self.min_strain_per_L) and self.min_strain_per_L >= 0):
+            raise SceneError("equilibration.min_strain_per_L", self.min_strain_per_L, "a number >= 0")
+        if not (math.isfinite(cap) and cap >= max(self.min_blocks * b, self.min_strain_per_L * L)):
             raise SceneError("equilibration.max_strain", self.max_strain,
-                             f"a strain >= min_blocks * block = {self.min_blocks * b:g}")
+                             f"a strain >= min_blocks * block and min_strain_per_L * L "
+                             f"= {max(self.min_blocks * b, self.min_strain_per_L * L):g}")
 
 
 def _series_names(kind: str) -> tuple[str, ...]:
@@ -154,7 +161,7 @@ def equilibrate(scene: Scene, rule: Rule | None = None, report=None):
         target = real.state.scalars[core.GAMMA] + b * N
         _, rows = real.drive(target, target)  # a block ends at its strain, mid-avalanche or not
         blocks.append(_block_sums(kind, rows, mark0, real._flow_mark(), N))
-        if len(blocks) >= rule.min_blocks:
+        if len(blocks) >= rule.min_blocks and real.strain >= rule.min_strain_per_L * L:
             half = np.asarray(blocks[int(len(blocks) * (1 - rule.tested)):], float)  # (blocks, series, 2)
             z = {nm: _trend(half[:, k, :], rule.sub_blocks) for k, nm in enumerate(names)}
             tested = {k: v for k, v in z.items() if math.isfinite(v) or v == math.inf}

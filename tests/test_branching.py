@@ -51,6 +51,7 @@ def test_equilibration_stops_by_its_rule_and_records_it(state_file):
     z = [max(c["z"].values()) for c in rec["checks"]]
     assert z[-1] <= rule.z_max and all(v > rule.z_max for v in z[:-1])
     assert rec["strain"] >= rule.min_blocks * rec["block_strain"]
+    assert rec["strain"] >= rule.min_strain_per_L * 16  # the floor: L of strain at L = 16
     assert set(st["arrays"]) == set(branching.BRANCH_KEYS)
     assert st["digest"] == store.state_digest(st["arrays"])
 
@@ -58,7 +59,8 @@ def test_equilibration_stops_by_its_rule_and_records_it(state_file):
 def test_equilibration_goes_on_while_the_block_series_trends():
     """A rule too strict to pass runs to max_strain, and the state says it is not stationary (refused)."""
     sc = _scene()
-    real, rec = branching.equilibrate(sc, branching.Rule(z_max=1e-9, max_strain=3.0, block=0.1))
+    real, rec = branching.equilibrate(sc, branching.Rule(z_max=1e-9, max_strain=3.0, block=0.1,
+                                                         min_strain_per_L=0.0))
     assert not rec["stationary"] and rec["strain"] >= 3.0
     assert len(rec["checks"]) == len(rec["blocks"]) - 20 + 1
 

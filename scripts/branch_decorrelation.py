@@ -305,6 +305,20 @@ def _json_safe(x):
     return x
 
 
+def decorrelated_from(state: dict, q_max: float = 0.05, min_modes: int = 60) -> float | None:
+    """The rule of docs/campaigns.md, (c): the smallest grid strain from which on the pair-mean overlap, overall
+    and in every shell of at least ``min_modes`` modes, is below ``q_max`` or below 2/sqrt(modes) (what two
+    independent fields reach by chance); None if no such strain on the grid."""
+    first = None
+    for r in state["rows"]:
+        if r["strain"] == 0:
+            continue
+        ok = abs(r["q"]["mean"]) < q_max and all(abs(s["mean"]) < max(q_max, 2 / math.sqrt(s["modes"]))
+                                                  for s in r["shells"] if s["modes"] >= min_modes)
+        first = (first if first is not None else r["strain"]) if ok else None
+    return first
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("states", nargs="+", metavar="STATE.h5", help="state files written by `equilibrate`")
@@ -330,7 +344,7 @@ def main(argv=None) -> int:
         res = measure(path, a.branches, strains, twin=a.twin, report=report)
         results.append(res)
         print(table(res), flush=True)
-        print()
+        print(f"decorrelated (rule (c) of docs/campaigns.md) from strain {decorrelated_from(res)} on\n")
     out = {"machine": machine(), "branches": a.branches, "strains": strains, "wall": time.perf_counter() - t0,
            "states": results}
     if a.json:

@@ -12,9 +12,9 @@ realisation is then determined by (scene, index, branch state), whichever rank r
 The equilibration rule (:class:`Rule`): run blocks of ``block`` strain; after each block, split the last
 ``tested`` = 3/4 of the run so far into ``sub_blocks`` equal pieces and fit a straight line to each block
 series against the piece index (least squares); stop once no series trends by more than ``z_max`` standard
-errors of the slope, and the run is at least ``min_blocks`` blocks and ``min_strain_per_L`` L of strain long
-(a floor: the fresh-field warm-up the 2D table's block check found enough at every L). The series: the mean stress at the
-onset of the avalanches (extremal), the strain rate and the mean of ln S over the avalanches (fixed stress:
+errors of the slope, and the run is at least ``min_blocks`` blocks and ``min_strain_per_L`` L of strain
+long (a floor: the fresh-field warm-up the 2D table's block check found enough at every L). The series: the
+mean stress at the onset of the avalanches (extremal), the strain rate and the mean of ln S over the avalanches (fixed stress:
 the mean of S itself is too heavy-tailed to show the creep), the strain rate and the flow stress (fixed
 rate). Testing a fixed fraction of the run, rather than a fixed number of recent blocks, keeps the window
 growing with the run, so a slow creep is not hidden by a window too short to see it; with the last half
@@ -94,8 +94,8 @@ class Rule:
             raise SceneError("equilibration.tested", self.tested, "a fraction in (0, 1]")
         if self.min_blocks * self.tested < self.sub_blocks:
             raise SceneError("equilibration.min_blocks", self.min_blocks,
-                             f"at least sub_blocks / tested = {self.sub_blocks / self.tested:g} (the tested part is split into "
-                             "sub_blocks pieces)")
+                             f"at least sub_blocks / tested = {self.sub_blocks / self.tested:g} (the tested part "
+                             "is split into sub_blocks pieces)")
         if not (math.isfinite(self.min_strain_per_L) and self.min_strain_per_L >= 0):
             raise SceneError("equilibration.min_strain_per_L", self.min_strain_per_L, "a number >= 0")
         if not (math.isfinite(cap) and cap >= max(self.min_blocks * b, self.min_strain_per_L * L)):
@@ -162,8 +162,8 @@ def equilibrate(scene: Scene, rule: Rule | None = None, report=None):
         _, rows = real.drive(target, target)  # a block ends at its strain, mid-avalanche or not
         blocks.append(_block_sums(kind, rows, mark0, real._flow_mark(), N))
         if len(blocks) >= rule.min_blocks and real.strain >= rule.min_strain_per_L * L:
-            half = np.asarray(blocks[int(len(blocks) * (1 - rule.tested)):], float)  # (blocks, series, 2)
-            z = {nm: _trend(half[:, k, :], rule.sub_blocks) for k, nm in enumerate(names)}
+            part = np.asarray(blocks[int(len(blocks) * (1 - rule.tested)):], float)  # (blocks, series, 2)
+            z = {nm: _trend(part[:, k, :], rule.sub_blocks) for k, nm in enumerate(names)}
             tested = {k: v for k, v in z.items() if math.isfinite(v) or v == math.inf}
             checks.append({"strain": real.strain, "z": z})
             stationary = bool(tested) and all(v <= rule.z_max for v in tested.values())

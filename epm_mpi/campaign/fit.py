@@ -8,6 +8,8 @@ import math
 import re
 from pathlib import Path
 
+import numpy as np
+
 from .. import registry
 from .execute import equilibration_core_hours, output_core_hours, read_log
 from .spec import Campaign, Run
@@ -122,6 +124,13 @@ def attach_core_hours(rows: list[dict], camp: Campaign, directory: Path, results
     cost = {o: output_core_hours(log.get(o, {}), results[o])
             + ((equilibration_core_hours(r, directory) or 0.0) if r.branched else 0.0) for o, r in runs.items()}
 
+    def flows(r: Run) -> bool:
+        """A flow-curve file: flow windows of realisations that flow (analysis/pipeline.py's rule; a fixed-stress
+        file below Sigma_c records flow windows only for its stationarity check)."""
+        real = results[r.output]["realisations"]
+        return "flow_windows" in real and (not registry.protocol(r.scene.protocol.kind).rests
+                                           or float(np.mean(real.get("flowing", [[1]]))) >= 0.5)
+
     def total(pick) -> float | None:
         c = [cost[o] for o, r in runs.items() if pick(r)]
         return None if not c or None in c else sum(c)
@@ -131,10 +140,9 @@ def attach_core_hours(rows: list[dict], camp: Campaign, directory: Path, results
         if m and _is_per_size(row["extra"], row["sizes"]):
             L, sig = int(m.group(1)), float(m.group(2))
             row["core_hours"] = total(lambda r: r.L == L and _role(r) == "avalanches_at_sigma"
-                                      and "flow" not in r.scene.record
-                                      and math.isclose(r.scene.protocol.sigma, sig, rel_tol=1e-9))
+                                      and not flows(r) and math.isclose(r.scene.protocol.sigma, sig, rel_tol=1e-9))
         elif row["name"] == "beta":
-            row["core_hours"] = total(lambda r: "flow" in r.scene.record)
+            row["core_hours"] = total(flows)
         else:
             row["core_hours"] = total(lambda r: _role(r) == "signal")
 

@@ -39,8 +39,6 @@ import dataclasses
 import itertools
 import json
 import math
-import os
-import platform
 import sys
 import time
 
@@ -135,16 +133,9 @@ def overlaps(fields, exclude=None) -> dict:
 
 # ---------------------------------------------------------------------------------------------- measure
 def machine() -> dict:
-    model = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return {"cpu": model or platform.machine(), "cores": os.cpu_count(), "python": platform.python_version()}
+    """The machine (epm_mpi.cost.machine: cpu, cores, python, host)."""
+    from epm_mpi.cost import machine as cost_machine
+    return cost_machine()
 
 
 def branch_scene(path: str):

@@ -59,7 +59,6 @@ import json
 import logging
 import math
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -105,19 +104,13 @@ def setting_scene(base, setting: str):
 
 
 def machine() -> dict:
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    """The machine (epm_mpi.cost.machine) and its load now: timings here are wall times."""
+    from epm_mpi.cost import machine as cost_machine
     try:
         load = os.getloadavg()[0]
     except OSError:
         load = math.nan
-    return {"cpu": model, "cores": os.cpu_count(), "load_1min": load}
+    return {**cost_machine(), "load_1min": load}
 
 
 # ------------------------------------------------------------------------------------------ equilibrate
@@ -125,7 +118,8 @@ def _warm(scene) -> None:
     """Compile / plan the engine of ``scene`` and import what the rule uses (untimed): a throw-away
     equilibration of a few tiny blocks, through every code path of :func:`branching.equilibrate`."""
     import epm_mpi.analysis.stationarity  # noqa: F401 - branching imports it (and scipy) at its first test
-    tiny = branching.Rule(block=JIT_WARM_STRAIN / 20, min_blocks=20, sub_blocks=10, max_strain=JIT_WARM_STRAIN)
+    tiny = branching.Rule(block=JIT_WARM_STRAIN / 20, min_blocks=20, sub_blocks=10, max_strain=JIT_WARM_STRAIN,
+                          min_strain_per_L=0.0)
     branching.equilibrate(scene, tiny)
 
 

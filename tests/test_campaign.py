@@ -804,3 +804,15 @@ def test_relative_sigma_whose_extremal_fit_fails_is_refused_naming_the_field(tmp
     assert rc == 2 and "members[0].sigma" in err and "the fit over its outputs failed" in err, err
     assert (d / "ext_L16.h5").exists() and not (d / "fs_L8_sigmaSigma_c-0.02.h5").exists()
     assert not (d / cp.SIGMA_C_RECORD).exists()
+
+
+def test_a_fixed_stress_member_records_strain_blocks_unless_its_scene_says(tmp_path):
+    """Issue 22: fixed-stress members record flow windows by default, so `campaign fit` can check their
+    recorded part for stationarity; a member that lists what to record keeps its list."""
+    c = cp.load(_write(tmp_path, GOOD))
+    fs = [r for r in c.runs if r.member == "fs"]
+    assert fs and all(r.scene.record == cp.FIXED_STRESS_RECORD == ("S", "T", "px", "flow") for r in fs)
+    assert all(r.scene.record == ("S", "T", "signal") for r in c.runs if r.member == "ext")
+    told = GOOD.replace('strain = 4.0', 'strain = 4.0\n[members.scene.observables]\nrecord = ["S", "px"]', 1)
+    assert all(r.scene.record == ("S", "px") for r in cp.load(_write(tmp_path, told, "t.toml")).runs
+               if r.member == "fs")

@@ -25,8 +25,8 @@ One module per verb; this package re-exports their public names (``campaign.load
 * :mod:`.sigma_c` -- Sigma relative to Sigma_c: the waiting runs resolved from the campaign's extremal
   member (``resolve_sigma_c``, the record ``DIR/sigma_c.json``).
 """
-from .spec import (CAMPAIGN_KEYS, EQUILIBRATION_DIR, MEMBER_KEYS, OWNED, RULES, TOP_KEYS, Campaign, CampaignError,
-                   Run, load, parse)
+from .spec import (CAMPAIGN_KEYS, EQUILIBRATION_DIR, FIXED_STRESS_RECORD, MEMBER_KEYS, OWNED, RULES, TOP_KEYS,
+                   Campaign, CampaignError, Run, load, parse)
 from .execute import (LOG_NAME, MismatchError, actual_core_hours, equilibration_core_hours, equilibration_status,
                       output_core_hours, output_mismatch, read_log, run_campaign, run_equilibrations,
                       session_state, status, write_log)
@@ -39,13 +39,14 @@ from .sigma_c import resolve as resolve_sigma_c
 from .fit import (TABLE_NAMES, attach_core_hours, drop_smallest, finished_outputs, format_fit_markdown,
                   format_fit_text, stationarity, table)
 
-__all__ = ["CAMPAIGN_KEYS", "EQUILIBRATION_DIR", "MEMBER_KEYS", "OWNED", "RULES", "TOP_KEYS", "Campaign", "CampaignError", "Run",
-           "load", "parse",
+__all__ = ["CAMPAIGN_KEYS", "EQUILIBRATION_DIR", "FIXED_STRESS_RECORD", "MEMBER_KEYS", "OWNED", "RULES", "TOP_KEYS",
+           "Campaign", "CampaignError", "Run", "load", "parse",
            "LOG_NAME", "MismatchError", "actual_core_hours", "equilibration_core_hours", "equilibration_status",
            "run_equilibrations", "output_core_hours", "output_mismatch", "read_log",
            "run_campaign", "session_state", "status", "write_log",
            "estimates", "families", "format_plan", "plan_rows",
            "format_report", "report_rows",
-           "SCHEDULERS", "chunk_output", "chunks", "equilibration_tasks", "walltime_of", "job_tasks", "task_ranks", "write_jobs",
+           "SCHEDULERS", "chunk_output", "chunks", "equilibration_tasks", "walltime_of", "job_tasks", "task_ranks",
+           "write_jobs",
            "TABLE_NAMES", "attach_core_hours", "drop_smallest", "finished_outputs", "format_fit_markdown",
            "format_fit_text", "stationarity", "table", "SIGMA_C_RECORD", "resolve_sigma_c"]

@@ -21,6 +21,9 @@ TOP_KEYS = ("campaign", "base", "members")
 CAMPAIGN_KEYS = ("name", "description", "sigma_c")
 MEMBER_KEYS = ("name", "protocol", "sizes", "sigma", "fraction", "realisations", "warmup_strain", "strain",
                "scene", "branch", "equilibration")
+#: What a fixed-stress member records unless its scene says: the protocol's default and the flow windows, so
+#: that the block check of ``campaign fit`` can test its recorded part for stationarity (issue 22).
+FIXED_STRESS_RECORD = tuple(_scene.registry.protocol("fixed_stress").default_record) + ("flow",)
 #: Where a branched run's equilibrated state lives, relative to the campaign directory.
 EQUILIBRATION_DIR = "equilibration"
 #: Scene settings the member keys set; a scene table may not set them too.
@@ -326,6 +329,8 @@ def parse(d: dict, path: Path) -> Campaign:
                 sd = _merge(tmpl, {"lattice": {"L": L}, "protocol": {"kind": kind},
                                    "run": {"realisations": per["realisations"][L],
                                            "warmup_strain": per["warmup_strain"][L], "strain": per["strain"][L]}})
+                if kind == "fixed_stress" and not (sd.get("observables") or {}).get("record"):
+                    sd = _merge(sd, {"observables": {"record": list(FIXED_STRESS_RECORD)}})
                 rel = {}
                 if prm is not None and prm[0] == "sigma_c":  # Sigma_c + offset: resolved now, or waiting
                     off, expr = prm[1], expr_name(prm[1])

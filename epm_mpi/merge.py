@@ -174,16 +174,8 @@ def merge_files(paths, output) -> tuple[Path, list[str]]:
         if k in parts[0].res["attrs"]:
             v = parts[0].res["attrs"][k]
             meta[k] = json.loads(v) if k == "branch_equilibration" else v
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    try:
+    with store.replacing(out) as tmp:
         store.write_results(tmp, scene, dicts, indices, meta)
         if out.exists():
             raise MergeError(f"{out} appeared while merging; it is left untouched and nothing was written")
-        os.replace(tmp, out)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
     return out, warnings

@@ -19,6 +19,7 @@ run of all its indices writes.
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
 import math
@@ -462,6 +463,22 @@ class StateFileError(ValueError):
     """A state file that cannot be read: missing, damaged, not an epm_mpi state file, digest mismatch."""
 
 
+@contextlib.contextmanager
+def replacing(path: Path):
+    """A temporary name beside ``path`` (``.NAME.tmp-PID``) to write to: renamed onto ``path`` when the block
+    ends normally, removed when it raises, so a reader never sees a half-written file."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
 def state_digest(arrays: dict) -> str:
     """sha256 over the state arrays (name, dtype, shape and bytes, in name order): what a branch starts from."""
     import hashlib
@@ -479,26 +496,17 @@ def write_state_file(path, scene: Scene, arrays: dict, record: dict) -> str:
     import h5py
     p = Path(path)
     digest = state_digest(arrays)
-    tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
-    try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = STATE_FORMAT
-            f.attrs["format_version"] = STATE_FORMAT_VERSION
-            f.attrs["epm_mpi_version"] = package_version()
-            f.attrs["scene_toml"] = scene.to_toml()
-            f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-            f.attrs["digest"] = digest
-            f.attrs["record"] = json.dumps(record)
-            g = f.create_group("state")
-            for k, v in arrays.items():
-                g.create_dataset(k, data=np.asarray(v))
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    with replacing(p) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs["format"] = STATE_FORMAT
+        f.attrs["format_version"] = STATE_FORMAT_VERSION
+        f.attrs["epm_mpi_version"] = package_version()
+        f.attrs["scene_toml"] = scene.to_toml()
+        f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        f.attrs["digest"] = digest
+        f.attrs["record"] = json.dumps(record)
+        g = f.create_group("state")
+        for k, v in arrays.items():
+            g.create_dataset(k, data=np.asarray(v))
     return digest
 
 

@@ -183,15 +183,19 @@ def _equilibration_body(camp: Campaign, directory: Path, scheduler: str, tasks: 
                                           "#PBS -l select=1:ncpus=1", f"#PBS -l walltime={walltime}",
                                           "set -euo pipefail",
                                           "TASK=${PBS_ARRAY_INDEX:-${PBS_ARRAYID:?not an array task}}"]
-    return head + [
-        f"cd {_q(str(directory.resolve()))}",
-        "export NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.numba_cache}",
-        'case "$TASK" in'] + cases + [
-        '  *) echo "no task $TASK" >&2; exit 2 ;;',
-        "esac",
-        'if [ -e "$OUT" ]; then echo "$OUT exists: task $TASK done"; exit 0; fi',
-        f'{python} -m epm_mpi equilibrate "$SCENE" -o "$OUT" --quiet $RULE "$@"',
-        ""]
+    return head + _task_lines(directory, cases) + [
+        f'{python} -m epm_mpi equilibrate "$SCENE" -o "$OUT" --quiet $RULE "$@"', ""]
+
+
+def _task_lines(directory: Path, cases: list[str]) -> list[str]:
+    """The part every array script shares: into the campaign directory, pick the task's case, and exit 0
+    when its output exists already (resubmitting an array finishes what is left)."""
+    return [f"cd {_q(str(directory.resolve()))}",
+            "export NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.numba_cache}",
+            'case "$TASK" in'] + cases + [
+            '  *) echo "no task $TASK" >&2; exit 2 ;;',
+            "esac",
+            'if [ -e "$OUT" ]; then echo "$OUT exists: task $TASK done"; exit 0; fi']
 
 
 def _array_body(camp: Campaign, directory: Path, scheduler: str, tasks: list[dict], ranks: int, n_all: int,
@@ -237,14 +241,8 @@ def _array_body(camp: Campaign, directory: Path, scheduler: str, tasks: list[dic
                 "set -euo pipefail",
                 'cd "${PBS_O_WORKDIR:-.}"',
                 "TASK=${PBS_ARRAY_INDEX:-${PBS_ARRAYID:?not an array task}}"]
-    return head + [
-        "# the campaign directory: outputs, scenes/ and chunks/ are relative to it",
-        f"cd {_q(str(directory.resolve()))}",
-        "export NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.numba_cache}",
-        'case "$TASK" in'] + cases + [
-        '  *) echo "no task $TASK" >&2; exit 2 ;;',
-        "esac",
-        'if [ -e "$OUT" ]; then echo "$OUT exists: task $TASK done"; exit 0; fi',
+    return head + ["# the campaign directory: outputs, scenes/ and chunks/ are relative to it"] + \
+        _task_lines(directory, cases) + [
         'RESTART=""',
         '[ -e "$OUT.checkpoint/info.json" ] && RESTART="--restart"',
         f'{launch} {python} -m epm_mpi run "$SCENE" -o "$OUT" --quiet --checkpoint-interval 600 $RESTART $SETS "$@"',

@@ -419,7 +419,8 @@ def _campaign_parser() -> tuple[argparse.ArgumentParser, dict]:
                     "  [mpirun -n N] python -m epm_mpi campaign run FILE [--dir DIR]   run (resumable)\n"
                     "  campaign jobs FILE --scheduler slurm|pbs    array job scripts under DIR/jobs\n"
                     "  campaign report FILE                         estimated beside actual core-hours per member\n"
-                    "  campaign fit FILE [--json|--markdown] [fit options]   the exponent table with drifts\n\n"
+                    "  campaign fit FILE [--json|--markdown] [fit options]   the exponent table with drifts\n"
+                    "  campaign fit FILE --with OTHER.toml:DIR ...  one table over several campaigns' outputs\n\n"
                     "DIR defaults to ./NAME (NAME = campaign.name, else the file's stem).")
     sub = p.add_subparsers(dest="action", required=True)
     subs = {}
@@ -466,6 +467,10 @@ def _campaign_parser() -> tuple[argparse.ArgumentParser, dict]:
                    help="JSON, printed or written to FILE")
     f.add_argument("--markdown", nargs="?", const="-", default=None, metavar="FILE",
                    help="Markdown, printed or written to FILE")
+    f.add_argument("--with", dest="with_", action="append", default=[], metavar="CAMPAIGN.toml[:DIR]",
+                   help="fit the outputs of another campaign (directory DIR, default ./NAME) together with this "
+                        "one's, as one table: for example the extremal sizes of one campaign, fixed stress at "
+                        "Sigma_c of a second and the flow curve near Sigma_c of a third (repeatable)")
     return p, subs
 
 
@@ -510,7 +515,25 @@ def _campaign(argv) -> int:
             print(path)
         return EXIT_OK
     if args.action == "fit":
-        return _campaign_fit(cp, camp, directory, args, rest)
+        sources = [(camp, directory)]
+        for spec in args.with_:
+            path, _, d = spec.partition(":")
+            try:
+                other = cp.load(path)
+                odir = Path(d) if d else other.default_dir()
+                other = cp.resolve_sigma_c(other, odir, log=lambda m: print(m, file=sys.stderr))
+            except cp.CampaignError as exc:
+                print(f"epm_mpi campaign: error: --with {spec}: {exc}", file=sys.stderr)
+                return EXIT_INPUT
+            except OSError as exc:
+                print(f"epm_mpi campaign: error: --with {spec}: a campaign file ({exc})", file=sys.stderr)
+                return EXIT_INPUT
+            if any(o.name == other.name for o, _ in sources):
+                print(f"epm_mpi campaign: error: --with {spec}: campaign {other.name} is already in the fit",
+                      file=sys.stderr)
+                return EXIT_INPUT
+            sources.append((other, odir))
+        return _campaign_fit(cp, sources, args, rest)
     from . import cost
     cache = cost.Cache(args.cost_cache)
     est = cp.estimates(camp, cache, force=args.calibrate, log=lambda m: print(m, file=sys.stderr))
@@ -564,8 +587,9 @@ def _campaign_run(cp, camp, directory, args) -> int:
     return EXIT_OK
 
 
-def _campaign_fit(cp, camp, directory, args, rest) -> int:
-    """The fit pipeline (epm_mpi.analysis) over the campaign's outputs, one table per dimension."""
+def _campaign_fit(cp, sources, args, rest) -> int:
+    """The fit pipeline (epm_mpi.analysis) over the outputs of one campaign, or of several (``--with``), one
+    table per dimension."""
     from . import store
     from .analysis import main as amain
     from .analysis.common import AnalysisError
@@ -581,16 +605,17 @@ def _campaign_fit(cp, camp, directory, args, rest) -> int:
             print(f"epm_mpi campaign: error: --{flag} {path}: not a file in an existing directory",
                   file=sys.stderr)
             return EXIT_INPUT
-    done = cp.finished_outputs(camp, directory)
-    if not done:
-        print(f"epm_mpi campaign: error: no finished outputs in {directory} (run `campaign run` first)",
-              file=sys.stderr)
-        return EXIT_FAIL
+    done = [(i, r, p) for i, (camp, directory) in enumerate(sources) for r, p in cp.finished_outputs(camp, directory)]
+    for camp, directory in sources:
+        if not cp.finished_outputs(camp, directory):
+            print(f"epm_mpi campaign: error: no finished outputs of {camp.name} in {directory} (run `campaign run` "
+                  "first)", file=sys.stderr)
+            return EXIT_FAIL
     fp = amain._Parser(prog="epm_mpi campaign fit")
     amain._common(fp)
     try:
-        fargs = fp.parse_args([str(p) for _, p in done] + list(rest))
-        results = {r.output: res for (r, _), res in zip(done, amain._read(fargs.files))}
+        fargs = fp.parse_args([str(p) for _, _, p in done] + list(rest))
+        results = {(i, r.output): res for (i, r, _), res in zip(done, amain._read(fargs.files))}
     except (AnalysisError, store.ResultsError) as exc:
         print(f"epm_mpi campaign: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
@@ -599,10 +624,14 @@ def _campaign_fit(cp, camp, directory, args, rest) -> int:
     parts = []
     for d in sorted({res["scene"].lattice.d for res in results.values()}):
         sub = {k: v for k, v in results.items() if v["scene"].lattice.d == d}
+        # each campaign's own outputs of this dimension, by output name
+        own = [(camp, directory, {o: v for (i, o), v in sub.items() if i == j})
+               for j, (camp, directory) in enumerate(sources)]
+        own = [s for s in own if s[2]]
         try:
             opt, resampler = amain._setup(fargs)
             rep = analyse(list(sub.values()), opt, resampler)
-            dropped_list = cp.drop_smallest(camp, sub)
+            dropped_list = [res for camp, _, res in own for res in cp.drop_smallest(camp, res)]
             dropped = None
             if dropped_list:
                 opt2, rs2 = amain._setup(fargs)
@@ -611,14 +640,22 @@ def _campaign_fit(cp, camp, directory, args, rest) -> int:
             print(f"epm_mpi campaign: error: {d}D: {exc}", file=sys.stderr)
             return EXIT_FAIL
         rows = cp.table(rep, dropped)
-        cp.attach_core_hours(rows, camp, directory, sub)
-        parts.append({"d": d, "table": rows, "fit": to_dict(rep),
-                      "stationarity": cp.stationarity(camp, directory, sub, fargs.z_max)})
-    texts = {"json": lambda: json.dumps({"campaign": camp.name, "dir": str(directory), "tables": parts},
+        cp.attach_core_hours_of(rows, own)
+        stat = []
+        for camp, directory, res in own:
+            for s in cp.stationarity(camp, directory, res, fargs.z_max):
+                if len(sources) > 1:
+                    s["member"] = f"{camp.name}/{s['member']}"
+                stat.append(s)
+        parts.append({"d": d, "table": rows, "fit": to_dict(rep), "stationarity": stat})
+    name = "+".join(camp.name for camp, _ in sources)
+    texts = {"json": lambda: json.dumps({"campaign": name, "dir": str(sources[0][1]),
+                                         "campaigns": [{"name": c.name, "dir": str(p)} for c, p in sources],
+                                         "tables": parts},
                                         indent=1, allow_nan=False) + "\n",
-             "markdown": lambda: cp.format_fit_markdown(camp.name, parts)}
+             "markdown": lambda: cp.format_fit_markdown(name, parts)}
     if not outputs:
-        sys.stdout.write(cp.format_fit_text(camp.name, parts))
+        sys.stdout.write(cp.format_fit_text(name, parts))
     for flag, path in outputs.items():
         if path == "-":
             sys.stdout.write(texts[flag]())

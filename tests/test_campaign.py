@@ -488,6 +488,62 @@ def test_smoke_campaign_fit_gives_the_table_with_drift_and_stationarity(uninterr
     assert t["fit"]["estimates"] == ref["estimates"]
 
 
+def _split_smoke(tmp_path, done_dir):
+    """The smoke campaign as two campaign files (the extremal member; the others), each with a directory
+    holding its outputs and the log, copied from the finished smoke campaign ``done_dir``."""
+    head, *members = SMOKE.read_text().split("[[members]]")
+    parts = {"part_a": [m for m in members if 'name = "extremal"' in m],
+             "part_b": [m for m in members if 'name = "extremal"' not in m]}
+    out = []
+    for name, ms in parts.items():
+        f = _write(tmp_path, re.sub(r'name = "smoke_2d"', f'name = "{name}"', head) + "".join(
+            "[[members]]" + m for m in ms), f"{name}.toml")
+        d = tmp_path / name
+        d.mkdir()
+        for r in cp.load(f).runs:
+            shutil.copy(done_dir / r.output, d / r.output)
+        shutil.copy(done_dir / cp.LOG_NAME, d / cp.LOG_NAME)
+        out.append((f, d))
+    return out
+
+
+@pytest.mark.slow  # two fits of the smoke campaign's files (shared fixture)
+@needs_mpirun
+def test_campaign_fit_with_another_campaign_is_the_table_of_both_together(tmp_path, uninterrupted):
+    """`campaign fit A --with B:DIR` is one table over both campaigns' outputs: the same estimates, drifts and
+    core-hours as the campaign that held both members, and each member's stationarity under its campaign."""
+    (fa, da), (fb, db) = _split_smoke(tmp_path, uninterrupted)
+    win = ["--window", "S=1:", "--n-resamples", "40"]
+    whole, both = tmp_path / "whole.json", tmp_path / "both.json"
+    p = run(["campaign", "fit", SMOKE, "--dir", uninterrupted, "--json", whole, *win], cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    p = run(["campaign", "fit", fa, "--dir", da, "--with", f"{fb}:{db}", "--json", both, *win], cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    # the copies sit at other paths: compare the tables with each file's directory left out
+    w = json.loads(whole.read_text().replace(f"{uninterrupted}/", "DIR/"))
+    b = json.loads(both.read_text().replace(f"{da}/", "DIR/").replace(f"{db}/", "DIR/"))
+    assert b["campaign"] == "part_a+part_b" and [c["name"] for c in b["campaigns"]] == ["part_a", "part_b"]
+    (tw,), (tb,) = w["tables"], b["tables"]
+    assert tb["fit"]["estimates"] == tw["fit"]["estimates"]
+    key = lambda r: (r["name"], r["sizes"], json.dumps(r["extra"], sort_keys=True))  # noqa: E731
+    rows_w, rows_b = {key(r): r for r in tw["table"]}, {key(r): r for r in tb["table"]}
+    assert rows_w.keys() == rows_b.keys() and rows_w
+    for k, r in rows_w.items():
+        assert rows_b[k]["core_hours"] == pytest.approx(r["core_hours"]), k
+        assert rows_b[k]["drift"] == (pytest.approx(r["drift"]) if r["drift"] is not None else None), k
+    assert [s["member"] for s in tb["stationarity"]] == ["part_a/extremal", "part_b/fixed_stress", "part_b/flow"]
+    assert [s["verdict"] for s in tb["stationarity"]] == [s["verdict"] for s in tw["stationarity"]]
+
+
+@pytest.mark.parametrize("spec, named", [("no/such.toml", "--with no/such.toml"),
+                                         ("SMOKE", "already in the fit")])
+def test_campaign_fit_with_a_bad_campaign_is_refused_naming_it(tmp_path, capsys, spec, named):
+    spec = str(SMOKE) if spec == "SMOKE" else spec
+    rc = cli.main(["campaign", "fit", str(SMOKE), "--dir", str(tmp_path / "empty"), "--with", spec])
+    err = capsys.readouterr().err
+    assert rc == 2 and named in err and "no finished outputs" not in err, err
+
+
 @pytest.mark.slow  # the smoke campaign under 2 ranks (shared fixture)
 @needs_mpirun
 def test_outputs_outside_the_log_cost_their_engine_wall_times(tmp_path, uninterrupted):

@@ -36,7 +36,7 @@ from .jobs import (SCHEDULERS, chunk_output, chunks, equilibration_tasks, job_ta
                    write_jobs)
 from .sigma_c import RECORD_NAME as SIGMA_C_RECORD
 from .sigma_c import resolve as resolve_sigma_c
-from .fit import (TABLE_NAMES, attach_core_hours, drop_smallest, finished_outputs, format_fit_markdown,
+from .fit import (TABLE_NAMES, attach_core_hours, attach_core_hours_of, drop_smallest, finished_outputs, format_fit_markdown,
                   format_fit_text, stationarity, table)
 
 __all__ = ["CAMPAIGN_KEYS", "EQUILIBRATION_DIR", "FIXED_STRESS_RECORD", "MEMBER_KEYS", "OWNED", "RULES", "TOP_KEYS",
@@ -48,5 +48,5 @@ __all__ = ["CAMPAIGN_KEYS", "EQUILIBRATION_DIR", "FIXED_STRESS_RECORD", "MEMBER_
            "format_report", "report_rows",
            "SCHEDULERS", "chunk_output", "chunks", "equilibration_tasks", "walltime_of", "job_tasks", "task_ranks",
            "write_jobs",
-           "TABLE_NAMES", "attach_core_hours", "drop_smallest", "finished_outputs", "format_fit_markdown",
+           "TABLE_NAMES", "attach_core_hours", "attach_core_hours_of", "drop_smallest", "finished_outputs", "format_fit_markdown",
            "format_fit_text", "stationarity", "table", "SIGMA_C_RECORD", "resolve_sigma_c"]

@@ -118,33 +118,45 @@ def attach_core_hours(rows: list[dict], camp: Campaign, directory: Path, results
     every other row (fits against L, collapses, moment ratios) costs the files of the members whose protocol
     feeds the signal estimates (registry ``analysis_role = signal``). Each output costs
     :func:`output_core_hours`, so a chunked campaign still has a cost."""
-    runs = {r.output: r for r in camp.runs if r.output in results}
-    log = read_log(directory)["runs"]
-    # a branched file costs its realisations and the equilibration they started from
-    cost = {o: output_core_hours(log.get(o, {}), results[o])
-            + ((equilibration_core_hours(r, directory) or 0.0) if r.branched else 0.0) for o, r in runs.items()}
+    attach_core_hours_of(rows, [(camp, directory, results)])
 
-    def flows(r: Run) -> bool:
+
+def attach_core_hours_of(rows: list[dict], sources: list[tuple[Campaign, Path, dict]]) -> None:
+    """:func:`attach_core_hours` over the outputs of several campaigns fitted together (``campaign fit
+    --with``): each source is (campaign, its directory, its results by output name)."""
+    files = []  # (run, its results, what it cost) of every finished output
+    for camp, directory, results in sources:
+        log = read_log(directory)["runs"]
+        for r in camp.runs:
+            if r.output in results:
+                # a branched file costs its realisations and the equilibration they started from
+                c = output_core_hours(log.get(r.output, {}), results[r.output])
+                if r.branched:
+                    c += equilibration_core_hours(r, directory) or 0.0
+                files.append((r, results[r.output], c))
+
+    def flows(r: Run, res: dict) -> bool:
         """A flow-curve file: flow windows of realisations that flow (analysis/pipeline.py's rule; a fixed-stress
         file below Sigma_c records flow windows only for its stationarity check)."""
-        real = results[r.output]["realisations"]
+        real = res["realisations"]
         return "flow_windows" in real and (not registry.protocol(r.scene.protocol.kind).rests
                                            or float(np.mean(real.get("flowing", [[1]]))) >= 0.5)
 
     def total(pick) -> float | None:
-        c = [cost[o] for o, r in runs.items() if pick(r)]
+        c = [c for r, res, c in files if pick(r, res)]
         return None if not c or None in c else sum(c)
 
     for row in rows:
         m = re.search(r"L=(\d+) Sigma=([0-9.eE+-]+)", row["sizes"])
         if m and _is_per_size(row["extra"], row["sizes"]):
             L, sig = int(m.group(1)), float(m.group(2))
-            row["core_hours"] = total(lambda r: r.L == L and _role(r) == "avalanches_at_sigma"
-                                      and not flows(r) and math.isclose(r.scene.protocol.sigma, sig, rel_tol=1e-9))
+            row["core_hours"] = total(lambda r, res: r.L == L and _role(r) == "avalanches_at_sigma"
+                                      and not flows(r, res)
+                                      and math.isclose(r.scene.protocol.sigma, sig, rel_tol=1e-9))
         elif row["name"] == "beta":
             row["core_hours"] = total(flows)
         else:
-            row["core_hours"] = total(lambda r: _role(r) == "signal")
+            row["core_hours"] = total(lambda r, res: _role(r) == "signal")
 
 
 def _role(r: Run) -> str:

@@ -100,14 +100,26 @@ def hb_window_scan(sigma, rate, sigma_c: float, window: Window, factors=SCAN_FAC
 
 # --- the finite-size collapse of the flow curves ----------------------------------------------
 
+def flow_curve_mask(Ls, sigma, rate, sigma_c: float, window: Window = Window()) -> np.ndarray:
+    """The points :func:`flow_curves` (so the collapse) uses: above Sigma_c inside ``window``, with a rate > 0,
+    of a size with 2 or more such points."""
+    Ls, sigma, rate = (np.asarray(v, float) for v in (Ls, sigma, rate))
+    m = _in_window(sigma - sigma_c, window) & (rate > 0)
+    for L in np.unique(Ls):
+        if np.count_nonzero(m & (Ls == L)) < 2:
+            m &= Ls != L
+    return m
+
+
 def flow_curves(Ls, sigma, rate, var_log_rate, sigma_c: float, window: Window = Window(),
                 interp: str = FLOW_INTERP) -> tuple:
     """Per size: (log(Sigma - Sigma_c), log gamma_dot, variance of log gamma_dot, interpolant) of its points
     above Sigma_c inside ``window``, in increasing Sigma; and the sizes kept (those with 2 or more points)."""
     Ls, sigma, rate, var = (np.asarray(v, float) for v in (Ls, sigma, rate, var_log_rate))
     curves, kept = [], []
+    use = flow_curve_mask(Ls, sigma, rate, sigma_c, window)
     for L in np.unique(Ls):
-        m = (Ls == L) & _in_window(sigma - sigma_c, window) & (rate > 0)
+        m = (Ls == L) & use
         if m.sum() < 2:
             continue
         o = np.argsort(sigma[m])

@@ -9,7 +9,8 @@ Files are classified by protocol and size:
   histogram) and theta from P(x), per file; tau from the overlap of the two
   largest sizes at each Sigma (the model paper's tau); d_f from the rho(S, L)
   collapse of the extremal files with that tau fixed (the paper's d_f);
-* files with ``flow_windows``: one flow-curve point (Sigma, gamma_dot) each;
+* files with ``flow_windows``: one flow-curve point (Sigma, gamma_dot) each (:func:`is_flow_point`: with
+  a Sigma_c, every fixed-stress file above it, its stops and kicks counted, :func:`stops_and_kicks`);
   beta from the Herschel-Bulkley fit at the largest L, given Sigma_c; beta
   near Sigma_c over every size (the paper's beta) and from the flow-curve
   collapse with nu and Sigma_c from the extremal fit.
@@ -181,6 +182,83 @@ def _flow_point(fw: np.ndarray, idx) -> tuple[float, float]:
     if t[_FT] <= 0:
         raise AnalysisError("no recorded time in the flow windows")
     return t[_FI] / t[_FT], t[_FG] / t[_FT]
+
+
+# ---------------------------------------------------------------- which files are flow-curve points
+_AVALANCHES, _KICKS = 1, 2  # columns of the per-realisation "counts" = [events, avalanches, kicks, loads]
+
+
+def _flowing_fraction(res: dict) -> float:
+    """Mean of ``flowing`` over the realisations (a file without the array counts as flowing)."""
+    return float(np.mean(np.asarray(res.get("realisations", {}).get("flowing", [[1]]), float)))
+
+
+def is_flow_point(result: dict, sigma_c=None) -> bool:
+    """Whether a results file is a flow-curve point: the rule of :func:`analyse` (``campaign fit`` costs beta
+    by it). ``sigma_c``: the Sigma_c of the analysis (a number, an Estimate, or None), i.e. ``--sigma-c`` or
+    else the extremal extrapolation (``Report.data["flow_sigma_c"]`` holds the one ``analyse`` used).
+
+    It needs ``flow_windows``. A protocol that never rests (fixed rate) always is one. A fixed-stress file,
+    with a Sigma_c, iff its Sigma > Sigma_c: near Sigma_c a finite system stops now and then and is kicked
+    on, which costs no time, so its gamma_dot is the rate of that intermittent flow; its stops and kicks are
+    reported (:func:`stops_and_kicks`), not a criterion. Without a Sigma_c (and for any other protocol that
+    rests), iff most realisations flowed to the end (mean ``flowing`` >= 0.5): a file whose realisations rest
+    between avalanches (fixed stress at or below Sigma_c) records flow windows for the stationarity check of
+    its recorded part only."""
+    if "flow_windows" not in result.get("realisations", {}):
+        return False
+    spec = registry.protocol(result["scene"].protocol.kind)
+    if not spec.rests:
+        return True
+    if sigma_c is not None and spec.analysis_role == "avalanches_at_sigma":
+        return float(result["scene"].protocol.sigma) > float(getattr(sigma_c, "value", sigma_c))
+    return _flowing_fraction(result) >= 0.5
+
+
+def stops_and_kicks(res: dict) -> dict:
+    """The stops and kicks of a file's recorded part, from its per-realisation ``counts`` (summed over the
+    realisations; the flow-curve rows carry them in ``extra``).
+
+    At fixed stress an avalanche ends when no site is unstable: the system stops, and kicks restart it; no
+    time passes at rest or during the kicks (the clock runs only while a site is unstable), so gamma_dot =
+    strain per site / time is the rate of the intermittent flow. Keys: ``stops`` (avalanches that ended, at
+    rest, in the recorded part), ``kicks``, ``recorded_strain`` (strain per site, summed; ``totals``, else the
+    flow windows), ``stops_per_strain``, ``kicks_per_stop``, ``realisations_stopped`` (with at least one
+    stop), ``flowing_fraction`` (realisations that flowed to the end), ``n_real``; None where the file lacks
+    the array (``stops_note`` says so)."""
+    real = res.get("realisations", {})
+    out = {"stops": None, "kicks": None, "recorded_strain": None, "stops_per_strain": None, "kicks_per_stop": None,
+           "realisations_stopped": None, "flowing_fraction": _flowing_fraction(res) if "flowing" in real else None,
+           "n_real": n_realisations(res)}
+    if "counts" not in real:
+        out["stops_note"] = "no 'counts' recorded: stops and kicks unknown"
+        return out
+    c = np.asarray(real["counts"], dtype=np.int64).reshape(-1, 4)
+    stops, kicks = int(c[:, _AVALANCHES].sum()), int(c[:, _KICKS].sum())
+    if "totals" in real:
+        strain = float(np.asarray(real["totals"], float).reshape(-1, 3)[:, 0].sum())
+    elif "flow_windows" in real:
+        fw = np.asarray(real["flow_windows"], float)
+        strain = float(fw[..., _FG].sum())
+    else:
+        strain = math.nan
+    out.update({"stops": stops, "kicks": kicks, "recorded_strain": strain,
+                "stops_per_strain": stops / strain if strain > 0 else None,
+                "kicks_per_stop": kicks / stops if stops else None,
+                "realisations_stopped": int(np.count_nonzero(c[:, _AVALANCHES]))})
+    return out
+
+
+def _stops_text(key: str, L: int, sigma: float, info: dict) -> str:
+    """One flow point and its stops, for a warning."""
+    def g(v):
+        return "?" if v is None else f"{v:.3g}"
+    flowed = info.get("flowing_fraction")
+    n = info.get("n_real") or 0
+    ended = "?" if flowed is None else str(int(round(flowed * n)))
+    return (f"{key} (L={L}, Sigma={sigma:.5g}: {info.get('stops')} stops, {g(info.get('stops_per_strain'))} per "
+            f"unit strain, {g(info.get('kicks_per_stop'))} kicks per stop, {ended}/{n} realisations flowed to "
+            f"the end)")
 
 
 # ---------------------------------------------------------------- typed results
@@ -663,12 +741,15 @@ def beta_of_flow(curve: FlowCurve, sigma_c: Estimate | None, resampler: Resample
     return e
 
 
-def flow_point(key: str, L: int, fw: np.ndarray, resampler: Resampler) -> list[Estimate]:
-    """Sigma and gamma_dot of one flow file, bootstrapped over its realisations."""
+def flow_point(key: str, L: int, fw: np.ndarray, resampler: Resampler, stops: dict | None = None) -> list[Estimate]:
+    """Sigma and gamma_dot of one flow file, bootstrapped over its realisations; ``stops``
+    (:func:`stops_and_kicks` of the file) goes into both rows' ``extra``."""
     out = resampler.run(("Sigma (flow)", "gamma_dot"), partial(_flow_point_of_first, fw), [(key, fw.shape[0])],
-                        method="flow windows: integral Sigma dt / time, strain / time", source=f"flow L={L} {key}")
+                        method="flow windows: integral Sigma dt / time, strain / time (no time passes at rest "
+                               "or during kicks)", source=f"flow L={L} {key}")
     for e in out:
         e.extra["L"] = L
+        e.extra.update(stops or {})
     return out
 
 
@@ -683,10 +764,17 @@ class FlowPoints:
     windows: list           # flow_windows (n_real, windows, fields) per point
     keys: list              # file labels
     Ls: np.ndarray          # the size of each point
+    stops: list = field(default_factory=list)  # stops_and_kicks of each point (empty: unknown)
 
     @property
     def groups(self) -> list[tuple[str, int]]:
         return [(k, fw.shape[0]) for k, fw in zip(self.keys, self.windows)]
+
+    def stopped(self, mask, sigma) -> list[str]:
+        """The points selected by ``mask`` whose realisations stopped in their recorded part, described."""
+        return [_stops_text(k, int(L), float(s), info)
+                for k, L, s, info, m in zip(self.keys, self.Ls, sigma, self.stops, mask)
+                if m and (info.get("stops") or 0) > 0]
 
     def points(self, idx) -> np.ndarray:
         """(n_points, 2): Sigma and gamma_dot from the resampled realisations ``idx`` of every file."""
@@ -754,7 +842,8 @@ def beta_near_sigma_c(points: FlowPoints, sigma_c, opt: Options, resampler: Resa
     e.window = {"Sigma-Sigma_c": [w.lo, w.hi], "points used": point["used"]}
     e.extra.update({"from": "HB near Sigma_c", "A": point["A"], "A_sigma": point["A_sigma"], "sigma_c": sc0,
                     "n": point["n"], "used": point["used"], "window_rule": rule, "window_scan": scan,
-                    "window_moved": moved, "beta_per_L": per_L, "sigma_c_from": how})
+                    "window_moved": moved, "beta_per_L": per_L, "sigma_c_from": how,
+                    "stopped_points": points.stopped(point["mask"], p[:, 0])})
     if nu is not None:
         used = point["mask"]
         e.extra["x_min"] = float(np.min((p[used, 0] - sc0) * points.Ls[used] ** (1 / nu.value)))
@@ -803,7 +892,8 @@ def flow_collapse(points: FlowPoints, nu: Estimate, sigma_c, opt: Options, resam
         except AnalysisError as exc:
             moved[k] = f"no fit ({exc})"
     e.extra.update({"from": "flow collapse", "quality": q, "nu": nu.value, "sigma_c": sc0, "sigma_c_from": how,
-                    "n_points": point["n_points"], "window_moved": moved})
+                    "n_points": point["n_points"], "window_moved": moved,
+                    "stopped_points": points.stopped(fl.flow_curve_mask(points.Ls, p[:, 0], rate, sc0, w), p[:, 0])})
     if q > opt.max_collapse_chi2:
         raise Refused(f"the flow-curve collapse gives beta = {e.value:.4g} at chi2 per overlapping point {q:.3g} > "
                       f"{opt.max_collapse_chi2:g} (--max-collapse-chi2): the curves do not collapse with nu = "
@@ -818,7 +908,7 @@ class _Files:
     extremal: list          # one per L, increasing L
     extremal_fit: list      # those inside --window L
     fixed_stress: list
-    flow: list              # files with flow windows
+    flow: list              # files with flow windows (the flow-curve points among them: is_flow_point)
     d: int | None           # the dimension of the extremal files
 
 
@@ -826,18 +916,11 @@ def _classify(results: list[dict], rep: Report, opt: Options) -> _Files:
     role = {id(r): registry.protocol(r["scene"].protocol.kind).analysis_role for r in results}
     ext = [r for r in results if role[id(r)] == "signal"]
     fxs = [r for r in results if role[id(r)] == "avalanches_at_sigma"]
+    # every file with flow windows; which of them are flow-curve points is decided in _flow, once Sigma_c is
+    # known (is_flow_point)
     flows = [r for r in results if "flow_windows" in r.get("realisations", {})]
-    # A file whose realisations rest between avalanches (fixed stress below Sigma_c) records flow windows for
-    # the stationarity check of its recorded part: its "strain rate" is not a flow-curve point.
-    quiet = [r for r in flows if registry.protocol(r["scene"].protocol.kind).rests
-             and np.mean(np.asarray(r["realisations"].get("flowing", [[1]]))) < 0.5]
-    if quiet:
-        flows = [r for r in flows if not any(r is q for q in quiet)]
-        rep.warnings.append(f"{len(quiet)} file(s) record flow windows but do not flow (most realisations rest "
-                            f"between avalanches, e.g. {label(quiet[0])}): their windows check stationarity and "
-                            "are not flow-curve points")
     for r in results:
-        if role[id(r)] == "flow_only" and r not in flows:
+        if role[id(r)] == "flow_only" and not any(r is f for f in flows):
             rep.warnings.append(f"{label(r)}: protocol {r['scene'].protocol.kind} files feed only the flow curve, "
                                 "and this one recorded no flow windows: it is not used")
     dims = sorted({r["scene"].lattice.d for r in ext})
@@ -886,6 +969,7 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
     _fixed_stress(rep, files.fixed_stress, opt, resampler, exps)
     if len({r["scene"].lattice.L for r in files.extremal_fit}) >= 2:
         _paper_d_f(rep, files.extremal_fit, opt, resampler, exps)
+    rep.data["flow_sigma_c"] = _rule_sigma_c(opt, exps)[0]
     flow_rows = _flow(rep, files.flow, sizes, opt, resampler, exps) if files.flow else []
     _predictions(rep, resampler, exps, files.d, opt)
     _paper_rows(rep, exps, opt)
@@ -993,9 +1077,84 @@ def _fixed_stress(rep: Report, files: list[dict], opt: Options, resampler: Resam
         _tau_overlaps(rep, with_sizes, opt, resampler, exps)
 
 
+def _rule_sigma_c(opt: Options, exps: Exponents) -> tuple[float | None, str]:
+    """The Sigma_c that decides which fixed-stress files are flow-curve points, and where it comes from."""
+    if opt.sigma_c is not None:
+        return float(opt.sigma_c), "given (--sigma-c)"
+    if exps.sigma_c is not None:
+        return float(exps.sigma_c.value), "the extremal extrapolation"
+    return None, "none"
+
+
+def _at_sigma(r: dict) -> bool:
+    return registry.protocol(r["scene"].protocol.kind).analysis_role == "avalanches_at_sigma"
+
+
+def _flow_files(rep: Report, files: list[dict], opt: Options, exps: Exponents) -> list[dict]:
+    """The files with flow windows that are flow-curve points (:func:`is_flow_point`), with warnings naming
+    those left out and those kept although they stop."""
+    sigma_c, how = _rule_sigma_c(opt, exps)
+    keep = [r for r in files if is_flow_point(r, sigma_c)]
+    out = [r for r in files if not any(r is k for k in keep)]
+    below = [r for r in out if sigma_c is not None and _at_sigma(r)]
+    quiet = [r for r in out if not any(r is b for b in below)]
+    if below:
+        r = below[0]
+        rep.warnings.append(
+            f"{len(below)} file(s) record flow windows at fixed stress Sigma <= Sigma_c = {sigma_c:.5g} ({how}), "
+            f"e.g. {label(r)} (L={r['scene'].lattice.L}, Sigma={r['scene'].protocol.sigma:.5g}, "
+            f"{stops_and_kicks(r)['stops']} stops): their windows check stationarity and are not flow-curve "
+            f"points")
+    if quiet:
+        r = quiet[0]
+        rep.warnings.append(
+            f"{len(quiet)} file(s) record flow windows but do not flow (most realisations rest between "
+            f"avalanches, e.g. {label(r)}: {_flowing_fraction(r):.2g} of its realisations flowed to the end): "
+            + ("with no Sigma_c (no --sigma-c, no extremal files) " if sigma_c is None else "")
+            + "their windows check stationarity and are not flow-curve points"
+            + ("; with a Sigma_c every fixed-stress file above it is one, stops and all" if sigma_c is None
+               else ""))
+    if sigma_c is None:
+        return keep
+    resting = [r for r in keep if _at_sigma(r) and "flowing" in r["realisations"] and _flowing_fraction(r) < 0.5]
+    if resting:
+        r = resting[0]
+        eg = _stops_text(label(r), r["scene"].lattice.L, r["scene"].protocol.sigma, stops_and_kicks(r))
+        rep.warnings.append(
+            f"{len(resting)} flow-curve point(s) above Sigma_c = {sigma_c:.5g} ({how}) stop in most realisations, "
+            f"e.g. {eg}: kept (Sigma > Sigma_c); no time passes at rest or during the kicks, so gamma_dot is the "
+            f"rate of the kicked, intermittent flow (stops and kicks in the rows' extra)")
+    if exps.sigma_c is not None and opt.sigma_c is None:
+        lo, hi = exps.sigma_c.lo, exps.sigma_c.hi
+        near = [r for r in files if _at_sigma(r) and lo <= r["scene"].protocol.sigma <= hi]
+        if near:
+            rep.warnings.append(
+                f"{len(near)} fixed-stress file(s) with flow windows lie inside the interval of Sigma_c "
+                f"[{lo:.5g}, {hi:.5g}] (e.g. {label(near[0])} at Sigma={near[0]['scene'].protocol.sigma:.5g}): "
+                f"whether each is a flow-curve point is decided by the value {sigma_c:.5g}; give --sigma-c to "
+                f"decide otherwise")
+    return keep
+
+
+def _warn_stopped(rep: Report, e: Estimate | None, what: str, n_used, consequence: str) -> None:
+    """A warning naming the points a flow fit used whose realisations stopped (``extra["stopped_points"]``):
+    the first three with their stops and kicks, the others by file."""
+    names = e.extra.get("stopped_points") if e is not None else None
+    if names:
+        shown = "; ".join(names[:3]) + ("; also " + ", ".join(n.split(" (L=")[0] for n in names[3:])
+                                        if len(names) > 3 else "")
+        rep.warnings.append(f"{what}: {len(names)} of its {n_used} points stopped in their recorded part and were "
+                            f"kicked on (no time passes at rest: gamma_dot is the rate of the intermittent flow): "
+                            f"{shown}; {consequence}")
+
+
 def _flow(rep: Report, files: list[dict], sizes: ExtremalSizes | None, opt: Options, resampler: Resampler,
           exps: Exponents) -> list[Estimate]:
     """beta at the largest L; the flow-curve points of every file (returned: they close the table)."""
+    files = _flow_files(rep, files, opt, exps)
+    if not files:
+        return []
+    stops = {label(r): stops_and_kicks(r) for r in files}
     pts = [(label(r), r["scene"].lattice.L, need(r, "flow_windows", "the flow curve")) for r in files]
     Lmax = max(p[1] for p in pts)
     use = [p for p in pts if p[1] == Lmax]
@@ -1011,13 +1170,13 @@ def _flow(rep: Report, files: list[dict], sizes: ExtremalSizes | None, opt: Opti
     if beta:
         exps.beta = beta
         rep.rows.append(beta)
-    _beta_near(rep, pts, opt, resampler, exps)
+    _beta_near(rep, pts, stops, opt, resampler, exps)
     allp, flow_rows = [], []
     for k, L, fw in sorted(pts, key=lambda p: (p[1], p[0])):
         try:
             s_, g_ = _flow_point(fw, np.arange(fw.shape[0]))
             allp.append((L, s_, g_))
-            flow_rows.extend(flow_point(k, L, fw, resampler))
+            flow_rows.extend(flow_point(k, L, fw, resampler, stops[k]))
         except AnalysisError as exc:
             rep.errors.append(f"flow point of {k}: {exc}")
     rep.data["flow"] = np.array(allp, float).reshape(-1, 3)
@@ -1025,10 +1184,10 @@ def _flow(rep: Report, files: list[dict], sizes: ExtremalSizes | None, opt: Opti
     return flow_rows
 
 
-def _beta_near(rep: Report, pts: list, opt: Options, resampler: Resampler, exps: Exponents) -> None:
+def _beta_near(rep: Report, pts: list, stops: dict, opt: Options, resampler: Resampler, exps: Exponents) -> None:
     """beta near Sigma_c (the paper's row) and from the flow-curve collapse, over every size."""
     points = FlowPoints(windows=[fw for _, _, fw in pts], keys=[k for k, _, _ in pts],
-                        Ls=np.array([L for _, L, _ in pts], float))
+                        Ls=np.array([L for _, L, _ in pts], float), stops=[stops[k] for k, _, _ in pts])
     sigma_c = opt.sigma_c if opt.sigma_c is not None else exps.sigma_c
     if sigma_c is None:
         rep.skipped.append("beta near Sigma_c and the flow-curve collapse: no Sigma_c (give extremal files or "
@@ -1044,12 +1203,21 @@ def _beta_near(rep: Report, pts: list, opt: Options, resampler: Resampler, exps:
                                 f"{ROUNDING_X:g}), where a finite system's flow curve is rounded off and "
                                 f"Herschel-Bulkley does not hold: raise the lower end (--window flownear=LO:) or "
                                 f"compare with the flow-curve collapse, which describes the rounding")
+    _warn_stopped(rep, near, "beta near Sigma_c", near.extra.get("n") if near else 0,
+                  "Herschel-Bulkley assumes steady flow: where a point is intermittent because of the system's "
+                  "size ((Sigma - Sigma_c) L^(1/nu) of order 1, the rounding warning), the flow-curve collapse "
+                  "describes it")
     rep.paper["beta"] = near
     if exps.nu is None:
         rep.skipped.append("flow-curve collapse: no nu (it takes nu from the extremal files)")
         return
     shown: list = []
     c = _try(rep, "flow-curve collapse", partial(flow_collapse, points, exps.nu, sigma_c, opt, resampler), shown)
+    ce = c or (shown[0] if shown else None)
+    _warn_stopped(rep, ce, "beta [flow collapse]", ce.extra.get("n_points") if ce else 0,
+                  "kept: where a finite system stops, its kicked flow is carried by system-spanning avalanches "
+                  "and gamma_dot L^(beta/nu) stays finite, as the collapse assumes (docs/analysis.md, Flow "
+                  "points near Sigma_c)")
     if c:
         rep.rows.append(c)
         exps.beta_collapse = c

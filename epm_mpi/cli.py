@@ -647,7 +647,8 @@ def _campaign_fit(cp, sources, args, rest) -> int:
                 if len(sources) > 1:
                     s["member"] = f"{camp.name}/{s['member']}"
                 stat.append(s)
-        parts.append({"d": d, "table": rows, "fit": to_dict(rep), "stationarity": stat})
+        fit = to_dict(rep)
+        parts.append({"d": d, "table": rows, "paper": cp.paper_rows(rows, fit), "fit": fit, "stationarity": stat})
     name = "+".join(camp.name for camp, _ in sources)
     texts = {"json": lambda: json.dumps({"campaign": name, "dir": str(sources[0][1]),
                                          "campaigns": [{"name": c.name, "dir": str(p)} for c, p in sources],

@@ -219,7 +219,9 @@ def test_hb_near_sigma_c_recovers_beta_where_the_whole_curve_does_not():
     rep = analyse(ext + flows, Options(), Resampler(200, CONF, 0))
     e = rep.paper["beta"]
     assert e is not None and e.extra["from"] == "HB near Sigma_c"
-    assert e.window["Sigma-Sigma_c"] == [None, fl.NEAR_HI] and "default" in e.extra["window_rule"]
+    # the default window: from the width of Sigma_c's interval (nearer, Sigma - Sigma_c is not resolved)
+    width = rep.get("Sigma_c").hi - rep.get("Sigma_c").lo
+    assert e.window["Sigma-Sigma_c"] == [pytest.approx(width), fl.NEAR_HI] and "default" in e.extra["window_rule"]
     assert e.lo <= BETA <= e.hi and abs(e.value - BETA) < 0.06, (e.value, e.lo, e.hi)
     # 4 or 5 points per size (the one at 0.05 is in or out as Sigma_c is estimated above or below 0.52)
     assert e.extra["n"] in (12, 15) and set(e.extra["beta_per_L"]) == {"64", "128", "256"}
@@ -236,6 +238,27 @@ def test_hb_near_sigma_c_recovers_beta_where_the_whole_curve_does_not():
     from epm_mpi.analysis.pipeline import Exponents, scaling_relations
     rels = scaling_relations(Exponents(beta=old, beta_near=e), 2, Options())
     assert next(r for r in rels if r.relation.startswith("beta")).measured is e
+
+
+def test_points_nearer_sigma_c_than_its_interval_are_no_hb_points():
+    """A fixed-stress run "at Sigma_c" (a tau run recording flow windows) is above the fitted Sigma_c when the
+    extrapolation comes out a little lower: a flow point, but its log(Sigma - Sigma_c) is noise; the HB fits
+    (near Sigma_c over every size, and at the largest L) leave it out by default."""
+    rng = np.random.default_rng(63)
+    ext = extremal_files(rng, [16, 32, 64, 128, 256], NU, SC)
+    flows = flow_files(rng, [64, 128, 256], DXS, SC, BETA, None, noise=0.01, far=1.0)
+    rep = analyse(ext + flows, Options(), Resampler(50, CONF, 0))
+    sc = rep.get("Sigma_c")
+    # at Sigma_c + width/4, flowing (the rate of Sigma - Sigma_c = 0.003: a point that would pull the fit)
+    at = flow_files(rng, [64, 128, 256], [0.003], sc.value + (sc.hi - sc.lo) / 4 - 0.003, BETA, None, noise=0.01,
+                    far=1.0)
+    rep2 = analyse(ext + flows + at, Options(), Resampler(50, CONF, 0))
+    for name in ("HB near Sigma_c", "HB, largest L"):
+        e1, e2 = (next(x for x in r.rows if x.name == "beta" and x.extra.get("from") == name) for r in (rep, rep2))
+        assert e2.value == pytest.approx(e1.value, rel=1e-9), name
+    assert rep2.paper["beta"].extra["used"] == rep.paper["beta"].extra["used"]
+    # the points are there, as flow points
+    assert len(rep2.data["flow"]) == len(rep.data["flow"]) + 3
 
 
 def test_hb_near_refuses_a_default_window_without_points():

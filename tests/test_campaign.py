@@ -535,6 +535,31 @@ def test_campaign_fit_with_another_campaign_is_the_table_of_both_together(tmp_pa
     assert [s["verdict"] for s in tb["stationarity"]] == [s["verdict"] for s in tw["stationarity"]]
 
 
+def _est(name, value, source, extra, method="m"):
+    return {"name": name, "value": value, "ci": [value - 0.01, value + 0.01], "source": source, "method": method,
+            "extra": extra, "window": {"S": [10, 100]}}
+
+
+def test_paper_rows_carry_drift_and_cost_and_say_why_a_paper_row_is_missing():
+    theta = _est("theta", 0.6, "fixed_stress L=256 Sigma=0.52", {"L": 256, "from": "px", "form": "offset"})
+    small = _est("theta", 0.7, "fixed_stress L=128 Sigma=0.52", {"L": 128, "from": "px", "form": "offset"})
+    sc = _est("Sigma_c", 0.52, "extremal, L = 32,64", {})
+    fit = {"by_exponent": [
+        {"exponent": "theta", "role": "paper", "method": "P(x)", "status": "accepted", "estimate": theta},
+        {"exponent": "theta", "role": "other", "method": "m", "status": "accepted", "estimate": small},
+        {"exponent": "tau", "role": "paper", "method": "overlap", "status": "not measured", "estimate": None},
+        {"exponent": "Sigma_c", "role": "paper", "method": "ext", "status": "accepted", "estimate": sc}],
+        "errors": ["tau from the overlap of sizes at Sigma=0.5: refused: far",
+                   "tau from the overlap of sizes at Sigma=0.52: refused: near"], "skipped": []}
+    rows = [dict(theta, drift=-0.02, drift_from="value at L=128", core_hours=0.4)]
+    paper = {p["exponent"]: p for p in cp.paper_rows(rows, fit)}
+    assert paper["theta"]["drift"] == -0.02 and paper["theta"]["core_hours"] == 0.4
+    assert paper["theta"]["others"] == []  # the L = 128 row is in the full table, not beside the paper's
+    assert paper["tau"]["estimate"] is None and paper["tau"]["why"].endswith("refused: near")
+    md = "\n".join(cp.fit._paper_markdown(list(paper.values())))
+    assert "| tau | - | - | not measured |" in md and "refused: near" in md and "| 0.40 |" in md
+
+
 @pytest.mark.parametrize("spec, named", [("no/such.toml", "--with no/such.toml"),
                                          ("SMOKE", "already in the fit")])
 def test_campaign_fit_with_a_bad_campaign_is_refused_naming_it(tmp_path, capsys, spec, named):

@@ -519,6 +519,7 @@ def theta_from_px(res: dict, form: str, resampler: Resampler, window: Window) ->
     e = fits.theta_px_estimate(need(res, "px_counts", "theta from P(x)"), res["edges"]["x"], window, resampler,
                                label(res), form=form, source=_fixed_stress_source(res))
     e.extra["L"] = res["scene"].lattice.L
+    e.extra["sigma"] = res["scene"].protocol.sigma
     e.extra["from"] = "px"
     e.extra["path"] = label(res)
     return e
@@ -800,6 +801,29 @@ def _sigma_c_input(sigma_c) -> tuple[list, float, str]:
     return [], float(sigma_c), "given (--sigma-c)"
 
 
+def unresolved_width(sigma_c) -> float | None:
+    """Closer to Sigma_c than the width of its interval, Sigma - Sigma_c is not resolved (not even its sign):
+    such a point (a fixed-stress run "at Sigma_c", one of the tau runs) is no Herschel-Bulkley point, whose
+    log(Sigma - Sigma_c) it would dominate. The lower end of the HB windows by default; None for a Sigma_c
+    given by hand (taken as exact)."""
+    if isinstance(sigma_c, Estimate) and sigma_c.lo is not None and sigma_c.hi is not None \
+            and math.isfinite(sigma_c.hi - sigma_c.lo):
+        return float(sigma_c.hi - sigma_c.lo)
+    return None
+
+
+def _hb_window(given: Window, sigma_c, hi: float | None) -> tuple[Window, str]:
+    """An HB window with its default ends (lower: :func:`unresolved_width`), and the rule in words."""
+    lo = unresolved_width(sigma_c) if given.lo is None else None
+    w = given.resolve(lo, hi)
+    words = [f"Sigma - Sigma_c >= {lo:.3g} (the width of Sigma_c's interval: nearer, Sigma - Sigma_c is not "
+             "resolved)" if lo is not None else None,
+             None if given.hi is not None or hi is None else f"Sigma - Sigma_c <= {hi:g}"]
+    words = [x for x in words if x]
+    return w, ("given, " if given.lo is not None or given.hi is not None else "") + \
+        ("default: " + "; ".join(words) if words else "as given")
+
+
 def beta_near_sigma_c(points: FlowPoints, sigma_c, opt: Options, resampler: Resampler,
                       nu: Estimate | None = None) -> Estimate:
     """beta from Sigma = Sigma_c + A gamma_dot^(1/beta) on the points of every size with Sigma - Sigma_c in
@@ -807,8 +831,7 @@ def beta_near_sigma_c(points: FlowPoints, sigma_c, opt: Options, resampler: Resa
     With the scan of the upper end, beta per size, and (given ``nu``) the smallest (Sigma - Sigma_c) L^(1/nu)
     used: finite-size rounding bends the curve where it is of order 1."""
     given = opt.window("flownear")
-    w = given.resolve(None, fl.NEAR_HI)
-    rule = "given (--window flownear)" if given.hi is not None else f"default: Sigma - Sigma_c <= {fl.NEAR_HI:g}"
+    w, rule = _hb_window(given, sigma_c, fl.NEAR_HI)
     paired, sc0, how = _sigma_c_input(sigma_c)
     err = points.log_rate_errors(resampler)
     p = points.points([np.arange(fw.shape[0]) for fw in points.windows])
@@ -859,7 +882,7 @@ def flow_collapse(points: FlowPoints, nu: Estimate, sigma_c, opt: Options, resam
         raise NotApplicable(f"the flow-curve collapse needs flow points at 2 or more sizes, got L = "
                             f"{sorted({int(v) for v in points.Ls})}")
     given = opt.window("flowcollapse")
-    w = given.resolve(None, fl.NEAR_HI)
+    w, rule = _hb_window(given, sigma_c, fl.NEAR_HI)
     paired_sc, sc0, how = _sigma_c_input(sigma_c)
     var = points.log_rate_errors(resampler) ** 2
     p = points.points([np.arange(fw.shape[0]) for fw in points.windows])
@@ -891,7 +914,7 @@ def flow_collapse(points: FlowPoints, nu: Estimate, sigma_c, opt: Options, resam
             moved[k] = fl.fit_flow_collapse(points.Ls, p[:, 0], rate, var, sc_v, nu_v, w)["beta"]
         except AnalysisError as exc:
             moved[k] = f"no fit ({exc})"
-    e.extra.update({"from": "flow collapse", "quality": q, "nu": nu.value, "sigma_c": sc0, "sigma_c_from": how,
+    e.extra.update({"from": "flow collapse", "quality": q, "window_rule": rule, "nu": nu.value, "sigma_c": sc0, "sigma_c_from": how,
                     "n_points": point["n_points"], "window_moved": moved,
                     "stopped_points": points.stopped(fl.flow_curve_mask(points.Ls, p[:, 0], rate, sc0, w), p[:, 0])})
     if q > opt.max_collapse_chi2:
@@ -1165,7 +1188,8 @@ def _flow(rep: Report, files: list[dict], sizes: ExtremalSizes | None, opt: Opti
     else:
         mode = "free"
     curve = FlowCurve(windows=[fw for _, _, fw in use], keys=[k for k, _, _ in use], L=Lmax, sigma_c_mode=mode,
-                      sigma_c_given=opt.sigma_c, extremal=sizes, window=opt.window("flow"))
+                      sigma_c_given=opt.sigma_c, extremal=sizes,
+                      window=_hb_window(opt.window("flow"), exps.sigma_c if opt.sigma_c is None else None, None)[0])
     beta = _try(rep, "beta", partial(beta_of_flow, curve, exps.sigma_c, resampler))
     if beta:
         exps.beta = beta
@@ -1258,11 +1282,16 @@ def _goodness_of_L_fits(rep: Report, Ls: np.ndarray, exps: Exponents) -> None:
 
 
 def _pick_theta(exps: Exponents, opt: Options) -> Estimate | None:
-    """theta for the tau relation: from P(x) at the largest L (offset form first), else from <DeltaSigma>."""
+    """theta for the tau relation: from P(x) at the largest L and the Sigma nearest Sigma_c (the largest Sigma
+    without one; offset form first), else from <DeltaSigma>."""
     px = exps.theta_px
     if opt.theta_from in ("auto", "px") and px:
         Lmax = max(e.extra["L"] for e in px)
         best = [e for e in px if e.extra["L"] == Lmax]
+        ref = exps.sigma_c.value if exps.sigma_c is not None else opt.sigma_c
+        sig = lambda e: float(e.extra.get("sigma", math.nan))  # noqa: E731
+        near = min(abs(sig(e) - ref) if ref is not None else -sig(e) for e in best)
+        best = [e for e in best if (abs(sig(e) - ref) if ref is not None else -sig(e)) == near] or best
         for form in ("offset", "power"):
             for e in best:
                 if e.extra.get("form") == form:
@@ -1286,7 +1315,7 @@ class ScalingRelation:
 def scaling_relations(exps: Exponents, d: int, opt: Options) -> list[ScalingRelation]:
     theta = _pick_theta(exps, opt)
     taus = exps.tau_per_file
-    tau_measured = exps.tau or (max(taus, key=lambda e: e.extra["L"]) if taus else exps.d_f_tau)
+    tau_measured = exps.tau or (_tau_for_collapse(exps, opt) if taus else exps.d_f_tau)
     beta_measured = exps.beta_near or exps.beta
     return [
         ScalingRelation("tau = 2 - theta/(theta+1) d/d_f", "tau (predicted)", (("theta", theta), ("d_f", exps.d_f)),

@@ -159,6 +159,81 @@ def attach_core_hours_of(rows: list[dict], sources: list[tuple[Campaign, Path, d
             row["core_hours"] = total(lambda r, res: _role(r) == "signal")
 
 
+#: Where the reason lies when an exponent has no row measured the paper's way: a phrase of its error message.
+_PAPER_WHY = {"tau": "overlap of sizes", "d_f": "tau fixed", "z": "rho(T, L)", "beta": "beta near Sigma_c",
+              "theta": "P(x)", "nu": "nu", "Sigma_c": "Sigma_c"}
+
+
+def _same(row: dict, est: dict) -> bool:
+    return all(row.get(k) == est.get(k) for k in ("name", "value", "source", "method"))
+
+
+def paper_rows(rows: list[dict], fit: dict) -> list[dict]:
+    """Per exponent, the row measured as the model paper measures it (``fit["by_exponent"]``, role "paper"),
+    with the drift and core-hours of its campaign row; the other estimators of the exponent beside it; and,
+    when it is missing, why (the first error or skipped message naming its method)."""
+    out = []
+    sc = next((b["estimate"]["value"] for b in fit["by_exponent"]
+               if b["exponent"] == "Sigma_c" and b["role"] == "paper" and b["estimate"]), None)
+
+    def nearest(messages: list[str]) -> str | None:
+        """The message about the Sigma nearest Sigma_c (the first without a Sigma in it)."""
+        def dist(m):
+            g = re.search(r"Sigma=([0-9.eE+-]+)", m)
+            return abs(float(g.group(1)) - sc) if g and sc is not None else math.inf
+        return min(messages, key=dist) if messages else None
+    for b in fit["by_exponent"]:
+        if b["role"] == "paper":
+            est = b["estimate"]
+            row = next((r for r in rows if est is not None and _same(r, est)), None)
+            why = None
+            if est is None:
+                why = nearest([m for m in fit["errors"] + fit["skipped"] if _PAPER_WHY[b["exponent"]] in m])
+            out.append({"exponent": b["exponent"], "method": b["method"], "status": b["status"], "estimate": est,
+                        "drift": row["drift"] if row else None, "drift_from": row["drift_from"] if row else None,
+                        "core_hours": row.get("core_hours") if row else None, "why": why, "others": []})
+        elif out and out[-1]["exponent"] == b["exponent"] and b["estimate"] is not None:
+            out[-1]["others"].append({"role": b["role"], "status": b["status"], "method": b["method"],
+                                      "estimate": b["estimate"]})
+    for p in out:  # of the estimates from one file, those at the largest L (the full table has every size)
+        per = [o for o in p["others"] if o["role"] == "other" and _is_per_size(o["estimate"]["extra"],
+                                                                               o["estimate"]["source"])]
+        if per:
+            e = p["estimate"]
+            Lmax = max([o["estimate"]["extra"]["L"] for o in per]
+                       + ([e["extra"]["L"]] if e is not None and "L" in e["extra"] else []))
+            p["others"] = [o for o in p["others"] if o not in per or o["estimate"]["extra"]["L"] == Lmax]
+    return out
+
+
+def _paper_markdown(paper: list[dict]) -> list[str]:
+    f = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731
+    out = ["### As the paper measures it", "",
+           "| exponent | value | 95% CI | status | method | window | data | drift | core-h | other estimators |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for p in paper:
+        e = p["estimate"]
+        others = "; ".join(
+            (o["estimate"]["name"] + (f" [{o['estimate']['extra']['from']}]" if o["estimate"]["extra"].get("from")
+                                      else "") if o["role"] == "other" else o["method"])
+            + f" {f(o['estimate']['value'])} [{f(o['estimate']['ci'][0])}, {f(o['estimate']['ci'][1])}]"
+            + ("" if o["status"] == "accepted" else f" ({o['status']})")
+            + (f" ({o['estimate']['source']})" if o["role"] == "other" and "L=" in o["estimate"]["source"]
+               and "Sigma=" in o["estimate"]["source"] else "")
+            for o in p["others"] if o["estimate"] is not None) or "-"
+        if e is None:
+            out.append(f"| {p['exponent']} | - | - | {p['status']} | {p['method']} | - | "
+                       f"{(p['why'] or '-').replace('|', '/')} | - | - | {others} |")
+            continue
+        win = "; ".join(f"{k}={v}" for k, v in e["window"].items()) or "-"
+        ch = p["core_hours"]
+        drift = f(p["drift"]) + (f" ({p['drift_from']})" if p["drift_from"] else "")
+        out.append(f"| {p['exponent']} | {f(e['value'])} | [{f(e['ci'][0])}, {f(e['ci'][1])}] | {p['status']} | "
+                   f"{p['method']} | {win} | {e['source']} | {drift} | {'-' if ch is None else f'{ch:.2f}'} | "
+                   f"{others} |")
+    return out + [""]
+
+
 def _role(r: Run) -> str:
     return registry.protocol(r.scene.protocol.kind).analysis_role
 
@@ -173,7 +248,10 @@ def _quality(row: dict) -> str:
 def format_fit_markdown(name: str, parts: list[dict]) -> str:
     out = [f"# campaign {name}: exponent table", ""]
     for p in parts:
-        out += [f"## {p['d']}D", "", "| quantity | value | 95% CI | ± | fit quality | drift | drift from | window | "
+        out += [f"## {p['d']}D", ""]
+        if p.get("paper"):
+            out += _paper_markdown(p["paper"]) + ["### Every row", ""]
+        out += ["| quantity | value | 95% CI | ± | fit quality | drift | drift from | window | "
                 "data | n_real | core-h |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in p["table"]:
             f = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731

@@ -640,7 +640,7 @@ def _campaign_fit(cp, sources, args, rest) -> int:
             print(f"epm_mpi campaign: error: {d}D: {exc}", file=sys.stderr)
             return EXIT_FAIL
         rows = cp.table(rep, dropped)
-        cp.attach_core_hours_of(rows, own)
+        cp.attach_core_hours_of(rows, own, rep.data.get("flow_sigma_c"))
         stat = []
         for camp, directory, res in own:
             for s in cp.stationarity(camp, directory, res, fargs.z_max):

@@ -8,8 +8,6 @@ import math
 import re
 from pathlib import Path
 
-import numpy as np
-
 from .. import registry
 from .execute import equilibration_core_hours, output_core_hours, read_log
 from .spec import Campaign, Run
@@ -111,19 +109,21 @@ def drop_smallest(camp: Campaign, results: dict) -> list[dict]:
     return [results[r.output] for r in camp.runs if r.output in results and r.L != smallest[r.member]]
 
 
-def attach_core_hours(rows: list[dict], camp: Campaign, directory: Path, results: dict) -> None:
+def attach_core_hours(rows: list[dict], camp: Campaign, directory: Path, results: dict, sigma_c=None) -> None:
     """Each table row's ``core_hours``: what the files behind it cost, from the campaign log.
 
     A per-file row (tau, theta from P(x) at one L and Sigma) costs its file; beta costs every flow file;
     every other row (fits against L, collapses, moment ratios) costs the files of the members whose protocol
     feeds the signal estimates (registry ``analysis_role = signal``). Each output costs
     :func:`output_core_hours`, so a chunked campaign still has a cost."""
-    attach_core_hours_of(rows, [(camp, directory, results)])
+    attach_core_hours_of(rows, [(camp, directory, results)], sigma_c)
 
 
-def attach_core_hours_of(rows: list[dict], sources: list[tuple[Campaign, Path, dict]]) -> None:
+def attach_core_hours_of(rows: list[dict], sources: list[tuple[Campaign, Path, dict]], sigma_c=None) -> None:
     """:func:`attach_core_hours` over the outputs of several campaigns fitted together (``campaign fit
-    --with``): each source is (campaign, its directory, its results by output name)."""
+    --with``): each source is (campaign, its directory, its results by output name). ``sigma_c``: the one
+    the analysis decided flow points by (``Report.data["flow_sigma_c"]``), so beta costs the table's points."""
+    from ..analysis.pipeline import is_flow_point
     files = []  # (run, its results, what it cost) of every finished output
     for camp, directory, results in sources:
         log = read_log(directory)["runs"]
@@ -136,11 +136,7 @@ def attach_core_hours_of(rows: list[dict], sources: list[tuple[Campaign, Path, d
                 files.append((r, results[r.output], c))
 
     def flows(r: Run, res: dict) -> bool:
-        """A flow-curve file: flow windows of realisations that flow (analysis/pipeline.py's rule; a fixed-stress
-        file below Sigma_c records flow windows only for its stationarity check)."""
-        real = res["realisations"]
-        return "flow_windows" in real and (not registry.protocol(r.scene.protocol.kind).rests
-                                           or float(np.mean(real.get("flowing", [[1]]))) >= 0.5)
+        return is_flow_point(res, sigma_c)
 
     def total(pick) -> float | None:
         c = [c for r, res, c in files if pick(r, res)]

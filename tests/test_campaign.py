@@ -669,6 +669,18 @@ def test_a_branched_member_equilibrates_once_per_run_and_its_files_name_the_stat
     lines.clear()
     cp.run_campaign(camp, d, SerialComm(), log=lines.append)
     assert not any("equilibrating" in m for m in lines) and sum("skipped" in m for m in lines) == 4
+    # a clone without the state files (only the outputs committed): nothing to do, nothing equilibrated again
+    shutil.move(d / "equilibration", tmp_path / "kept")
+    est = {k: {"events": 1.0, "core_hours": 1.0, "measured": True, "independent_core_hours": 1.0}
+           for r in camp.runs for k in (r.output, r.state_file)}
+    rows = cp.plan_rows(camp, d, est)
+    assert [row["status"] for row in rows] == ["done (not kept; its output is)", "done"] * 4
+    assert "(0 core-s not done yet)" in cp.format_plan(camp, d, rows, "cache")
+    lines.clear()
+    cp.run_campaign(camp, d, SerialComm(), log=lines.append)
+    assert not any("equilibrating" in m for m in lines) and sum("skipped" in m for m in lines) == 4
+    shutil.rmtree(d / "equilibration", ignore_errors=True)
+    shutil.move(tmp_path / "kept", d / "equilibration")
     # a state file replaced after the run: its outputs no longer count as the campaign's
     r = camp.runs[1]
     (d / r.state_file).rename(d / "old.h5")

@@ -55,21 +55,24 @@ def plan_rows(camp: Campaign, directory: Path, est: dict) -> list[dict]:
                          "status": f"waiting for Sigma_c (extremal member {r.sigma_from})"})
             continue
         e = est[r.output]
+        run_status = status(r, directory) if directory.exists() else "to do"
         if r.branched:
             q = est[r.state_file]
+            eq = equilibration_status(r, directory) if directory.exists() else "to do"
+            if eq == "to do" and run_status == "done":
+                # `campaign run` skips a finished output without its state (a clone without the state files)
+                eq = "done (not kept; its output is)"
             rows.append({"member": r.member, "stage": "equilibration", "label": r.label + " (equilibration)",
                          "output": str(directory / r.state_file), "realisations": 1,
                          "warmup_strain": r.scene.run.warmup_strain, "strain": 0.0, "events": q["events"],
-                         "core_hours": q["core_hours"], "calibrated_size": q["measured"],
-                         "status": equilibration_status(r, directory) if directory.exists() else "to do"})
+                         "core_hours": q["core_hours"], "calibrated_size": q["measured"], "status": eq})
         warm = decorrelation_strain(r.scene) if r.branched else r.scene.run.warmup_strain
         rows.append({"member": r.member, "stage": "branches" if r.branched else "independent", "label": r.label,
                      "output": str(directory / r.output),
                      "realisations": r.scene.run.realisations, "warmup_strain": warm,
                      "strain": r.scene.run.strain, "events": e["events"], "core_hours": e["core_hours"],
                      "independent_core_hours": e.get("independent_core_hours", e["core_hours"]),
-                     "calibrated_size": e["measured"],
-                     "status": status(r, directory) if directory.exists() else "to do"})
+                     "calibrated_size": e["measured"], "status": run_status})
     return rows
 
 
@@ -89,7 +92,7 @@ def format_plan(camp: Campaign, directory: Path, rows: list[dict], cache_file) -
     costed = [r for r in rows if r["core_hours"] is not None]
     tot_ev = sum(r["events"] for r in costed)
     tot_h = sum(r["core_hours"] for r in costed)
-    left = sum(r["core_hours"] for r in costed if r["status"] != "done")
+    left = sum(r["core_hours"] for r in costed if not r["status"].startswith("done"))
     lines += ["", f"total: {tot_ev:.3g} events, {format_hours(tot_h)} ({format_hours(left)} not done yet); "
                   f"wall time ~ cost / ranks"]
     waiting = [r for r in rows if r.get("stage") == "waiting"]

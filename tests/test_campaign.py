@@ -550,7 +550,8 @@ def test_paper_rows_carry_drift_and_cost_and_say_why_a_paper_row_is_missing():
         {"exponent": "tau", "role": "paper", "method": "overlap", "status": "not measured", "estimate": None},
         {"exponent": "Sigma_c", "role": "paper", "method": "ext", "status": "accepted", "estimate": sc}],
         "errors": ["tau from the overlap of sizes at Sigma=0.5: refused: far",
-                   "tau from the overlap of sizes at Sigma=0.52: refused: near"], "skipped": []}
+                   "tau from the overlap of sizes at Sigma=0.52: refused: near"], "skipped": [],
+        "files": [{"kind": "fixed_stress"}]}
     rows = [dict(theta, drift=-0.02, drift_from="value at L=128", core_hours=0.4)]
     paper = {p["exponent"]: p for p in cp.paper_rows(rows, fit)}
     assert paper["theta"]["drift"] == -0.02 and paper["theta"]["core_hours"] == 0.4

@@ -155,9 +155,12 @@ def attach_core_hours_of(rows: list[dict], sources: list[tuple[Campaign, Path, d
             row["core_hours"] = total(lambda r, res: _role(r) == "signal")
 
 
-#: Where the reason lies when an exponent has no row measured the paper's way: a phrase of its error message.
-_PAPER_WHY = {"tau": "overlap of sizes", "d_f": "tau fixed", "z": "rho(T, L)", "beta": "beta near Sigma_c",
-              "theta": "P(x)", "nu": "nu", "Sigma_c": "Sigma_c"}
+#: Why an exponent has no row measured the paper's way: its error or skipped message starts with this.
+_PAPER_WHY = {"tau": "tau from the overlap of sizes", "d_f": "collapse of rho(S, L) with tau fixed",
+              "z": "collapse of rho(T, L)", "beta": "beta near Sigma_c", "theta": "theta from P(x)",
+              "nu": "nu and Sigma_c", "Sigma_c": "nu and Sigma_c"}
+#: ... else, when the files lack what the method reads.
+_PAPER_NEEDS = {"d_f": "extremal", "z": "extremal", "nu": "extremal", "Sigma_c": "extremal"}
 
 
 def _same(row: dict, est: dict) -> bool:
@@ -184,7 +187,10 @@ def paper_rows(rows: list[dict], fit: dict) -> list[dict]:
             row = next((r for r in rows if est is not None and _same(r, est)), None)
             why = None
             if est is None:
-                why = nearest([m for m in fit["errors"] + fit["skipped"] if _PAPER_WHY[b["exponent"]] in m])
+                why = nearest([m for m in fit["errors"] + fit["skipped"] if m.startswith(_PAPER_WHY[b["exponent"]])])
+                need = _PAPER_NEEDS.get(b["exponent"])
+                if why is None and need and not any(f["kind"] == need for f in fit["files"]):
+                    why = f"no {need} files"
             out.append({"exponent": b["exponent"], "method": b["method"], "status": b["status"], "estimate": est,
                         "drift": row["drift"] if row else None, "drift_from": row["drift_from"] if row else None,
                         "core_hours": row.get("core_hours") if row else None, "why": why, "others": []})

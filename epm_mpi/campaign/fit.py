@@ -145,9 +145,11 @@ def attach_core_hours_of(rows: list[dict], sources: list[tuple[Campaign, Path, d
     for row in rows:
         m = re.search(r"L=(\d+) Sigma=([0-9.eE+-]+)", row["sizes"])
         if m and _is_per_size(row["extra"], row["sizes"]):
-            L, sig = int(m.group(1)), float(m.group(2))
-            row["core_hours"] = total(lambda r, res: r.L == L and _role(r) == "avalanches_at_sigma"
-                                      and not flows(r, res)
+            # its file, or both files of a pair (tau from the overlap of two sizes), whether or not they are
+            # also flow points: the files of S and P(x) at that L and Sigma
+            Ls, sig = set(row["extra"].get("L_pair") or [int(m.group(1))]), float(m.group(2))
+            row["core_hours"] = total(lambda r, res: r.L in Ls and _role(r) == "avalanches_at_sigma"
+                                      and ({"S_counts", "px_counts"} & set(res["realisations"]))
                                       and math.isclose(r.scene.protocol.sigma, sig, rel_tol=1e-9))
         elif row["name"] == "beta":
             row["core_hours"] = total(flows)

@@ -249,14 +249,18 @@ def test_points_nearer_sigma_c_than_its_interval_are_no_hb_points():
     flows = flow_files(rng, [64, 128, 256], DXS, SC, BETA, None, noise=0.01, far=1.0)
     rep = analyse(ext + flows, Options(), Resampler(50, CONF, 0))
     sc = rep.get("Sigma_c")
-    # at Sigma_c + width/4, flowing (the rate of Sigma - Sigma_c = 0.003: a point that would pull the fit)
-    at = flow_files(rng, [64, 128, 256], [0.003], sc.value + (sc.hi - sc.lo) / 4 - 0.003, BETA, None, noise=0.01,
+    # at Sigma_c + 0.9 width, flowing (the rate of Sigma - Sigma_c = 0.003: a point that would pull the fit)
+    at = flow_files(rng, [64, 128, 256], [0.003], sc.value + 0.9 * (sc.hi - sc.lo) - 0.003, BETA, None, noise=0.01,
                     far=1.0)
     rep2 = analyse(ext + flows + at, Options(), Resampler(50, CONF, 0))
     for name in ("HB near Sigma_c", "HB, largest L"):
         e1, e2 = (next(x for x in r.rows if x.name == "beta" and x.extra.get("from") == name) for r in (rep, rep2))
         assert e2.value == pytest.approx(e1.value, rel=1e-9), name
     assert rep2.paper["beta"].extra["used"] == rep.paper["beta"].extra["used"]
+    # and in every bootstrap replicate, where Sigma_c is resampled and would let them in now and then
+    for r in (rep, rep2):
+        e = r.paper["beta"]
+        assert e.lo <= BETA <= e.hi and e.hi - e.lo < 0.3, (e.lo, e.hi)
     # the points are there, as flow points
     assert len(rep2.data["flow"]) == len(rep.data["flow"]) + 3
 

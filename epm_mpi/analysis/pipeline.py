@@ -843,9 +843,13 @@ def beta_near_sigma_c(points: FlowPoints, sigma_c, opt: Options, resampler: Resa
                           f"flownear=:HI (far from Sigma_c the curve bends: see the scan)") from None
         raise
 
+    used = point["mask"]
+
     def stat(idx, *sc):
-        q = points.points(idx)
-        return fl.fit_hb_near(q[:, 0], q[:, 1], sc[0] if sc else sc0, w)["beta"]
+        # the points of the estimate in every replicate: with Sigma_c resampled, a window end would let a
+        # point next to Sigma_c in and out, and its log(Sigma - Sigma_c) would swing the fit
+        q = points.points(idx)[used]
+        return fl.fit_hb_near(q[:, 0], q[:, 1], sc[0] if sc else sc0, Window())["beta"]
 
     Ls = sorted({int(v) for v in points.Ls})
     e = resampler.run("beta", stat, points.groups, paired=paired,
@@ -889,11 +893,13 @@ def flow_collapse(points: FlowPoints, nu: Estimate, sigma_c, opt: Options, resam
     # a point without an error cannot be weighed: left out (its rate set to nan)
     rate = np.where(np.isfinite(var) & (var > 0), p[:, 1], np.nan)
     point = fl.fit_flow_collapse(points.Ls, p[:, 0], rate, var, sc0, nu.value, w)
+    # the points of the estimate in every replicate (as beta near Sigma_c): the rest get no rate
+    rate = np.where(fl.flow_curve_mask(points.Ls, p[:, 0], np.nan_to_num(rate), sc0, w), rate, np.nan)
 
     def stat(idx, nu_r, *sc):
         q = points.points(idx)
         return fl.fit_flow_collapse(points.Ls, q[:, 0], np.where(np.isfinite(rate), q[:, 1], np.nan), var,
-                                    sc[0] if sc else sc0, nu_r, w, start=(point["beta"],))["beta"]
+                                    sc[0] if sc else sc0, nu_r, Window(), start=(point["beta"],))["beta"]
 
     Ls = sorted({int(v) for v in points.Ls})
     e = resampler.run("beta", stat, points.groups, paired=[nu] + paired_sc,
@@ -1179,7 +1185,10 @@ def _flow(rep: Report, files: list[dict], sizes: ExtremalSizes | None, opt: Opti
         return []
     stops = {label(r): stops_and_kicks(r) for r in files}
     pts = [(label(r), r["scene"].lattice.L, need(r, "flow_windows", "the flow curve")) for r in files]
-    Lmax = max(p[1] for p in pts)
+    # the largest L with a curve (2 points or more): a lone point at a larger L (a run at Sigma_c, above the
+    # extrapolated Sigma_c by less than its error) makes no curve
+    per_L = {L: sum(1 for p in pts if p[1] == L) for L in {p[1] for p in pts}}
+    Lmax = max((L for L, n in per_L.items() if n >= 2), default=max(per_L))
     use = [p for p in pts if p[1] == Lmax]
     if opt.sigma_c is not None:
         mode = "given"

@@ -120,6 +120,10 @@ class SerialComm:
         os._exit(code)
 
 
+#: Longest sleep between two tests of a pending collective (seconds): see MPIComm._arrive.
+IDLE_POLL_MAX = 0.02
+
+
 class MPIComm:
     """A thin wrapper over an mpi4py communicator (a private duplicate of ``COMM_WORLD`` by default)."""
 
@@ -133,20 +137,35 @@ class MPIComm:
         self.size = self.raw.Get_size()
         self._pending = []
 
+    def _arrive(self):
+        """Wait until every rank has reached this collective without holding a core: MPICH's (and Open MPI's)
+        blocking collectives poll at full speed, so a rank done with its share of an unbalanced ensemble (or
+        waiting out another rank's equilibration) burned a core a running rank could use. An Ibarrier tested
+        with a growing sleep (to 20 ms) costs that much latency per collective; they come once per run."""
+        req = self.raw.Ibarrier()
+        delay = 1e-4
+        while not req.Test():
+            time.sleep(delay)
+            delay = min(2 * delay, IDLE_POLL_MAX)
+
     def bcast(self, obj, root=0):
+        self._arrive()
         return self.raw.bcast(obj, root=root)
 
     def gather(self, obj, root=0):
+        self._arrive()
         return self.raw.gather(obj, root=root)
 
     def allgather(self, obj):
+        self._arrive()
         return self.raw.allgather(obj)
 
     def allreduce_max(self, value):
+        self._arrive()
         return self.raw.allreduce(value, op=self.MPI.MAX)
 
     def barrier(self):
-        self.raw.Barrier()
+        self._arrive()
 
     def post(self, dest, tag, obj):
         """Non-blocking point-to-point message (small objects: progress and control)."""

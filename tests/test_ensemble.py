@@ -1,6 +1,7 @@
 """The ensemble layer: distribution of realisations, rank independence, failure handling."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -154,3 +155,32 @@ def test_exception_in_serial_run_is_one_clear_line(tmp_path):
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(pytest.main([__file__, "-v"]))
+
+
+IDLE = """
+import json, sys, time
+from epm_mpi.ensemble import MPIComm
+comm = MPIComm()
+out = {}
+for name, call in (("barrier", comm.barrier), ("gather", lambda: comm.gather(comm.rank)),
+                   ("bcast", lambda: comm.bcast("x"))):
+    t0, c0 = time.time(), time.process_time()
+    if comm.rank == 1:
+        time.sleep(1.0)          # the busy rank: the others wait for it
+    call()
+    out[name] = (time.time() - t0, time.process_time() - c0)
+if comm.rank == 0:
+    print(json.dumps(out))
+"""
+
+
+@needs_mpirun
+def test_a_rank_waiting_in_a_collective_does_not_hold_a_core(tmp_path):
+    """While rank 1 works for 1 s, rank 0 waits in barrier / gather / bcast: it must sleep, not poll at full
+    speed (MPICH's blocking collectives spin, about 1 CPU-second per second waited)."""
+    f = tmp_path / "idle.py"
+    f.write_text(IDLE)
+    p = run([f], n=2, cwd=tmp_path, module=False, timeout=120)
+    assert p.returncode == 0, p.stderr
+    for name, (wall, cpu) in json.loads(p.stdout).items():
+        assert wall >= 0.9 and cpu < 0.3 * wall, (name, wall, cpu)

@@ -261,6 +261,8 @@ def test_points_nearer_sigma_c_than_its_interval_are_no_hb_points():
     for r in (rep, rep2):
         e = r.paper["beta"]
         assert e.lo <= BETA <= e.hi and e.hi - e.lo < 0.3, (e.lo, e.hi)
+    e1, e2 = (next(x for x in r.rows if x.name == "beta" and x.extra.get("from") == "HB, largest L") for r in (rep, rep2))
+    assert e2.hi - e2.lo < 2 * (e1.hi - e1.lo), ((e1.lo, e1.hi), (e2.lo, e2.hi))
     # the points are there, as flow points
     assert len(rep2.data["flow"]) == len(rep.data["flow"]) + 3
 

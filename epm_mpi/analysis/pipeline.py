@@ -702,7 +702,8 @@ class FlowCurve:
     sigma_c_mode: str       # given | extremal | free
     sigma_c_given: float | None
     extremal: ExtremalSizes | None  # with sigma_c_mode = extremal
-    window: Window
+    window: Window                  # the window in Sigma - Sigma_c (reported; the point estimate's)
+    fit_window: Window | None = None  # the replicates' (the points already chosen by ``window``), if other
 
     def points(self, idx) -> np.ndarray:
         return np.array([_flow_point(fw, i) for fw, i in zip(self.windows, idx)])
@@ -720,7 +721,7 @@ class FlowCurve:
         else:
             sigma_c = self.sigma_c_given if self.sigma_c_mode == "given" else None
             p = self.points(idx)
-        return col.fit_herschel_bulkley(p[:, 0], p[:, 1], sigma_c, self.window)["beta"]
+        return col.fit_herschel_bulkley(p[:, 0], p[:, 1], sigma_c, self.fit_window or self.window)["beta"]
 
 
 def beta_of_flow(curve: FlowCurve, sigma_c: Estimate | None, resampler: Resampler) -> Estimate:
@@ -1196,9 +1197,19 @@ def _flow(rep: Report, files: list[dict], sizes: ExtremalSizes | None, opt: Opti
         mode = "extremal"
     else:
         mode = "free"
+    window = _hb_window(opt.window("flow"), exps.sigma_c if opt.sigma_c is None else None, None)[0]
+    fit_window = None
+    if mode != "free":
+        # the points inside the window at the point estimate of Sigma_c, in every replicate (as beta near
+        # Sigma_c: a replicate's Sigma_c must not move points next to it in and out)
+        sc = opt.sigma_c if mode == "given" else exps.sigma_c.value
+        inside = fl.flow_curve_mask(np.zeros(len(use)), np.array([_flow_point(fw, np.arange(fw.shape[0]))[0]
+                                                                  for _, _, fw in use]), np.ones(len(use)), sc,
+                                    window)
+        use = [p for p, keep in zip(use, inside) if keep] or use
+        fit_window = Window()
     curve = FlowCurve(windows=[fw for _, _, fw in use], keys=[k for k, _, _ in use], L=Lmax, sigma_c_mode=mode,
-                      sigma_c_given=opt.sigma_c, extremal=sizes,
-                      window=_hb_window(opt.window("flow"), exps.sigma_c if opt.sigma_c is None else None, None)[0])
+                      sigma_c_given=opt.sigma_c, extremal=sizes, window=window, fit_window=fit_window)
     beta = _try(rep, "beta", partial(beta_of_flow, curve, exps.sigma_c, resampler))
     if beta:
         exps.beta = beta

@@ -21,10 +21,10 @@ state, a resumed run gives the same numbers as one never interrupted.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
-import tempfile
 import zipfile
 import zlib
 from pathlib import Path
@@ -58,28 +58,24 @@ def default_dir(output: str | os.PathLike) -> Path:
 
 
 def _atomic_savez(path: Path, arrays: dict) -> None:
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as fh:
+        with replacing(path) as tmp, open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(exc, OSError) and not exc.filename:  # name the checkpoint file in the message
+    except OSError as exc:
+        if not exc.filename:  # name the checkpoint file in the message
             raise OSError(exc.errno, f"{exc.strerror or exc} (writing checkpoint file)", str(path)) from exc
         raise
 
 
-def atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
+@contextlib.contextmanager
+def replacing(path: Path):
+    """A temporary name beside ``path`` (``.NAME.tmp-PID``) to write to: renamed onto ``path`` when the block
+    ends normally, removed when it raises, so a reader never sees a half-written file."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
+        yield tmp
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -87,6 +83,11 @@ def atomic_text(path: Path, text: str) -> None:
         except OSError:
             pass
         raise
+
+
+def atomic_text(path: Path, text: str) -> None:
+    with replacing(path) as tmp:
+        tmp.write_text(text)
 
 
 def scene_differences(a: Scene, b: Scene, labels=("checkpoint", "now"), ignore=()) -> list[str]:

@@ -19,16 +19,15 @@ run of all its indices writes.
 """
 from __future__ import annotations
 
-import contextlib
 import datetime as _dt
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
 from . import observables as _obs
+from .restart import replacing  # noqa: F401 - write to a temporary name, rename on success (state files, merge)
 from .scene import Scene, SceneError, kick_rule_of_old_files, scene_from_toml
 
 FORMAT = "epm_mpi-results"
@@ -461,22 +460,6 @@ STATE_FORMAT_VERSION = 1
 
 class StateFileError(ValueError):
     """A state file that cannot be read: missing, damaged, not an epm_mpi state file, digest mismatch."""
-
-
-@contextlib.contextmanager
-def replacing(path: Path):
-    """A temporary name beside ``path`` (``.NAME.tmp-PID``) to write to: renamed onto ``path`` when the block
-    ends normally, removed when it raises, so a reader never sees a half-written file."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 def state_digest(arrays: dict) -> str:

@@ -355,3 +355,15 @@ def test_the_new_windows_are_command_line_windows():
     opt, _ = main._setup(args)
     assert opt.windows == {"Soverlap": Window(10.0, 200.0), "flownear": Window(None, 0.08),
                            "flowcollapse": Window(0.004, 0.06)}
+
+
+def test_theta_of_the_paper_is_p_of_x_at_the_largest_L_and_the_sigma_nearest_sigma_c():
+    from epm_mpi.analysis.pipeline import Exponents, Options, _pick_theta
+    th = lambda v, L, s, form: Estimate("theta", v, v - .01, v + .01, .95, 10,  # noqa: E731
+                                        extra={"L": L, "sigma": s, "form": form, "from": "px"})
+    px = [th(0.60, 256, 0.50, "offset"), th(0.63, 256, 0.5219, "power"), th(0.64, 256, 0.5219, "offset"),
+          th(0.70, 128, 0.5219, "offset")]
+    sc = Estimate("Sigma_c", 0.5219, 0.5218, 0.5220, .95, 10)
+    assert _pick_theta(Exponents(theta_px=px, sigma_c=sc), Options(theta_from="px")).value == 0.64
+    # without a Sigma_c: the largest Sigma at the largest L
+    assert _pick_theta(Exponents(theta_px=px), Options(theta_from="px")).value == 0.64

@@ -135,9 +135,6 @@ def attach_core_hours_of(rows: list[dict], sources: list[tuple[Campaign, Path, d
                     c += equilibration_core_hours(r, directory) or 0.0
                 files.append((r, results[r.output], c))
 
-    def flows(r: Run, res: dict) -> bool:
-        return is_flow_point(res, sigma_c)
-
     def total(pick) -> float | None:
         c = [c for r, res, c in files if pick(r, res)]
         return None if not c or None in c else sum(c)
@@ -152,7 +149,7 @@ def attach_core_hours_of(rows: list[dict], sources: list[tuple[Campaign, Path, d
                                       and ({"S_counts", "px_counts"} & set(res["realisations"]))
                                       and math.isclose(r.scene.protocol.sigma, sig, rel_tol=1e-9))
         elif row["name"] == "beta":
-            row["core_hours"] = total(flows)
+            row["core_hours"] = total(lambda r, res: is_flow_point(res, sigma_c))
         else:
             row["core_hours"] = total(lambda r, res: _role(r) == "signal")
 

@@ -281,6 +281,11 @@ class _Progress:
         self.bar = None
         self.log_every = log_every
         self.t0 = self.last_log = time.monotonic()
+        # The rate is measured from the moment every working rank has reported progress, i.e. after
+        # its first chunk: that chunk carries the JIT compile (tens of seconds) and any realisations
+        # loaded from a checkpoint, and a rate that includes them gives absurd estimates.
+        self.working = min(self.n, comm.size)
+        self.base = None  # (time, summed fraction) once every working rank has reported
         if show:
             from tqdm import tqdm
             try:
@@ -290,24 +295,39 @@ class _Progress:
             # a pty may report a 0 x 0 window, in which tqdm draws nothing
             width = {"dynamic_ncols": True} if cols > 0 else {"ncols": 100, "nrows": 24}
             self.bar = tqdm(total=self.n, unit="real", desc="realisations", file=sys.stderr, **width,
-                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix} [{elapsed}<{remaining}]")
+                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix} [{elapsed}]")
 
     def update(self, rank, done, frac):
         self.ranks[rank] = (done, frac)
         d = sum(v[0] for v in self.ranks.values())
         f = sum(v[1] for v in self.ranks.values())
         now = time.monotonic()
+        if self.base is None and sum(v[1] > 0 for v in self.ranks.values()) >= self.working:
+            self.base = (now, f)
         if self.bar is None and self.log_every > 0 and now - self.last_log >= self.log_every:
             self.last_log = now
             el = now - self.t0
-            eta = f" (about {el * (self.n - f) / f:.0f} s left)" if f > 0 else ""
+            eta = self.time_left(now, f)
+            eta = f" (about {eta:.0f} s left)" if eta is not None else " (estimating the time left)"
             log.info("progress: %d/%d realisations done, strain %.4g/%.4g, %.0f s%s", d, self.n,
                      f * self.per, self.n * self.per, el, eta)
         if self.bar is not None:
+            # tqdm's own {remaining} would use the rate since the start, compile included
+            left = self.time_left(now, f)
+            left = f"about {left:.0f} s left" if left is not None else "estimating the time left"
             self.bar.n = round(f, 3)
-            self.bar.set_postfix_str(f"{d}/{self.n} done, strain {f * self.per:.4g}/{self.n * self.per:.4g}",
-                                     refresh=False)
+            self.bar.set_postfix_str(f"{d}/{self.n} done, strain {f * self.per:.4g}/{self.n * self.per:.4g}, "
+                                     f"{left}", refresh=False)
             self.bar.refresh()
+
+    def time_left(self, now, f):
+        """Seconds left from the rate since the baseline, or None while there is no measured rate yet."""
+        if self.base is None:
+            return None
+        t, f0 = self.base
+        if now <= t or f <= f0:
+            return None
+        return (now - t) * (self.n - f) / (f - f0)
 
     def close(self):
         if self.bar is not None:

@@ -26,6 +26,7 @@ This module knows nothing of MPI; files go through :mod:`epm_mpi.store`.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -139,11 +140,89 @@ def _trend(sums: np.ndarray, pieces: int) -> float:
     return abs(slope) / err
 
 
-def equilibrate(scene: Scene, rule: Rule | None = None, report=None):
+class Stopped(Exception):
+    """An equilibration stopped at a block boundary on request, its progress saved (resume it)."""
+
+    def __init__(self, path, strain: float):
+        super().__init__(f"equilibration stopped at strain {strain:.6g}; its progress is saved in {path} "
+                         f"(resume with --restart)")
+        self.path, self.strain = path, strain
+
+
+def checkpoint_path(state_file):
+    """Where the equilibration that writes ``state_file`` saves its progress (beside a run's checkpoint
+    directory, ``<output>.checkpoint/``)."""
+    from .restart import default_dir
+    return default_dir(state_file) / "equilibration.npz"
+
+
+class EquilibrationCheckpoint:
+    """The progress of one equilibration on disk, saved at a block boundary: the realisation's full state
+    (``Realisation.get_state``: field, counters, random stream) and the rule's record so far (every block's
+    sums and every check). A run resumed from it takes the very blocks the uninterrupted run takes, so the
+    state file it writes has the same arrays, digest and record (but ``wall``, which adds up the sessions)."""
+
+    FORMAT = "epm_mpi-equilibration-checkpoint"
+    FORMAT_VERSION = 1
+
+    def __init__(self, path):
+        from pathlib import Path
+        self.path = Path(path)
+
+    def exists(self) -> bool:
+        return self.path.exists()
+
+    def save(self, real, progress: dict) -> None:
+        from .restart import _atomic_savez
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        head = {"format": self.FORMAT, "format_version": self.FORMAT_VERSION, "scene_toml": real.scene.to_toml(),
+                **progress}
+        arrays = {"state/" + k: v for k, v in real.get_state().items()}
+        arrays["progress"] = np.array(json.dumps(head))
+        _atomic_savez(self.path, arrays)
+
+    def load(self, scene: Scene, rule: "Rule"):
+        """(the Realisation, its progress) saved for ``scene`` and ``rule``; ValueError naming the file and
+        what differs when it is not this equilibration's (another scene, rule or format, or damaged)."""
+        from .protocols import Realisation
+        from .restart import _DAMAGED, scene_differences
+        from .scene import scene_from_toml
+        try:
+            with np.load(self.path, allow_pickle=False) as z:
+                head = json.loads(str(z["progress"][()]))
+                state = {k[len("state/"):]: z[k] for k in z.files if k.startswith("state/")}
+        except _DAMAGED as exc:
+            raise ValueError(f"{self.path}: damaged equilibration checkpoint ({type(exc).__name__}: {exc})") \
+                from None
+        if head.get("format") != self.FORMAT or head.get("format_version") != self.FORMAT_VERSION:
+            raise ValueError(f"{self.path}: not an epm_mpi equilibration checkpoint of format version "
+                             f"{self.FORMAT_VERSION} (format {head.get('format')!r}, version "
+                             f"{head.get('format_version')!r})")
+        diff = scene_differences(scene_from_toml(head["scene_toml"]), scene, labels=("checkpoint", "now"))
+        if json.dumps(head.get("rule")) != json.dumps(dataclasses.asdict(rule)):  # nan == nan here
+            diff.append(f"equilibration rule: {head.get('rule')} (checkpoint) vs {dataclasses.asdict(rule)} (now)")
+        if diff:
+            raise ValueError(f"{self.path}: saved by another equilibration; " + "; ".join(diff))
+        return Realisation.from_state(scene, EQUILIBRATION_INDEX, state), head
+
+    def discard(self) -> None:
+        try:
+            self.path.unlink()
+        except FileNotFoundError:
+            pass
+
+
+def equilibrate(scene: Scene, rule: Rule | None = None, report=None, checkpoint: EquilibrationCheckpoint | None
+                = None, resume: bool = False, stop=None, save_every: float = 0.0):
     """Warm a fresh field up until ``rule`` says stationary: (the Realisation, its stationarity record).
 
     ``report(record)`` is called after every block (progress). The run goes on to rest where the protocol
-    rests, so that branches start at rest."""
+    rests, so that branches start at rest.
+
+    Long equilibrations: with a ``checkpoint``, the progress is saved at a block boundary every
+    ``save_every`` seconds (0: only when stopped), and whenever ``stop()`` returns true, after which
+    :class:`Stopped` is raised; ``resume`` continues from the saved progress (ValueError when it belongs
+    to another scene or rule). Blocks are the unit of the rule, so a resumed run is the uninterrupted one."""
     from .protocols import Realisation
     rule = rule or Rule()
     L, N = scene.lattice.L, scene.N
@@ -151,12 +230,29 @@ def equilibrate(scene: Scene, rule: Rule | None = None, report=None):
     b, cap = rule.block_strain(L), rule.strain_cap(L)
     kind = scene.protocol.kind
     names = _series_names(kind)
-    real = Realisation(scene, EQUILIBRATION_INDEX)
     t0 = time.perf_counter()
     blocks: list[list[list[float]]] = []
     checks: list[dict] = []
     stationary = False
+    wall0 = 0.0  # the wall time of earlier sessions
+    if resume and checkpoint is not None and checkpoint.exists():
+        real, head = checkpoint.load(scene, rule)
+        blocks, checks, wall0 = head["blocks"], head["checks"], float(head["wall"])
+    else:
+        real = Realisation(scene, EQUILIBRATION_INDEX)
+    last_save = time.perf_counter()
+
+    def save():
+        checkpoint.save(real, {"rule": dataclasses.asdict(rule), "blocks": blocks, "checks": checks,
+                               "wall": wall0 + time.perf_counter() - t0, "strain": real.strain})
+
     while True:
+        if checkpoint is not None and stop is not None and stop():
+            save()
+            raise Stopped(checkpoint.path, real.strain)
+        if checkpoint is not None and save_every > 0 and time.perf_counter() - last_save >= save_every:
+            save()
+            last_save = time.perf_counter()
         mark0 = real._flow_mark()
         target = real.state.scalars[core.GAMMA] + b * N
         _, rows = real.drive(target, target)  # a block ends at its strain, mid-avalanche or not
@@ -176,7 +272,7 @@ def equilibrate(scene: Scene, rule: Rule | None = None, report=None):
         real.drive(g, g + 0.5 * N)  # to rest, unless it flows
     record = {"rule": dataclasses.asdict(rule), "block_strain": b, "strain_cap": cap, "series": list(names),
               "blocks": blocks, "checks": checks, "stationary": stationary, "strain": real.strain,
-              "events": int(real.state.int_scalars[core.EVENTS]), "wall": time.perf_counter() - t0,
+              "events": int(real.state.int_scalars[core.EVENTS]), "wall": wall0 + time.perf_counter() - t0,
               "at_rest": int(real.state.int_scalars[core.NUNST]) == 0}
     return real, record
 

@@ -206,6 +206,12 @@ def _equilibrate_parser(sub, fmt):
     _scene_args(e)
     e.add_argument("-o", "--output", required=True, metavar="STATE.h5", help="state file to write")
     e.add_argument("--overwrite", action="store_true", help="replace an existing state file")
+    e.add_argument("--restart", action="store_true",
+                   help="resume the equilibration saved in STATE.h5.checkpoint/ (by SIGTERM/SIGINT or the "
+                        "periodic save), after checking it was made with this scene and rule")
+    e.add_argument("--checkpoint-interval", type=_nonneg, default=300.0, metavar="SECONDS",
+                   help="save the equilibration's progress at a block boundary this often (0: only on "
+                        "SIGTERM/SIGINT, which stop it with exit 3)")
     e.add_argument("--quiet", "-q", action="store_true", help="warnings only")
     for f in dataclasses.fields(Rule):
         e.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
@@ -237,19 +243,39 @@ def _equilibrate(args) -> int:
     if not out.parent.is_dir():
         print(f"epm_mpi: error: {out.parent}: output directory does not exist", file=sys.stderr)
         return EXIT_INPUT
+    ck = branching.EquilibrationCheckpoint(branching.checkpoint_path(out))
+    if ck.exists() and not args.restart:
+        print(f"epm_mpi: error: {ck.path} holds an unfinished equilibration: resume it with --restart, or move "
+              f"it away to start afresh (it is left untouched)", file=sys.stderr)
+        return EXIT_INPUT
+    if args.restart and ck.exists():
+        try:
+            ck.load(scene, rule)  # refuse a foreign checkpoint before any work
+        except ValueError as exc:
+            print(f"epm_mpi: error: {exc}", file=sys.stderr)
+            return EXIT_INPUT
 
     def report(r):
         last = r["last"]
         if last is not None:
             log.info("strain %.4g (%d blocks): trend in the last half %s", r["strain"], r["blocks"],
                      ", ".join(f"{k} {v:.2f} sigma" for k, v in last["z"].items()))
+    sig = ensemble._Signals().install()
     try:
-        real, record = branching.equilibrate(scene, rule, report=None if args.quiet else report)
+        real, record = branching.equilibrate(scene, rule, report=None if args.quiet else report, checkpoint=ck,
+                                             resume=args.restart, stop=lambda: bool(sig.stop),
+                                             save_every=args.checkpoint_interval)
         digest = branching.write_state(out, scene, real, record)
+        ck.discard()
+    except branching.Stopped as exc:
+        print(f"epm_mpi: error: {exc}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except Exception as exc:  # noqa: BLE001 - one clear line
         log.debug("traceback", exc_info=True)
         print(f"epm_mpi: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return EXIT_FAIL
+    finally:
+        sig.restore()
     verdict = "stationary" if record["stationary"] else "NOT stationary"
     log.info("wrote %s (digest %s): %s after strain %.4g, %d events, %.1f s", out, digest[:12], verdict,
              record["strain"], record["events"], record["wall"])

@@ -223,7 +223,7 @@ def _run_runs(camp: Campaign, runs: list, directory: Path, comm, checkpoint_inte
     todo = [r for r, st in zip(runs, plan[1]) if st == "to do (equilibration first)"
             and (max_L is None or r.scene.lattice.L <= max_L)]
     if todo:
-        run_equilibrations(camp, directory, todo, comm, log)
+        run_equilibrations(camp, directory, todo, comm, log, checkpoint_interval)
     for r, st in zip(runs, plan[1]):
         out = directory / r.output
         if st == "done":
@@ -265,45 +265,71 @@ def _run_runs(camp: Campaign, runs: list, directory: Path, comm, checkpoint_inte
                 write_log(directory, data)
 
 
-def run_equilibrations(camp: Campaign, directory: Path, runs: list[Run], comm, log=None) -> None:
+def run_equilibrations(camp: Campaign, directory: Path, runs: list[Run], comm, log=None,
+                       checkpoint_interval: float = 300.0) -> None:
     """Equilibrate the state of each of ``runs`` (one realisation each: rank k takes runs k, k + size, ...,
-    so they run side by side), then log every one (root) as a session of one rank. An equilibration is not
-    checkpointed: a killed one starts again."""
-    from .. import branching
+    so they run side by side), then log every one (root) as a session of one rank. Each saves its progress
+    every ``checkpoint_interval`` seconds and on SIGTERM/SIGINT beside its state file
+    (``branching.checkpoint_path``), and a later call resumes it; a stopped one is logged as an interrupted
+    session, and ensemble.Interrupted is raised on every rank once all have saved."""
+    from .. import branching, ensemble
     if comm.rank == 0:
         (directory / runs[0].state_file).parent.mkdir(parents=True, exist_ok=True)
     comm.barrier()
     done = []
-    for r in runs[comm.rank::comm.size]:
-        if log:
-            log(f"{r.label}: equilibrating (rank {comm.rank}) -> {directory / r.state_file}")
-        start = time.time()
-        try:
-            real, record = branching.equilibrate(r.equilibration_scene, r.rule)
-            branching.write_state(directory / r.state_file, r.equilibration_scene, real, record)
-        except Exception as exc:
-            if comm.size > 1:  # the other ranks would wait for ever in the gather below
-                import logging
-                logging.getLogger("epm_mpi").critical("rank %d: the equilibration of %s failed, aborting the job: "
-                                                      "%s: %s", comm.rank, r.label, type(exc).__name__, exc)
-                comm.abort(1)
-            raise
-        done.append({"state": r.state_file, "label": r.label, "start": _iso(start), "start_epoch": start,
-                     "wall": time.time() - start, "stationary": record["stationary"], "strain": record["strain"]})
-        if log:
-            log(f"{r.label}: {'stationary' if record['stationary'] else 'NOT stationary'} after strain "
-                f"{record['strain']:.4g} ({done[-1]['wall']:.0f} s)")
+    stopped = 0
+    sig = ensemble._Signals().install()
+    try:
+        for r in runs[comm.rank::comm.size]:
+            ck = branching.EquilibrationCheckpoint(branching.checkpoint_path(directory / r.state_file))
+            resume = ck.exists()
+            if log:
+                log(f"{r.label}: {'resuming the equilibration' if resume else 'equilibrating'} (rank {comm.rank}) "
+                    f"-> {directory / r.state_file}")
+            start = time.time()
+            entry = {"state": r.state_file, "label": r.label, "start": _iso(start), "start_epoch": start,
+                     "resumed": resume}
+            try:
+                real, record = branching.equilibrate(r.equilibration_scene, r.rule, checkpoint=ck, resume=resume,
+                                                     stop=lambda: bool(sig.stop), save_every=checkpoint_interval)
+                branching.write_state(directory / r.state_file, r.equilibration_scene, real, record)
+                ck.discard()
+            except branching.Stopped as exc:
+                stopped = sig.stop or 15
+                done.append({**entry, "outcome": "interrupted", "wall": time.time() - start, "strain": exc.strain})
+                if log:
+                    log(f"{r.label}: {exc}")
+                break
+            except Exception as exc:
+                if comm.size > 1:  # the other ranks would wait for ever in the gather below
+                    import logging
+                    logging.getLogger("epm_mpi").critical("rank %d: the equilibration of %s failed, aborting the "
+                                                          "job: %s: %s", comm.rank, r.label, type(exc).__name__, exc)
+                    comm.abort(1)
+                raise
+            done.append({**entry, "outcome": "done", "wall": time.time() - start,
+                         "stationary": record["stationary"], "strain": record["strain"]})
+            if log:
+                log(f"{r.label}: {'stationary' if record['stationary'] else 'NOT stationary'} after strain "
+                    f"{record['strain']:.4g} ({done[-1]['wall']:.0f} s this session)")
+    finally:
+        sig.restore()
     parts = comm.gather(done, root=0)
     if comm.rank == 0:
         data = read_log(directory)
         for d in (x for p in parts for x in p):
             entry = data["runs"].setdefault(d["state"], {"member": "equilibration", "label": d["label"],
                                                          "sessions": []})
-            entry["sessions"].append({"start": d["start"], "start_epoch": d["start_epoch"], "ranks": 1,
-                                      "outcome": "done", "wall": d["wall"], "core_hours": d["wall"] / 3600.0,
-                                      "host": socket.gethostname(), "stationary": d["stationary"],
-                                      "strain": d["strain"]})
+            session = {"start": d["start"], "start_epoch": d["start_epoch"], "ranks": 1, "outcome": d["outcome"],
+                       "resumed": d["resumed"], "wall": d["wall"], "core_hours": d["wall"] / 3600.0,
+                       "host": socket.gethostname(), "strain": d["strain"]}
+            if "stationary" in d:
+                session["stationary"] = d["stationary"]
+            entry["sessions"].append(session)
         write_log(directory, data)
+    stopped = comm.allreduce_max(stopped)
+    if stopped:
+        raise ensemble.Interrupted(stopped, "the equilibration checkpoints beside the state files")
     comm.barrier()
 
 

@@ -39,13 +39,32 @@ from .scene import Scene
 _PLANNER = "FFTW_ESTIMATE"  # kernels are built once; measuring plans would cost more than it saves
 
 
+def exact_cos(x: float) -> float:
+    """cos of the double ``x`` (|x| <= 4), rounded once to the nearest double: its Taylor series in 50-digit
+    decimal arithmetic on the exact binary value of ``x``. numpy's vectorised cos takes another SIMD path on
+    AVX-512 than on AVX2 and the two differ in the last bit for some arguments; the lattice symbol has only
+    L distinct values, so the propagator can afford a cos that is the same on every machine."""
+    import decimal
+    if not abs(x) <= 4.0:
+        raise ValueError(f"exact_cos: |x| = {abs(x)!r} > 4 (the series is summed for the FFT grid's |k| <= pi)")
+    ctx = decimal.Context(prec=50)
+    x2 = ctx.multiply(decimal.Decimal(x), decimal.Decimal(x))  # Decimal(float) is the exact binary value
+    term, total, n = decimal.Decimal(1), decimal.Decimal(1), 0
+    tiny = decimal.Decimal("1e-45")
+    while abs(term) > tiny:
+        n += 2
+        term = ctx.minus(ctx.divide(ctx.multiply(term, x2), decimal.Decimal(n * (n - 1))))  # ctx: 50 digits
+        total = ctx.add(total, term)
+    return float(total)
+
+
 def _rfft_grid_q2(d: int, L: int, discretisation: str) -> list[np.ndarray]:
     """k_a^2 (or its lattice form) for each axis, broadcastable on the rfftn grid."""
     out = []
     for a in range(d):
         n = L // 2 + 1 if a == d - 1 else L
         k = 2 * np.pi * (np.arange(n) if a == d - 1 else np.fft.fftfreq(L) * L) / L
-        q2 = k ** 2 if discretisation == "continuum" else 2.0 - 2.0 * np.cos(k)
+        q2 = k ** 2 if discretisation == "continuum" else 2.0 - 2.0 * np.array([exact_cos(v) for v in k])
         shape = [1] * d
         shape[a] = n
         out.append(q2.reshape(shape))

@@ -20,6 +20,7 @@ Add an observable (checklist; ``docs/architecture.md`` says more):
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Callable
@@ -39,9 +40,30 @@ class DeclarationError(TypeError):
     """An observable or array declared incompletely (raised at import, naming it)."""
 
 
+#: Digits of the decimal arithmetic of the bin edges: far more than a double holds, so that rounding the
+#: decimal value to the nearest double is the only rounding that matters.
+EDGE_DIGITS = 40
+
+
 def log_edges(lo: float, hi: float, per_decade: int) -> np.ndarray:
+    """``per_decade`` logarithmic bins per decade from ``lo`` up to at least ``hi``: edge k is the decimal number
+    lo * 10^(k / per_decade), ``lo`` taken as the shortest decimal that reads back as it (1e-2 is 0.01), computed
+    in decimal arithmetic and rounded once to the nearest double.
+
+    Why decimal: numpy's vectorised power takes another SIMD path on AVX-512 than on AVX2, and the two gave edges
+    one ulp apart (the S edge 69 was 79432.82347242821 on one, ...822 on the other), so files written on two CPUs
+    had different edges. CPython's decimal module is integer arithmetic, the same on every machine."""
+    return np.array(_decimal_edges(float(lo), float(hi), int(per_decade)), dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=64)
+def _decimal_edges(lo: float, hi: float, per_decade: int) -> tuple[float, ...]:
+    import decimal
     n = max(1, math.ceil(round(math.log10(hi / lo) * per_decade, 9)))
-    return lo * 10.0 ** (np.arange(n + 1) / per_decade)
+    ctx = decimal.Context(prec=EDGE_DIGITS, rounding=decimal.ROUND_HALF_EVEN)
+    base = decimal.Decimal(repr(lo))
+    ten, b = decimal.Decimal(10), decimal.Decimal(per_decade)
+    return tuple(float(ctx.multiply(base, ctx.power(ten, ctx.divide(decimal.Decimal(k), b)))) for k in range(n + 1))
 
 
 def scene_edges(scene: Scene) -> dict:

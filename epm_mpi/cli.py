@@ -497,6 +497,9 @@ def _campaign_parser() -> tuple[argparse.ArgumentParser, dict]:
                    help="fit the outputs of another campaign (directory DIR, default ./NAME) together with this "
                         "one's, as one table: for example the extremal sizes of one campaign, fixed stress at "
                         "Sigma_c of a second and the flow curve near Sigma_c of a third (repeatable)")
+    f.add_argument("--figures", default=None, metavar="DIR",
+                   help="also draw the figure of every paper measurement into DIR (DIR/<d>d with several "
+                        "dimensions), from the fit that fills the table, each titled with its row")
     return p, subs
 
 
@@ -674,6 +677,11 @@ def _campaign_fit(cp, sources, args, rest) -> int:
                     s["member"] = f"{camp.name}/{s['member']}"
                 stat.append(s)
         fit = to_dict(rep)
+        if args.figures is not None:
+            from .analysis.figures import paper_figures
+            dims = {res["scene"].lattice.d for res in results.values()}
+            paper_figures(list(sub.values()), rep, str(Path(args.figures) / f"{d}d") if len(dims) > 1
+                          else args.figures)
         parts.append({"d": d, "table": rows, "paper": cp.paper_rows(rows, fit), "fit": fit, "stationarity": stat})
     name = "+".join(camp.name for camp, _ in sources)
     texts = {"json": lambda: json.dumps({"campaign": name, "dir": str(sources[0][1]),

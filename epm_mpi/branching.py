@@ -118,7 +118,9 @@ def _block_sums(kind: str, rows: np.ndarray, mark0: list, mark1: list, N: int) -
     if kind == "extremal":
         return [[float(rows[:, core.B_SIGMA0].sum()), n]]
     if kind == "fixed_stress":  # ln S: the mean of a heavy-tailed S is too noisy to show the creep
-        return [[dg, dt], [float(np.log(np.maximum(rows[:, core.B_S], 1e-300)).sum()), n]]
+        # scalar log and an exactly rounded sum: numpy's vectorised log differs in the last bit between AVX2
+        # and AVX-512, and the rule's record (and, at a tie, where it stops) would follow the CPU
+        return [[dg, dt], [math.fsum(map(math.log, np.maximum(rows[:, core.B_S], 1e-300).tolist())), n]]
     return [[dg, dt], [dint, dt]]
 
 

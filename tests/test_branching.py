@@ -237,3 +237,18 @@ def test_branches_at_the_default_decorrelation_are_no_more_alike_than_independen
                      f"(variance ratio {ratio:.2f}, p = {p:.2g})"
     ratio0, p0 = _variance_ratio(0.0)
     assert p0 < 0.01, f"the test cannot see shared starts (ratio {ratio0:.2f}, p = {p0:.2g} at decorrelation 0)"
+
+
+def test_a_branch_whose_scene_leaves_the_decorrelation_unset_discards_the_default_strain(state_file):
+    """Through the scene and the run (issue 28): `run.decorrelation_strain` left unset, the realisation runs
+    the default of its protocol and dimension past the state before it records, not zero."""
+    sc = _branch(state_file)
+    assert np.isnan(sc.run.decorrelation_strain)  # unset in the scene
+    default = branching.DECORRELATION_STRAIN[(sc.protocol.kind, sc.lattice.d)]
+    assert default > 0
+    g0 = float(store.read_state_file(state_file)["arrays"]["sc"][branching.core.GAMMA])
+    r = Realisation(sc, 1, branch=branching.load(sc))
+    r.run()
+    discarded = (r.gamma_start - g0) / sc.N
+    # at least the default (the run stops at the first rest past it: one avalanche of slack at L = 16)
+    assert default <= discarded < default + 0.5, discarded

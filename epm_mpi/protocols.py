@@ -45,7 +45,7 @@ import time as _time
 import numpy as np
 
 from . import kernels, registry
-from .engine import core, fft, interface
+from .engine import core, farfield, fft, interface
 from .engine.interface import EngineBuffers, EngineParams, EngineState
 from .observables import Observables
 from .scene import Scene, stress_scales
@@ -122,6 +122,10 @@ class Realisation:
                                      yield_centre=np.zeros(n_y, np.int64))
         self.top_window = np.full(1, 0.01)  # fixed_rate FFT steps: width of the top-up's gathering (a speed hint)
         row_arrays = core.row_arrays(propagator, self.N, shape3[2])  # the state's, once it is made
+        ff = scene.engine.far_field
+        self.far = None  # the deferred far field (engine/farfield.py), derived data rebuilt at every chunk
+        if ff == "deferred" or (ff == "auto" and farfield.deferred_pays(scene)):
+            self.far = farfield.FarField(propagator, shape3, self.dtype)
         if self.dynamics != "exact":
             K = kernels.meanfield_noise(d, L, scene.model.meanfield_std, scene.run.seed) if self.params.annealed \
                 else kernels.scene_propagator(scene)
@@ -271,8 +275,15 @@ class Realisation:
         ev0 = ic[core.EVENTS]
         while True:
             left = max(1, int(max_events - (ic[core.EVENTS] - ev0)))
-            reason = interface.run_chunk(self.state, self.params, self.buffers, rest_target=rest_target,
-                                         limit_target=limit_target, max_events=left)
+            if self.far is not None:
+                try:
+                    reason = farfield.run_chunk(self.state, self.params, self.buffers, self.far,
+                                                rest_target=rest_target, limit_target=limit_target, max_events=left)
+                except farfield.BoundViolation as err:
+                    raise EngineError(f"realisation {self.index}: {err}") from err
+            else:
+                reason = interface.run_chunk(self.state, self.params, self.buffers, rest_target=rest_target,
+                                             limit_target=limit_target, max_events=left)
             if reason != core.FFT_STEP:
                 break
             self._fft_step()

@@ -28,6 +28,7 @@ KICKS = ("propagator", "weakest", "propagator_same_centre")
 DYNAMICS = ("exact", "stepped", "auto")
 PRECISIONS = ("float64", "float32")
 FFT_PLANNING = ("estimate", "measure", "patient")
+FAR_FIELD = ("auto", "direct", "deferred")
 INITS = ("uniform",)
 BOUNDARIES = ("auto",) + registry.BOUNDARIES
 OBSERVABLES = registry.OBSERVABLES
@@ -138,6 +139,10 @@ class Engine:
     max_kicks: int = _f(1_000_000, "fixed_stress: kicks allowed to restart one avalanche before giving up "
                         "(propagator_same_centre: passes, each applying every repeat needed on its centre)")
     chunk_events: int = _f(2_000_000, "events per engine call between returns to Python (checkpoints, progress)")
+    far_field: str = _f("auto", "exact dynamics: direct (every event updates every site) | deferred (the far field "
+                        "of each event waits, under rigorous bounds, for one FFT per batch: the same process, "
+                        "stresses equal to rounding; engine/farfield.py) | auto: deferred where it was measured "
+                        "faster (engine.farfield.deferred_pays), else direct", choices=FAR_FIELD, omit_unset=True)
 
 
 SECTIONS = {"lattice": Lattice, "model": Model, "protocol": Protocol, "run": Run,
@@ -478,3 +483,8 @@ def validate(s: Scene) -> None:
         raise SceneError("engine.max_kicks", e.max_kicks, "an integer >= 1")
     if e.chunk_events < 1:
         raise SceneError("engine.chunk_events", e.chunk_events, "an integer >= 1")
+    if e.far_field == "deferred":
+        from .engine.farfield import unsupported
+        why = unsupported(s)
+        if why:
+            raise SceneError("engine.far_field", e.far_field, f"direct or auto here: deferred {why}")

@@ -1,0 +1,688 @@
+"""The deferred far field: exact event-driven dynamics that touches far fewer than N sites per event.
+
+The same Gillespie process as ``core.run_chunk`` (same unstable set, chosen site and waiting time at every
+event; stresses equal to rounding), organised so that most of an event's propagator is applied later, to
+the whole lattice at once, by one FFT.
+
+Split of each event's propagator G(r), r = target - source (periodic, per axis |r_a| the shorter way):
+
+* near box |r_a| <= R on every axis: applied at once, site by site, to every site of the box;
+* far field G_far = G outside the box: applied at once only to the *exact* sites (below); for every other
+  site it is *deferred*: the batch keeps (source, amplitude) of its events, and one FFT convolution of
+  G_far with the batch's sources applies them all (``flush``) after at most ``F`` events.
+
+Patches of b x b (x b) sites carry a rigorous one-sided bound B_q on what the deferred events can have
+added to any site of patch q: each event at source patch p adds amp * Mpos[q - p] (amp >= 0; Mneg, the
+largest -G_far, for amp < 0), where Mpos[dq] is the largest max(G_far(r), 0) over every displacement r
+between a site of patch p and a site of patch p + dq (a (2b-1)-wide window of displacements: it depends
+only on dq). A site j is left deferred only while
+
+    s_j + (1 + 2e-9) B_q + m < thr,     m = c_fft * sum_e |amp_e| + 8 u (|thr| + 2),
+
+where c_fft * sum|amp| bounds the FFT's rounding (``fft_error_coefficient``) and the u terms the rounding
+of the bookkeeping and of the final add. Such a site is stable at this event in exact arithmetic and
+after the flush in floating point. Every other site is *exact*: it is caught up (its deferred sum formed
+directly, one term per batch event) and from then on takes every event's whole propagator at once, as in
+the direct path, so its unstable flag is decided on its current stress. Unstable sites are always exact.
+A patch is scanned only when its largest stored stress plus its bound reaches the threshold.
+
+The weakest-site search (extremal loads, fixed-rate top-ups, weakest kicks) takes the smallest x among
+exact stable sites and catches up every deferred site whose lower bound thr - s_j - B_q - m on x could be
+at or below it: the site found is the one a full scan of the current field finds.
+
+At every flush each exact site keeps its value (it has all its updates), every deferred site takes
+fl(s_j + conv_j), and a flushed site that lands at or above threshold is counted as a bound violation
+(``F_VIOLATIONS``; the driver raises). Every call of ``run_chunk`` below ends with a flush (the deferral
+invariant of layout.py): between calls the stress field is the current one and a checkpoint is as
+before. Supported: extremal, fixed stress with kick = propagator or weakest, fixed rate; exact dynamics;
+eshelby or laplacian kernel; 2D and 3D; float64 and float32 stress (the FFT is float64 either way).
+"""
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from . import core, fft
+from .core import (_coords, _mark_unstable, _no_refcount, _opts, _row_slice, _sigma, _source_row, _start_avalanche,
+                   fenwick_add, fenwick_select)
+from .layout import (AV_DRIVE, AV_EVENTS, AV_S, AV_T0, AV_T1, AVALANCHES, B_DRIVE, B_EVENTS, B_GAMMA0, B_S,
+                     B_SIGMA0, B_T, B_T_ONSET, B_TIME0, BUFFER_FULL, EVENTS, EXTREMAL, FIXED_RATE, GAMMA,
+                     IN_AVALANCHE, KICK_LIMIT, KICK_PROPAGATOR, KICK_WEAKEST, KICKS, LOADS, MAX_EVENTS, NBUF,
+                     NOT_FINITE, NTRACE, NUNST, RB_BOUND, REASON, REST, RC_UNSTABLE, STRAIN_LIMIT, THR, TIME,
+                     AV_GAMMA0, AV_SIGMA0, AV_TIME0, INT_SIGMA_DT)
+
+BATCH_FULL = 100  # internal return code of ff_run: the batch waits for its FFT (never seen outside this module)
+VIOLATED = 101  # internal: a deferred site was found unstable (the driver raises BoundViolation)
+
+# int state fi: slots
+F_NE = 0  # exact sites listed in elist
+F_NF = 1  # events in the batch
+F_WORK = 2  # site updates of the batch so far (the cost model's units)
+F_FLUSH_NOW = 3  # 1: the cost model asks for a flush before the next event
+F_KICKS = 4  # propagator kicks of the restart under way (kept across a flush in the middle of the kicks)
+F_VIOLATIONS = 5  # flushed deferred sites found at or above threshold (must stay 0)
+F_TOTAL_WORK = 6  # site updates since the counters were cleared (bench: updates per event)
+F_CATCHUPS = 7  # sites caught up since the counters were cleared
+F_FLUSHES = 8  # flushes since the counters were cleared
+N_FI = 9
+# geometry geo: slots
+G_B0, G_B, G_R0, G_R, G_Q0, G_Q1, G_Q2, G_FMAX, G_FLUSH_COST = range(9)
+N_GEO = 9
+# float state ffs: slots
+FS_SABS = 0  # sum of |amplitude| over the batch
+FS_FFT_C = 1  # FFT rounding bound per unit of sum |amplitude| (fft_error_coefficient)
+FS_U = 2  # unit roundoff of the stress dtype
+N_FS = 3
+
+_B_SLACK = 1.0 + 2e-9  # covers the rounding of the sum of <= 2^20 non-negative bound increments (relative 2^20 u)
+_HEADROOM = 2.0  # a patch found at its bound catches up its sites within twice the bound, not just the one
+
+
+@nb.njit(inline="always")
+def _margin(ffs, thr):
+    return ffs[FS_FFT_C] * ffs[FS_SABS] + 8.0 * ffs[FS_U] * (abs(thr) + 2.0)
+
+
+@nb.njit(inline="always")
+def _patch(j0, j1, j2, geo):
+    return ((j0 // geo[G_B0]) * geo[G_Q1] + j1 // geo[G_B]) * geo[G_Q2] + j2 // geo[G_B]
+
+
+@nb.njit(**_no_refcount)
+def _catch_up(s, j, n0, n1, n2, Gfar, fev, famp, nf):
+    """Add to site j, in one rounding, the far field of the batch's events (it has their near boxes already)."""
+    j0, j1, j2 = _coords(j, n1, n2)
+    acc = 0.0
+    for e in range(nf):
+        r0 = j0 - fev[e, 1]
+        if r0 < 0:
+            r0 += n0
+        r1 = j1 - fev[e, 2]
+        if r1 < 0:
+            r1 += n1
+        r2 = j2 - fev[e, 3]
+        if r2 < 0:
+            r2 += n2
+        acc += famp[e] * Gfar[(r0 * n1 + r1) * n2 + r2]
+    s[j] = s.dtype.type(np.float64(s[j]) + acc)
+
+
+@nb.njit(**_no_refcount)
+def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, Gfar, fev, famp, fi):
+    """Site j (deferred) caught up and listed exact; returns nunst (it is unstable if the catch-up says so)."""
+    nf = fi[F_NF]
+    _catch_up(s, j, n0, n1, n2, Gfar, fev, famp, nf)
+    ex[j] = 1
+    k = fi[F_NE]
+    elist[k, 0] = j
+    elist[k, 1], elist[k, 2], elist[k, 3] = _coords(j, n1, n2)
+    fi[F_NE] = k + 1
+    fi[F_WORK] += nf
+    fi[F_TOTAL_WORK] += nf
+    fi[F_CATCHUPS] += 1
+    if s[j] >= tn and unst[j] == 0:
+        unst[j] = 1
+        fenwick_add(tree, j, 1)
+        row_counts[RC_UNSTABLE, j // n2] += 1
+        nunst += 1
+    return nunst
+
+
+@nb.njit(**_no_refcount)
+def _patch_smax(s, q, ex, n1, n2, geo):
+    """The largest stored stress of the deferred sites of patch q (-inf: none)."""
+    Q1, Q2, b0, b = geo[G_Q1], geo[G_Q2], geo[G_B0], geo[G_B]
+    q0 = q // (Q1 * Q2)
+    q1 = (q // Q2) % Q1
+    q2 = q % Q2
+    mx = -np.inf
+    for j0 in range(q0 * b0, (q0 + 1) * b0):
+        for j1 in range(q1 * b, (q1 + 1) * b):
+            o = (j0 * n1 + j1) * n2
+            for j2 in range(q2 * b, (q2 + 1) * b):
+                if ex[o + j2] == 0 and s[o + j2] > mx:
+                    mx = s[o + j2]
+    return mx
+
+
+@nb.njit(**_no_refcount)
+def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, Gfar, fev, famp, fi, geo,
+                    smax):
+    """Make exact every deferred site of patch q with s >= level; then recompute the patch's smax."""
+    Q1, Q2, b0, b = geo[G_Q1], geo[G_Q2], geo[G_B0], geo[G_B]
+    q0 = q // (Q1 * Q2)
+    q1 = (q // Q2) % Q1
+    q2 = q % Q2
+    mx = -np.inf
+    for j0 in range(q0 * b0, (q0 + 1) * b0):
+        for j1 in range(q1 * b, (q1 + 1) * b):
+            o = (j0 * n1 + j1) * n2
+            for j2 in range(q2 * b, (q2 + 1) * b):
+                j = o + j2
+                if ex[j] == 0:
+                    if s[j] >= level:
+                        nunst = _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, Gfar,
+                                            fev, famp, fi)
+                    elif s[j] > mx:
+                        mx = s[j]
+    smax[q] = mx
+    fi[F_WORK] += b0 * b * b
+    fi[F_TOTAL_WORK] += b0 * b * b
+    return nunst
+
+
+@nb.njit(**_no_refcount)
+def ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, thr, nunst,
+             ex, elist, B, smax, Mpos, Mneg, Gfar, fev, famp, fi, ffs, geo, pof):
+    """One event of amplitude amp at site (thr: the threshold after it): the direct update's unstable set."""
+    i0, i1, i2 = _coords(site, n1, n2)
+    a = s.dtype.type(amp)
+    tn = s.dtype.type(thr)
+    work0 = fi[F_WORK]
+    # the event joins the batch (its far field, for deferred sites, waits for the flush)
+    nf = fi[F_NF]
+    fev[nf, 0] = site
+    fev[nf, 1] = i0
+    fev[nf, 2] = i1
+    fev[nf, 3] = i2
+    famp[nf] = amp
+    fi[F_NF] = nf + 1
+    ffs[FS_SABS] += abs(amp)
+    # 1. every exact site takes the whole propagator now, as in the direct path
+    ne = fi[F_NE]
+    for k in range(ne):
+        # coordinates kept with the site: an integer division per site cost more than the update itself
+        j = elist[k, 0]
+        v = s[j] + a * G_doubled[_row_slice(_source_row(elist[k, 1], elist[k, 2], i0, i1, n0, n1), n2, i2)
+                                 + elist[k, 3]]
+        s[j] = v
+        now = 1 if v >= tn else 0
+        if now != unst[j]:
+            unst[j] = now
+            fenwick_add(tree, j, 1 if now else -1)
+            row_counts[RC_UNSTABLE, j // n2] += 1 if now else -1
+            nunst += 1 if now else -1
+    # 2. the near box of every deferred site, now
+    # (no integer division here: the patch of a coordinate is looked up in pof)
+    R0, R = geo[G_R0], geo[G_R]
+    for a0 in range(-R0, R0 + 1):
+        j0 = i0 + a0
+        j0 = j0 + n0 if j0 < 0 else (j0 - n0 if j0 >= n0 else j0)
+        for a1 in range(-R, R + 1):
+            j1 = i1 + a1
+            j1 = j1 + n1 if j1 < 0 else (j1 - n1 if j1 >= n1 else j1)
+            g = _row_slice(_source_row(j0, j1, i0, i1, n0, n1), n2, i2)
+            o = (j0 * n1 + j1) * n2
+            qrow = (pof[0, j0] * geo[G_Q1] + pof[1, j1]) * geo[G_Q2]
+            for a2 in range(-R, R + 1):
+                j2 = i2 + a2
+                j2 = j2 + n2 if j2 < 0 else (j2 - n2 if j2 >= n2 else j2)
+                j = o + j2
+                if ex[j] == 0:
+                    v = s[j] + a * G_doubled[g + j2]
+                    s[j] = v
+                    q = qrow + pof[2, j2]
+                    if v > smax[q]:
+                        smax[q] = v
+    # 3. patch bounds grow by the event's largest far kick; a patch whose bound reaches threshold catches up
+    Q0, Q1, Q2 = geo[G_Q0], geo[G_Q1], geo[G_Q2]
+    p0, p1, p2 = pof[0, i0], pof[1, i1], pof[2, i2]
+    M = Mpos if amp >= 0.0 else Mneg
+    aa = abs(amp)
+    lim = thr - _margin(ffs, thr)
+    hits = 0
+    for q0 in range(Q0):
+        d0 = q0 - p0 if q0 >= p0 else q0 - p0 + Q0
+        for q1 in range(Q1):
+            d1 = q1 - p1 if q1 >= p1 else q1 - p1 + Q1
+            base = (q0 * Q1 + q1) * Q2
+            mb = (d0 * Q1 + d1) * Q2
+            for q2 in range(p2, Q2):
+                B[base + q2] += aa * M[mb + q2 - p2]
+            for q2 in range(p2):
+                B[base + q2] += aa * M[mb + q2 - p2 + Q2]
+            for q2 in range(Q2):
+                hits += np.int32(smax[base + q2] + _B_SLACK * B[base + q2] >= lim)
+    if hits:
+        for q in range(B.size):
+            if smax[q] + _B_SLACK * B[q] >= lim:
+                nunst = _catch_up_patch(s, unst, tree, row_counts, q, lim - _HEADROOM * _B_SLACK * B[q], n0, n1, n2,
+                                        tn, nunst, ex, elist, Gfar, fev, famp, fi, geo, smax)
+    # cost model: flush once this event's work exceeds the batch's mean work per event, flush included
+    w = ne + B.size + (2 * R0 + 1) * (2 * R + 1) * (2 * R + 1)
+    fi[F_TOTAL_WORK] += w
+    w += fi[F_WORK] - work0  # and the catch-ups of this event
+    fi[F_WORK] += w - (fi[F_WORK] - work0)
+    if fi[F_NF] >= geo[G_FMAX] or w * fi[F_NF] > fi[F_WORK] + geo[G_FLUSH_COST]:
+        fi[F_FLUSH_NOW] = 1
+    return nunst
+
+
+@nb.njit(**_no_refcount)
+def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, B, smax, Gfar, fev, famp, fi, ffs, geo):
+    """The stable site of largest stress (-1 if none): the one a full scan of the current field finds.
+
+    Every deferred site whose x could be at or below the best exact candidate's is caught up first.
+    """
+    tn = s.dtype.type(thr)
+    m = _margin(ffs, thr)
+    c = np.inf
+    for k in range(fi[F_NE]):
+        j = elist[k, 0]
+        if unst[j] == 0:
+            x = thr - np.float64(s[j])
+            if x < c:
+                c = x
+    # the patch with the smallest lower bound on x gives a real candidate first, so that few are scanned
+    bq = -1
+    blb = np.inf
+    for q in range(B.size):
+        lb = thr - smax[q] - _B_SLACK * B[q] - m
+        if lb < blb:
+            blb = lb
+            bq = q
+    nunst = 0
+    if bq >= 0 and blb <= c:
+        nunst = _catch_up_patch(s, unst, tree, row_counts, bq, smax[bq], n0, n1, n2, tn, nunst, ex, elist, Gfar,
+                                fev, famp, fi, geo, smax)
+        for k in range(fi[F_NE]):
+            j = elist[k, 0]
+            if unst[j] == 0:
+                x = thr - np.float64(s[j])
+                if x < c:
+                    c = x
+    for q in range(B.size):
+        lb = thr - smax[q] - _B_SLACK * B[q] - m
+        if lb <= c:
+            ne0 = fi[F_NE]
+            nunst = _catch_up_patch(s, unst, tree, row_counts, q, thr - c - _B_SLACK * B[q] - m, n0, n1, n2, tn,
+                                    nunst, ex, elist, Gfar, fev, famp, fi, geo, smax)
+            for k in range(ne0, fi[F_NE]):
+                j = elist[k, 0]
+                if unst[j] == 0:
+                    x = thr - np.float64(s[j])
+                    if x < c:
+                        c = x
+    best = -1
+    bv = -np.inf
+    for k in range(fi[F_NE]):
+        j = elist[k, 0]
+        if unst[j] == 0 and (s[j] > bv or (s[j] == bv and j < best)):
+            bv = s[j]
+            best = j
+    fi[F_VIOLATIONS] += nunst  # a deferred site is stable by its bound: a catch-up here never finds one unstable
+    return best
+
+
+@nb.njit(**_opts)
+def ff_reset(s, unst, thr, ex, elist, B, smax, fi, ffs, n1, n2, geo):
+    """A new batch on the current field: exact = every site within the margin of threshold (the unstable ones
+    included), bounds 0."""
+    tn = np.float64(thr)
+    ffs[FS_SABS] = 0.0
+    m = _margin(ffs, thr)
+    ne = 0
+    for j in range(s.size):
+        if np.float64(s[j]) + m >= tn or unst[j] != 0:
+            ex[j] = 1
+            elist[ne, 0] = j
+            elist[ne, 1], elist[ne, 2], elist[ne, 3] = _coords(j, n1, n2)
+            ne += 1
+        else:
+            ex[j] = 0
+    fi[F_NE] = ne
+    fi[F_NF] = 0
+    fi[F_WORK] = 0
+    fi[F_FLUSH_NOW] = 0
+    B[:] = 0.0
+    for q in range(B.size):
+        smax[q] = _patch_smax(s, q, ex, n1, n2, geo)
+
+
+@nb.njit(**_opts)
+def ff_finish(s, unst, thr, conv, ex, elist, B, smax, fi, ffs, n1, n2, geo):
+    """Apply the batch's convolution to every deferred site (exact ones have it), count violations, start anew."""
+    tn = s.dtype.type(thr)
+    viol = 0
+    for j in range(s.size):
+        if ex[j] == 0:
+            v = s.dtype.type(np.float64(s[j]) + conv[j])
+            s[j] = v
+            viol += np.int32(v >= tn)
+    fi[F_VIOLATIONS] += viol
+    fi[F_FLUSHES] += 1
+    fi[F_TOTAL_WORK] += s.size
+    ff_reset(s, unst, thr, ex, elist, B, smax, fi, ffs, n1, n2, geo)
+
+
+@nb.njit(**_no_refcount)
+def _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, site, amp, fixed_strain, plastic,
+              trace, ex, elist, B, smax, Mpos, Mneg, Gfar, fev, famp, fi, ffs, geo, pof):
+    """core._apply_event / _plastic_event (a yield when ``plastic``, else a kick) on the deferred path."""
+    if plastic:
+        gpl[site] += amp
+    if fixed_strain:
+        sc[THR] += amp / s.size
+    ic[NUNST] = ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, sc[THR], ic[NUNST],
+                         ex, elist, B, smax, Mpos, Mneg, Gfar, fev, famp, fi, ffs, geo, pof)
+    if not plastic:
+        return
+    sc[GAMMA] += amp
+    ic[EVENTS] += 1
+    if ic[NTRACE] < trace.size:
+        trace[ic[NTRACE]] = site
+    ic[NTRACE] += 1
+    if ic[IN_AVALANCHE] == 1:
+        if ic[AV_EVENTS] == 0:
+            sc[AV_T0] = sc[TIME]
+        sc[AV_T1] = sc[TIME]
+        sc[AV_S] += amp
+        ic[AV_EVENTS] += 1
+
+
+@nb.njit(**_opts)
+def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain,
+           n_target, max_kicks, buf, rest_target, limit_target, max_events, trace,
+           ex, elist, B, smax, Mpos, Mneg, Gfar, fev, famp, fi, ffs, geo, pof):
+    """core.run_chunk (exact dynamics) on the deferred path; returns BATCH_FULL when the batch waits for its FFT.
+
+    Every random draw and every bookkeeping step is the one of core.run_chunk and core._at_rest, in order.
+    """
+    ev0 = ic[EVENTS]
+    N = s.size
+    while True:
+        if fi[F_VIOLATIONS]:
+            return VIOLATED  # stop before a damaged unstable set is drawn from
+        if fi[F_FLUSH_NOW]:
+            return BATCH_FULL
+        if ic[EVENTS] - ev0 >= max_events:
+            code = MAX_EVENTS
+            break
+        if ic[NUNST] == 0:
+            # --- core._at_rest ---
+            if kind == FIXED_RATE:
+                if ic[IN_AVALANCHE] == 0:
+                    _start_avalanche(sc, ic, 0.0)
+                _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gfar, fev,
+                           famp, fi, ffs, geo)
+                if ic[NUNST] == 0:
+                    code = STRAIN_LIMIT
+                    break
+                continue
+            if ic[IN_AVALANCHE] == 1:
+                r = ic[NBUF]
+                buf[r, B_S] = sc[AV_S]
+                buf[r, B_T] = sc[AV_T1] - sc[AV_T0]
+                buf[r, B_SIGMA0] = sc[AV_SIGMA0]
+                buf[r, B_DRIVE] = sc[AV_DRIVE]
+                buf[r, B_EVENTS] = ic[AV_EVENTS]
+                buf[r, B_GAMMA0] = sc[AV_GAMMA0]
+                buf[r, B_TIME0] = sc[AV_TIME0]
+                buf[r, B_T_ONSET] = sc[AV_T1] - sc[AV_TIME0]
+                ic[NBUF] += 1
+                ic[AVALANCHES] += 1
+                ic[IN_AVALANCHE] = 0
+            if sc[GAMMA] >= rest_target:
+                code = REST
+                break
+            if sc[GAMMA] >= limit_target:
+                code = STRAIN_LIMIT
+                break
+            if ic[NBUF] >= buf.shape[0]:
+                code = BUFFER_FULL
+                break
+            if kind == EXTREMAL or kick == KICK_WEAKEST:
+                j = ff_weakest(s, unst, tree, row_counts, n0, n1, n2, sc[THR], ex, elist, B, smax, Gfar, fev, famp,
+                               fi, ffs, geo)
+                if j < 0:
+                    code = NOT_FINITE
+                    break
+                if kind == EXTREMAL:
+                    xmin = sc[THR] - s[j]
+                    sc[THR] = s[j]
+                    ic[LOADS] += 1
+                    _start_avalanche(sc, ic, xmin)
+                    _mark_unstable(unst, tree, row_counts, j, ic)
+                else:
+                    _start_avalanche(sc, ic, sc[THR] - s[j])
+                    e = eps * (2.0 * rng.random() - 1.0)
+                    dg = (s[j] + 1.0 - sc[THR]) + e
+                    _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, j, dg, fixed_strain,
+                              True, trace, ex, elist, B, smax, Mpos, Mneg, Gfar, fev, famp, fi, ffs, geo, pof)
+                    ic[KICKS] += 1
+            else:
+                # random propagator kicks (core.random_kicks); a flush may fall between two of them
+                while ic[NUNST] == 0:
+                    if fi[F_KICKS] >= max_kicks:
+                        break
+                    if fi[F_FLUSH_NOW]:
+                        break
+                    i = int(rng.random() * N)
+                    _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, i, A, False, False,
+                              trace, ex, elist, B, smax, Mpos, Mneg, Gfar, fev, famp, fi, ffs, geo, pof)
+                    fi[F_KICKS] += 1
+                if ic[NUNST] == 0:
+                    if fi[F_FLUSH_NOW]:
+                        return BATCH_FULL
+                    code = KICK_LIMIT
+                    break
+                nk = fi[F_KICKS]
+                fi[F_KICKS] = 0
+                ic[KICKS] += nk
+                _start_avalanche(sc, ic, nk)
+            continue
+        if sc[GAMMA] >= limit_target:
+            code = STRAIN_LIMIT
+            break
+        # --- one Gillespie event: every unstable site yields at rate 1 ---
+        n = ic[NUNST]
+        wait = -math.log1p(-rng.random()) / n
+        sc[INT_SIGMA_DT] += _sigma(sc) * wait
+        sc[TIME] += wait
+        site = fenwick_select(tree, int(rng.random() * n))
+        e = eps * (2.0 * rng.random() - 1.0)
+        dg = (s[site] + 1.0 - sc[THR]) + e
+        _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, site, dg, fixed_strain, True, trace,
+                  ex, elist, B, smax, Mpos, Mneg, Gfar, fev, famp, fi, ffs, geo, pof)
+        if kind == FIXED_RATE:
+            _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gfar, fev, famp,
+                       fi, ffs, geo)
+    ic[REASON] = code
+    return code
+
+
+@nb.njit(**_no_refcount)
+def _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gfar, fev, famp, fi, ffs,
+               geo):
+    """core._top_up: k missing unstable sites are k loads of the weakest stable site (the same as its k-th
+    selection)."""
+    k = n_target - ic[NUNST]
+    for _ in range(k):
+        j = ff_weakest(s, unst, tree, row_counts, n0, n1, n2, sc[THR], ex, elist, B, smax, Gfar, fev, famp, fi,
+                       ffs, geo)
+        if j < 0:
+            return
+        sc[THR] = s[j]
+        _mark_unstable(unst, tree, row_counts, j, ic)
+        ic[LOADS] += 1
+
+
+# --- Python side: geometry, bounds, the FFT, the driver ----------------------
+
+def _window_max(a: np.ndarray, b: int) -> np.ndarray:
+    """m[r] = max of a over r + [-(b-1), b-1] on every axis (periodic)."""
+    out = a.copy()
+    for ax in range(a.ndim):
+        if a.shape[ax] == 1:
+            continue
+        cur = out.copy()
+        for sh in range(1, b):
+            cur = np.maximum(cur, np.maximum(np.roll(out, sh, axis=ax), np.roll(out, -sh, axis=ax)))
+        out = cur
+    return out
+
+
+def fft_error_coefficient(Gfar: np.ndarray) -> float:
+    """c with |conv_j - sum_e amp_e G_far(j - i_e)| <= c * sum_e |amp_e| for the float64 FFT convolution.
+
+    Normwise bound of a radix-2 FFT (Higham, Accuracy and Stability of Numerical Algorithms, 2nd ed., thm
+    24.2: ||fl(Fx) - Fx|| <= log2(n) eta ||Fx|| / (1 - log2(n) eta), eta = mu + gamma_4 (sqrt 2 + mu), mu the
+    twiddle-factor error, ~ 6u for accurate twiddles), taken for the forward and the inverse transform and
+    the spectral product with a 3x safety factor for FFTW's other radices: (40 log2 N + 20) u, applied to
+    max|G_far^| <= ||G_far||_1 times ||sources||_2 <= sum |amp|. To it is added the error of the kernel's
+    own transform (normwise, sqrt(N) ||G_far||_2 times the same factor) and the asymmetry of G_far that
+    fft.Convolver drops with the imaginary part of its transform. The max norm of the error is at most its
+    2-norm. tests/test_engine_farfield.py measures the actual error against this bound.
+    """
+    N = Gfar.size
+    u = 2.0 ** -53
+    f = (40.0 * math.log2(max(N, 2)) + 20.0) * u
+    g1 = float(np.abs(Gfar).sum())
+    g2 = math.sqrt(N) * float(np.sqrt((Gfar ** 2).sum()))
+    mirror = Gfar[tuple(np.s_[::-1] for _ in range(Gfar.ndim))]
+    mirror = np.roll(mirror, 1, axis=tuple(range(Gfar.ndim)))  # G(-r)
+    asym = 0.5 * float(np.abs(Gfar - mirror).sum())
+    return f * (g1 + g2 + 1.0) + asym
+
+
+def unsupported(scene) -> str:
+    """Why the deferred path cannot run this scene ("" if it can)."""
+    if scene.engine.dynamics != "exact":
+        return f"runs exact dynamics only (engine.dynamics = {scene.engine.dynamics})"
+    if scene.model.kernel == "meanfield":
+        return "is not built for the meanfield kernel (its noise field moves its centre at every event)"
+    if scene.protocol.kind == "fixed_stress" and scene.protocol.kick == "propagator_same_centre":
+        return "is not built for protocol.kick = propagator_same_centre (its repeat count reads the whole field)"
+    return ""
+
+
+def deferred_pays(scene) -> bool:
+    """engine.far_field = auto: the lattices where the deferred path was measured faster (docs/performance.md,
+    section 1b); below them it was measured slower, and the direct path runs."""
+    if unsupported(scene):
+        return False
+    d, L = scene.lattice.d, scene.lattice.L
+    return (d == 2 and L >= AUTO_MIN_L[2]) or (d == 3 and L >= AUTO_MIN_L[3])
+
+
+# smallest L per dimension where engine.far_field = auto chooses the deferred path (measured, see above)
+AUTO_MIN_L = {2: 1 << 30, 3: 1 << 30}
+
+# per lattice (d, L): patch size b, near-box radius R, largest batch; flush cost in site updates per N
+DEFAULTS = {2: dict(b=8, R=6, F=256, flush_cost=12.0), 3: dict(b=4, R=3, F=256, flush_cost=12.0)}
+
+
+class FarField:
+    """The deferred path's arrays for one realisation (derived data: never saved, rebuilt at each chunk)."""
+
+    def __init__(self, G_doubled: np.ndarray, shape: tuple, dtype, *, b: int | None = None, R: int | None = None,
+                 F: int | None = None, flush_cost: float | None = None, bound_scale: float = 1.0,
+                 planning: str = "estimate"):
+        n0, n1, n2 = (int(n) for n in shape)
+        d = 2 if n0 == 1 else 3
+        L = n2
+        dflt = DEFAULTS[d]
+        b = int(b or dflt["b"])
+        R = int(R if R is not None else dflt["R"])
+        F = int(F or dflt["F"])
+        flush_cost = float(flush_cost if flush_cost is not None else dflt["flush_cost"])
+        b = min(b, L)
+        while L % b:
+            b -= 1
+        R = min(R, (L - 1) // 2)  # the box must not wrap onto itself
+        self.shape = (n0, n1, n2)
+        self.d, self.b, self.R, self.F = d, b, R, F
+        N = n0 * n1 * n2
+        G = np.asarray(G_doubled, dtype=np.float64).reshape(n0, n1, 2 * n2)[:, :, :n2].copy()
+        r = [np.minimum(np.arange(n), n - np.arange(n)) for n in (n0, n1, n2)]
+        near = (r[0][:, None, None] <= (R if d == 3 else 0)) & (r[1][None, :, None] <= R) & (r[2][None, None, :] <= R)
+        Gfar = np.where(near, 0.0, G)
+        self.Gfar = np.ascontiguousarray(Gfar.reshape(-1))
+        b0 = b if d == 3 else 1
+        Q = (n0 // b0, n1 // b, n2 // b)
+        wpos = _window_max(np.maximum(Gfar, 0.0), b) if b > 1 else np.maximum(Gfar, 0.0)
+        wneg = _window_max(np.maximum(-Gfar, 0.0), b) if b > 1 else np.maximum(-Gfar, 0.0)
+        sl = (np.s_[::b0], np.s_[::b], np.s_[::b])
+        # bound_scale < 1 is the planted fault of the tests (docs/mutations.md), never used otherwise
+        self.Mpos = np.ascontiguousarray(wpos[sl].reshape(-1)) * bound_scale
+        self.Mneg = np.ascontiguousarray(wneg[sl].reshape(-1)) * bound_scale
+        P = self.Mpos.size
+        self.geo = np.array([b0, b, R if d == 3 else 0, R, Q[0], Q[1], Q[2], F, int(flush_cost * N)], np.int64)
+        # the patch of each coordinate, per axis (rows 0, 1, 2)
+        self.pof = np.zeros((3, max(n0, n1, n2)), np.int64)
+        for ax, (n, bb) in enumerate(((n0, b0), (n1, b), (n2, b))):
+            self.pof[ax, :n] = np.arange(n) // bb
+        self.ex = np.zeros(N, np.uint8)
+        self.elist = np.zeros((N, 4), np.int64)  # site, its three coordinates
+        self.B = np.zeros(P)
+        self.smax = np.full(P, -np.inf)
+        self.fev = np.zeros((F + 1, 4), np.int64)
+        self.famp = np.zeros(F + 1)
+        self.fsite = self.fev[:, 0]
+        self.fi = np.zeros(N_FI, np.int64)
+        self.ffs = np.zeros(N_FS)
+        kshape = (n1, n2) if d == 2 else (n0, n1, n2)
+        self.ffs[FS_FFT_C] = fft_error_coefficient(Gfar.reshape(kshape))
+        self.ffs[FS_U] = 2.0 ** -24 if np.dtype(dtype) == np.float32 else 2.0 ** -53
+        self.conv = fft.Convolver(Gfar.reshape(kshape), 1, planning, "float64")
+
+    def arrays(self):
+        return (self.ex, self.elist, self.B, self.smax, self.Mpos, self.Mneg, self.Gfar, self.fev, self.famp,
+                self.fi, self.ffs, self.geo, self.pof)
+
+    def clear_counters(self):
+        self.fi[[F_TOTAL_WORK, F_CATCHUPS, F_FLUSHES]] = 0
+
+    def flush(self, state) -> None:
+        nf = int(self.fi[F_NF])
+        st = state
+        n1, n2 = self.shape[1], self.shape[2]
+        if nf == 0:
+            self.fi[F_FLUSH_NOW] = 0
+            return
+        src = np.ascontiguousarray(self.fev[:nf, 0])
+        conv = self.conv.sources(core.scatter_sources, src, self.famp, nf)
+        ff_finish(st.stress, st.unstable, st.scalars[THR], conv, self.ex, self.elist, self.B, self.smax, self.fi,
+                  self.ffs, n1, n2, self.geo)
+
+    def reset(self, state) -> None:
+        st = state
+        ff_reset(st.stress, st.unstable, st.scalars[THR], self.ex, self.elist, self.B, self.smax, self.fi, self.ffs,
+                 self.shape[1], self.shape[2], self.geo)
+
+
+class BoundViolation(RuntimeError):
+    """A deferred site was found unstable: the far field's bounds did not hold (a bug, never expected)."""
+
+
+def run_chunk(state, params, buffers, far: FarField, *, rest_target: float, limit_target: float,
+              max_events: int) -> int:
+    """interface.run_chunk on the deferred path: the same stop codes; the field is current on return."""
+    st, p, b = state, params, buffers
+    if p.stepped or p.annealed or p.kick not in (KICK_PROPAGATOR, KICK_WEAKEST):
+        raise ValueError("the deferred far field runs exact dynamics with kick = propagator or weakest, "
+                         "non-meanfield kernels only")
+    ic = st.int_scalars
+    ev0 = int(ic[EVENTS])
+    far.reset(st)
+    while True:
+        left = int(max_events - (ic[EVENTS] - ev0))
+        if left <= 0:  # core.run_chunk checks the budget first: a batch that ends on it ends the call
+            code = MAX_EVENTS
+            break
+        code = ff_run(st.stress, st.plastic_strain, st.unstable, st.fenwick, st.row_counts, p.propagator, *p.shape,
+                      st.scalars, ic, st.rng, p.protocol, p.kick, p.kick_amplitude, p.eps, p.fixed_strain,
+                      p.n_target, p.max_kicks, b.avalanches, float(rest_target), float(limit_target), left, b.trace,
+                      *far.arrays())
+        if code != VIOLATED:
+            far.flush(st)
+        if code != BATCH_FULL or far.fi[F_VIOLATIONS]:
+            break
+    if far.fi[F_VIOLATIONS]:
+        raise BoundViolation(f"deferred far field: {int(far.fi[F_VIOLATIONS])} deferred site(s) found unstable "
+                             "(the bounds did not hold)")
+    st.row_bounds[RB_BOUND] = np.inf  # the direct path's row bounds are unknown after this path ran
+    ic[REASON] = code
+    return code

@@ -1,0 +1,235 @@
+"""The deferred far field (engine/farfield.py): the same process as the direct path, rigorous bounds, restarts.
+
+Sites that land within rounding of threshold: the two paths round differently (an FFT and catch-up sums
+against single updates, ~1e-15 here), so a site whose stress came within that of threshold could be
+unstable in one path and not in the other. Nothing in these tests is adjusted for that: the yields are
+compared exactly, and with these seeds no site came that close (the chance per site and event is of
+order 1e-13). A mismatch would show as a different trace, not be hidden.
+"""
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from epm_mpi import kernels
+from epm_mpi.engine import core, farfield
+from epm_mpi.errors import SceneError
+from epm_mpi.protocols import EngineError, Realisation
+from epm_mpi.scene import scene_from_dict
+
+K = 60000  # yields traced
+
+CASES = [
+    ("lattice.L=32",),
+    ("lattice.L=32", "protocol.kind=fixed_stress", "protocol.sigma=0.52"),
+    ("lattice.L=32", "protocol.kind=fixed_stress", "protocol.sigma=0.5", "protocol.A=0.1"),
+    ("lattice.L=32", "protocol.kind=fixed_stress", "protocol.kick=weakest", "protocol.sigma=0.45"),
+    ("lattice.L=32", "protocol.kind=fixed_rate", "protocol.fraction=0.02"),
+    ("lattice.L=32", "model.kernel=laplacian"),
+    ("lattice.L=24", "model.discretisation=lattice"),
+    ("lattice.d=3", "lattice.L=12"),
+    ("lattice.d=3", "lattice.L=12", "protocol.kind=fixed_stress", "protocol.sigma=0.5"),
+    ("lattice.d=3", "lattice.L=12", "protocol.kind=fixed_stress", "protocol.kick=weakest", "protocol.sigma=0.45"),
+    ("lattice.d=3", "lattice.L=12", "protocol.kind=fixed_rate", "protocol.fraction=0.02"),
+]
+
+
+def scene(*over):
+    return scene_from_dict({}, ["run.warmup_strain=0", "run.strain=1e9", "observables.record=S", *over])
+
+
+def pair(over, index=3, **far):
+    direct = Realisation(scene(*over, "engine.far_field=direct"), index, trace=K)
+    deferred = Realisation(scene(*over, "engine.far_field=deferred"), index, trace=K)
+    if far:
+        deferred.far = farfield.FarField(deferred.params.propagator, deferred.params.shape, deferred.dtype, **far)
+    assert direct.far is None and deferred.far is not None
+    return direct, deferred
+
+
+def assert_same_run(a, b, chunks=6, events=2000):
+    """Same yields, waiting times and unstable set; stresses to 1e-12 after every chunk."""
+    for _ in range(chunks):
+        a.advance(max_events=events)
+        b.advance(max_events=events)
+        ia, ib = a.state.int_scalars, b.state.int_scalars
+        assert ia[core.EVENTS] == ib[core.EVENTS] and ia[core.KICKS] == ib[core.KICKS]
+        n = min(int(ia[core.NTRACE]), K)
+        np.testing.assert_array_equal(a.buffers.trace[:n], b.buffers.trace[:n])
+        np.testing.assert_array_equal(a.state.unstable, b.state.unstable)
+        np.testing.assert_allclose(b.state.stress, a.state.stress, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(b.state.plastic_strain, a.state.plastic_strain, rtol=1e-12, atol=1e-11)  # sums of yields
+        # the waiting times are drawn from the same stream and the same unstable counts: equal to rounding
+        assert math.isclose(a.state.scalars[core.TIME], b.state.scalars[core.TIME], rel_tol=1e-13)
+        assert math.isclose(a.state.scalars[core.THR], b.state.scalars[core.THR], rel_tol=0, abs_tol=1e-12)
+        assert not b.state.row_counts[core.RC_DEFERRED].any()
+
+
+@pytest.mark.parametrize("over", CASES, ids=lambda o: ",".join(o))
+def test_deferred_path_gives_the_direct_trajectory(over):
+    a, b = pair(over)
+    b.far.clear_counters()
+    assert_same_run(a, b)
+    fi = b.far.fi
+    # the path was exercised: batches flushed, sites deferred and caught up, no bound violated
+    assert fi[farfield.F_FLUSHES] > 5 and fi[farfield.F_CATCHUPS] > 0 and fi[farfield.F_VIOLATIONS] == 0
+
+
+@pytest.mark.parametrize("over", [CASES[0], CASES[1], CASES[7]], ids=lambda o: ",".join(o))
+def test_small_patches_and_short_batches_give_the_same_trajectory(over):
+    """Patches of 2 sites, a near box of radius 1, batches of at most 16 events: bounds at their loosest."""
+    a, b = pair(over, b=2, R=1, F=16)
+    assert_same_run(a, b, chunks=3)
+    assert b.far.fi[farfield.F_VIOLATIONS] == 0
+
+
+def test_float32_follows_the_direct_float32_run():
+    """float32: the deferred sum is rounded once into the stored stress, the direct path once per update, so
+    the two runs differ by float32 roundings; they yield the same sites over a short run."""
+    a, b = pair(("lattice.L=32", "engine.precision=float32"))
+    for _ in range(2):
+        a.advance(max_events=1000)
+        b.advance(max_events=1000)
+    n = int(a.state.int_scalars[core.NTRACE])
+    np.testing.assert_array_equal(a.buffers.trace[:n], b.buffers.trace[:n])
+    np.testing.assert_allclose(b.state.stress, a.state.stress, rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize("over", [CASES[0], CASES[1]], ids=lambda o: ",".join(o))
+def test_restart_at_a_chunk_boundary_is_bitwise(over):
+    """Every chunk ends with a flush (the deferral invariant): a checkpoint restores bitwise the same run."""
+    sc = scene(*over, "engine.far_field=deferred")
+    a = Realisation(sc, 2)
+    for _ in range(3):
+        a.advance(max_events=997)
+    b = Realisation.from_state(sc, 2, a.get_state())
+    for _ in range(3):
+        a.advance(max_events=997)
+        b.advance(max_events=997)
+        for key, x in a.get_state().items():
+            y = b.get_state()[key]
+            if key != "meta":
+                np.testing.assert_array_equal(x, y, err_msg=key)
+    assert a.state.int_scalars[core.EVENTS] == b.state.int_scalars[core.EVENTS] >= 4000
+
+
+def test_shrunk_bounds_are_caught():
+    """The planted fault of docs/mutations.md: patch bounds halved. Deferred sites then cross threshold
+    unseen, and the run either stops with a bound violation or leaves the direct trajectory."""
+    a, b = pair(CASES[0], bound_scale=0.5)
+    with pytest.raises((AssertionError, EngineError)):
+        assert_same_run(a, b, chunks=6)
+
+
+def _deferred_sums(far, n0, n1, n2):
+    """The exact deferred sum of every site: sum over the batch of amp * G_far(j - i), in math.fsum."""
+    nf = int(far.fi[farfield.F_NF])
+    G = far.Gfar.reshape(n0, n1, n2)
+    out = np.zeros((n0, n1, n2))
+    for e in range(nf):
+        i0, i1, i2 = far.fev[e, 1:]
+        out += far.famp[e] * np.roll(G, (i0, i1, i2), axis=(0, 1, 2))
+    return out.reshape(-1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2 ** 32 - 1), d=st.sampled_from([2, 3]), events=st.integers(1, 60),
+       b=st.sampled_from([1, 2, 4]), R=st.integers(0, 2), spread=st.floats(0.01, 2.0))
+def test_no_deferred_site_is_unstable_once_its_updates_are_applied(seed, d, events, b, R, spread):
+    """Random fields and event sequences (sites, amplitudes of both signs): after each event every site the
+    scheme left deferred is below threshold with its deferred updates applied, and the patch bound covers
+    its deferred sum; at the flush the FFT's error is within fft_error_coefficient."""
+    rng = np.random.default_rng(seed)
+    L = 8
+    G_doubled = kernels._doubled(d, L, "eshelby", "continuum", 0.5, 0, "float64").reshape(-1)
+    shape = (1, L, L) if d == 2 else (L, L, L)
+    N = L ** d
+    far = farfield.FarField(G_doubled, shape, np.float64, b=b, R=R, F=64)
+    thr = 1.0
+    s = thr - spread * rng.random(N) ** 2  # many sites close to threshold
+    s[rng.random(N) < 0.05] += spread  # and some unstable
+    unst = (s >= thr).astype(np.uint8)
+    tree = np.zeros(N + 1, np.int32)
+    row_counts = np.zeros((core.N_ROW_COUNTS, N // L), np.int32)
+    for j in np.nonzero(unst)[0]:
+        core.fenwick_add(tree, j, 1)
+        row_counts[core.RC_UNSTABLE, j // L] += 1
+    nunst = int(unst.sum())
+    ex, elist, B, smax, *_ = far.arrays()
+    farfield.ff_reset(s, unst, thr, ex, elist, B, smax, far.fi, far.ffs, shape[1], shape[2], far.geo)
+    s0 = s.copy()
+    direct = s.copy()
+    G = G_doubled.reshape(shape[0], shape[1], 2 * L)[:, :, :L]
+    pq = np.array([far.pof[0, j0] * far.geo[farfield.G_Q1] * far.geo[farfield.G_Q2] + far.pof[1, j1] * far.geo[farfield.G_Q2]
+                   + far.pof[2, j2] for j0 in range(shape[0]) for j1 in range(L) for j2 in range(L)])
+    for _ in range(events):
+        site = int(rng.integers(N))
+        amp = float(rng.choice([-1.0, 1.0]) * rng.exponential(0.3))
+        i0, i1, i2 = core._coords(site, shape[1], L)
+        direct += amp * np.roll(G, (i0, i1, i2), axis=(0, 1, 2)).reshape(-1)
+        nunst = farfield.ff_apply(s, unst, tree, row_counts, G_doubled, *shape, site, amp, thr, nunst, *far.arrays())
+        deferred = far.ex == 0
+        D = _deferred_sums(far, *shape)
+        assert np.all((s + D)[deferred] < thr), "a deferred site is unstable"
+        assert np.all(D[deferred] <= far.B[pq[deferred]] * (1 + 1e-9) + 1e-15), "a patch bound does not hold"
+        # exact sites are current
+        np.testing.assert_allclose(s[~deferred], direct[~deferred], rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(unst, (direct >= thr).astype(np.uint8))
+        assert nunst == unst.sum()
+    D = _deferred_sums(far, *shape)
+    nf = int(far.fi[farfield.F_NF])
+    conv = far.conv.sources(core.scatter_sources, np.ascontiguousarray(far.fev[:nf, 0]), far.famp, nf).copy()
+    err = np.abs(conv - D).max()
+    assert err <= far.ffs[farfield.FS_FFT_C] * np.abs(far.famp[:nf]).sum()
+    far.flush(_State(s, unst))
+    np.testing.assert_allclose(s, direct, rtol=0, atol=1e-12)
+    assert far.fi[farfield.F_VIOLATIONS] == 0
+    del s0
+
+
+class _State:
+    def __init__(self, s, unst):
+        self.stress, self.unstable = s, unst
+        self.scalars = np.zeros(core.N_SC)
+        self.scalars[core.THR] = 1.0
+
+
+def test_fft_error_bound_against_the_measured_error():
+    """fft_error_coefficient bounds the convolution's rounding with room: the measured error at 2D L = 128
+    and 3D L = 24 of a batch of 256 events is printed against it (and must lie below it)."""
+    for d, L in ((2, 128), (3, 24)):
+        rng = np.random.default_rng(d)
+        G_doubled = kernels._doubled(d, L, "eshelby", "continuum", 0.5, 0, "float64").reshape(-1)
+        shape = (1, L, L) if d == 2 else (L, L, L)
+        far = farfield.FarField(G_doubled, shape, np.float64)
+        nf = 256
+        src = rng.integers(L ** d, size=nf)
+        amp = 0.9 + 0.2 * rng.random(nf)
+        G = far.Gfar.reshape(shape)
+        exact = np.zeros(shape)
+        for e in range(nf):
+            exact += amp[e] * np.roll(G, core._coords(int(src[e]), shape[1], L), axis=(0, 1, 2))
+        conv = far.conv.sources(core.scatter_sources, src.astype(np.int64), amp, nf)
+        err = np.abs(conv - exact.reshape(-1)).max()
+        bound = far.ffs[farfield.FS_FFT_C] * amp.sum()
+        print(f"d={d} L={L}: measured FFT error {err:.2e}, bound {bound:.2e} (ratio {bound / err:.0f})")
+        assert err <= bound
+
+
+@pytest.mark.parametrize("over, word", [
+    (("engine.dynamics=stepped",), "exact dynamics"),
+    (("model.kernel=meanfield",), "meanfield"),
+    (("protocol.kind=fixed_stress", "protocol.kick=propagator_same_centre"), "propagator_same_centre"),
+])
+def test_unsupported_combinations_are_refused(over, word):
+    with pytest.raises(SceneError, match=word) as e:
+        scene("lattice.L=16", *over, "engine.far_field=deferred")
+    assert "engine.far_field" in str(e.value)
+
+
+def test_auto_keeps_the_direct_path_on_small_lattices():
+    """The pinned scenes (small L) run the path they always ran."""
+    for over in (("lattice.L=64",), ("lattice.d=3", "lattice.L=16")):
+        assert Realisation(scene(*over), 0).far is None

@@ -69,7 +69,7 @@ def test_nu_and_sigma_c():
     Ls = np.array([16, 32, 64, 128, 256])
     nu, sc, k = 1.4, 0.57, -1.5
     sbs = [_extremal_blocks(rng, L, nu, sc, k, 10) for L in Ls]
-    from epm_mpi.analysis.pipeline import _sig_stats
+    from epm_mpi.analysis.critical_stress import _sig_stats
 
     def stat(idx):
         st = [_sig_stats(s, i) for s, i in zip(sbs, idx)]

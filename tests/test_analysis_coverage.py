@@ -13,7 +13,7 @@ from analysis_synth import power_samples, signal_blocks_from_samples
 from epm_mpi.analysis import Resampler, Window
 from epm_mpi.analysis import collapse as col
 from epm_mpi.analysis import fits
-from epm_mpi.analysis.pipeline import _sig_stats
+from epm_mpi.analysis.critical_stress import _sig_stats
 
 N_SETS = 200
 

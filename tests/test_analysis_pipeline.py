@@ -186,35 +186,37 @@ def test_fits_against_L_flag_corrections_to_scaling():
 
 def test_each_estimate_is_a_function_with_a_typed_result(tiny):
     """The estimate functions, called alone, give the rows analyse puts in the table; they refuse by raising."""
-    from epm_mpi.analysis import pipeline as pl
+    from epm_mpi.analysis import critical_stress, cutoff, tau as tau_mod
     from epm_mpi.analysis.common import NotApplicable, Refused, Window
     res = {name: results_from_realisations(s, d, name) for name, (s, d) in tiny.items()}
     wide = Options(windows={"S": Window(1.0, None)})
     rep = analyse(list(res.values()), wide, Resampler(30, 0.9, 0))
-    st = pl.signal_statistics(res["ext16"], Resampler(30, 0.9, 0))
-    assert isinstance(st, pl.SignalStatistics)
+    st = critical_stress.signal_statistics(res["ext16"], Resampler(30, 0.9, 0))
+    assert isinstance(st, critical_stress.SignalStatistics)
     assert [e.name for e in st.rows()] == ["<Sigma>", "deltaSigma", "<DeltaSigma>"]
     row = rep.get("<Sigma>", "L=16")
     assert (st.sigma_mean.value, st.sigma_mean.lo, st.sigma_mean.hi) == (row.value, row.lo, row.hi)
-    tau = pl.tau_of_file(res["fs16"], wide, Resampler(30, 0.9, 0))
+    tau = tau_mod.tau_of_file(res["fs16"], wide, Resampler(30, 0.9, 0))
     assert tau.value == rep.get("tau", "fixed_stress").value and tau.extra["L"] == 16
     with pytest.raises(Refused, match="--window S="):
-        pl.tau_of_file(res["fs16"], Options(), Resampler(30, 0.9, 0))
-    one = pl.ExtremalSizes(Ls=np.array([8.0]), blocks=[res["ext8"]["realisations"]["signal_blocks"]], keys=["ext8"])
+        tau_mod.tau_of_file(res["fs16"], Options(), Resampler(30, 0.9, 0))
+    one = critical_stress.ExtremalSizes(Ls=np.array([8.0]), blocks=[res["ext8"]["realisations"]["signal_blocks"]],
+                                        keys=["ext8"])
     with pytest.raises(NotApplicable, match="one size"):
-        pl.nu_and_sigma_c(one, Resampler(30, 0.9, 0))
+        critical_stress.nu_and_sigma_c(one, Resampler(30, 0.9, 0))
     # durations from the onset, when every file has them
-    assert pl.counts_of(pl.DURATION_AXIS, [res["ext8"], res["ext16"]]) == "T_onset_counts"
-    assert pl.counts_of(pl.SIZE_AXIS, [res["ext8"], res["ext16"]]) == "S_counts"
+    assert cutoff.counts_of(cutoff.DURATION_AXIS, [res["ext8"], res["ext16"]]) == "T_onset_counts"
+    assert cutoff.counts_of(cutoff.SIZE_AXIS, [res["ext8"], res["ext16"]]) == "S_counts"
     # the estimates measured as the model paper measures them (issue 22)
     with pytest.raises(Refused, match="one size only"):
-        pl.tau_from_overlap([res["fs16"]], wide, Resampler(30, 0.9, 0))
-    _paper_estimates_alone(pl)
+        tau_mod.tau_from_overlap([res["fs16"]], wide, Resampler(30, 0.9, 0))
+    _paper_estimates_alone()
 
 
-def _paper_estimates_alone(pl):
+def _paper_estimates_alone():
     """tau_from_overlap, collapse_tau_fixed, beta_near_sigma_c and flow_collapse alone give analyse's rows
     (synthetic data large enough for each to give a number; their inputs are analyse's own estimates)."""
+    from epm_mpi.analysis import Estimate, beta, cutoff, tau as tau_mod
     from analysis_synth import S_EDGES, collapsing_histograms, extremal_files, fixed_stress_sizes, flow_files
     rng = np.random.default_rng(21)
     fs = fixed_stress_sizes(rng, [128, 256], 1.3, 1.5, n_real=8, n=20000)
@@ -223,19 +225,19 @@ def _paper_estimates_alone(pl):
         r["realisations"]["S_counts"] = h
         r["edges"]["S"] = S_EDGES
     flows = flow_files(rng, [64, 128, 256], [0.003, 0.006, 0.012, 0.025, 0.05], 0.52, 1.6, 1.2)
-    opt, seed = pl.Options(), (40, 0.9, 0)
+    opt, seed = Options(), (40, 0.9, 0)
     rep = analyse(ext + fs + flows, opt, Resampler(*seed))
 
     def same(a, b):
-        assert isinstance(a, pl.Estimate) and (a.name, a.value, a.lo, a.hi) == (b.name, b.value, b.lo, b.hi)
+        assert isinstance(a, Estimate) and (a.name, a.value, a.lo, a.hi) == (b.name, b.value, b.lo, b.hi)
 
-    tau = pl.tau_from_overlap(fs, opt, Resampler(*seed))
+    tau = tau_mod.tau_from_overlap(fs, opt, Resampler(*seed))
     same(tau, rep.paper["tau"])
-    d_f = pl.collapse_tau_fixed(ext, rep.paper["tau"], opt, Resampler(*seed))
+    d_f = cutoff.collapse_tau_fixed(ext, rep.paper["tau"], opt, Resampler(*seed))
     same(d_f, rep.paper["d_f"])
-    points = pl.FlowPoints(windows=[r["realisations"]["flow_windows"] for r in flows], keys=[r["path"] for r in flows],
-                           Ls=np.array([r["scene"].lattice.L for r in flows], float))
+    points = beta.FlowPoints(windows=[r["realisations"]["flow_windows"] for r in flows],
+                             keys=[r["path"] for r in flows], Ls=np.array([r["scene"].lattice.L for r in flows], float))
     nu, sigma_c = rep.get("nu"), rep.get("Sigma_c")
-    same(pl.beta_near_sigma_c(points, sigma_c, opt, Resampler(*seed), nu), rep.paper["beta"])
-    same(pl.flow_collapse(points, nu, sigma_c, opt, Resampler(*seed)),
+    same(beta.beta_near_sigma_c(points, sigma_c, opt, Resampler(*seed), nu), rep.paper["beta"])
+    same(beta.flow_collapse(points, nu, sigma_c, opt, Resampler(*seed)),
          next(e for e in rep.rows if e.extra.get("from") == "flow collapse"))

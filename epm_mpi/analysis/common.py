@@ -124,6 +124,12 @@ def label(res: dict) -> str:
     return str(res.get("path", "<memory>"))
 
 
+def fixed_stress_source(res: dict) -> str:
+    """The source of a fixed-stress file's rows (tau and theta from P(x))."""
+    scene = res["scene"]
+    return f"fixed_stress L={scene.lattice.L} Sigma={scene.protocol.sigma:g}"
+
+
 def n_realisations(res: dict) -> int:
     reals = res.get("realisations", {})
     for v in reals.values():

@@ -13,7 +13,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    from .pipeline import MAX_COLLAPSE_CHI2, WINDOW_NAMES
+    from .pipeline import WINDOW_NAMES
+    from .report import MAX_COLLAPSE_CHI2
     p.add_argument("files", nargs="+", metavar="FILE.h5", help="result files (several L and protocols)")
     p.add_argument("--window", action="append", default=[], metavar="NAME=LO:HI",
                    help="fit window, repeatable; either bound may be empty. NAME is one of: " +

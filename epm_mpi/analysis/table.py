@@ -69,7 +69,7 @@ def by_exponent(report) -> list[dict]:
     other estimator of it, refused ones included and marked, then the scaling-relation prediction."""
     out = []
     paper = getattr(report, "paper", {}) or {}
-    from .pipeline import PAPER_METHODS
+    from .paper import PAPER_METHODS
     for exp, names in EXPONENT_ROWS.items():
         p = paper.get(exp)
         out.append({"exponent": exp, "role": "paper", "method": PAPER_METHODS.get(exp, ""),

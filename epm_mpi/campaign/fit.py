@@ -123,7 +123,7 @@ def attach_core_hours_of(rows: list[dict], sources: list[tuple[Campaign, Path, d
     """:func:`attach_core_hours` over the outputs of several campaigns fitted together (``campaign fit
     --with``): each source is (campaign, its directory, its results by output name). ``sigma_c``: the one
     the analysis decided flow points by (``Report.data["flow_sigma_c"]``), so beta costs the table's points."""
-    from ..analysis.pipeline import is_flow_point
+    from ..analysis.flow_points import is_flow_point
     files = []  # (run, its results, what it cost) of every finished output
     for camp, directory, results in sources:
         log = read_log(directory)["runs"]

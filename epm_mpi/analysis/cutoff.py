@@ -1,0 +1,219 @@
+"""d_f and z, the exponents of the cut-offs of rho(S, L) and rho(T, L), from the extremal files.
+
+One :class:`CollapseAxis` per variable (:data:`SIZE_AXIS`: d_f, :data:`DURATION_AXIS`: z). Per axis, the
+collapse with tau free (:func:`collapse`, refused above ``--max-collapse-chi2``) and the moment ratios
+<X^(k+1)>/<X^k> against L (:func:`moment_ratios`), which stand in when the collapse is refused
+(:func:`add_cutoff_exponent`); and d_f from the rho(S, L) collapse with tau fixed to the fixed-stress tau
+(:func:`collapse_tau_fixed`, the model paper's d_f; :func:`add_d_f_tau_fixed`). The collapse itself is
+:mod:`.collapse`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import partial
+
+from . import collapse as col
+from .bootstrap import Estimate, Resampler
+from .common import MICROSCOPIC, AnalysisError, NotApplicable, Refused, Window, label, need
+from .report import Exponents, Options, Report, attempt
+from .tau import tau_for_collapse
+
+#: What each duration histogram measures (said in the rows of z).
+DURATIONS = {"T_onset_counts": "T from the onset (load) to the last yield",
+             "T_counts": "T from the first yield to the last"}
+
+
+@dataclass(frozen=True)
+class CollapseAxis:
+    """What the rho(S, L) or rho(T, L) analysis is called and reads: one per axis, no name is built."""
+
+    what: str                 # "S" or "T": the variable and the key of its edges
+    counts: str               # its histogram (T: replaced by T_onset_counts when every file has it)
+    exponent: str             # the row name of the cut-off exponent: d_f or z
+    tau_name: str             # the row name of the collapse's tau
+    window: str               # the --window of the collapse
+    min_doubled: str          # the key, in window_moved, of the collapse refitted with the lower end doubled
+
+
+SIZE_AXIS = CollapseAxis("S", "S_counts", "d_f", "tau (collapse)", "Scollapse", "S_min x2")
+DURATION_AXIS = CollapseAxis("T", "T_counts", "z", "tau_T (collapse)", "Tcollapse", "T_min x2")
+
+
+@dataclass
+class Collapse:
+    """The cut-off exponent (d_f or z) and tau of an accepted rho(X, L) collapse."""
+
+    exponent: Estimate
+    tau: Estimate
+
+
+@dataclass
+class MomentRatios:
+    """The cut-off exponent from <X^2>/<X> and from <X^3>/<X^2> against L."""
+
+    second_over_first: Estimate
+    third_over_second: Estimate
+
+
+def counts_of(axis: CollapseAxis, files: list[dict]) -> str:
+    """The histogram an axis reads: for T, the duration from the onset to the end when every file has it
+    (older files: from the first yield to the last)."""
+    if axis is DURATION_AXIS and all("T_onset_counts" in r.get("realisations", {}) for r in files):
+        return "T_onset_counts"
+    return axis.counts
+
+
+def _data_of(axis: CollapseAxis, counts: str) -> str:
+    return f"{counts}: {DURATIONS[counts]}" if axis is DURATION_AXIS else counts
+
+
+def collapse(files: list[dict], axis: CollapseAxis, opt: Options, resampler: Resampler) -> Collapse:
+    """The rho(X, L) collapse: the cut-off exponent and tau; refused above --max-collapse-chi2."""
+    what, counts = axis.what, counts_of(axis, files)
+    hs = [need(r, counts, f"the rho({what}, L) collapse") for r in files]
+    Ls = [r["scene"].lattice.L for r in files]
+    if len(set(Ls)) < 2:
+        raise NotApplicable(f"rho({what}, L) collapse needs extremal files at 2 or more sizes, got L = {Ls}")
+    given = opt.window(axis.window)
+    w = given.resolve(MICROSCOPIC, None) if given.lo is None else given
+    edges = [r["edges"][what] for r in files]
+    exponent, tau = col.collapse_estimate(hs, edges, Ls, resampler, [label(r) for r in files], window=w,
+                                          what=what, names=(axis.exponent, axis.tau_name))
+    q = exponent.extra["quality"]
+    for e in (exponent, tau):
+        e.apply_scale_factor("chi2/pt", q)
+        e.extra["from"] = "collapse"
+        e.source += f" ({_data_of(axis, counts)})"
+    if q > opt.max_collapse_chi2:  # shown in the table, marked refused (attempt), never used
+        raise Refused(f"the rho({what}, L) collapse gives {axis.exponent} = {exponent.value:.4g} at chi2 per "
+                      f"overlapping point {q:.3g} > {opt.max_collapse_chi2:g} (--max-collapse-chi2): the "
+                      f"curves do not collapse within their errors and the minimum may be spurious; "
+                      f"raise the lower end of --window {axis.window}={w.lo:g}: or drop the smallest L "
+                      f"(--window L={int(sorted(set(Ls))[1])}:); {axis.exponent} from moment ratios is "
+                      f"reported instead", shown=[exponent, tau])
+    moved = {}
+    lo2 = 2 * w.lo
+    if w.hi is None or lo2 < w.hi:
+        try:
+            moved[axis.min_doubled] = col.fit_collapse([h.sum(axis=0) for h in hs], edges, Ls,
+                                                       Window(lo2, w.hi), what=what)["exponent"]
+        except AnalysisError as exc:
+            moved[axis.min_doubled] = f"no fit ({exc})"
+    exponent.extra["window_moved"] = moved
+    return Collapse(exponent=exponent, tau=tau)
+
+
+#: The raw per-avalanche column holding the same quantity as a histogram (moments from it when recorded).
+RAGGED_OF = {"S_counts": "aval_S", "T_onset_counts": "aval_T_onset", "T_counts": "aval_T"}
+
+
+def moment_ratios(files: list[dict], axis: CollapseAxis, resampler: Resampler) -> MomentRatios:
+    """The cut-off exponent as the slope of <X^(k+1)>/<X^k> against L (k = 1, 2), from the raw samples
+    when recorded, else from the histogram."""
+    what, counts, sym = axis.what, counts_of(axis, files), axis.exponent
+    raw = RAGGED_OF[counts]
+    sums = []
+    for r in files:
+        if raw in r.get("ragged", {}):
+            sums.append(col.moment_sums_from_samples(r["ragged"][raw]))
+        else:
+            sums.append(col.moment_sums_from_counts(need(r, counts, f"{sym} from moment ratios"), r["edges"][what]))
+    Ls = [r["scene"].lattice.L for r in files]
+    if len(set(Ls)) < 2:
+        raise NotApplicable(f"{sym} from moment ratios needs extremal files at 2 or more sizes, got L = {Ls}")
+    used = raw if all(raw in r.get("ragged", {}) for r in files) else counts
+    out = []
+    for k in (1, 2):
+        e = col.moment_ratio_estimate(sums, Ls, k, resampler, [label(r) for r in files], name=sym, what=what)
+        e.source += f" ({used}" + (f": {DURATIONS[counts]})" if axis is DURATION_AXIS else ")")
+        out.append(e)
+    return MomentRatios(*out)
+
+
+def collapse_tau_fixed(files: list[dict], tau: Estimate, opt: Options, resampler: Resampler) -> Estimate:
+    """d_f from the rho(S, L) collapse of the extremal files with tau fixed to the fixed-stress ``tau`` (the
+    paper's collapse); refused above --max-collapse-chi2, and then shown marked refused."""
+    axis = SIZE_AXIS
+    hs = [need(r, axis.counts, "the rho(S, L) collapse") for r in files]
+    Ls = [r["scene"].lattice.L for r in files]
+    if len(set(Ls)) < 2:
+        raise NotApplicable(f"rho(S, L) collapse needs extremal files at 2 or more sizes, got L = {Ls}")
+    given = opt.window(axis.window)
+    w = given.resolve(MICROSCOPIC, None) if given.lo is None else given
+    edges = [r["edges"]["S"] for r in files]
+    e = col.collapse_estimate_tau_fixed(hs, edges, Ls, resampler, [label(r) for r in files], tau, window=w,
+                                        what="S", name=axis.exponent)
+    q = e.extra["quality"]
+    e.apply_scale_factor("chi2/pt", q)
+    e.extra["from"] = "collapse, tau fixed"
+    e.extra["tau_from"] = f"tau [{tau.extra.get('from', '')}] {tau.source}"
+    e.source += f" ({axis.counts}; tau from {tau.source})"
+    if q > opt.max_collapse_chi2:
+        raise Refused(f"the rho(S, L) collapse with tau fixed to {tau.value:.4g} gives d_f = {e.value:.4g} at chi2 "
+                      f"per overlapping point {q:.3g} > {opt.max_collapse_chi2:g} (--max-collapse-chi2): the "
+                      f"curves do not collapse with this tau; raise the lower end of --window "
+                      f"{axis.window}={w.lo:g}: or drop the smallest L (--window L={int(sorted(set(Ls))[1])}:)",
+                      shown=[e])
+    summed = [h.sum(axis=0) for h in hs]
+    moved, tau_moved = {}, {}
+    if w.hi is None or 2 * w.lo < w.hi:
+        try:
+            moved[axis.min_doubled] = col.fit_collapse(summed, edges, Ls, Window(2 * w.lo, w.hi), tau=tau.value,
+                                                       what="S")["exponent"]
+        except AnalysisError as exc:
+            moved[axis.min_doubled] = f"no fit ({exc})"
+    for name, t in (("tau lo", tau.lo), ("tau hi", tau.hi)):  # what the uncertainty of tau does to d_f
+        try:
+            tau_moved[f"{name} = {t:.4g}"] = col.fit_collapse(summed, edges, Ls, w, tau=t, what="S")["exponent"]
+        except AnalysisError as exc:
+            tau_moved[f"{name} = {t:.4g}"] = f"no fit ({exc})"
+    e.extra["window_moved"] = {**moved, **tau_moved}
+    return e
+
+
+def add_cutoff_exponent(rep: Report, files: list[dict], axis: CollapseAxis, opt: Options, resampler: Resampler,
+                     exps: Exponents) -> None:
+    """d_f (or z): the collapse, and the moment ratios, which stand in when the collapse is refused."""
+    what, sym = axis.what, axis.exponent
+    c = attempt(rep, f"collapse of rho({what}, L)", partial(collapse, files, axis, opt, resampler))
+    if c:
+        rep.rows.extend([c.exponent, c.tau])
+    mom = attempt(rep, f"{sym} from moment ratios of rho({what}, L)", partial(moment_ratios, files, axis, resampler))
+    if mom:
+        rep.rows.extend([mom.second_over_first, mom.third_over_second])
+    best = c.exponent if c else (mom.third_over_second if mom else None)
+    if axis is SIZE_AXIS:
+        exps.d_f, exps.d_f_tau = best, c.tau if c else None
+    else:
+        exps.z = best
+    if c and mom:
+        m = mom.third_over_second
+        if abs(c.exponent.value - m.value) > math.hypot(c.exponent.err, m.err):
+            e = c.exponent
+            rep.warnings.append(
+                f"{sym}: the rho({what}, L) collapse ({e.value:.4g} [{e.lo:.4g}, {e.hi:.4g}]) and the moment "
+                f"ratio <{what}^3>/<{what}^2> ({m.value:.4g} [{m.lo:.4g}, {m.hi:.4g}]) disagree beyond their "
+                f"intervals: at least one is not yet in its scaling regime; raise --window {axis.window}=LO: or "
+                f"drop the smallest L (--window L=LO:)")
+
+
+def add_d_f_tau_fixed(rep: Report, files: list[dict], opt: Options, resampler: Resampler, exps: Exponents) -> None:
+    """The collapse with tau fixed: the d_f of the scaling relations when accepted."""
+    tau = tau_for_collapse(exps, opt)
+    if tau is None:
+        rep.skipped.append("collapse of rho(S, L) with tau fixed: no fixed-stress tau")
+        return
+    shown: list = []
+    e = attempt(rep, "collapse of rho(S, L) with tau fixed",
+             partial(collapse_tau_fixed, files, tau, opt, resampler), shown)
+    if e:
+        rep.rows.append(e)
+        exps.d_f_tau_fixed = exps.d_f = e
+    rep.paper["d_f"] = e or (shown[0] if shown else None)
+    m = next((x for x in rep.rows if x.name == "d_f" and x.extra.get("from") == "moments k=2"), None)
+    if e and m and abs(e.value - m.value) > math.hypot(e.err, m.err):
+        rep.warnings.append(f"d_f: the rho(S, L) collapse with tau fixed ({e.value:.4g} [{e.lo:.4g}, {e.hi:.4g}]) "
+                            f"and the moment ratio <S^3>/<S^2> ({m.value:.4g} [{m.lo:.4g}, {m.hi:.4g}]) disagree "
+                            f"beyond their intervals: the tau of fixed stress may not be the tau of the extremal "
+                            f"files, or a size is not yet in its scaling regime")

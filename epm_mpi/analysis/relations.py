@@ -1,0 +1,73 @@
+"""The scaling relations between exponents (:func:`scaling_relations`) and their predictions, each beside the
+estimate it predicts (:func:`add_predictions`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+from typing import Callable
+
+from . import collapse as col
+from .bootstrap import Estimate, Resampler
+from .common import AnalysisError
+from .report import Exponents, Options, Report
+from .tau import tau_for_collapse
+from .theta import pick_theta
+
+@dataclass(frozen=True)
+class ScalingRelation:
+    """One relation between exponents: what it predicts, from which inputs, and what it is compared with."""
+
+    relation: str
+    predicted: str           # the row name of the prediction
+    inputs: tuple            # (name, Estimate | None) of each input, in the order ``func`` takes them
+    func: Callable
+    measured: Estimate | None
+
+
+def scaling_relations(exps: Exponents, d: int, opt: Options) -> list[ScalingRelation]:
+    theta = pick_theta(exps, opt)
+    taus = exps.tau_per_file
+    tau_measured = exps.tau or (tau_for_collapse(exps, opt) if taus else exps.d_f_tau)
+    beta_measured = exps.beta_near or exps.beta
+    return [
+        ScalingRelation("tau = 2 - theta/(theta+1) d/d_f", "tau (predicted)", (("theta", theta), ("d_f", exps.d_f)),
+                        partial(_tau_relation, d=d), tau_measured),
+        ScalingRelation("beta = 1 + z/(d-d_f)", "beta (predicted)", (("z", exps.z), ("d_f", exps.d_f)),
+                        partial(_beta_relation, d=d), beta_measured),
+        ScalingRelation("nu = 1/(d-d_f)", "nu (predicted)", (("d_f", exps.d_f),), partial(_nu_relation, d=d), exps.nu),
+    ]
+
+
+def _tau_relation(theta, d_f, d):
+    return col.tau_prediction(theta, d_f, d)
+
+
+def _beta_relation(z, d_f, d):
+    return col.beta_prediction(z, d_f, d)
+
+
+def _nu_relation(d_f, d):
+    return col.nu_prediction(d_f, d)
+
+
+def add_predictions(rep: Report, resampler: Resampler, exps: Exponents, d, opt: Options) -> None:
+    if d is None:
+        d_all = sorted({f["d"] for f in rep.files})
+        d = d_all[0] if d_all else None
+    if d is None:
+        return
+    for rel in scaling_relations(exps, d, opt):
+        missing = [name for name, e in rel.inputs if e is None]
+        if missing:
+            rep.skipped.append(f"prediction {rel.relation}: no estimate of {', '.join(missing)}")
+            continue
+        inputs = [e for _, e in rel.inputs]
+        try:
+            p = resampler.derived(rel.predicted, rel.func, inputs, method=rel.relation)
+        except AnalysisError as exc:
+            rep.errors.append(f"prediction {rel.relation}: {exc}")
+            continue
+        p.source = ", ".join(f"{i.name}" + (f" ({i.extra['from']})" if i.extra.get("from") else "")
+                             + f" [{i.source}]" for i in inputs)
+        rep.predictions.append((rel.relation, p, rel.measured))

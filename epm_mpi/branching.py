@@ -36,6 +36,7 @@ import numpy as np
 from . import registry, store
 from .engine import core
 from .scene import Scene, SceneError, settings
+from .trend import block_trend
 
 #: The arrays of a state file (protocols._STATE_KEYS and the conserved modes).
 BRANCH_KEYS = ("s", "gpl", "unst", "tree", "rowc", "sc", "ic", "cmodes")
@@ -128,7 +129,6 @@ def _trend(sums: np.ndarray, pieces: int) -> float:
     """|slope| / its standard error of num/den over ``pieces`` equal pieces of the blocks ``sums``
     ((blocks, 2)); nan when a piece has no denominator (a series the run does not have, e.g. no
     avalanche ends in a flowing state)."""
-    from .analysis.stationarity import block_trend
     parts = np.array_split(sums, pieces)
     num = np.array([p[:, 0].sum() for p in parts])
     den = np.array([p[:, 1].sum() for p in parts])

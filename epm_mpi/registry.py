@@ -21,12 +21,13 @@ work starts.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable
+from typing import Any, Callable
 
 from .errors import SceneError
 
-if TYPE_CHECKING:
-    from .scene import Scene
+#: What ``ProtocolSpec.validate`` takes: a ``scene.Scene``. ``scene.py`` imports this module, so the type is
+#: named here, not imported (not even for a type checker): the declarations import nothing above them.
+SceneType = Any
 
 #: Every observable a scene can record (``observables.record``); what each holds is in observables.py.
 OBSERVABLES = ("S", "T", "px", "signal", "flow", "avalanches")
@@ -60,7 +61,7 @@ class ProtocolSpec:
     rests: bool  # True: the dynamics stops between avalanches (extremal, fixed stress); False: never stops
     analysis_role: str  # which estimates its files feed (ANALYSIS_ROLES)
     slack: Callable[[int, float], float] = slack_per_avalanche  # overshoot allowed past a strain target
-    validate: Callable[["Scene"], None] | None = None  # its own checks (SceneError), after the generic ones
+    validate: Callable[[SceneType], None] | None = None  # its own checks (SceneError), after the generic ones
 
     def __post_init__(self):
         problems = []
@@ -106,7 +107,7 @@ def protocol(name: str) -> ProtocolSpec:
 
 # --- the protocols of SPEC §2 ---
 
-def _validate_fixed_rate(s: "Scene") -> None:
+def _validate_fixed_rate(s: SceneType) -> None:
     p = s.protocol
     if round(p.fraction * s.N) < 1:
         raise SceneError("protocol.fraction", p.fraction, f"at least one unstable site: fraction >= 1/N = "

@@ -401,6 +401,18 @@ def _finite(name, value, lo=-math.inf, hi=math.inf, lo_open=False, what=None):
         raise SceneError(name, value, what)
 
 
+def far_field_unsupported(scene) -> str:
+    """Why the deferred far field (engine.far_field = deferred, engine/farfield.py) cannot run this scene ("" if
+    it can). Here, with the settings, so that validation need not import the engine."""
+    if scene.engine.dynamics != "exact":
+        return f"runs exact dynamics only (engine.dynamics = {scene.engine.dynamics})"
+    if scene.model.kernel == "meanfield":
+        return "is not built for the meanfield kernel (its noise field moves its centre at every event)"
+    if scene.protocol.kind == "fixed_stress" and scene.protocol.kick == "propagator_same_centre":
+        return "is not built for protocol.kick = propagator_same_centre (its repeat count reads the whole field)"
+    return ""
+
+
 def validate(s: Scene) -> None:
     """Refuse impossible or meaningless scenes before any work starts."""
     for sname, key, _, _, _, choices in settings():
@@ -484,7 +496,6 @@ def validate(s: Scene) -> None:
     if e.chunk_events < 1:
         raise SceneError("engine.chunk_events", e.chunk_events, "an integer >= 1")
     if e.far_field == "deferred":
-        from .engine.farfield import unsupported
-        why = unsupported(s)
+        why = far_field_unsupported(s)
         if why:
             raise SceneError("engine.far_field", e.far_field, f"direct or auto here: deferred {why}")

@@ -17,8 +17,9 @@ One module per verb; this package re-exports their public names (``campaign.load
 * :mod:`.spec` -- the campaign file and its validation (``parse``, ``load``, ``CampaignError``, ``Run``,
   ``Campaign``, the per-size values);
 * :mod:`.plan` -- ``campaign plan``: the cost model's estimates and the plan table;
-* :mod:`.execute` -- ``campaign run`` and its log (``run_campaign``, ``status``, ``read_log``,
-  ``output_core_hours``, ...);
+* :mod:`.status` -- what an output, checkpoint or state file holds (``status``, ``output_mismatch``), read by
+  the run, the plan, the report and the Sigma_c resolution;
+* :mod:`.execute` -- ``campaign run`` and its log (``run_campaign``, ``read_log``, ``output_core_hours``, ...);
 * :mod:`.jobs` -- ``campaign jobs``: the batch job scripts and chunks;
 * :mod:`.fit` -- ``campaign fit``: the exponent table, drift, stationarity, core-hours per row;
 * :mod:`.report` -- ``campaign report``: estimated against actual core-hours;
@@ -27,9 +28,9 @@ One module per verb; this package re-exports their public names (``campaign.load
 """
 from .spec import (CAMPAIGN_KEYS, EQUILIBRATION_DIR, FIXED_STRESS_RECORD, MEMBER_KEYS, OWNED, RULES, TOP_KEYS,
                    Campaign, CampaignError, Run, load, parse)
-from .execute import (LOG_NAME, MismatchError, actual_core_hours, equilibration_core_hours, equilibration_status,
-                      output_core_hours, output_mismatch, read_log, run_campaign, run_equilibrations,
-                      session_state, status, write_log)
+from .status import equilibration_status, output_mismatch, status
+from .execute import (LOG_NAME, MismatchError, actual_core_hours, equilibration_core_hours, output_core_hours,
+                      read_log, run_campaign, run_equilibrations, session_state, write_log)
 from .plan import estimates, families, format_plan, plan_rows
 from .report import format_report, report_rows
 from .jobs import (SCHEDULERS, chunk_output, chunks, equilibration_tasks, job_tasks, task_ranks, walltime_of,

@@ -1,5 +1,5 @@
 """``campaign run`` and its log: :func:`run_campaign` runs every run not yet done, members in file order,
-each with every rank; :func:`status` / :func:`output_mismatch` say what an output or checkpoint holds;
+each with every rank (what is done: :mod:`.status`);
 ``DIR/campaign_log.json`` (:func:`read_log`, :func:`write_log`, :func:`session_state`) records wall time and
 core-hours per run session, and :func:`output_core_hours` says what one output cost."""
 from __future__ import annotations
@@ -12,77 +12,12 @@ import time
 from pathlib import Path
 
 from .spec import Campaign, CampaignError, Run
+from .status import output_mismatch, status
 
 LOG_NAME = "campaign_log.json"
 
 
-# ---------------------------------------------------------------- status and log
-def status(run: Run, directory: Path) -> str:
-    """done | partial (k/R realisations checkpointed) | to do | to do (equilibration first) | mismatch (the
-    output, its checkpoint or its state file holds another scene)."""
-    from .. import restart
-    out = directory / run.output
-    if out.exists():
-        return "done" if not output_mismatch(run, out) else "mismatch"
-    digest = None
-    if run.branched:
-        eq = equilibration_status(run, directory)
-        if eq == "mismatch":
-            return "mismatch"
-        if eq != "done":
-            return "to do (equilibration first)"
-        digest = state_digest(run, directory)
-    ck = restart.default_dir(out)
-    if restart.Checkpoint.exists(ck):
-        try:
-            st = restart.Checkpoint.resume(ck, run.resolved_scene(directory), branch_digest=digest).status()
-        except restart.CheckpointError:
-            return "mismatch"
-        return f"partial ({len(st['done'])}/{run.scene.run.realisations} done, {len(st['partial'])} in progress)"
-    return "to do"
-
-
-def equilibration_status(run: Run, directory: Path) -> str:
-    """A branched run's state file: done | to do | mismatch (another scene, or not a state file)."""
-    from .. import branching, store
-    p = directory / run.state_file
-    if not p.exists():
-        return "to do"
-    try:
-        st = store.read_state_file(p)
-    except store.StateFileError:
-        return "mismatch"
-    return "mismatch" if branching.differences(st["scene"], run.scene) else "done"
-
-
-def state_digest(run: Run, directory: Path) -> str | None:
-    from .. import store
-    try:
-        return store.read_state_file(directory / run.state_file)["digest"]
-    except store.StateFileError:
-        return None
-
-
-def output_mismatch(run: Run, out: Path) -> list[str]:
-    """Differences between the scene in an existing output and the run's (empty: the same run). A branched
-    run's file names its state file by an absolute path: the state's digest is compared instead."""
-    from .. import restart, store
-    try:
-        res = store.read_results(out)
-    except store.ResultsError as exc:
-        return [str(exc)]
-    diff = restart.scene_differences(res["scene"], run.scene, ignore=("run.branch_from",))
-    if run.branched:
-        have, want = res["attrs"].get("branch_digest"), state_digest(run, out.parent)
-        if have is None:
-            diff.append("it was not branched from an equilibrated state")
-        elif want is not None and have != want:
-            diff.append(f"it was branched from the state of digest {have[:12]}, {run.state_file} holds {want[:12]}")
-    elif res["scene"].run.branch_from:
-        diff.append("it was branched from an equilibrated state, the campaign's run is not")
-    return diff
-
-
+# ---------------------------------------------------------------- the log
 def read_log(directory: Path) -> dict:
     p = directory / LOG_NAME
     if p.exists():

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..branching import decorrelation_strain
-from .execute import status
+from .status import equilibration_status, status
 from .spec import Campaign
 
 # ---------------------------------------------------------------- plan
@@ -42,7 +42,6 @@ def plan_rows(camp: Campaign, directory: Path, est: dict) -> list[dict]:
     Sigma waits for Sigma_c (``camp.waiting``) has a row of stage ``waiting``, status "waiting for Sigma_c
     (extremal member M)" and no estimate (events and core_hours None): its Sigma, which sets its cost, is
     not known yet."""
-    from .execute import equilibration_status
     rows = []
     for r in sorted(camp.runs + camp.waiting, key=lambda r: r.pos):
         if r.waiting:

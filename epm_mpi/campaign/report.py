@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .execute import equilibration_core_hours, output_core_hours, read_log, session_state, status
+from .execute import equilibration_core_hours, output_core_hours, read_log, session_state
+from .status import status
 from .spec import Campaign
 
 # ---------------------------------------------------------------- report

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from .. import scene as _scene
 from .spec import Campaign, CampaignError, Run, relative_sigma
+from .status import status
 
 RECORD_NAME = "sigma_c.json"
 #: Decimals of a fitted Sigma_c: at most 5e-6 off, below the errors of the production fits (2.5e-5 in 3D,
@@ -103,7 +104,6 @@ def fit(camp: Campaign, member: str, directory: Path) -> dict:
 def values(camp: Campaign, directory: Path, write: bool = True, log=None) -> dict:
     """extremal member -> Sigma_c for each source of a waiting run that is finished (from the record, else
     fitted, and recorded when ``write``); a source not finished is left out."""
-    from .execute import status
     directory = Path(directory)
     src = sources(camp)
     if not src:

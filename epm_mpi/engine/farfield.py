@@ -44,6 +44,7 @@ import math
 import numba as nb
 import numpy as np
 
+from ..scene import far_field_unsupported as unsupported  # the rule is the settings' (scene.validate refuses by it)
 from . import core, fft
 from .core import (_coords, _mark_unstable, _no_refcount, _opts, _row_slice, _sigma, _source_row, _start_avalanche,
                    fenwick_add, fenwick_select)
@@ -545,17 +546,6 @@ def fft_error_coefficient(Gfar: np.ndarray) -> float:
     mirror = np.roll(mirror, 1, axis=tuple(range(Gfar.ndim)))  # G(-r)
     asym = 0.5 * float(np.abs(Gfar - mirror).sum())
     return f * (g1 + g2 + 1.0) + asym
-
-
-def unsupported(scene) -> str:
-    """Why the deferred path cannot run this scene ("" if it can)."""
-    if scene.engine.dynamics != "exact":
-        return f"runs exact dynamics only (engine.dynamics = {scene.engine.dynamics})"
-    if scene.model.kernel == "meanfield":
-        return "is not built for the meanfield kernel (its noise field moves its centre at every event)"
-    if scene.protocol.kind == "fixed_stress" and scene.protocol.kick == "propagator_same_centre":
-        return "is not built for protocol.kick = propagator_same_centre (its repeat count reads the whole field)"
-    return ""
 
 
 def deferred_pays(scene) -> bool:

@@ -1,4 +1,4 @@
-"""scripts/branch_decorrelation.py: the overlaps on synthetic fields, and one tiny measurement end to end."""
+"""scripts/study_campaigns_decorrelation.py: the overlaps on synthetic fields, and one tiny measurement end to end."""
 from __future__ import annotations
 
 import importlib.util
@@ -12,8 +12,8 @@ import pytest
 from epm_mpi import branching, kernels
 from epm_mpi.scene import scene_from_dict
 
-_PATH = Path(__file__).resolve().parents[1] / "scripts" / "branch_decorrelation.py"
-_spec = importlib.util.spec_from_file_location("branch_decorrelation", _PATH)
+_PATH = Path(__file__).resolve().parents[1] / "scripts" / "study_campaigns_decorrelation.py"
+_spec = importlib.util.spec_from_file_location("study_campaigns_decorrelation", _PATH)
 bd = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(bd)
 

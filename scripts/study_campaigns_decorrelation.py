@@ -1,6 +1,9 @@
-"""How branches of one equilibrated state decorrelate with strain (issue 21, "Independence, measured", (a)).
+"""Study record: docs/campaigns.md, "Independence, measured", (a) How branches decorrelate (issue 21), measured
+2026-12-17 on the 2D and 3D states of the branched tables; results in docs/results/branching/decorrelation_*.json.
 
-    python scripts/branch_decorrelation.py STATE.h5 [STATE2.h5 ...] [--branches 4]
+How branches of one equilibrated state decorrelate with strain (issue 21, "Independence, measured", (a)).
+
+    python scripts/study_campaigns_decorrelation.py STATE.h5 [STATE2.h5 ...] [--branches 4]
         [--strains 0.05,0.1,0.2,0.5,1,2,4] [--no-twin] [--json OUT.json]
 
 For each state file (written by `python -m epm_mpi equilibrate`): the file's own scene with

@@ -1,4 +1,7 @@
-"""What the kick amplitude A changes at Sigma_c (SPEC §2(a); issue 22): tau, <S> and kicks per avalanche at
+"""Study record: docs/model.md, "What the kick amplitude A changes", tau at Sigma_c, A = 0.1 beside A = 1 (issue 22),
+measured 2026-12-17; results in docs/results/kick_amplitude_2d.json (the command: docs/results.md, Regenerate).
+
+What the kick amplitude A changes at Sigma_c (SPEC §2(a); issue 22): tau, <S> and kicks per avalanche at
 A = 1 and A = 0.1, per size, each pair of amplitudes fitted on the same window.
 
 SPEC §2(a): the paper reports that tau at Sigma_c does not depend on A; smaller A triggers smaller avalanches,
@@ -7,7 +10,7 @@ window, and the question is whether the gap closes with L. Each file's tau is th
 (epm_mpi.analysis.fits.fit_tau_binned); intervals are percentile bootstraps over realisations, the two
 amplitudes resampled independently (they are independent runs), the gap from paired replicates.
 
-    python scripts/kick_amplitude_tau.py --pair 128 A1.h5 A01.h5 --pair 256 A1.h5 A01.h5 [--json OUT.json]
+    python scripts/study_model_kick_amplitude.py --pair 128 A1.h5 A01.h5 --pair 256 A1.h5 A01.h5 [--json OUT.json]
 """
 from __future__ import annotations
 

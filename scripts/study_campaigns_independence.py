@@ -1,6 +1,10 @@
-"""Are branched realisations as independent as fresh ones? (issue 21, "Independence, measured", part (b))
+"""Study record: docs/campaigns.md, "Independence, measured", (b) Branched against independent realisations, and
+"Branching" (why 3/4 and ln S) (issue 21), measured 2026-12-17; results in
+docs/results/branching/independence_*.json (the 3D runs: campaigns/independence_3d.toml).
 
-    python scripts/branch_independence.py BRANCHED.h5 INDEPENDENT.h5 [BRANCHED2.h5 INDEPENDENT2.h5 ...]
+Are branched realisations as independent as fresh ones? (issue 21, "Independence, measured", part (b))
+
+    python scripts/study_campaigns_independence.py BRANCHED.h5 INDEPENDENT.h5 [BRANCHED2.h5 INDEPENDENT2.h5 ...]
         [--json OUT.json] [--px-window 1e-3 0.1]
 
 Each pair is one scene run twice: realisations branched from one equilibrated state (``run.branch_from``)

@@ -1,8 +1,11 @@
-"""Cheaper equilibration, where it holds (issue 21): equilibrate with a cheap engine, record exact.
+"""Study record: docs/campaigns.md, "Independence, measured", Cheaper equilibration (issue 21), measured 2026-12-17;
+results in docs/results/branching/switch_*.
 
-    python scripts/equilibration_switch.py --L 64 --sigma 0.60 [--realisations 8] [--decorrelation 0,0.5,2]
-        [--settings exact,auto,stepped,float32] [--strain 20] [--windows 10] [--seed 0] [--dir DIR]
-        [--json OUT.json]
+Cheaper equilibration, where it holds (issue 21): equilibrate with a cheap engine, record exact.
+
+    python scripts/study_campaigns_equilibration_switch.py --L 64 --sigma 0.60 [--realisations 8]
+        [--decorrelation 0,0.5,2] [--settings exact,auto,stepped,float32] [--strain 20] [--windows 10]
+        [--seed 0] [--dir DIR] [--json OUT.json]
 
 The scene is the flow member: 2D fixed stress at ``--sigma`` (above Sigma_c ~ 0.522 it flows), recording
 ``flow`` in ``--windows`` strain windows over ``run.strain = --strain``. For every setting in ``--settings``
@@ -116,8 +119,9 @@ def machine() -> dict:
 # ------------------------------------------------------------------------------------------ equilibrate
 def _warm(scene) -> None:
     """Compile / plan the engine of ``scene`` and import what the rule uses (untimed): a throw-away
-    equilibration of a few tiny blocks, through every code path of :func:`branching.equilibrate`."""
-    import epm_mpi.analysis.stationarity  # noqa: F401 - branching imports it (and scipy) at its first test
+    equilibration of a few tiny blocks, through every code path of :func:`branching.equilibrate`. (When this
+    was measured the rule imported its trend statistic, and scipy, at its first test, so this imported
+    epm_mpi.analysis.stationarity first; the rule now reads epm_mpi.trend, numpy only, at import.)"""
     tiny = branching.Rule(block=JIT_WARM_STRAIN / 20, min_blocks=20, sub_blocks=10, max_strain=JIT_WARM_STRAIN,
                           min_strain_per_L=0.0)
     branching.equilibrate(scene, tiny)

@@ -16,7 +16,8 @@ Add an observable (checklist; ``docs/architecture.md`` says more):
   1. its name in ``registry.OBSERVABLES`` and in the ``allowed_record`` of the protocols that can record it;
   2. an ``Observable`` in :data:`DECLARED` below: its arrays, and a feed function if it reads avalanche rows
      (else the protocol driver feeds it: ``add_px`` / ``add_flow`` show how);
-  3. its estimates, if any, in ``analysis/pipeline.py``; a test in ``tests/test_store.py``.
+  3. its estimates, if any, in the analysis module of their exponent, routed by ``analysis/pipeline.py``
+     (docs/architecture.md, "Add an estimate"); a test in ``tests/test_store.py``.
 """
 from __future__ import annotations
 

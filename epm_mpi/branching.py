@@ -151,6 +151,79 @@ class Stopped(Exception):
         self.path, self.strain = path, strain
 
 
+@dataclass
+class TiledStart:
+    """An equilibration's start from the stationary state of L/2, tiled 2^d times (issue 28 (b)).
+
+    Why it is a fair start: the stored stress, the plastic strain and the unstable flags are copied tile by
+    tile, so every per-site statistic (the mean stress, P(x), the fraction at rest) is the source's at once;
+    the strain per site and the time carry over, and the summed counters scale by 2^d. The conserved modes
+    (SPEC §1: the line sums in 2D, the plane sums normal to x and y in 3D) of the tiled field are those of
+    the source on the even modes of L, times 2^d, and zero on the odd ones: every line of L crosses two
+    tiles, so its sum is twice the source's. A source with no conserved content beyond the mean (the
+    default initial field) gives a start with none either, so the choice SPEC §1 asks to be deliberate
+    stays the default's. What tiling does not give is the long-wavelength content of L (modes odd in L):
+    the equilibration's block rule decides when that has relaxed."""
+
+    path: str  # the source's state file
+    scene: Scene  # the source's scene (lattice L/2)
+    arrays: dict  # BRANCH_KEYS -> array, tiled to L
+    digest: str  # the source's digest
+    record: dict  # the source's stationarity record
+
+    def decorrelation_strain(self, scene: Scene) -> float:
+        return 0.0
+
+    def describe(self) -> dict:
+        return {"kind": "tiled", "source": self.path, "source_digest": self.digest,
+                "source_L": self.scene.lattice.L, "source_strain": self.record.get("strain"),
+                "source_dynamics": self.scene.engine.dynamics, "source_precision": self.scene.engine.precision}
+
+
+def tile_arrays(arrays: dict, d: int, L_small: int) -> dict:
+    """The state arrays of L = 2 L_small made of 2^d copies of ``arrays`` (see :class:`TiledStart`); the
+    Fenwick tree, the row counts and the conserved modes are left to be rebuilt from the field."""
+    reps = (2,) * d
+    shape = (L_small,) * d
+
+    def tiled(a):
+        return np.ascontiguousarray(np.tile(np.asarray(a).reshape(shape), reps).reshape(-1))
+    sc = np.array(arrays["sc"], dtype=np.float64, copy=True)
+    ic = np.array(arrays["ic"], dtype=np.int64, copy=True)
+    n = 2 ** d
+    for k in (core.GAMMA, core.AV_S, core.AV_GAMMA0):  # sums over sites
+        sc[k] *= n
+    for k in (core.EVENTS, core.AVALANCHES, core.KICKS, core.AV_EVENTS, core.LOADS, core.NUNST):
+        ic[k] *= n
+    return {"s": tiled(arrays["s"]), "gpl": tiled(arrays["gpl"]), "unst": tiled(arrays["unst"]),
+            "tree": np.zeros((2 * L_small) ** d + 1, np.int32), "rowc": np.zeros((0, 1), np.int32), "sc": sc, "ic": ic,
+            "cmodes": np.zeros(0, np.complex128)}
+
+
+def tiled_start(path, scene: Scene, field: str = "equilibration.start") -> TiledStart:
+    """The tiled start of ``scene``'s equilibration from the state file ``path`` (of L/2); SceneError naming
+    the source (as ``field``) when it is not a stationary state of this scene at L/2."""
+    try:
+        st = store.read_state_file(path)
+    except store.StateFileError as exc:
+        raise SceneError(field, str(path), f"a state file written by `equilibrate` ({exc})") \
+            from None
+    src, L = st["scene"], scene.lattice.L
+    if L % 2 or src.lattice.L * 2 != L:
+        raise SceneError(field, str(path), f"the state of L = {L // 2} (L/2 of this L = {L}); "
+                         f"it holds L = {src.lattice.L}")
+    here = scene.replace(lattice=dataclasses.replace(scene.lattice, L=src.lattice.L))
+    diff = differences(src, here)
+    if diff:
+        raise SceneError(field, str(path), "a state of this lattice (at L/2), model and "
+                         "protocol; it differs in " + "; ".join(diff))
+    if not st["record"].get("stationary", False):
+        raise SceneError(field, str(path), "a stationary state (its equilibration did not pass "
+                         "the block rule)")
+    return TiledStart(path=str(path), scene=src, arrays=tile_arrays(st["arrays"], scene.lattice.d, src.lattice.L),
+                      digest=st["digest"], record=st["record"])
+
+
 def checkpoint_path(state_file):
     """Where the equilibration that writes ``state_file`` saves its progress (beside a run's checkpoint
     directory, ``<output>.checkpoint/``)."""
@@ -215,7 +288,7 @@ class EquilibrationCheckpoint:
 
 
 def equilibrate(scene: Scene, rule: Rule | None = None, report=None, checkpoint: EquilibrationCheckpoint | None
-                = None, resume: bool = False, stop=None, save_every: float = 0.0):
+                = None, resume: bool = False, stop=None, save_every: float = 0.0, start: TiledStart | None = None):
     """Warm a fresh field up until ``rule`` says stationary: (the Realisation, its stationarity record).
 
     ``report(record)`` is called after every block (progress). The run goes on to rest where the protocol
@@ -224,7 +297,10 @@ def equilibrate(scene: Scene, rule: Rule | None = None, report=None, checkpoint:
     Long equilibrations: with a ``checkpoint``, the progress is saved at a block boundary every
     ``save_every`` seconds (0: only when stopped), and whenever ``stop()`` returns true, after which
     :class:`Stopped` is raised; ``resume`` continues from the saved progress (ValueError when it belongs
-    to another scene or rule). Blocks are the unit of the rule, so a resumed run is the uninterrupted one."""
+    to another scene or rule). Blocks are the unit of the rule, so a resumed run is the uninterrupted one.
+
+    ``start``: a :class:`TiledStart` instead of a fresh field; the rule's floor and cap then count the
+    strain from that start."""
     from .protocols import Realisation
     rule = rule or Rule()
     L, N = scene.lattice.L, scene.N
@@ -237,16 +313,20 @@ def equilibrate(scene: Scene, rule: Rule | None = None, report=None, checkpoint:
     checks: list[dict] = []
     stationary = False
     wall0 = 0.0  # the wall time of earlier sessions
+    began = start.describe() if start is not None else {"kind": "fresh"}
     if resume and checkpoint is not None and checkpoint.exists():
         real, head = checkpoint.load(scene, rule)
         blocks, checks, wall0 = head["blocks"], head["checks"], float(head["wall"])
+        strain0, began = float(head.get("strain0", 0.0)), head.get("start", began)
     else:
-        real = Realisation(scene, EQUILIBRATION_INDEX)
+        real = _tiled_realisation(scene, start) if start is not None else Realisation(scene, EQUILIBRATION_INDEX)
+        strain0 = real.strain  # the floor and the cap count from the start (a tiled one carries its source's)
     last_save = time.perf_counter()
 
     def save():
         checkpoint.save(real, {"rule": dataclasses.asdict(rule), "blocks": blocks, "checks": checks,
-                               "wall": wall0 + time.perf_counter() - t0, "strain": real.strain})
+                               "wall": wall0 + time.perf_counter() - t0, "strain": real.strain,
+                               "strain0": strain0, "start": began})
 
     while True:
         if checkpoint is not None and stop is not None and stop():
@@ -259,7 +339,7 @@ def equilibrate(scene: Scene, rule: Rule | None = None, report=None, checkpoint:
         target = real.state.scalars[core.GAMMA] + b * N
         _, rows = real.drive(target, target)  # a block ends at its strain, mid-avalanche or not
         blocks.append(_block_sums(kind, rows, mark0, real._flow_mark(), N))
-        if len(blocks) >= rule.min_blocks and real.strain >= rule.min_strain_per_L * L:
+        if len(blocks) >= rule.min_blocks and real.strain - strain0 >= rule.min_strain_per_L * L:
             part = np.asarray(blocks[int(len(blocks) * (1 - rule.tested)):], float)  # (blocks, series, 2)
             z = {nm: _trend(part[:, k, :], rule.sub_blocks) for k, nm in enumerate(names)}
             tested = {k: v for k, v in z.items() if math.isfinite(v) or v == math.inf}
@@ -267,7 +347,7 @@ def equilibrate(scene: Scene, rule: Rule | None = None, report=None, checkpoint:
             stationary = bool(tested) and all(v <= rule.z_max for v in tested.values())
         if report is not None:
             report({"strain": real.strain, "blocks": len(blocks), "last": checks[-1] if checks else None})
-        if stationary or real.strain >= cap:
+        if stationary or real.strain - strain0 >= cap:
             break
     if registry.protocol(kind).rests:
         g = real.state.scalars[core.GAMMA]
@@ -275,8 +355,27 @@ def equilibrate(scene: Scene, rule: Rule | None = None, report=None, checkpoint:
     record = {"rule": dataclasses.asdict(rule), "block_strain": b, "strain_cap": cap, "series": list(names),
               "blocks": blocks, "checks": checks, "stationary": stationary, "strain": real.strain,
               "events": int(real.state.int_scalars[core.EVENTS]), "wall": wall0 + time.perf_counter() - t0,
-              "at_rest": int(real.state.int_scalars[core.NUNST]) == 0}
+              "at_rest": int(real.state.int_scalars[core.NUNST]) == 0,
+              "start": began,
+              "dynamics": scene.engine.dynamics, "precision": scene.engine.precision}
     return real, record
+
+
+def _tiled_realisation(scene: Scene, start: TiledStart):
+    """A Realisation of ``scene`` holding the tiled field, its unstable set, tree, row counts and conserved
+    modes rebuilt from it."""
+    from .engine import interface
+    from .protocols import Realisation
+    real = Realisation(scene, EQUILIBRATION_INDEX, branch=start)
+    st = real.state
+    st.row_counts[...] = 0
+    nunst = interface.rebuild_unstable(st, float(st.scalars[core.THR]))
+    if nunst != int(start.arrays["unst"].sum()):
+        raise RuntimeError(f"tiled start: {nunst} unstable sites rebuilt from the field, the source's flags say "
+                           f"{int(start.arrays['unst'].sum())}")
+    st.int_scalars[core.NUNST] = nunst
+    real.cmodes = real._modes()[real.cmask]
+    return real
 
 
 def write_state(path, scene: Scene, real, record: dict) -> str:
@@ -305,7 +404,27 @@ class Branch:
                 "branch_equilibration": {"path": self.path, "scene_toml": self.scene.to_toml(),
                                          "strain": r.get("strain"), "events": r.get("events"),
                                          "wall": r.get("wall"), "stationary": r.get("stationary"),
-                                         "rule": r.get("rule"), "last_check": (r.get("checks") or [None])[-1]}}
+                                         "rule": r.get("rule"), "last_check": (r.get("checks") or [None])[-1],
+                                         "start": r.get("start", {"kind": "fresh"})}}
+
+
+def shortcuts(provenance: dict) -> list[str]:
+    """What a branch's equilibration did other than a fresh field under the branch's own dynamics (from a
+    results file's ``branch_equilibration``): approximate dynamics, float32, a tiled start."""
+    from .scene import scene_from_toml
+    out = []
+    try:
+        eng = scene_from_toml(provenance["scene_toml"]).engine
+    except (KeyError, TypeError, ValueError, SceneError):
+        return ["equilibration scene unreadable"]
+    if eng.dynamics != "exact":
+        out.append(f"equilibrated with engine.dynamics = {eng.dynamics}")
+    if eng.precision != "float64":
+        out.append(f"equilibrated in {eng.precision}")
+    st = provenance.get("start") or {"kind": "fresh"}
+    if st.get("kind") == "tiled":
+        out.append(f"equilibration started from the L = {st.get('source_L')} state tiled")
+    return out
 
 
 def differences(eq: Scene, scene: Scene) -> list[str]:

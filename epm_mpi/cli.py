@@ -212,6 +212,10 @@ def _equilibrate_parser(sub, fmt):
     e.add_argument("--checkpoint-interval", type=_nonneg, default=300.0, metavar="SECONDS",
                    help="save the equilibration's progress at a block boundary this often (0: only on "
                         "SIGTERM/SIGINT, which stop it with exit 3)")
+    e.add_argument("--tile-from", metavar="SMALL.h5", default="",
+                   help="start from this stationary state of L/2 (same model and protocol), tiled 2^d times, "
+                        "instead of a fresh field (docs/campaigns.md, 'Cheaper equilibrations'); the rule's "
+                        "floor and cap count the strain from that start")
     e.add_argument("--quiet", "-q", action="store_true", help="warnings only")
     for f in dataclasses.fields(Rule):
         e.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
@@ -233,6 +237,7 @@ def _equilibrate(args) -> int:
                                     "empty for an equilibration (it starts from a fresh field)")
         rule = branching.Rule(**{f.name: getattr(args, f.name) for f in dataclasses.fields(branching.Rule)})
         rule.validate(scene.lattice.L)
+        start = branching.tiled_start(args.tile_from, scene, "--tile-from") if args.tile_from else None
     except _scene.SceneError as exc:
         print(f"epm_mpi: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
@@ -264,7 +269,7 @@ def _equilibrate(args) -> int:
     try:
         real, record = branching.equilibrate(scene, rule, report=None if args.quiet else report, checkpoint=ck,
                                              resume=args.restart, stop=lambda: bool(sig.stop),
-                                             save_every=args.checkpoint_interval)
+                                             save_every=args.checkpoint_interval, start=start)
         digest = branching.write_state(out, scene, real, record)
         ck.discard()
     except branching.Stopped as exc:

@@ -206,11 +206,32 @@ def run_equilibrations(camp: Campaign, directory: Path, runs: list[Run], comm, l
     so they run side by side), then log every one (root) as a session of one rank. Each saves its progress
     every ``checkpoint_interval`` seconds and on SIGTERM/SIGINT beside its state file
     (``branching.checkpoint_path``), and a later call resumes it; a stopped one is logged as an interrupted
-    session, and ensemble.Interrupted is raised on every rank once all have saved."""
-    from .. import branching, ensemble
+    session, and ensemble.Interrupted is raised on every rank once all have saved.
+
+    A run whose equilibration starts tiled from L/2 (``Run.tile_from``) waits for that state: the runs go in
+    waves, each holding the runs whose sources exist or were made by an earlier wave."""
     if comm.rank == 0:
         (directory / runs[0].state_file).parent.mkdir(parents=True, exist_ok=True)
     comm.barrier()
+    pending = list(runs)
+    while pending:
+        todo = {r.state_file for r in pending}
+        wave = [r for r in pending if r.tile_from is None or r.tile_from not in todo]
+        if not wave:
+            raise CampaignError("members[].equilibration.start", "tiled",
+                                f"sources that can be made first; {pending[0].label} waits for {pending[0].tile_from}")
+        pending = [r for r in pending if r not in wave]
+        _equilibration_wave(wave, directory, comm, log, checkpoint_interval)
+
+
+def _equilibration_wave(runs: list[Run], directory: Path, comm, log, checkpoint_interval: float) -> None:
+    from .. import branching, ensemble
+    for r in runs:
+        if r.tile_from is not None and not (directory / r.tile_from).exists():
+            raise CampaignError("members[].equilibration.start", "tiled",
+                                f"the state of L/2 for {r.label}: {directory / r.tile_from} is missing (state "
+                                f"files are not kept with the outputs); move the L/2 output away so that it is "
+                                f"equilibrated again, or start this member fresh")
     done = []
     stopped = 0
     sig = ensemble._Signals().install()
@@ -225,8 +246,11 @@ def run_equilibrations(camp: Campaign, directory: Path, runs: list[Run], comm, l
             entry = {"state": r.state_file, "label": r.label, "start": _iso(start), "start_epoch": start,
                      "resumed": resume}
             try:
+                tiled = (branching.tiled_start(directory / r.tile_from, r.equilibration_scene)
+                         if r.tile_from is not None else None)
                 real, record = branching.equilibrate(r.equilibration_scene, r.rule, checkpoint=ck, resume=resume,
-                                                     stop=lambda: bool(sig.stop), save_every=checkpoint_interval)
+                                                     stop=lambda: bool(sig.stop), save_every=checkpoint_interval,
+                                                     start=tiled)
                 branching.write_state(directory / r.state_file, r.equilibration_scene, real, record)
                 ck.discard()
             except branching.Stopped as exc:

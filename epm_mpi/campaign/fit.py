@@ -96,8 +96,23 @@ def stationarity(camp: Campaign, directory: Path, results: dict, z_max: float) -
         else:
             verdict = "stationary" + (f" ({n - unchecked} of {n} outputs checked; the others record no "
                                       "series of strain blocks)" if unchecked else "")
-        out.append({"member": m, "outputs": n, "checked": n - unchecked, "verdict": verdict, "warnings": ws})
+        out.append({"member": m, "outputs": n, "checked": n - unchecked, "verdict": verdict, "warnings": ws,
+                    "equilibration": _shortcuts(camp, m, results)})
     return out
+
+
+def _shortcuts(camp: Campaign, member: str, results: dict) -> list[str]:
+    """The equilibration shortcuts of a member's branched outputs (branching.shortcuts), each with its sizes."""
+    import json
+
+    from ..branching import shortcuts
+    seen: dict[str, list[int]] = {}
+    for r in camp.runs:
+        prov = results.get(r.output, {}).get("attrs", {}).get("branch_equilibration") if r.member == member else None
+        if prov:
+            for s in shortcuts(json.loads(prov) if isinstance(prov, str) else prov):
+                seen.setdefault(s, []).append(r.L)
+    return [f"{s} (L = {', '.join(map(str, sorted(set(Ls))))})" for s, Ls in seen.items()]
 
 
 def drop_smallest(camp: Campaign, results: dict) -> list[dict]:
@@ -273,7 +288,7 @@ def format_fit_markdown(name: str, parts: list[dict]) -> str:
         out += ["", "**Stationarity per member**", ""]
         for s in p["stationarity"]:
             out.append(f"- {s['member']}: {s['verdict']} ({s['outputs']} outputs)")
-            out += [f"  - {w}" for w in s["warnings"]]
+            out += [f"  - {w}" for w in s["warnings"]] + [f"  - {e}" for e in s.get("equilibration", [])]
         for title, key in (("Warnings", "warnings"), ("Errors", "errors")):
             if p["fit"][key]:
                 out += ["", f"**{title}**", ""] + [f"- {w}" for w in p["fit"][key]]
@@ -295,5 +310,6 @@ def format_fit_text(name: str, parts: list[dict]) -> str:
         out += [fmt(head), fmt(tuple("-" * n for n in w))] + [fmt(b) for b in body]
         out.append("stationarity:")
         for s in p["stationarity"]:
-            out.append(f"  {s['member']}: {s['verdict']}" + "".join(f"\n    - {w}" for w in s["warnings"]))
+            out.append(f"  {s['member']}: {s['verdict']}" + "".join(f"\n    - {w}" for w in s["warnings"])
+                       + "".join(f"\n    - {e}" for e in s.get("equilibration", [])))
     return "\n".join(out) + "\n"

@@ -68,6 +68,9 @@ class Run:
     sigma_from: str | None = None  # where its Sigma_c comes from: "campaign.sigma_c" or an extremal member
     offset: float | None = None    # Sigma - Sigma_c of a relative Sigma
     pos: int = 0                   # position in the file's expansion (members, sizes, Sigma)
+    eq_engine: tuple = ()          # the equilibration's own engine settings ((key, value), ...): approximate
+    #                                dynamics or float32 for the equilibration only (members[i].equilibration)
+    tile_from: str | None = None   # the state file (in the campaign directory) of L/2 its equilibration tiles
 
     @property
     def waiting(self) -> bool:
@@ -88,7 +91,7 @@ class Run:
         """The scene its equilibration runs: one fresh realisation of the run's lattice, model and protocol."""
         run = dataclasses.replace(self.scene.run, branch_from="", decorrelation_strain=float("nan"),
                                   realisations=1, first_realisation=0)
-        return self.scene.replace(run=run)
+        return self.scene.replace(run=run, engine=dataclasses.replace(self.scene.engine, **dict(self.eq_engine)))
 
     def resolved_scene(self, directory: Path) -> _scene.Scene:
         """The scene as it runs: a branched run's state file found inside ``directory``."""
@@ -319,6 +322,13 @@ def parse(d: dict, path: Path) -> Campaign:
                                      "a number, a table keyed by L or a rule in L)"))
             per[key] = _per_size(f"{w}.{key}", m[key], sizes, integer)
         rule = _rule(w, m)
+        eq_engine, eq_start = _equilibration_options(w, m)
+        if eq_start == "tiled":  # every size but the smallest starts from the member's L/2; the smallest fresh
+            odd = [L for L in sizes if L != min(sizes) and (L % 2 or L // 2 not in sizes)]
+            if odd:
+                raise CampaignError(f"{w}.equilibration.start", "tiled", f"sizes whose L/2 is a size of the member "
+                                    f"too (all but the smallest, which starts fresh); L = {odd[0]} has no "
+                                    f"L/2 = {odd[0] / 2:g} among {sorted(sizes)}")
         over = m.get("scene", {})
         if not isinstance(over, dict):
             raise CampaignError(f"{w}.scene", over, "a scene table (lattice, model, protocol, ...)")
@@ -365,7 +375,16 @@ def parse(d: dict, path: Path) -> Campaign:
                         rule.validate(L)
                     except _scene.SceneError as exc:
                         raise CampaignError(f"{at}: {w}.{exc.field}", exc.value, exc.allowed) from None
-                runs.append(Run(mname, i, L, prm, scene, out, rule, pos=len(runs), **rel))
+                if eq_engine:
+                    try:
+                        _scene.validate(scene.replace(engine=dataclasses.replace(scene.engine, **dict(eq_engine))))
+                    except _scene.SceneError as exc:
+                        raise CampaignError(f"{at}: {w}.equilibration ({exc.field})", exc.value,
+                                            exc.allowed) from None
+                runs.append(Run(mname, i, L, prm, scene, out, rule, pos=len(runs), eq_engine=eq_engine,
+                                tile_from=(f"{EQUILIBRATION_DIR}/{mname}_L{L // 2}{stem[len(f'{mname}_L{L}'):]}.state.h5"
+                                           if eq_start == "tiled" and L != min(sizes) else None),
+                                **rel))
     for r in runs:
         if r.waiting:
             r.sigma_from = _sigma_source(r, runs, members)
@@ -423,13 +442,43 @@ def _rule(w: str, m: dict):
     fields = {f.name: f for f in dataclasses.fields(Rule)}
     vals = {}
     for k, v in eq.items():
+        if k in EQUILIBRATION_OPTIONS:
+            continue
         if k not in fields:
-            raise CampaignError(f"{w}.equilibration.{k}", v, f"unknown key; the rule has {', '.join(fields)}")
+            raise CampaignError(f"{w}.equilibration.{k}", v, f"unknown key; the rule has {', '.join(fields)}, "
+                                f"and the start and engine of the equilibration {', '.join(EQUILIBRATION_OPTIONS)}")
         want = type(fields[k].default)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or (want is int and not float(v).is_integer()):
             raise CampaignError(f"{w}.equilibration.{k}", v, "an integer" if want is int else "a number")
         vals[k] = want(v)
     return Rule(**vals) if branch else None
+
+
+#: Keys of [members.equilibration] beside the rule's: how the equilibration starts and what engine it runs
+#: (its branches run the member's scene as it is). docs/campaigns.md, "Cheaper equilibrations", says what each
+#: was measured to cost in bias.
+EQUILIBRATION_OPTIONS = {
+    "start": ("fresh", "tiled"),  # tiled: from the member's stationary state of L/2, tiled 2^d times
+    "dynamics": ("exact", "auto", "stepped"),  # engine.dynamics of the equilibration only
+    "precision": ("float64", "float32"),  # engine.precision of the equilibration only
+}
+
+
+def _equilibration_options(w: str, m: dict) -> tuple[tuple, str]:
+    """((engine key, value), ...) and the start ("fresh" | "tiled") of the member's equilibration."""
+    eq = m.get("equilibration", {}) if isinstance(m.get("equilibration", {}), dict) else {}
+    engine, start = [], "fresh"
+    for k, allowed in EQUILIBRATION_OPTIONS.items():
+        if k not in eq:
+            continue
+        v = eq[k]
+        if not isinstance(v, str) or v not in allowed:
+            raise CampaignError(f"{w}.equilibration.{k}", v, "one of " + ", ".join(f'"{a}"' for a in allowed))
+        if k == "start":
+            start = v
+        elif v != allowed[0]:
+            engine.append((k, v))
+    return tuple(engine), start
 
 
 def load(path) -> Campaign:

@@ -137,16 +137,22 @@ def test_collapse_that_does_not_collapse_is_refused_and_moments_reported():
                                                                        "moments k=2"}
     (shown,) = [x for x in rep.rows if x.name == "d_f" and x.refused]
     assert shown.gof["statistic"] == "chi2/pt" and shown.gof["value"] > 10
-    assert "--max-collapse-chi2" in shown.extra["refused"]
+    # refused by the systematic-interval rule (the sizes do not agree), not by its chi2 alone
+    assert "systematic-interval rule" in shown.extra["refused"] and "systematic" in shown.extra
     assert rep.get("d_f").extra["from"] == "moments k=1" and rep.get("d_f", include_refused=True) is shown
     assert "d_f [collapse (refused)]" in to_markdown(rep)
     assert [r["status"] for r in to_dict(rep)["by_exponent"] if r["estimate"] and r["estimate"]["extra"].get(
         "from") == "collapse (refused)"] == ["refused", "refused"]  # d_f and tau (collapse)
-    # accepted when the user raises the threshold; then widened by sqrt(chi2/pt)
-    acc = analyse(files, Options(max_collapse_chi2=1e9), Resampler(20))
+    # a given --max-collapse-chi2 refuses a collapse the rule accepts, naming the option; the bootstrap
+    # interval is widened by sqrt(chi2/pt) (kept beside the systematic interval)
+    good = _collapse_files(np.random.default_rng(3), Ls)
+    acc = analyse(good, Options(), Resampler(20))
     e = [x for x in acc.rows if x.name == "d_f" and x.extra.get("from") == "collapse"][0]
     q = e.extra["quality"]
-    assert q > 10 and e.gof["scale"] == pytest.approx(math.sqrt(q))
+    assert e.gof["scale"] == pytest.approx(max(1.0, math.sqrt(q))) and e.extra["systematic"]["accepted"]
+    assert e.lo <= e.extra["bootstrap_ci_unscaled"][0] and e.hi >= e.extra["bootstrap_ci_unscaled"][1]
+    strict = analyse(good, Options(max_collapse_chi2=q / 2), Resampler(20))
+    assert any("refused" in m and "--max-collapse-chi2" in m for m in strict.errors)
 
 
 def test_moment_ratios_recover_df():

@@ -197,7 +197,7 @@ def test_refused_collapse_with_tau_fixed_is_shown_not_used(three_sizes):
     (shown,) = [x for x in rep.rows if x.name == "d_f" and x.extra["from"] == "collapse, tau fixed (refused)"]
     assert shown.refused and shown.gof["value"] > 10 and math.isfinite(shown.value)
     assert rep.paper["d_f"] is shown and rep.get("d_f", "tau fixed") is None
-    assert any("with tau fixed: refused" in m and "--max-collapse-chi2" in m for m in rep.errors)
+    assert any("with tau fixed: refused" in m and "systematic-interval rule" in m for m in rep.errors)
     # the scaling relations use the moment ratio instead
     (nu_rel,) = [p for rel, p, _ in rep.predictions if rel.startswith("nu")]
     assert "moments k=2" in nu_rel.source
@@ -218,8 +218,9 @@ def test_hb_near_sigma_c_recovers_beta_where_the_whole_curve_does_not():
     ext = extremal_files(rng, [16, 32, 64, 128, 256], NU, SC)
     flows = flow_files(rng, [64, 128, 256], DXS, SC, BETA, None, noise=0.01, far=1.0)
     rep = analyse(ext + flows, Options(), Resampler(200, CONF, 0))
-    e = rep.paper["beta"]
-    assert e is not None and e.extra["from"] == "HB near Sigma_c"
+    # the row of beta is the flow collapse (docs/analysis.md); HB near Sigma_c over every size is beside it
+    assert rep.paper["beta"].extra["from"].startswith("flow collapse")
+    e = next(x for x in rep.rows if x.name == "beta" and x.extra.get("from") == "HB near Sigma_c")
     # the default window: from the width of Sigma_c's interval (nearer, Sigma - Sigma_c is not resolved)
     width = rep.get("Sigma_c").hi - rep.get("Sigma_c").lo
     assert e.window["Sigma-Sigma_c"] == [pytest.approx(width), fl.NEAR_HI] and "default" in e.extra["window_rule"]
@@ -258,10 +259,10 @@ def test_points_nearer_sigma_c_than_its_interval_are_no_hb_points():
     for name in ("HB near Sigma_c", "HB, largest L"):
         e1, e2 = (next(x for x in r.rows if x.name == "beta" and x.extra.get("from") == name) for r in (rep, rep2))
         assert e2.value == pytest.approx(e1.value, rel=1e-9), name
-    assert rep2.paper["beta"].extra["used"] == rep.paper["beta"].extra["used"]
+    near = [next(x for x in r.rows if x.name == "beta" and x.extra.get("from") == "HB near Sigma_c") for r in (rep, rep2)]
+    assert near[1].extra["used"] == near[0].extra["used"]
     # and in every bootstrap replicate, where Sigma_c is resampled and would let them in now and then
-    for r in (rep, rep2):
-        e = r.paper["beta"]
+    for e in near:
         assert e.lo <= BETA <= e.hi and e.hi - e.lo < 0.3, (e.lo, e.hi)
     e1, e2 = (next(x for x in r.rows if x.name == "beta" and x.extra.get("from") == "HB, largest L") for r in (rep, rep2))
     assert e2.hi - e2.lo < 2 * (e1.hi - e1.lo), ((e1.lo, e1.hi), (e2.lo, e2.hi))
@@ -274,10 +275,11 @@ def test_hb_near_refuses_a_default_window_without_points():
     ext = extremal_files(rng, [16, 32, 64], NU, SC)
     flows = flow_files(rng, [64], [0.1, 0.2, 0.3], SC, BETA, NU)
     rep = analyse(ext + flows, Options(), Resampler(50))
-    assert rep.paper["beta"] is None
+    assert not any(x.name == "beta" and x.extra.get("from") == "HB near Sigma_c" for x in rep.rows)
     assert any(m.startswith("beta near Sigma_c: refused") and "--window flownear=:HI" in m for m in rep.errors)
     wide = analyse(ext + flows, Options(windows={"flownear": Window(None, 0.5)}), Resampler(50))
-    assert wide.paper["beta"] is not None and "given" in wide.paper["beta"].extra["window_rule"]
+    hb = next(x for x in wide.rows if x.name == "beta" and x.extra.get("from") == "HB near Sigma_c")
+    assert "given" in hb.extra["window_rule"]
 
 
 def test_flow_collapse_recovers_beta_with_nu_and_sigma_c_from_extremal():
@@ -296,7 +298,9 @@ def test_flow_collapse_recovers_beta_with_nu_and_sigma_c_from_extremal():
     assert {k.split(" =")[0] for k in moved} == {"nu lo", "nu hi", "Sigma_c lo", "Sigma_c hi"}
     assert all(c.lo <= v <= c.hi for k, v in moved.items() if k.startswith("nu"))
     # where rounding matters the near-Sigma_c fit says so: (Sigma - Sigma_c) L^(1/nu) of order 1
-    assert rep.paper["beta"].extra["x_min"] < 1
+    assert rep.paper["beta"] is c   # the row of beta
+    near = next(x for x in rep.rows if x.name == "beta" and x.extra.get("from") == "HB near Sigma_c")
+    assert near.extra["x_min"] < 1
     assert any(w.startswith("beta near Sigma_c: its window reaches") for w in rep.warnings)
 
 

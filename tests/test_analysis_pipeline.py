@@ -238,6 +238,6 @@ def _paper_estimates_alone():
     points = beta.FlowPoints(windows=[r["realisations"]["flow_windows"] for r in flows],
                              keys=[r["path"] for r in flows], Ls=np.array([r["scene"].lattice.L for r in flows], float))
     nu, sigma_c = rep.get("nu"), rep.get("Sigma_c")
-    same(beta.beta_near_sigma_c(points, sigma_c, opt, Resampler(*seed), nu), rep.paper["beta"])
-    same(beta.flow_collapse(points, nu, sigma_c, opt, Resampler(*seed)),
-         next(e for e in rep.rows if e.extra.get("from") == "flow collapse"))
+    same(beta.beta_near_sigma_c(points, sigma_c, opt, Resampler(*seed), nu),
+         next(e for e in rep.rows if e.extra.get("from") == "HB near Sigma_c"))
+    same(beta.flow_collapse(points, nu, sigma_c, opt, Resampler(*seed)), rep.paper["beta"])

@@ -20,6 +20,7 @@ import numpy as np
 
 from . import collapse as col
 from . import flow as fl
+from . import rules
 from .bootstrap import Estimate, Resampler
 from .common import AnalysisError, NotApplicable, Refused, Window, label, need
 from .critical_stress import ExtremalSizes
@@ -247,6 +248,9 @@ def flow_collapse(points: FlowPoints, nu: Estimate, sigma_c, opt: Options, resam
     e.extra.update({"from": "flow collapse", "quality": q, "window_rule": rule, "nu": nu.value, "sigma_c": sc0, "sigma_c_from": how,
                     "n_points": point["n_points"], "window_moved": moved,
                     "stopped_points": points.stopped(fl.flow_curve_mask(points.Ls, p[:, 0], rate, sc0, w), p[:, 0])})
+    why = rules.flow_collapse_verdict(e, points.Ls, p[:, 0], rate, var, sc0, nu.value, w)
+    if why:
+        raise Refused(f"the flow-curve collapse gives beta = {e.value:.4g}: {why}", shown=[e])
     if q > opt.max_collapse_chi2:
         raise Refused(f"the flow-curve collapse gives beta = {e.value:.4g} at chi2 per overlapping point {q:.3g} > "
                       f"{opt.max_collapse_chi2:g} (--max-collapse-chi2): the curves do not collapse with nu = "
@@ -328,7 +332,13 @@ def _beta_near(rep: Report, pts: list, stops: dict, opt: Options, resampler: Res
                   "Herschel-Bulkley assumes steady flow: where a point is intermittent because of the system's "
                   "size ((Sigma - Sigma_c) L^(1/nu) of order 1, the rounding warning), the flow-curve collapse "
                   "describes it")
-    rep.paper["beta"] = near
+    if exps.nu is not None:  # HB on the points the size does not round off (beside the collapse, the row)
+        w_near, _ = _hb_window(opt.window("flownear"), sigma_c, fl.NEAR_HI)
+        paired, sc0, how = _sigma_c_input(sigma_c)
+        hb = attempt(rep, "beta near Sigma_c on unrounded points",
+                     partial(rules.hb_unrounded, points, sigma_c, sc0, paired, exps.nu, w_near, resampler, how))
+        if hb:
+            rep.rows.append(hb)
     if exps.nu is None:
         rep.skipped.append("flow-curve collapse: no nu (it takes nu from the extremal files)")
         return
@@ -342,6 +352,8 @@ def _beta_near(rep: Report, pts: list, stops: dict, opt: Options, resampler: Res
     if c:
         rep.rows.append(c)
         exps.beta_collapse = c
+    # the row of beta is the flow collapse (docs/analysis.md, "The row of beta"), refused ones shown
+    rep.paper["beta"] = ce
 
 
 def _warn_stopped(rep: Report, e: Estimate | None, what: str, n_used, consequence: str) -> None:

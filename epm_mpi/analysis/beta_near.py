@@ -30,7 +30,7 @@ import numpy as np
 
 from . import flow as fl
 from .common import AnalysisError, Refused, Window
-from .systematics import Systematic, systematic_interval
+from .systematics import PAIR_REPLICATES, Systematic, systematic_interval
 
 X_BOUND = 2.0
 AGREE = 0.05
@@ -126,8 +126,16 @@ def hb_systematic(Ls, sigma, rate, sigma_c: float, nu: float, window: Window, po
         m = np.isin(Ls, sizes) & (x >= xb) & fl._in_window(sigma - sigma_c, w)
         return fl.fit_hb_near(sigma[m], rate[m], sigma_c, Window())["beta"]
 
+    def fit_err(sizes, v):
+        m = np.isin(Ls, sizes) & (x >= point["x_bound"]) & fl._in_window(sigma - sigma_c, window)
+        se = _hb(sigma[m], rate[m], sigma_c, Window(), None if log_rate_err is None
+                 else np.asarray(log_rate_err, float)[m])["se"]
+        if not math.isfinite(se):
+            raise AnalysisError("no error of log gamma_dot")
+        return se
+
     if len(point["sizes"]) >= 2:
-        return systematic_interval(fit, point["sizes"], point["beta"], noise, HB_SCAN)
+        return systematic_interval(fit, point["sizes"], point["beta"], noise, HB_SCAN, fit_err)
     # the largest L alone: no subset of sizes; the scan is the interval
     out = Systematic(value=point["beta"], lo=point["beta"], hi=point["beta"])
     for key in HB_SCAN:
@@ -152,4 +160,19 @@ def collapse_systematic(Ls, sigma, rate, var_log_rate, sigma_c: float, nu: float
         w, _ = _scanned(window, 0.0, COLLAPSE_SCAN, key)
         m = np.isin(Ls, sizes)
         return fl.fit_flow_collapse(Ls[m], sigma[m], rate[m], var[m], sigma_c, nu, w)["beta"]
-    return systematic_interval(fit, sorted({int(v) for v in Ls}), value, noise, COLLAPSE_SCAN)
+
+    def fit_err(sizes, v):
+        # replicates with log gamma_dot drawn from its error per point, each started at the pair's value
+        m = np.isin(Ls, sizes)
+        rng = np.random.default_rng(list(sizes))
+        reps = []
+        for _ in range(PAIR_REPLICATES):
+            r = rate[m] * np.exp(np.sqrt(np.nan_to_num(var[m])) * rng.standard_normal(m.sum()))
+            try:
+                reps.append(fl.fit_flow_collapse(Ls[m], sigma[m], r, var[m], sigma_c, nu, window, start=(v,))["beta"])
+            except AnalysisError:
+                pass
+        if len(reps) < PAIR_REPLICATES // 2:
+            raise AnalysisError("the replicates of the pair do not fit")
+        return float(np.std(reps, ddof=1))
+    return systematic_interval(fit, sorted({int(v) for v in Ls}), value, noise, COLLAPSE_SCAN, fit_err)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from functools import partial
 
 from . import collapse as col
+from . import rules
 from .bootstrap import Estimate, Resampler
 from .common import MICROSCOPIC, AnalysisError, NotApplicable, Refused, Window, label, need
 from .report import Exponents, Options, Report, attempt
@@ -85,6 +86,13 @@ def collapse(files: list[dict], axis: CollapseAxis, opt: Options, resampler: Res
         e.apply_scale_factor("chi2/pt", q)
         e.extra["from"] = "collapse"
         e.source += f" ({_data_of(axis, counts)})"
+    # the systematic interval (size subsets, window scan) and its verdict: docs/analysis.md
+    why = rules.collapse_verdict(exponent, hs, edges, Ls, w, what, None)
+    if why:
+        raise Refused(f"the rho({what}, L) collapse gives {axis.exponent} = {exponent.value:.4g}: {why}; raise the "
+                      f"lower end of --window {axis.window}={w.lo:g}: or drop the smallest L (--window "
+                      f"L={int(sorted(set(Ls))[1])}:); {axis.exponent} from moment ratios is reported instead",
+                      shown=[exponent, tau])
     if q > opt.max_collapse_chi2:  # shown in the table, marked refused (attempt), never used
         raise Refused(f"the rho({what}, L) collapse gives {axis.exponent} = {exponent.value:.4g} at chi2 per "
                       f"overlapping point {q:.3g} > {opt.max_collapse_chi2:g} (--max-collapse-chi2): the "
@@ -149,6 +157,11 @@ def collapse_tau_fixed(files: list[dict], tau: Estimate, opt: Options, resampler
     e.extra["from"] = "collapse, tau fixed"
     e.extra["tau_from"] = f"tau [{tau.extra.get('from', '')}] {tau.source}"
     e.source += f" ({axis.counts}; tau from {tau.source})"
+    why = rules.collapse_verdict(e, hs, edges, Ls, w, "S", tau.value)
+    if why:
+        raise Refused(f"the rho(S, L) collapse with tau fixed to {tau.value:.4g} gives d_f = {e.value:.4g}: {why}; "
+                      f"raise the lower end of --window {axis.window}={w.lo:g}: or drop the smallest L (--window "
+                      f"L={int(sorted(set(Ls))[1])}:)", shown=[e])
     if q > opt.max_collapse_chi2:
         raise Refused(f"the rho(S, L) collapse with tau fixed to {tau.value:.4g} gives d_f = {e.value:.4g} at chi2 "
                       f"per overlapping point {q:.3g} > {opt.max_collapse_chi2:g} (--max-collapse-chi2): the "

@@ -199,7 +199,19 @@ def _wrap(s, n):
 # ---------------------------------------------------------------- P(x)
 def fig_px(results, rep, outdir, out):
     e = rep.paper.get("theta")
-    if e is None or e.extra.get("from") != "px":
+    title = describe("theta", e)
+    if e is None:  # the paper's line refused at the largest L: P(x) is drawn with the forms that were fitted
+        px = [o for o in rep.rows if o.name == "theta" and o.extra.get("from") == "px"]
+        if not px:
+            return
+        Lmax = max(o.extra["L"] for o in px)
+        sc = rep.paper.get("Sigma_c")
+        ref = sc.value if sc is not None else max(o.extra.get("sigma", -math.inf) for o in px)
+        e = min((o for o in px if o.extra["L"] == Lmax),
+                key=lambda o: (abs(o.extra.get("sigma", math.inf) - ref), o.extra.get("form") != "offset"))
+        title = (f"theta (paper: line through log P(x)): not measured at L={Lmax}; theta [{e.extra.get('form')}] = "
+                 f"{e.value:.4g} [{e.lo:.4g}, {e.hi:.4g}], {status(e)}")
+    elif e.extra.get("from") != "px":
         return
     files = [r for r in _nearest(results, e.extra.get("sigma")) if _counts(r, "px_counts") is not None]
     if not files:
@@ -238,7 +250,7 @@ def fig_px(results, rep, outdir, out):
     ax.set_title(f"fixed stress, Sigma = {e.extra.get('sigma', math.nan):.4g}; the row's window shaded "
                  f"[{lo:.3g}, {hi:.3g}]", fontsize=8)
     ax.legend(fontsize=7)
-    _save(fig, outdir, "px_sigma_c.png", describe("theta", e), shown, out)
+    _save(fig, outdir, "px_sigma_c.png", title, shown, out)
 
 
 # ---------------------------------------------------------------- extremal fits against L

@@ -35,8 +35,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--theta-from", choices=("auto", "px", "increment"), default="auto",
                    help="theta used in the tau scaling relation (auto: P(x) at the largest L, else <DeltaSigma>(L))")
     p.add_argument("--max-collapse-chi2", type=float, default=MAX_COLLAPSE_CHI2, metavar="Q",
-                   help=f"refuse a collapse (d_f, z) whose chi2 per overlapping point exceeds Q (default "
-                        f"{MAX_COLLAPSE_CHI2:g}); below Q its interval is widened by sqrt(chi2/pt)")
+                   help="also refuse a collapse (d_f, z, beta) whose chi2 per overlapping point exceeds Q (default: "
+                        "none, the systematic-interval rule decides, docs/analysis.md); its bootstrap interval is "
+                        "widened by sqrt(chi2/pt)")
     p.add_argument("--z-max", type=float, default=3.0,
                    help="stationarity: warn when a trend across strain blocks exceeds this many errors (default 3)")
 
@@ -50,7 +51,8 @@ def _setup(args):
         if name not in WINDOW_NAMES:
             raise AnalysisError(f"--window {w!r}: unknown window {name!r}; windows are {', '.join(WINDOW_NAMES)}")
         windows[name] = win
-    forms = ("offset", "power") if args.px_form == "both" else (args.px_form,)
+    # the paper's line (theta_loglog) is always fitted: it is theta's paper row
+    forms = ("loglog", "offset", "power") if args.px_form == "both" else ("loglog", args.px_form)
     if not args.max_collapse_chi2 > 0:
         raise AnalysisError(f"--max-collapse-chi2 {args.max_collapse_chi2}: must be a positive number")
     opt = Options(windows=windows, px_forms=forms, sigma_c=args.sigma_c, theta_from=args.theta_from,

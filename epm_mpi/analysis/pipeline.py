@@ -205,7 +205,8 @@ def _fixed_stress(rep: Report, files: list[dict], opt: Options, resampler: Resam
                 exps.tau_per_file.append(tau)
         wx = opt.window("x").resolve(1.0 / r["scene"].N, 0.1)
         for form in (opt.px_forms if "px_counts" in has else ()):
-            theta = attempt(rep, f"theta ({form}) from P(x) of {key}", partial(theta_from_px, r, form, resampler, wx))
+            theta = attempt(rep, f"theta ({form}) from P(x) of {key}", partial(theta_from_px, r, form, resampler,
+                                                                               wx if form != "loglog" else opt.window("x")))
             if theta:
                 rep.rows.append(theta)
                 exps.theta_px.append(theta)

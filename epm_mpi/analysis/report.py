@@ -14,6 +14,7 @@ puts them in the table marked refused, and nothing reads them.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,13 +22,15 @@ import numpy as np
 from .bootstrap import Estimate
 from .common import AnalysisError, NotApplicable, Refused, Window
 
-MAX_COLLAPSE_CHI2 = 10.0  # chi2 per overlapping point above which a collapse is refused (default)
+#: chi2 per overlapping point above which a collapse is refused: none by default, the systematic-interval rule
+#: decides (docs/analysis.md, "Systematic intervals"); --max-collapse-chi2 still refuses above a given Q.
+MAX_COLLAPSE_CHI2 = math.inf
 
 
 @dataclass
 class Options:
     windows: dict = field(default_factory=dict)       # name -> Window
-    px_forms: tuple = ("offset", "power")
+    px_forms: tuple = ("loglog", "offset", "power")
     sigma_c: float | None = None                     # given Sigma_c for beta (None: from extremal, else free)
     theta_from: str = "auto"                         # auto | px | increment (for the tau prediction)
     z_max: float = 3.0                               # stationarity threshold (sigma)

@@ -13,11 +13,13 @@ The rule (docs/analysis.md, "Systematic intervals", fixed before the tables were
    pair by its last step |p_m - p_m-1| in the direction the pairs drift: the correction the largest pair
    still carries is at most that step when the steps shrink by half or more per step (a correction
    L^-omega with omega >= 1 between sizes a factor 2 apart).
-3. Accepted when the interval is stated and the pairs converge: with 3 or more pairs, the last step is no
-   larger than the first (to within ``noise``, the statistical half-width of the row); with 2 pairs (3
-   sizes) one step cannot show convergence: accepted, "convergence untested". And the full-set value
-   must lie within the range of the pairs (to within ``noise``): outside, the global fit is no compromise
-   of the sizes it pools (a spurious minimum).
+3. Accepted when the interval is stated and the pairs converge: with 3 or more pairs, the last step is at
+   most half the first (the convergence step 2 assumes), to within twice the combined statistical error of
+   the two steps (each pair's
+   error from ``PAIR_REPLICATES`` = 20 Poisson replicates of its histograms, or the errors of its flow
+   points); with 2 pairs (3 sizes) one step cannot show convergence: accepted, "convergence untested".
+   And the full-set value must lie within the range of the pairs (each +- two errors, + ``noise``, the
+   row's statistical half-width): outside, the global fit is no compromise of the sizes it pools.
 4. Refused, with the reason, when a consecutive pair cannot be fitted, when the steps grow, when the full
    set lies outside its pairs, or with fewer than 3 sizes (no pair to compare: the interval is the window
    scan alone and is stated, but nothing says the exponent has stopped moving with L).
@@ -44,8 +46,8 @@ import numpy as np
 from .common import AnalysisError
 
 RULE = ("spread over consecutive size pairs, without the smallest, without the largest and the window scan, "
-        "extended by the last pairwise step in the direction of the drift; accepted when the pairwise steps "
-        "do not grow and the full set lies within its pairs")
+        "extended by the last pairwise step in the direction of the drift; accepted when the last pairwise step "
+        "is at most half the first (within twice their errors) and the full set lies within its pairs")
 
 
 @dataclass
@@ -60,9 +62,11 @@ class Systematic:
     scan: dict = field(default_factory=dict)      # scan name: value or "no fit (...)"
     accepted: bool = False
     reason: str = ""                              # why refused, or the note of an accepted one
+    pair_errors: list = field(default_factory=list)  # statistical standard error of each pair's value
 
     def as_dict(self) -> dict:
         return {"interval": [self.lo, self.hi], "pairs": [[a, b, v] for a, b, v in self.pairs],
+                "pair_errors": list(self.pair_errors),
                 "subsets": dict(self.subsets), "scan": dict(self.scan), "accepted": self.accepted,
                 "reason": self.reason, "rule": RULE}
 
@@ -75,10 +79,13 @@ def _try(fit, *args):
     return v if math.isfinite(v) else "no fit (not finite)"
 
 
-def systematic_interval(fit: Callable, Ls, value: float, noise: float, scan: dict | None = None) -> Systematic:
+def systematic_interval(fit: Callable, Ls, value: float, noise: float, scan: dict | None = None,
+                        fit_err: Callable | None = None) -> Systematic:
     """The rule of the module docstring. ``fit(sizes, scan_key)`` fits the exponent on the tuple of sizes
     ``sizes`` (scan_key None: the row's window; else a key of ``scan``) and raises AnalysisError when it
-    cannot; ``value``: the full-set fit at the row's window; ``noise``: the row's statistical half-width."""
+    cannot; ``value``: the full-set fit at the row's window; ``noise``: the row's statistical half-width;
+    ``fit_err(sizes, value)``: the statistical standard error of the fit on ``sizes`` (None: ``noise``
+    stands for every pair's)."""
     Ls = sorted({int(v) for v in Ls})
     n = len(Ls)
     out = Systematic(value=float(value), lo=float(value), hi=float(value))
@@ -103,24 +110,35 @@ def systematic_interval(fit: Callable, Ls, value: float, noise: float, scan: dic
         out.reason = f"the pair L = {a},{b} gives {v}: the sizes cannot be compared"
         return out
     p = [v for _, _, v in out.pairs]
+    err = []
+    for a, b, v in out.pairs:
+        e = _try(fit_err, (a, b), v) if fit_err is not None else noise
+        err.append(e if isinstance(e, float) else noise)
+    out.pair_errors = err
     steps = np.diff(p)
     last = float(steps[-1])
     if last > 0:
         out.hi = max(out.hi, p[-1] + abs(last))
     else:
         out.lo = min(out.lo, p[-1] - abs(last))
-    pair_text = ", ".join(f"{v:.4g} (L={a},{b})" for a, b, v in out.pairs)
-    if len(steps) >= 2 and abs(last) > abs(steps[0]) + noise:
-        out.reason = (f"the pairwise values do not converge with L: {pair_text}; the last step "
-                      f"{last:+.3g} is larger than the first {steps[0]:+.3g} (+ noise {noise:.2g})")
-        return out
-    if not min(p) - noise <= value <= max(p) + noise:
-        out.reason = (f"the full set ({value:.4g}) lies outside the range of its pairs ({pair_text}) by more "
-                      f"than the noise {noise:.2g}: the global fit is no compromise of the sizes it pools")
+    pair_text = ", ".join(f"{v:.4g} ± {e:.2g} (L={a},{b})" for (a, b, v), e in zip(out.pairs, err))
+    if len(steps) >= 2:
+        # the steps' own statistical errors: a step whose growth is within them is noise, not divergence
+        s_first, s_last = math.hypot(err[0], err[1]), math.hypot(err[-2], err[-1])
+        allow = 2 * math.hypot(s_first, s_last)
+        if abs(last) - 0.5 * abs(steps[0]) > allow:
+            out.reason = (f"the pairwise values do not converge with L: {pair_text}; the last step {last:+.3g} is "
+                          f"not half the first {steps[0]:+.3g} or less, to within twice their errors ({allow:.2g})")
+            return out
+    lo_p = min(v - 2 * e for v, e in zip(p, err))
+    hi_p = max(v + 2 * e for v, e in zip(p, err))
+    if not lo_p - noise <= value <= hi_p + noise:
+        out.reason = (f"the full set ({value:.4g}) lies outside the range of its pairs ({pair_text}, two errors "
+                      f"each): the global fit is no compromise of the sizes it pools")
         return out
     out.accepted = True
     out.reason = (f"pairs {pair_text}" + ("; convergence untested (3 sizes: one step)" if len(steps) < 2
-                                          else "; the steps do not grow"))
+                                          else "; the last step is at most half the first"))
     return out
 
 
@@ -166,6 +184,8 @@ def widen_to_systematic(e, sysm: Systematic) -> None:
 
 
 # ---------------------------------------------------------------- the collapses
+#: Replicates of a pair's fit for its statistical error (Poisson counts; the rule compares steps with them).
+PAIR_REPLICATES = 20
 #: The window scan of a collapse: the lower end of its S (or T) window halved and doubled.
 COLLAPSE_SCAN = {"lower end /2": 0.5, "lower end x2": 2.0}
 
@@ -183,7 +203,24 @@ def collapse_systematic(hists: dict, edges: dict, window, value: float, noise: f
             raise AnalysisError(f"window {w} is empty")
         return col.fit_collapse([hists[L] for L in sizes], [edges[L] for L in sizes], list(sizes), w, tau=tau,
                                 what=what)["exponent"]
-    return systematic_interval(fit, list(hists), value, noise, scan)
+
+    def fit_err(sizes, v):
+        # Poisson replicates of the summed histograms, each fit started at the subset's value (no grid)
+        rng = np.random.default_rng(list(sizes))
+        start = (v,) if tau is not None else (v, col.fit_collapse([hists[L] for L in sizes], [edges[L] for L in sizes],
+                                                                  list(sizes), window, what=what)["tau"])
+        reps = []
+        for _ in range(PAIR_REPLICATES):
+            try:
+                reps.append(col.fit_collapse([rng.poisson(hists[L]).astype(float) for L in sizes],
+                                             [edges[L] for L in sizes], list(sizes), window, tau=tau, start=start,
+                                             what=what)["exponent"])
+            except AnalysisError:
+                pass
+        if len(reps) < PAIR_REPLICATES // 2:
+            raise AnalysisError("the replicates of the pair do not fit")
+        return float(np.std(reps, ddof=1))
+    return systematic_interval(fit, list(hists), value, noise, scan, fit_err)
 
 
 def collapse_quality_interval(hists: dict, edges: dict, window, value: float, what: str = "S",

@@ -13,6 +13,7 @@ from .bootstrap import Estimate, Resampler
 from .common import NotApplicable, Window, fixed_stress_source, label, need
 from .critical_stress import ExtremalSizes
 from .report import Exponents, Options
+from .theta_loglog import theta_loglog_estimate
 
 def theta_from_increment(sizes: ExtremalSizes, d: int, resampler: Resampler) -> Estimate:
     """theta from <DeltaSigma>(L) ~ L^(-d/(1+theta))."""
@@ -26,9 +27,16 @@ def theta_from_increment(sizes: ExtremalSizes, d: int, resampler: Resampler) -> 
 
 
 def theta_from_px(res: dict, form: str, resampler: Resampler, window: Window) -> Estimate:
-    """theta from P(x) of one fixed-stress file, fitted as ``form`` (power: x^theta; offset: P0 + c x^theta)."""
-    e = fits.theta_px_estimate(need(res, "px_counts", "theta from P(x)"), res["edges"]["x"], window, resampler,
-                               label(res), form=form, source=fixed_stress_source(res))
+    """theta from P(x) of one fixed-stress file, fitted as ``form`` (power: x^theta; offset: P0 + c x^theta;
+    loglog: the paper's line through log P(x), on its rule's window unless ``window`` has an end given)."""
+    if form == "loglog":
+        given = (window.resolve(1.0 / res["scene"].N, 0.1) if (window.lo is not None or window.hi is not None)
+                 else None)
+        e = theta_loglog_estimate(need(res, "px_counts", "theta from P(x)"), res["edges"]["x"], res["scene"].N,
+                                  resampler, label(res), window=given, source=fixed_stress_source(res))
+    else:
+        e = fits.theta_px_estimate(need(res, "px_counts", "theta from P(x)"), res["edges"]["x"], window, resampler,
+                                   label(res), form=form, source=fixed_stress_source(res))
     e.extra["L"] = res["scene"].lattice.L
     e.extra["sigma"] = res["scene"].protocol.sigma
     e.extra["from"] = "px"
@@ -38,7 +46,7 @@ def theta_from_px(res: dict, form: str, resampler: Resampler, window: Window) ->
 
 def pick_theta(exps: Exponents, opt: Options) -> Estimate | None:
     """theta for the tau relation: from P(x) at the largest L and the Sigma nearest Sigma_c (the largest Sigma
-    without one; offset form first), else from <DeltaSigma>."""
+    without one; the paper's line first, then the offset form), else from <DeltaSigma>."""
     px = exps.theta_px
     if opt.theta_from in ("auto", "px") and px:
         Lmax = max(e.extra["L"] for e in px)
@@ -47,7 +55,7 @@ def pick_theta(exps: Exponents, opt: Options) -> Estimate | None:
         sig = lambda e: float(e.extra.get("sigma", math.nan))  # noqa: E731
         near = min(abs(sig(e) - ref) if ref is not None else -sig(e) for e in best)
         best = [e for e in best if (abs(sig(e) - ref) if ref is not None else -sig(e)) == near] or best
-        for form in ("offset", "power"):
+        for form in ("loglog", "offset", "power"):
             for e in best:
                 if e.extra.get("form") == form:
                     return e

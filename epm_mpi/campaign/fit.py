@@ -171,7 +171,7 @@ def attach_core_hours_of(rows: list[dict], sources: list[tuple[Campaign, Path, d
 
 #: Why an exponent has no row measured the paper's way: its error or skipped message starts with this.
 _PAPER_WHY = {"tau": "tau from the overlap of sizes", "d_f": "collapse of rho(S, L) with tau fixed",
-              "z": "collapse of rho(T, L)", "beta": "beta near Sigma_c", "theta": "theta from P(x)",
+              "z": "collapse of rho(T, L)", "beta": "flow-curve collapse", "theta": "theta (loglog) from P(x)",
               "nu": "nu and Sigma_c", "Sigma_c": "nu and Sigma_c"}
 #: ... else, when the files lack what the method reads.
 _PAPER_NEEDS = {"d_f": "extremal", "z": "extremal", "nu": "extremal", "Sigma_c": "extremal"}

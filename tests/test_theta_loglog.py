@@ -61,3 +61,19 @@ def test_refused_when_the_plateau_reaches_the_top_of_the_window():
     c = _counts(rng, 0.6, 0.02, n_real=4)
     with pytest.raises(Refused, match="plateau"):
         loglog_window(c.sum(axis=0), X_EDGES, N)
+
+
+def test_the_paper_row_of_analyse_is_the_line_not_the_offset_form():
+    from analysis_synth import results_dict, scene
+    from epm_mpi.analysis.pipeline import analyse
+    from epm_mpi.analysis.report import Options
+    rng = np.random.default_rng(11)
+    files = [results_dict(scene("fixed_stress", L, sigma=0.52), f"fs_L{L}.h5",
+                          realisations={"px_counts": _counts(rng, 0.6, x0)}, edges={"x": X_EDGES})
+             for L, x0 in ((128, 3e-3), (256, 1e-3))]
+    rep = analyse(files, Options(), Resampler(n_resamples=30, seed=1))
+    e = rep.paper["theta"]
+    assert e is not None and e.extra["form"] == FORM and e.extra["L"] == 256
+    assert e.lo <= 0.6 <= e.hi
+    off = next(x for x in rep.rows if x.name == "theta" and x.extra.get("form") == "offset" and x.extra["L"] == 256)
+    assert off.value - 0.6 > 0.01 and not off.lo <= 0.6 <= off.hi   # the forms differ; the row is the line

@@ -159,10 +159,13 @@ def plot_main(argv: list[str]) -> int:
         return prepared
     args, opt, resampler, results = prepared
     from .pipeline import analyse
+    from .figures import paper_figures
     from .plots import plot_all
     try:
         report = analyse(results, opt, resampler)
         paths = plot_all(results, report, args.output)
+        # the figure of every paper measurement, from the same report (titled with its row)
+        paths += paper_figures(results, report, args.output)
     except AnalysisError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -126,7 +126,7 @@ def test_shrunk_bounds_are_caught():
 def _deferred_sums(far, n0, n1, n2):
     """The exact deferred sum of every site: sum over the batch of amp * G_far(j - i), in math.fsum."""
     nf = int(far.fi[farfield.F_NF])
-    G = far.Gfar.reshape(n0, n1, n2)
+    G = far.Gfar.reshape(n0, n1, 2 * n2)[:, :, :n2]
     out = np.zeros((n0, n1, n2))
     for e in range(nf):
         i0, i1, i2 = far.fev[e, 1:]
@@ -170,10 +170,11 @@ def test_no_deferred_site_is_unstable_once_its_updates_are_applied(seed, d, even
         i0, i1, i2 = core._coords(site, shape[1], L)
         direct += amp * np.roll(G, (i0, i1, i2), axis=(0, 1, 2)).reshape(-1)
         nunst = farfield.ff_apply(s, unst, tree, row_counts, G_doubled, *shape, site, amp, thr, nunst, *far.arrays())
-        deferred = far.ex == 0
+        deferred = ~far.exact_sites()
         D = _deferred_sums(far, *shape)
         assert np.all((s + D)[deferred] < thr), "a deferred site is unstable"
-        assert np.all(D[deferred] <= far.B[pq[deferred]] * (1 + 1e-9) + 1e-15), "a patch bound does not hold"
+        centre, spread = far.B[0, pq[deferred]], far.B[1, pq[deferred]] * (1 + 2e-9) + 1e-13
+        assert np.all(np.abs(D[deferred] - centre) <= spread), "a patch bound does not hold"
         # exact sites are current
         np.testing.assert_allclose(s[~deferred], direct[~deferred], rtol=0, atol=1e-12)
         np.testing.assert_array_equal(unst, (direct >= thr).astype(np.uint8))
@@ -207,7 +208,7 @@ def test_fft_error_bound_against_the_measured_error():
         nf = 256
         src = rng.integers(L ** d, size=nf)
         amp = 0.9 + 0.2 * rng.random(nf)
-        G = far.Gfar.reshape(shape)
+        G = far.Gfar.reshape(shape[0], shape[1], 2 * L)[:, :, :L]
         exact = np.zeros(shape)
         for e in range(nf):
             exact += amp[e] * np.roll(G, core._coords(int(src[e]), shape[1], L), axis=(0, 1, 2))

@@ -43,6 +43,9 @@ import math
 
 import numba as nb
 import numpy as np
+from llvmlite import ir
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from ..scene import far_field_unsupported as unsupported  # the rule is the settings' (scene.validate refuses by it)
 from . import core, fft
@@ -67,7 +70,12 @@ F_VIOLATIONS = 5  # flushed deferred sites found at or above threshold (must sta
 F_TOTAL_WORK = 6  # site updates since the counters were cleared (bench: updates per event)
 F_CATCHUPS = 7  # sites caught up since the counters were cleared
 F_FLUSHES = 8  # flushes since the counters were cleared
-N_FI = 9
+F_SORTED = 9  # elist[:F_SORTED] is in patch order
+F_APPLIES = 10  # events applied (yields and kicks) since the counters were cleared
+F_EXACT_WORK = 11  # of F_TOTAL_WORK: exact-site updates
+F_CATCHUP_WORK = 12  # of F_TOTAL_WORK: catch-up terms
+F_CYC = 13  # cycles per phase of ff_apply (exact sites, near box, patch bounds, catch-ups): bench profiles
+N_FI = 17
 # geometry geo: slots
 G_B0, G_B, G_R0, G_R, G_Q0, G_Q1, G_Q2, G_FMAX, G_FLUSH_COST = range(9)
 N_GEO = 9
@@ -75,10 +83,20 @@ N_GEO = 9
 FS_SABS = 0  # sum of |amplitude| over the batch
 FS_FFT_C = 1  # FFT rounding bound per unit of sum |amplitude| (fft_error_coefficient)
 FS_U = 2  # unit roundoff of the stress dtype
-N_FS = 3
+FS_HEADROOM = 3  # a patch found at its bound catches up its sites within this many times the departure bound
+N_FS = 4
 
 _B_SLACK = 1.0 + 2e-9  # covers the rounding of the sum of <= 2^20 non-negative bound increments (relative 2^20 u)
-_HEADROOM = 2.0  # a patch found at its bound catches up its sites within twice the bound, not just the one
+
+
+@intrinsic
+def _cycles(typingctx):
+    """The CPU's cycle counter (llvm.readcyclecounter): the phase profile the bench prints."""
+    def codegen(context, builder, signature, args):
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.IntType(64), []),
+                                            "llvm.readcyclecounter")
+        return builder.call(fn, [])
+    return nb.types.int64(), codegen
 
 
 @nb.njit(inline="always")
@@ -87,41 +105,31 @@ def _margin(ffs, thr):
 
 
 @nb.njit(inline="always")
-def _patch(j0, j1, j2, geo):
-    return ((j0 // geo[G_B0]) * geo[G_Q1] + j1 // geo[G_B]) * geo[G_Q2] + j2 // geo[G_B]
-
-
-@nb.njit(**_no_refcount)
-def _catch_up(s, j, n0, n1, n2, Gfar, fev, famp, nf):
-    """Add to site j, in one rounding, the far field of the batch's events (it has their near boxes already)."""
-    j0, j1, j2 = _coords(j, n1, n2)
-    acc = 0.0
-    for e in range(nf):
-        r0 = j0 - fev[e, 1]
-        if r0 < 0:
-            r0 += n0
-        r1 = j1 - fev[e, 2]
-        if r1 < 0:
-            r1 += n1
-        r2 = j2 - fev[e, 3]
-        if r2 < 0:
-            r2 += n2
-        acc += famp[e] * Gfar[(r0 * n1 + r1) * n2 + r2]
-    s[j] = s.dtype.type(np.float64(s[j]) + acc)
+def _patch_coords(q, geo):
+    Q1, Q2 = geo[G_Q1], geo[G_Q2]
+    q0 = q // (Q1 * Q2)
+    q1 = (q - q0 * Q1 * Q2) // Q2
+    return q0, q1, q - (q0 * Q1 + q1) * Q2
 
 
 @nb.njit(**_no_refcount)
 def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, Gfar, fev, famp, fi):
-    """Site j (deferred) caught up and listed exact; returns nunst (it is unstable if the catch-up says so)."""
+    """Deferred site j caught up (the batch's far field added in one rounding) and listed exact; returns nunst
+    (it is unstable if the catch-up says so: the event under way pushed it over)."""
     nf = fi[F_NF]
-    _catch_up(s, j, n0, n1, n2, Gfar, fev, famp, nf)
+    j0, j1, j2 = _coords(j, n1, n2)
+    acc = 0.0
+    for e in range(nf):
+        acc += famp[e] * Gfar[_row_slice(_source_row(j0, j1, fev[e, 1], fev[e, 2], n0, n1), n2, fev[e, 3]) + j2]
+    s[j] = s.dtype.type(np.float64(s[j]) + acc)
     ex[j] = 1
     k = fi[F_NE]
     elist[k, 0] = j
-    elist[k, 1], elist[k, 2], elist[k, 3] = _coords(j, n1, n2)
+    elist[k, 1], elist[k, 2], elist[k, 3] = j0, j1, j2
     fi[F_NE] = k + 1
     fi[F_WORK] += nf
     fi[F_TOTAL_WORK] += nf
+    fi[F_CATCHUP_WORK] += nf
     fi[F_CATCHUPS] += 1
     if s[j] >= tn and unst[j] == 0:
         unst[j] = 1
@@ -134,10 +142,8 @@ def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, 
 @nb.njit(**_no_refcount)
 def _patch_smax(s, q, ex, n1, n2, geo):
     """The largest stored stress of the deferred sites of patch q (-inf: none)."""
-    Q1, Q2, b0, b = geo[G_Q1], geo[G_Q2], geo[G_B0], geo[G_B]
-    q0 = q // (Q1 * Q2)
-    q1 = (q // Q2) % Q1
-    q2 = q % Q2
+    b0, b = geo[G_B0], geo[G_B]
+    q0, q1, q2 = _patch_coords(q, geo)
     mx = -np.inf
     for j0 in range(q0 * b0, (q0 + 1) * b0):
         for j1 in range(q1 * b, (q1 + 1) * b):
@@ -152,10 +158,8 @@ def _patch_smax(s, q, ex, n1, n2, geo):
 def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, Gfar, fev, famp, fi, geo,
                     smax):
     """Make exact every deferred site of patch q with s >= level; then recompute the patch's smax."""
-    Q1, Q2, b0, b = geo[G_Q1], geo[G_Q2], geo[G_B0], geo[G_B]
-    q0 = q // (Q1 * Q2)
-    q1 = (q // Q2) % Q1
-    q2 = q % Q2
+    b0, b = geo[G_B0], geo[G_B]
+    q0, q1, q2 = _patch_coords(q, geo)
     mx = -np.inf
     for j0 in range(q0 * b0, (q0 + 1) * b0):
         for j1 in range(q1 * b, (q1 + 1) * b):
@@ -175,13 +179,41 @@ def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, 
 
 
 @nb.njit(**_no_refcount)
+def _sort_exact(elist, ne, n1, n2):
+    """The exact list in site order (heapsort in place: the callers allocate nothing), so that an event walks
+    the stress, the flags and the propagator forwards instead of gathering at random."""
+    for start in range(ne // 2 - 1, -1, -1):
+        _sift(elist, start, ne)
+    for end in range(ne - 1, 0, -1):
+        elist[0, 0], elist[end, 0] = elist[end, 0], elist[0, 0]
+        _sift(elist, 0, end)
+    for k in range(ne):
+        elist[k, 1], elist[k, 2], elist[k, 3] = _coords(elist[k, 0], n1, n2)
+
+
+@nb.njit(**_no_refcount)
+def _sift(a, root, end):
+    while True:
+        child = 2 * root + 1
+        if child >= end:
+            return
+        if child + 1 < end and a[child + 1, 0] > a[child, 0]:
+            child += 1
+        if a[root, 0] >= a[child, 0]:
+            return
+        a[root, 0], a[child, 0] = a[child, 0], a[root, 0]
+        root = child
+
+
+@nb.njit(**_no_refcount)
 def ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, thr, nunst,
-             ex, elist, B, smax, Mpos, Mneg, Gfar, fev, famp, fi, ffs, geo, pof):
+             ex, elist, B, smax, GV, Gfar, fev, famp, fi, ffs, geo, pof):
     """One event of amplitude amp at site (thr: the threshold after it): the direct update's unstable set."""
     i0, i1, i2 = _coords(site, n1, n2)
     a = s.dtype.type(amp)
     tn = s.dtype.type(thr)
     work0 = fi[F_WORK]
+    b0, b = geo[G_B0], geo[G_B]
     # the event joins the batch (its far field, for deferred sites, waits for the flush)
     nf = fi[F_NF]
     fev[nf, 0] = site
@@ -191,10 +223,14 @@ def ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, thr, n
     famp[nf] = amp
     fi[F_NF] = nf + 1
     ffs[FS_SABS] += abs(amp)
-    # 1. every exact site takes the whole propagator now, as in the direct path
+    # 1. every exact site takes the whole propagator now, as in the direct path (coordinates kept with the
+    #    site: an integer division per site cost more than the update; kept in site order, see _sort_exact)
+    c0 = _cycles()
     ne = fi[F_NE]
+    if ne - fi[F_SORTED] > max(64, fi[F_SORTED]):
+        _sort_exact(elist, ne, n1, n2)
+        fi[F_SORTED] = ne
     for k in range(ne):
-        # coordinates kept with the site: an integer division per site cost more than the update itself
         j = elist[k, 0]
         v = s[j] + a * G_doubled[_row_slice(_source_row(elist[k, 1], elist[k, 2], i0, i1, n0, n1), n2, i2)
                                  + elist[k, 3]]
@@ -205,9 +241,11 @@ def ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, thr, n
             fenwick_add(tree, j, 1 if now else -1)
             row_counts[RC_UNSTABLE, j // n2] += 1 if now else -1
             nunst += 1 if now else -1
-    # 2. the near box of every deferred site, now
-    # (no integer division here: the patch of a coordinate is looked up in pof)
+    c1 = _cycles()
+    fi[F_CYC] += c1 - c0
+    # 2. the near box of every deferred site, now (no integer division: patches are looked up in pof)
     R0, R = geo[G_R0], geo[G_R]
+    Q1, Q2 = geo[G_Q1], geo[G_Q2]
     for a0 in range(-R0, R0 + 1):
         j0 = i0 + a0
         j0 = j0 + n0 if j0 < 0 else (j0 - n0 if j0 >= n0 else j0)
@@ -216,7 +254,7 @@ def ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, thr, n
             j1 = j1 + n1 if j1 < 0 else (j1 - n1 if j1 >= n1 else j1)
             g = _row_slice(_source_row(j0, j1, i0, i1, n0, n1), n2, i2)
             o = (j0 * n1 + j1) * n2
-            qrow = (pof[0, j0] * geo[G_Q1] + pof[1, j1]) * geo[G_Q2]
+            qrow = (pof[0, j0] * Q1 + pof[1, j1]) * Q2
             for a2 in range(-R, R + 1):
                 j2 = i2 + a2
                 j2 = j2 + n2 if j2 < 0 else (j2 - n2 if j2 >= n2 else j2)
@@ -227,33 +265,47 @@ def ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, thr, n
                     q = qrow + pof[2, j2]
                     if v > smax[q]:
                         smax[q] = v
-    # 3. patch bounds grow by the event's largest far kick; a patch whose bound reaches threshold catches up
-    Q0, Q1, Q2 = geo[G_Q0], geo[G_Q1], geo[G_Q2]
-    p0, p1, p2 = pof[0, i0], pof[1, i1], pof[2, i2]
-    M = Mpos if amp >= 0.0 else Mneg
+    c2 = _cycles()
+    fi[F_CYC + 1] += c2 - c1
+    # 3. patch bounds: the deferred sum at the patch's centre site (exact, signed) and a bound on how far any
+    #    site of the patch can depart from it (the event's largest variation of G_far over the patch); a patch
+    #    whose deferred sites could reach threshold catches up those near it
+    Q0 = geo[G_Q0]
+    h0, h = b0 // 2, b // 2
     aa = abs(amp)
     lim = thr - _margin(ffs, thr)
     hits = 0
+    # the centres' columns h + q2 b - i2 are one phase of G_far, sampled in GV (GV[phase, row, k] holds the
+    # centre kick and the departure bound of sample k, doubled in k): one contiguous run per patch row
+    c2s = h - i2
+    c2s = c2s + n2 if c2s < 0 else c2s
+    ph = c2s % b
+    k0 = c2s // b
+    nrows = n0 * n1
     for q0 in range(Q0):
-        d0 = q0 - p0 if q0 >= p0 else q0 - p0 + Q0
         for q1 in range(Q1):
-            d1 = q1 - p1 if q1 >= p1 else q1 - p1 + Q1
+            r = _source_row(q0 * b0 + h0, q1 * b + h, i0, i1, n0, n1)
+            g = ((ph * nrows + r) * 2 * Q2 + k0) * 2
             base = (q0 * Q1 + q1) * Q2
-            mb = (d0 * Q1 + d1) * Q2
-            for q2 in range(p2, Q2):
-                B[base + q2] += aa * M[mb + q2 - p2]
-            for q2 in range(p2):
-                B[base + q2] += aa * M[mb + q2 - p2 + Q2]
             for q2 in range(Q2):
-                hits += np.int32(smax[base + q2] + _B_SLACK * B[base + q2] >= lim)
+                B[0, base + q2] += amp * GV[g + 2 * q2]
+                B[1, base + q2] += aa * GV[g + 2 * q2 + 1]
+                hits += np.int32(smax[base + q2] + B[0, base + q2] + _B_SLACK * B[1, base + q2] >= lim)
+    c3 = _cycles()
+    fi[F_CYC + 2] += c3 - c2
     if hits:
-        for q in range(B.size):
-            if smax[q] + _B_SLACK * B[q] >= lim:
-                nunst = _catch_up_patch(s, unst, tree, row_counts, q, lim - _HEADROOM * _B_SLACK * B[q], n0, n1, n2,
-                                        tn, nunst, ex, elist, Gfar, fev, famp, fi, geo, smax)
+        hr = ffs[FS_HEADROOM]
+        for q in range(B.shape[1]):
+            if smax[q] + B[0, q] + _B_SLACK * B[1, q] >= lim:
+                level = lim - B[0, q] - hr * _B_SLACK * B[1, q]
+                nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, Gfar,
+                                        fev, famp, fi, geo, smax)
+    fi[F_CYC + 3] += _cycles() - c3
     # cost model: flush once this event's work exceeds the batch's mean work per event, flush included
-    w = ne + B.size + (2 * R0 + 1) * (2 * R + 1) * (2 * R + 1)
+    w = ne + B.shape[1] + (2 * R0 + 1) * (2 * R + 1) * (2 * R + 1)
     fi[F_TOTAL_WORK] += w
+    fi[F_EXACT_WORK] += ne
+    fi[F_APPLIES] += 1
     w += fi[F_WORK] - work0  # and the catch-ups of this event
     fi[F_WORK] += w - (fi[F_WORK] - work0)
     if fi[F_NF] >= geo[G_FMAX] or w * fi[F_NF] > fi[F_WORK] + geo[G_FLUSH_COST]:
@@ -265,7 +317,8 @@ def ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, thr, n
 def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, B, smax, Gfar, fev, famp, fi, ffs, geo):
     """The stable site of largest stress (-1 if none): the one a full scan of the current field finds.
 
-    Every deferred site whose x could be at or below the best exact candidate's is caught up first.
+    Every deferred site whose x could be at or below the best exact candidate's is caught up first (its
+    lower bound: thr - s_j - centre sum - departure bound - margin).
     """
     tn = s.dtype.type(thr)
     m = _margin(ffs, thr)
@@ -273,39 +326,34 @@ def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, B, smax, G
     for k in range(fi[F_NE]):
         j = elist[k, 0]
         if unst[j] == 0:
-            x = thr - np.float64(s[j])
-            if x < c:
-                c = x
+            c = min(c, thr - np.float64(s[j]))
     # the patch with the smallest lower bound on x gives a real candidate first, so that few are scanned
     bq = -1
     blb = np.inf
-    for q in range(B.size):
-        lb = thr - smax[q] - _B_SLACK * B[q] - m
+    for q in range(B.shape[1]):
+        lb = thr - smax[q] - B[0, q] - _B_SLACK * B[1, q] - m
         if lb < blb:
             blb = lb
             bq = q
     nunst = 0
     if bq >= 0 and blb <= c:
+        ne0 = fi[F_NE]
         nunst = _catch_up_patch(s, unst, tree, row_counts, bq, smax[bq], n0, n1, n2, tn, nunst, ex, elist, Gfar,
                                 fev, famp, fi, geo, smax)
-        for k in range(fi[F_NE]):
+        for k in range(ne0, fi[F_NE]):
             j = elist[k, 0]
             if unst[j] == 0:
-                x = thr - np.float64(s[j])
-                if x < c:
-                    c = x
-    for q in range(B.size):
-        lb = thr - smax[q] - _B_SLACK * B[q] - m
-        if lb <= c:
+                c = min(c, thr - np.float64(s[j]))
+    for q in range(B.shape[1]):
+        if thr - smax[q] - B[0, q] - _B_SLACK * B[1, q] - m <= c:
             ne0 = fi[F_NE]
-            nunst = _catch_up_patch(s, unst, tree, row_counts, q, thr - c - _B_SLACK * B[q] - m, n0, n1, n2, tn,
-                                    nunst, ex, elist, Gfar, fev, famp, fi, geo, smax)
+            level = thr - c - B[0, q] - _B_SLACK * B[1, q] - m
+            nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, Gfar,
+                                    fev, famp, fi, geo, smax)
             for k in range(ne0, fi[F_NE]):
                 j = elist[k, 0]
                 if unst[j] == 0:
-                    x = thr - np.float64(s[j])
-                    if x < c:
-                        c = x
+                    c = min(c, thr - np.float64(s[j]))
     best = -1
     bv = -np.inf
     for k in range(fi[F_NE]):
@@ -334,11 +382,12 @@ def ff_reset(s, unst, thr, ex, elist, B, smax, fi, ffs, n1, n2, geo):
         else:
             ex[j] = 0
     fi[F_NE] = ne
+    fi[F_SORTED] = ne
     fi[F_NF] = 0
     fi[F_WORK] = 0
     fi[F_FLUSH_NOW] = 0
-    B[:] = 0.0
-    for q in range(B.size):
+    B[...] = 0.0
+    for q in range(B.shape[1]):
         smax[q] = _patch_smax(s, q, ex, n1, n2, geo)
 
 
@@ -360,14 +409,14 @@ def ff_finish(s, unst, thr, conv, ex, elist, B, smax, fi, ffs, n1, n2, geo):
 
 @nb.njit(**_no_refcount)
 def _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, site, amp, fixed_strain, plastic,
-              trace, ex, elist, B, smax, Mpos, Mneg, Gfar, fev, famp, fi, ffs, geo, pof):
+              trace, ex, elist, B, smax, GV, Gfar, fev, famp, fi, ffs, geo, pof):
     """core._apply_event / _plastic_event (a yield when ``plastic``, else a kick) on the deferred path."""
     if plastic:
         gpl[site] += amp
     if fixed_strain:
         sc[THR] += amp / s.size
     ic[NUNST] = ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, sc[THR], ic[NUNST],
-                         ex, elist, B, smax, Mpos, Mneg, Gfar, fev, famp, fi, ffs, geo, pof)
+                         ex, elist, B, smax, GV, Gfar, fev, famp, fi, ffs, geo, pof)
     if not plastic:
         return
     sc[GAMMA] += amp
@@ -386,7 +435,7 @@ def _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, sit
 @nb.njit(**_opts)
 def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain,
            n_target, max_kicks, buf, rest_target, limit_target, max_events, trace,
-           ex, elist, B, smax, Mpos, Mneg, Gfar, fev, famp, fi, ffs, geo, pof):
+           ex, elist, B, smax, GV, Gfar, fev, famp, fi, ffs, geo, pof):
     """core.run_chunk (exact dynamics) on the deferred path; returns BATCH_FULL when the batch waits for its FFT.
 
     Every random draw and every bookkeeping step is the one of core.run_chunk and core._at_rest, in order.
@@ -451,7 +500,7 @@ def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, k
                     e = eps * (2.0 * rng.random() - 1.0)
                     dg = (s[j] + 1.0 - sc[THR]) + e
                     _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, j, dg, fixed_strain,
-                              True, trace, ex, elist, B, smax, Mpos, Mneg, Gfar, fev, famp, fi, ffs, geo, pof)
+                              True, trace, ex, elist, B, smax, GV, Gfar, fev, famp, fi, ffs, geo, pof)
                     ic[KICKS] += 1
             else:
                 # random propagator kicks (core.random_kicks); a flush may fall between two of them
@@ -462,7 +511,7 @@ def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, k
                         break
                     i = int(rng.random() * N)
                     _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, i, A, False, False,
-                              trace, ex, elist, B, smax, Mpos, Mneg, Gfar, fev, famp, fi, ffs, geo, pof)
+                              trace, ex, elist, B, smax, GV, Gfar, fev, famp, fi, ffs, geo, pof)
                     fi[F_KICKS] += 1
                 if ic[NUNST] == 0:
                     if fi[F_FLUSH_NOW]:
@@ -486,7 +535,7 @@ def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, k
         e = eps * (2.0 * rng.random() - 1.0)
         dg = (s[site] + 1.0 - sc[THR]) + e
         _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, site, dg, fixed_strain, True, trace,
-                  ex, elist, B, smax, Mpos, Mneg, Gfar, fev, famp, fi, ffs, geo, pof)
+                  ex, elist, B, smax, GV, Gfar, fev, famp, fi, ffs, geo, pof)
         if kind == FIXED_RATE:
             _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gfar, fev, famp,
                        fi, ffs, geo)
@@ -511,19 +560,6 @@ def _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elis
 
 
 # --- Python side: geometry, bounds, the FFT, the driver ----------------------
-
-def _window_max(a: np.ndarray, b: int) -> np.ndarray:
-    """m[r] = max of a over r + [-(b-1), b-1] on every axis (periodic)."""
-    out = a.copy()
-    for ax in range(a.ndim):
-        if a.shape[ax] == 1:
-            continue
-        cur = out.copy()
-        for sh in range(1, b):
-            cur = np.maximum(cur, np.maximum(np.roll(out, sh, axis=ax), np.roll(out, -sh, axis=ax)))
-        out = cur
-    return out
-
 
 def fft_error_coefficient(Gfar: np.ndarray) -> float:
     """c with |conv_j - sum_e amp_e G_far(j - i_e)| <= c * sum_e |amp_e| for the float64 FFT convolution.
@@ -569,7 +605,7 @@ class FarField:
 
     def __init__(self, G_doubled: np.ndarray, shape: tuple, dtype, *, b: int | None = None, R: int | None = None,
                  F: int | None = None, flush_cost: float | None = None, bound_scale: float = 1.0,
-                 planning: str = "estimate"):
+                 headroom: float = 1.2, planning: str = "estimate"):
         n0, n1, n2 = (int(n) for n in shape)
         d = 2 if n0 == 1 else 3
         L = n2
@@ -589,24 +625,42 @@ class FarField:
         r = [np.minimum(np.arange(n), n - np.arange(n)) for n in (n0, n1, n2)]
         near = (r[0][:, None, None] <= (R if d == 3 else 0)) & (r[1][None, :, None] <= R) & (r[2][None, None, :] <= R)
         Gfar = np.where(near, 0.0, G)
-        self.Gfar = np.ascontiguousarray(Gfar.reshape(-1))
+        # doubled along the last axis like the engine's propagator: a catch-up reads contiguous runs
+        self.Gfar = np.ascontiguousarray(np.concatenate([Gfar, Gfar], axis=2).reshape(-1))
         b0 = b if d == 3 else 1
         Q = (n0 // b0, n1 // b, n2 // b)
-        wpos = _window_max(np.maximum(Gfar, 0.0), b) if b > 1 else np.maximum(Gfar, 0.0)
-        wneg = _window_max(np.maximum(-Gfar, 0.0), b) if b > 1 else np.maximum(-Gfar, 0.0)
-        sl = (np.s_[::b0], np.s_[::b], np.s_[::b])
+        # Var(r) = max over the patch's offsets w from its centre site of |G_far(r + w) - G_far(r)|, w_a in
+        # [-h_a, b_a - 1 - h_a]: every site j of a patch whose centre is at r from an event departs from the
+        # centre's kick by at most amp Var(r) (separable: a max and a min of G_far over the box, axis by axis)
+        hi, lo = Gfar.copy(), Gfar.copy()
+        for ax, ba in enumerate((b0, b, b)):
+            ha = ba // 2
+            h2, l2 = hi.copy(), lo.copy()
+            for w in range(-ha, ba - ha):
+                if w:
+                    h2 = np.maximum(h2, np.roll(hi, -w, axis=ax))
+                    l2 = np.minimum(l2, np.roll(lo, -w, axis=ax))
+            hi, lo = h2, l2
+        var = np.maximum(hi - Gfar, Gfar - lo)
         # bound_scale < 1 is the planted fault of the tests (docs/mutations.md), never used otherwise
-        self.Mpos = np.ascontiguousarray(wpos[sl].reshape(-1)) * bound_scale
-        self.Mneg = np.ascontiguousarray(wneg[sl].reshape(-1)) * bound_scale
-        P = self.Mpos.size
+        var = var * bound_scale
+        # GV: G_far and Var sampled at the patch centres' columns, phase by phase (see ff_apply)
+        rows_g, rows_v = Gfar.reshape(n0 * n1, n2), var.reshape(n0 * n1, n2)
+        GV = np.zeros((b, n0 * n1, 2 * Q[2], 2))
+        for ph in range(b):
+            cols = ph + b * np.arange(Q[2])
+            GV[ph, :, :, 0] = np.concatenate([rows_g[:, cols], rows_g[:, cols]], axis=1)
+            GV[ph, :, :, 1] = np.concatenate([rows_v[:, cols], rows_v[:, cols]], axis=1)
+        self.GV = np.ascontiguousarray(GV.reshape(-1))
+        P = Q[0] * Q[1] * Q[2]
         self.geo = np.array([b0, b, R if d == 3 else 0, R, Q[0], Q[1], Q[2], F, int(flush_cost * N)], np.int64)
         # the patch of each coordinate, per axis (rows 0, 1, 2)
         self.pof = np.zeros((3, max(n0, n1, n2)), np.int64)
         for ax, (n, bb) in enumerate(((n0, b0), (n1, b), (n2, b))):
             self.pof[ax, :n] = np.arange(n) // bb
-        self.ex = np.zeros(N, np.uint8)
-        self.elist = np.zeros((N, 4), np.int64)  # site, its three coordinates
-        self.B = np.zeros(P)
+        self.ex = np.zeros(N, np.uint8)  # 1: the site is exact (current)
+        self.elist = np.zeros((N, 4), np.int64)  # the exact sites: index, its three coordinates
+        self.B = np.zeros((2, P))  # per patch: the deferred sum at its centre site, the bound on departures
         self.smax = np.full(P, -np.inf)
         self.fev = np.zeros((F + 1, 4), np.int64)
         self.famp = np.zeros(F + 1)
@@ -614,16 +668,23 @@ class FarField:
         self.fi = np.zeros(N_FI, np.int64)
         self.ffs = np.zeros(N_FS)
         kshape = (n1, n2) if d == 2 else (n0, n1, n2)
-        self.ffs[FS_FFT_C] = fft_error_coefficient(Gfar.reshape(kshape))
+        # the FFT's rounding, and that of the centre sums (<= F u sum|amp| max|G_far|, doubled)
+        self.ffs[FS_FFT_C] = fft_error_coefficient(Gfar.reshape(kshape)) + 2.0 * F * 2.0 ** -53 * np.abs(Gfar).max()
+        self.ffs[FS_HEADROOM] = headroom
         self.ffs[FS_U] = 2.0 ** -24 if np.dtype(dtype) == np.float32 else 2.0 ** -53
         self.conv = fft.Convolver(Gfar.reshape(kshape), 1, planning, "float64")
 
     def arrays(self):
-        return (self.ex, self.elist, self.B, self.smax, self.Mpos, self.Mneg, self.Gfar, self.fev, self.famp,
+        return (self.ex, self.elist, self.B, self.smax, self.GV, self.Gfar, self.fev, self.famp,
                 self.fi, self.ffs, self.geo, self.pof)
 
+    def exact_sites(self) -> np.ndarray:
+        """Per site: True where it is exact (current), False where its far field is deferred."""
+        return self.ex != 0
+
     def clear_counters(self):
-        self.fi[[F_TOTAL_WORK, F_CATCHUPS, F_FLUSHES]] = 0
+        self.fi[[F_TOTAL_WORK, F_CATCHUPS, F_FLUSHES, F_APPLIES, F_EXACT_WORK, F_CATCHUP_WORK]] = 0
+        self.fi[F_CYC:F_CYC + 4] = 0
 
     def flush(self, state) -> None:
         nf = int(self.fi[F_NF])

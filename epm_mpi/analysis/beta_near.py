@@ -175,4 +175,7 @@ def collapse_systematic(Ls, sigma, rate, var_log_rate, sigma_c: float, nu: float
         if len(reps) < PAIR_REPLICATES // 2:
             raise AnalysisError("the replicates of the pair do not fit")
         return float(np.std(reps, ddof=1))
-    return systematic_interval(fit, sorted({int(v) for v in Ls}), value, noise, COLLAPSE_SCAN, fit_err)
+    # the sizes the collapse uses: those with 2 or more points in the window (a lone point at a larger L, a
+    # run at Sigma_c, is no curve and makes no pair)
+    used = fl.flow_curve_mask(Ls, sigma, np.nan_to_num(rate), sigma_c, window)
+    return systematic_interval(fit, sorted({int(v) for v in Ls[used]}), value, noise, COLLAPSE_SCAN, fit_err)

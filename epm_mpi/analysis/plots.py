@@ -178,7 +178,9 @@ def plot_px(results, report, outdir, paths):
         x = geometric_centres(e)
         line, = ax.loglog(x[ok], p[ok], "o", ms=3, label=f"L={scene.lattice.L}, $\\Sigma$={scene.protocol.sigma:g}")
         for est in report.rows:
-            if est.name == "theta" and est.extra.get("path") == label(r):
+            # the ML forms only: the paper's line (form loglog) is drawn in px_sigma_c.png (figures.py)
+            if est.name == "theta" and est.extra.get("path") == label(r) and est.extra.get("form") in ("offset",
+                                                                                                     "power"):
                 lo, hi = est.window["x"]
                 xx = np.geomspace(lo, hi, 60)
                 fit = {"theta": est.value, "c": est.extra["c"], "P0": est.extra["P0"]}

@@ -12,7 +12,10 @@ Add a fast path (docs/architecture.md): its setting in scene.py, its switch in p
 table here measured side by side with the exact path, its effect on the numbers in a test.
 
 * --engine   exact engine, extremal dynamics in the stationary state: events/s
-             and site updates/s (events x N), 2D L = 64..256, 3D L = 16..64.
+             and site updates/s (events x N), 2D L = 64..256, 3D L = 16..64; then the
+             direct and the deferred far field (engine.far_field) side by side from the
+             same stationary states: events/s and the deferred path's site updates per
+             event, 2D L = 64..1024, 3D L = 16..64, fixed stress and extremal.
 * --fft      flowing fixed-rate scene: wall time per unit strain of the exact
              engine, of time-stepped direct updates, FFT batches, and auto.
 * --tradeoff the speed/accuracy table: each fast path against the exact
@@ -304,6 +307,130 @@ def section_engine(a):
                   f"{b['bare_updates_per_s']:.3g} | {b['ratio']:.2f} |", flush=True)
 
 
+# Stationary states the far-field table starts from (docs/results, written by `equilibrate`): per (d, protocol),
+# the state files of each L; a larger L tiles the largest one whose L divides it (branching.tile_arrays' rule)
+# and then settles for a few events per site on the deferred path before anything is timed.
+FAR_STATES = {
+    (2, "fixed_stress"): ["tau_sigma_c_2d/equilibration/fixed_stress_L{L}_sigmaSigma_c.state.h5"],
+    (2, "extremal"): ["table_2d_branched/equilibration/extremal_L{L}.state.h5"],
+    (3, "fixed_stress"): ["independence_3d/equilibration/fixed_stress_L{L}_sigma0.5.state.h5",
+                          "branching/states_3d/fixed_stress_L{L}_sigma0.5.state.h5"],
+    (3, "extremal"): ["independence_3d/equilibration/extremal_L{L}.state.h5"],
+}
+
+
+def _far_source(d: int, L: int, kind: str):
+    """(path, L of the file) of the stationary state to tile up to L (the largest L' dividing L)."""
+    root = Path(__file__).resolve().parents[1] / "docs" / "results"
+    best = None
+    for Ls in range(L, 7, -1):
+        if L % Ls:
+            continue
+        for pat in FAR_STATES[(d, kind)]:
+            p = root / pat.format(L=Ls)
+            if p.exists():
+                return p, Ls
+    return best
+
+
+def _far_realisation(d: int, L: int, kind: str, far_field: str):
+    """A Realisation of L holding the stationary state (tiled), or None when no state file exists."""
+    from . import store
+    from .engine import interface
+    src = _far_source(d, L, kind)
+    if src is None:
+        return None, None
+    path, Ls = src
+    st = store.read_state_file(path)
+    A, s0 = st["arrays"], st["scene"]
+    reps = L // Ls
+    scene = scene_from_dict({}, [f"lattice.d={d}", f"lattice.L={L}", f"protocol.kind={kind}",
+                                 f"protocol.sigma={s0.protocol.sigma}", "run.warmup_strain=0", "run.strain=1e9",
+                                 "observables.record=S", f"engine.far_field={far_field}"])
+    r = Realisation(scene, 0)
+    e = r.state
+
+    def tile(x):
+        return np.ascontiguousarray(np.tile(np.asarray(x).reshape((Ls,) * d), (reps,) * d).reshape(-1))
+    e.stress[:] = tile(A["s"])
+    e.plastic_strain[:] = tile(A["gpl"])
+    e.scalars[:] = A["sc"]
+    e.int_scalars[:] = A["ic"]
+    e.int_scalars[core.NBUF] = 0
+    e.row_counts[...] = 0
+    e.int_scalars[core.NUNST] = interface.rebuild_unstable(e, float(e.scalars[core.THR]))
+    e.int_scalars[core.IN_AVALANCHE] = 1 if e.int_scalars[core.NUNST] else 0
+    return r, f"{path.parent.parent.name}/{path.name}" + (f" tiled {reps}^{d}" if reps > 1 else "")
+
+
+def bench_far(d: int, L: int, kind: str, repeats: int, events: int | None, settle: float) -> dict | None:
+    """Events/s of the direct and the deferred path from the same state and random stream, side by side."""
+    import copy
+    from .engine import farfield, interface
+    r, source = _far_realisation(d, L, kind, "deferred")
+    if r is None:
+        return None
+    N = r.N
+    st = r.state
+    n_ev = events or int(min(20000, max(3000, 2e9 / N)))
+
+    def run(far, n):
+        st.int_scalars[core.NBUF] = 0
+        kw = dict(rest_target=1e300, limit_target=1e300, max_events=n)
+        t = time.perf_counter()
+        if far is None:
+            interface.run_chunk(st, r.params, r.buffers, **kw)
+        else:
+            farfield.run_chunk(st, r.params, r.buffers, far, **kw)
+        return time.perf_counter() - t
+    far = r.far
+    run(far, max(200, int(settle * N)))  # a tiled state settles; a stationary one just warms the caches
+    snap = {k: v.copy() for k, v in vars(st).items() if isinstance(v, np.ndarray)}
+    rng0 = copy.deepcopy(st.rng.bit_generator.state)
+
+    def restore():
+        for k, v in snap.items():
+            getattr(st, k)[...] = v
+        st.rng.bit_generator.state = copy.deepcopy(rng0)
+        st.row_bounds[core.RB_BOUND] = np.inf
+    restore()
+    run(None, 50)  # compile
+    td, tf, same, work, catch = [], [], True, [], []
+    for _ in range(repeats):
+        restore()
+        td.append(run(None, n_ev))
+        ref = st.stress.copy()
+        ev_ref = int(st.int_scalars[core.EVENTS])
+        restore()
+        far.clear_counters()
+        tf.append(run(far, n_ev))
+        same &= ev_ref == int(st.int_scalars[core.EVENTS]) and float(np.abs(st.stress - ref).max()) < 1e-10
+        work.append(far.fi[farfield.F_TOTAL_WORK] / n_ev)
+        catch.append(far.fi[farfield.F_CATCHUPS] / n_ev)
+    return {"d": d, "L": L, "N": N, "kind": kind, "source": source, "events": n_ev,
+            "direct": n_ev / statistics.median(td), "deferred": n_ev / statistics.median(tf),
+            "ratio": statistics.median(a / b for a, b in zip(td, tf)), "work": statistics.median(work),
+            "catchups": statistics.median(catch), "same": same, "sigma": r.sigma()}
+
+
+def section_far(a):
+    print(f"\n## exact engine, direct against deferred far field (engine.far_field), eshelby, float64, stationary "
+          f"states; median of {a.repeats} paired repeats, each path from the same state and random stream")
+    print("| d | L | N | protocol | Sigma | events | direct events/s | deferred events/s | deferred/direct | "
+          "site updates/event (deferred) | /N | catch-ups/event | same run | start |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for item in filter(None, a.far_sizes.split(",")):
+        d, L = map(int, item.split(":"))
+        for kind in a.far_protocols.split(","):
+            b = bench_far(d, L, kind, a.repeats, a.far_events, a.far_settle)
+            if b is None:
+                print(f"| {d} | {L} | {L ** d} | {kind} | - | no state file to start from |")
+                continue
+            print(f"| {d} | {L} | {b['N']} | {kind} | {b['sigma']:.4f} | {b['events']} | {b['direct']:.3g} | "
+                  f"{b['deferred']:.3g} | {b['ratio']:.2f} | {b['work']:.3g} | {b['work'] / b['N']:.3f} | "
+                  f"{b['catchups']:.2f} | {'yes' if b['same'] else 'NO'} | {b['source']} |", flush=True)
+
+
 def section_flow(a):
     for item, prec in ((i, p) for i in filter(None, a.flow.split(",")) for p in a.fft_precision.split(",")):
         d, L = map(int, item.split(":"))
@@ -384,6 +511,13 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--precision", default="float64,float32")
     e.add_argument("--events", type=int, default=None, help="events per timed repeat (default ~4e8/N)")
     e.add_argument("--warmup", type=float, default=5.0, help="warm-up strain before timing")
+    e.add_argument("--far-sizes", default="2:64,2:128,2:256,2:512,2:1024,3:16,3:32,3:48,3:64",
+                   help="d:L,... lattices of the direct/deferred far-field table (empty: no table)")
+    e.add_argument("--far-protocols", default="fixed_stress,extremal")
+    e.add_argument("--far-events", type=int, default=None, help="events per timed repeat (default 2e9/N in "
+                   "[3000, 20000])")
+    e.add_argument("--far-settle", type=float, default=0.05, help="strain per site run on the deferred path "
+                   "before timing (a tiled start settles)")
     f = ap.add_argument_group("--fft")
     f.add_argument("--fft-lattices", default="2:256", help="d:L,... flowing lattices")
     f.add_argument("--flow-fraction", type=float, default=0.01)
@@ -419,6 +553,7 @@ def main(argv=None) -> int:
     print(f"machine: {machine()}")
     if a.engine:
         section_engine(a)
+        section_far(a)
     if a.fft:
         section_flow(a)
     if a.tradeoff:

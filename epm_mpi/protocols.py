@@ -125,7 +125,8 @@ class Realisation:
         ff = scene.engine.far_field
         self.far = None  # the deferred far field (engine/farfield.py), derived data rebuilt at every chunk
         if ff == "deferred" or (ff == "auto" and farfield.deferred_pays(scene)):
-            self.far = farfield.FarField(propagator, shape3, self.dtype)
+            self.far = farfield.FarField(propagator, shape3, self.dtype, threads=scene.engine.threads,
+                                         planning=scene.engine.fft_planning)
         if self.dynamics != "exact":
             K = kernels.meanfield_noise(d, L, scene.model.meanfield_std, scene.run.seed) if self.params.annealed \
                 else kernels.scene_propagator(scene)

@@ -158,7 +158,7 @@ def test_no_deferred_site_is_unstable_once_its_updates_are_applied(seed, d, even
         row_counts[core.RC_UNSTABLE, j // L] += 1
     nunst = int(unst.sum())
     ex, elist, B, smax, *_ = far.arrays()
-    farfield.ff_reset(s, unst, thr, ex, elist, B, smax, far.fi, far.ffs, shape[1], shape[2], far.geo)
+    farfield.ff_rebatch(s, unst, thr, s, False, ex, elist, B, smax, far.fi, far.ffs, shape[1], shape[2], far.geo)
     s0 = s.copy()
     direct = s.copy()
     G = G_doubled.reshape(shape[0], shape[1], 2 * L)[:, :, :L]

@@ -207,7 +207,7 @@ def _sift(a, root, end):
 
 @nb.njit(**_no_refcount)
 def ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, thr, nunst,
-             ex, elist, B, smax, GV, Gfar, fev, famp, fi, ffs, geo, pof):
+             ex, elist, B, smax, GVc, GVv, Gfar, fev, famp, fi, ffs, geo, pof):
     """One event of amplitude amp at site (thr: the threshold after it): the direct update's unstable set."""
     i0, i1, i2 = _coords(site, n1, n2)
     a = s.dtype.type(amp)
@@ -275,8 +275,8 @@ def ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, thr, n
     aa = abs(amp)
     lim = thr - _margin(ffs, thr)
     hits = 0
-    # the centres' columns h + q2 b - i2 are one phase of G_far, sampled in GV (GV[phase, row, k] holds the
-    # centre kick and the departure bound of sample k, doubled in k): one contiguous run per patch row
+    # the centres' columns h + q2 b - i2 are one phase of G_far: GVc[phase, row, k] holds the centre kick and
+    # GVv[phase, row, k] the departure bound of sample k (doubled in k), one contiguous run per patch row
     c2s = h - i2
     c2s = c2s + n2 if c2s < 0 else c2s
     ph = c2s % b
@@ -285,12 +285,17 @@ def ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, thr, n
     for q0 in range(Q0):
         for q1 in range(Q1):
             r = _source_row(q0 * b0 + h0, q1 * b + h, i0, i1, n0, n1)
-            g = ((ph * nrows + r) * 2 * Q2 + k0) * 2
+            g = (ph * nrows + r) * 2 * Q2 + k0
             base = (q0 * Q1 + q1) * Q2
+            top = -np.inf
+            # a max over the row rather than a count: 1.7x faster per patch measured alone
             for q2 in range(Q2):
-                B[0, base + q2] += amp * GV[g + 2 * q2]
-                B[1, base + q2] += aa * GV[g + 2 * q2 + 1]
-                hits += np.int32(smax[base + q2] + B[0, base + q2] + _B_SLACK * B[1, base + q2] >= lim)
+                c = B[0, base + q2] + amp * GVc[g + q2]
+                d = B[1, base + q2] + aa * GVv[g + q2]
+                B[0, base + q2] = c
+                B[1, base + q2] = d
+                top = max(top, smax[base + q2] + c + _B_SLACK * d)
+            hits += np.int32(top >= lim)
     c3 = _cycles()
     fi[F_CYC + 2] += c3 - c2
     if hits:
@@ -366,57 +371,61 @@ def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, B, smax, G
 
 
 @nb.njit(**_opts)
-def ff_reset(s, unst, thr, ex, elist, B, smax, fi, ffs, n1, n2, geo):
-    """A new batch on the current field: exact = every site within the margin of threshold (the unstable ones
-    included), bounds 0."""
-    tn = np.float64(thr)
+def ff_rebatch(s, unst, thr, conv, add, ex, elist, B, smax, fi, ffs, n1, n2, geo):
+    """Start a batch on the current field, patch by patch in one pass: with ``add``, every deferred site first
+    takes the finished batch's convolution (exact sites have it; a deferred site landing at or above threshold
+    is a violation); then exact = every site within the margin of threshold (the unstable ones included),
+    each patch's smax taken over the rest, bounds 0."""
+    tn = s.dtype.type(thr)
+    viol = 0
+    if add:
+        fi[F_FLUSHES] += 1
+        fi[F_TOTAL_WORK] += s.size
     ffs[FS_SABS] = 0.0
-    m = _margin(ffs, thr)
+    lim = np.float64(thr) - _margin(ffs, thr)
+    b0, b = geo[G_B0], geo[G_B]
     ne = 0
-    for j in range(s.size):
-        if np.float64(s[j]) + m >= tn or unst[j] != 0:
-            ex[j] = 1
-            elist[ne, 0] = j
-            elist[ne, 1], elist[ne, 2], elist[ne, 3] = _coords(j, n1, n2)
-            ne += 1
-        else:
-            ex[j] = 0
+    for q in range(B.shape[1]):
+        q0, q1, q2 = _patch_coords(q, geo)
+        mx = -np.inf
+        for j0 in range(q0 * b0, (q0 + 1) * b0):
+            for j1 in range(q1 * b, (q1 + 1) * b):
+                o = (j0 * n1 + j1) * n2
+                for j2 in range(q2 * b, (q2 + 1) * b):
+                    j = o + j2
+                    v = s[j]
+                    if add and ex[j] == 0:
+                        v = s.dtype.type(np.float64(v) + conv[j])
+                        s[j] = v
+                        viol += np.int32(v >= tn)
+                    if np.float64(v) >= lim or unst[j] != 0:
+                        ex[j] = 1
+                        elist[ne, 0] = j
+                        elist[ne, 1], elist[ne, 2], elist[ne, 3] = j0, j1, j2
+                        ne += 1
+                    else:
+                        ex[j] = 0
+                        mx = max(mx, np.float64(v))
+        smax[q] = mx
+    fi[F_VIOLATIONS] += viol
     fi[F_NE] = ne
-    fi[F_SORTED] = ne
+    fi[F_SORTED] = 0  # listed patch by patch: ff_apply sorts it once it is worth it
     fi[F_NF] = 0
     fi[F_WORK] = 0
     fi[F_FLUSH_NOW] = 0
     B[...] = 0.0
-    for q in range(B.shape[1]):
-        smax[q] = _patch_smax(s, q, ex, n1, n2, geo)
-
-
-@nb.njit(**_opts)
-def ff_finish(s, unst, thr, conv, ex, elist, B, smax, fi, ffs, n1, n2, geo):
-    """Apply the batch's convolution to every deferred site (exact ones have it), count violations, start anew."""
-    tn = s.dtype.type(thr)
-    viol = 0
-    for j in range(s.size):
-        if ex[j] == 0:
-            v = s.dtype.type(np.float64(s[j]) + conv[j])
-            s[j] = v
-            viol += np.int32(v >= tn)
-    fi[F_VIOLATIONS] += viol
-    fi[F_FLUSHES] += 1
-    fi[F_TOTAL_WORK] += s.size
-    ff_reset(s, unst, thr, ex, elist, B, smax, fi, ffs, n1, n2, geo)
 
 
 @nb.njit(**_no_refcount)
 def _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, site, amp, fixed_strain, plastic,
-              trace, ex, elist, B, smax, GV, Gfar, fev, famp, fi, ffs, geo, pof):
+              trace, ex, elist, B, smax, GVc, GVv, Gfar, fev, famp, fi, ffs, geo, pof):
     """core._apply_event / _plastic_event (a yield when ``plastic``, else a kick) on the deferred path."""
     if plastic:
         gpl[site] += amp
     if fixed_strain:
         sc[THR] += amp / s.size
     ic[NUNST] = ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, sc[THR], ic[NUNST],
-                         ex, elist, B, smax, GV, Gfar, fev, famp, fi, ffs, geo, pof)
+                         ex, elist, B, smax, GVc, GVv, Gfar, fev, famp, fi, ffs, geo, pof)
     if not plastic:
         return
     sc[GAMMA] += amp
@@ -435,7 +444,7 @@ def _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, sit
 @nb.njit(**_opts)
 def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain,
            n_target, max_kicks, buf, rest_target, limit_target, max_events, trace,
-           ex, elist, B, smax, GV, Gfar, fev, famp, fi, ffs, geo, pof):
+           ex, elist, B, smax, GVc, GVv, Gfar, fev, famp, fi, ffs, geo, pof):
     """core.run_chunk (exact dynamics) on the deferred path; returns BATCH_FULL when the batch waits for its FFT.
 
     Every random draw and every bookkeeping step is the one of core.run_chunk and core._at_rest, in order.
@@ -500,7 +509,7 @@ def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, k
                     e = eps * (2.0 * rng.random() - 1.0)
                     dg = (s[j] + 1.0 - sc[THR]) + e
                     _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, j, dg, fixed_strain,
-                              True, trace, ex, elist, B, smax, GV, Gfar, fev, famp, fi, ffs, geo, pof)
+                              True, trace, ex, elist, B, smax, GVc, GVv, Gfar, fev, famp, fi, ffs, geo, pof)
                     ic[KICKS] += 1
             else:
                 # random propagator kicks (core.random_kicks); a flush may fall between two of them
@@ -511,7 +520,7 @@ def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, k
                         break
                     i = int(rng.random() * N)
                     _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, i, A, False, False,
-                              trace, ex, elist, B, smax, GV, Gfar, fev, famp, fi, ffs, geo, pof)
+                              trace, ex, elist, B, smax, GVc, GVv, Gfar, fev, famp, fi, ffs, geo, pof)
                     fi[F_KICKS] += 1
                 if ic[NUNST] == 0:
                     if fi[F_FLUSH_NOW]:
@@ -535,7 +544,7 @@ def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, k
         e = eps * (2.0 * rng.random() - 1.0)
         dg = (s[site] + 1.0 - sc[THR]) + e
         _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, site, dg, fixed_strain, True, trace,
-                  ex, elist, B, smax, GV, Gfar, fev, famp, fi, ffs, geo, pof)
+                  ex, elist, B, smax, GVc, GVv, Gfar, fev, famp, fi, ffs, geo, pof)
         if kind == FIXED_RATE:
             _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gfar, fev, famp,
                        fi, ffs, geo)
@@ -596,8 +605,12 @@ def deferred_pays(scene) -> bool:
 # smallest L per dimension where engine.far_field = auto chooses the deferred path (measured, see above)
 AUTO_MIN_L = {2: 1 << 30, 3: 1 << 30}
 
-# per lattice (d, L): patch size b, near-box radius R, largest batch; flush cost in site updates per N
-DEFAULTS = {2: dict(b=8, R=6, F=256, flush_cost=12.0), 3: dict(b=4, R=3, F=256, flush_cost=12.0)}
+def defaults(d: int, L: int) -> dict:
+    """Patch size b, near-box radius R, largest batch F and the flush's price in site updates per N of a
+    lattice: the best of a few tried per size (docs/performance.md, section 1b; bench --engine)."""
+    if d == 2:
+        return dict(b=8, R=10, F=256, flush_cost=12.0) if L <= 512 else dict(b=16, R=16, F=512, flush_cost=12.0)
+    return dict(b=4, R=4, F=256, flush_cost=12.0)
 
 
 class FarField:
@@ -605,11 +618,11 @@ class FarField:
 
     def __init__(self, G_doubled: np.ndarray, shape: tuple, dtype, *, b: int | None = None, R: int | None = None,
                  F: int | None = None, flush_cost: float | None = None, bound_scale: float = 1.0,
-                 headroom: float = 1.2, planning: str = "estimate"):
+                 headroom: float = 1.2, planning: str = "measure", threads: int = 1):
         n0, n1, n2 = (int(n) for n in shape)
         d = 2 if n0 == 1 else 3
         L = n2
-        dflt = DEFAULTS[d]
+        dflt = defaults(d, L)
         b = int(b or dflt["b"])
         R = int(R if R is not None else dflt["R"])
         F = int(F or dflt["F"])
@@ -644,14 +657,14 @@ class FarField:
         var = np.maximum(hi - Gfar, Gfar - lo)
         # bound_scale < 1 is the planted fault of the tests (docs/mutations.md), never used otherwise
         var = var * bound_scale
-        # GV: G_far and Var sampled at the patch centres' columns, phase by phase (see ff_apply)
+        # GVc, GVv: G_far and Var sampled at the patch centres' columns, phase by phase (see ff_apply)
         rows_g, rows_v = Gfar.reshape(n0 * n1, n2), var.reshape(n0 * n1, n2)
-        GV = np.zeros((b, n0 * n1, 2 * Q[2], 2))
+        GVc, GVv = np.zeros((b, n0 * n1, 2 * Q[2])), np.zeros((b, n0 * n1, 2 * Q[2]))
         for ph in range(b):
             cols = ph + b * np.arange(Q[2])
-            GV[ph, :, :, 0] = np.concatenate([rows_g[:, cols], rows_g[:, cols]], axis=1)
-            GV[ph, :, :, 1] = np.concatenate([rows_v[:, cols], rows_v[:, cols]], axis=1)
-        self.GV = np.ascontiguousarray(GV.reshape(-1))
+            GVc[ph] = np.concatenate([rows_g[:, cols], rows_g[:, cols]], axis=1)
+            GVv[ph] = np.concatenate([rows_v[:, cols], rows_v[:, cols]], axis=1)
+        self.GVc, self.GVv = GVc.reshape(-1), GVv.reshape(-1)
         P = Q[0] * Q[1] * Q[2]
         self.geo = np.array([b0, b, R if d == 3 else 0, R, Q[0], Q[1], Q[2], F, int(flush_cost * N)], np.int64)
         # the patch of each coordinate, per axis (rows 0, 1, 2)
@@ -672,10 +685,10 @@ class FarField:
         self.ffs[FS_FFT_C] = fft_error_coefficient(Gfar.reshape(kshape)) + 2.0 * F * 2.0 ** -53 * np.abs(Gfar).max()
         self.ffs[FS_HEADROOM] = headroom
         self.ffs[FS_U] = 2.0 ** -24 if np.dtype(dtype) == np.float32 else 2.0 ** -53
-        self.conv = fft.Convolver(Gfar.reshape(kshape), 1, planning, "float64")
+        self.conv = fft.Convolver(Gfar.reshape(kshape), threads, planning, "float64")
 
     def arrays(self):
-        return (self.ex, self.elist, self.B, self.smax, self.GV, self.Gfar, self.fev, self.famp,
+        return (self.ex, self.elist, self.B, self.smax, self.GVc, self.GVv, self.Gfar, self.fev, self.famp,
                 self.fi, self.ffs, self.geo, self.pof)
 
     def exact_sites(self) -> np.ndarray:
@@ -695,13 +708,13 @@ class FarField:
             return
         src = np.ascontiguousarray(self.fev[:nf, 0])
         conv = self.conv.sources(core.scatter_sources, src, self.famp, nf)
-        ff_finish(st.stress, st.unstable, st.scalars[THR], conv, self.ex, self.elist, self.B, self.smax, self.fi,
-                  self.ffs, n1, n2, self.geo)
+        ff_rebatch(st.stress, st.unstable, st.scalars[THR], conv, True, self.ex, self.elist, self.B, self.smax,
+                   self.fi, self.ffs, n1, n2, self.geo)
 
     def reset(self, state) -> None:
         st = state
-        ff_reset(st.stress, st.unstable, st.scalars[THR], self.ex, self.elist, self.B, self.smax, self.fi, self.ffs,
-                 self.shape[1], self.shape[2], self.geo)
+        ff_rebatch(st.stress, st.unstable, st.scalars[THR], st.stress, False, self.ex, self.elist, self.B, self.smax,
+                   self.fi, self.ffs, self.shape[1], self.shape[2], self.geo)
 
 
 class BoundViolation(RuntimeError):

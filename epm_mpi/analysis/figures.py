@@ -82,7 +82,8 @@ def _single_size_tau(rep):
     if not taus:
         return None
     ref = sc.value if sc is not None else max(e.extra.get("sigma", -math.inf) for e in taus)
-    return min(taus, key=lambda e: (abs(e.extra.get("sigma", math.inf) - ref), -e.extra.get("L", 0)))
+    return min(taus, key=lambda e: (abs(e.extra.get("sigma", math.inf) - ref), -e.extra.get("L", 0),
+                                    e.extra.get("A", 1.0) != 1.0))
 
 
 def _tau_rows(rep):
@@ -94,7 +95,8 @@ def _tau_rows(rep):
     s = _single_size_tau(rep)
     if s is None:
         return None, ""
-    return s, f"tau (paper: overlap of sizes): not measured; tau [single size, L={s.extra.get('L')}] = " \
+    a = f", A={s.extra['A']:g}" if "A" in s.extra else ""
+    return s, f"tau (paper: overlap of sizes): not measured; tau [single size, L={s.extra.get('L')}{a}] = " \
               f"{s.value:.4g} [{s.lo:.4g}, {s.hi:.4g}], {status(s)}"
 
 

@@ -60,6 +60,7 @@ def tau_of_file(res: dict, opt: Options, resampler: Resampler) -> Estimate:
     e.extra["window_moved"] = moved
     e.extra["L"] = L
     e.extra["sigma"] = scene.protocol.sigma
+    e.extra["A"] = scene.protocol.A  # the kick amplitude (tau depends on it near Sigma_c: docs/model.md)
     # the second, named estimate of tau: the paper's compares sizes (tau_from_overlap)
     e.extra["from"] = "single size"
     return e

@@ -231,6 +231,13 @@ def test_unsupported_combinations_are_refused(over, word):
 
 
 def test_auto_keeps_the_direct_path_on_small_lattices():
-    """The pinned scenes (small L) run the path they always ran."""
+    """The pinned scenes (small L) run the path they always ran; auto chooses deferred only where measured
+    faster, and never where it is refused or for fixed_rate."""
     for over in (("lattice.L=64",), ("lattice.d=3", "lattice.L=16")):
         assert Realisation(scene(*over), 0).far is None
+    pays = farfield.deferred_pays
+    assert pays(scene("lattice.L=1024")) and pays(scene("lattice.d=3", "lattice.L=48"))
+    assert pays(scene("lattice.L=512", "protocol.kind=fixed_stress", "protocol.sigma=0.52"))
+    assert not pays(scene("lattice.L=512")) and not pays(scene("lattice.L=256", "protocol.kind=fixed_stress"))
+    assert not pays(scene("lattice.L=1024", "protocol.kind=fixed_rate"))
+    assert not pays(scene("lattice.L=1024", "engine.dynamics=auto"))

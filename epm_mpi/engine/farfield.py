@@ -2,7 +2,8 @@
 
 The same Gillespie process as ``core.run_chunk`` (same unstable set, chosen site and waiting time at every
 event; stresses equal to rounding), organised so that most of an event's propagator is applied later, to
-the whole lattice at once, by one FFT.
+the whole lattice at once, by one FFT. ``engine.far_field`` (scene.py) chooses it; docs/performance.md
+(section 1b) has the measured cost and docs/architecture.md the place in the run.
 
 Split of each event's propagator G(r), r = target - source (periodic, per axis |r_a| the shorter way):
 
@@ -11,31 +12,37 @@ Split of each event's propagator G(r), r = target - source (periodic, per axis |
   site it is *deferred*: the batch keeps (source, amplitude) of its events, and one FFT convolution of
   G_far with the batch's sources applies them all (``flush``) after at most ``F`` events.
 
-Patches of b x b (x b) sites carry a rigorous one-sided bound B_q on what the deferred events can have
-added to any site of patch q: each event at source patch p adds amp * Mpos[q - p] (amp >= 0; Mneg, the
-largest -G_far, for amp < 0), where Mpos[dq] is the largest max(G_far(r), 0) over every displacement r
-between a site of patch p and a site of patch p + dq (a (2b-1)-wide window of displacements: it depends
-only on dq). A site j is left deferred only while
+Bounds. The lattice is cut into patches of b x b (x b) sites. For each patch q the batch keeps
+B[0, q] = sum_e amp_e G_far(c_q - i_e), the deferred sum at the patch's centre site c_q (exact, signed), and
+B[1, q] = sum_e |amp_e| Var(c_q - i_e), where Var(r) = max_w |G_far(r + w) - G_far(r)| over the offsets w of
+the patch's sites from its centre. Every deferred sum D_j of a site j of q then lies in
+B[0, q] -+ B[1, q]; the variation of G_far over a patch decays one power of r faster than G_far itself, so
+far from the batch's events the bound is much tighter than a sum of largest kicks. A site j is left deferred
+only while
 
-    s_j + (1 + 2e-9) B_q + m < thr,     m = c_fft * sum_e |amp_e| + 8 u (|thr| + 2),
+    s_j + B[0, q] + (1 + 2e-9) B[1, q] + m < thr,   m = c * sum_e |amp_e| + 8 u (|thr| + 2),
 
-where c_fft * sum|amp| bounds the FFT's rounding (``fft_error_coefficient``) and the u terms the rounding
-of the bookkeeping and of the final add. Such a site is stable at this event in exact arithmetic and
-after the flush in floating point. Every other site is *exact*: it is caught up (its deferred sum formed
+where c (``fft_error_coefficient``, plus the rounding of the centre sums) bounds the FFT's rounding per unit
+of sum |amp|, and the u terms the rounding of the bookkeeping and of the final add; 2e-9 covers the
+rounding of the non-negative sum B[1]. Such a site is stable at this event in exact arithmetic and after
+the flush in floating point. Every other site is *exact*: it is caught up (its deferred sum formed
 directly, one term per batch event) and from then on takes every event's whole propagator at once, as in
 the direct path, so its unstable flag is decided on its current stress. Unstable sites are always exact.
-A patch is scanned only when its largest stored stress plus its bound reaches the threshold.
+A patch is scanned only when its largest stored stress plus its bound reaches the threshold; it then
+catches up its sites within ``headroom`` times its departure bound.
 
 The weakest-site search (extremal loads, fixed-rate top-ups, weakest kicks) takes the smallest x among
-exact stable sites and catches up every deferred site whose lower bound thr - s_j - B_q - m on x could be
-at or below it: the site found is the one a full scan of the current field finds.
+exact stable sites and catches up every deferred site whose lower bound thr - s_j - B[0] - B[1] - m on x
+could be at or below it: the site found is the one a full scan of the current field finds.
 
 At every flush each exact site keeps its value (it has all its updates), every deferred site takes
 fl(s_j + conv_j), and a flushed site that lands at or above threshold is counted as a bound violation
-(``F_VIOLATIONS``; the driver raises). Every call of ``run_chunk`` below ends with a flush (the deferral
-invariant of layout.py): between calls the stress field is the current one and a checkpoint is as
-before. Supported: extremal, fixed stress with kick = propagator or weakest, fixed rate; exact dynamics;
-eshelby or laplacian kernel; 2D and 3D; float64 and float32 stress (the FFT is float64 either way).
+(``F_VIOLATIONS``; the driver raises BoundViolation). Every call of ``run_chunk`` below ends with a flush
+(the deferral invariant of layout.py): between calls the stress field is the current one and a checkpoint
+is as before. Supported: extremal, fixed stress with kick = propagator or weakest, fixed rate; exact
+dynamics; eshelby or laplacian kernel; 2D and 3D; float64 and float32 stress (the FFT is float64 either
+way). Refused (scene.far_field_unsupported): stepped/auto dynamics, the meanfield kernel, the
+propagator_same_centre kick.
 """
 from __future__ import annotations
 
@@ -47,7 +54,7 @@ from llvmlite import ir
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from ..scene import far_field_unsupported as unsupported  # the rule is the settings' (scene.validate refuses by it)
+from ..scene import far_field_unsupported  # the rule is the settings' (scene.validate refuses by it)
 from . import core, fft
 from .core import (_coords, _mark_unstable, _no_refcount, _opts, _row_slice, _sigma, _source_row, _start_avalanche,
                    fenwick_add, fenwick_select)
@@ -595,15 +602,21 @@ def fft_error_coefficient(Gfar: np.ndarray) -> float:
 
 def deferred_pays(scene) -> bool:
     """engine.far_field = auto: the lattices where the deferred path was measured faster (docs/performance.md,
-    section 1b); below them it was measured slower, and the direct path runs."""
-    if unsupported(scene):
+    section 1b: bench --engine, paired runs from stationary states); everywhere else, and for fixed_rate
+    (not measured; a flowing state holds unstable sites in every patch), the direct path runs."""
+    if far_field_unsupported(scene):
         return False
-    d, L = scene.lattice.d, scene.lattice.L
-    return (d == 2 and L >= AUTO_MIN_L[2]) or (d == 3 and L >= AUTO_MIN_L[3])
+    kind = scene.protocol.kind
+    if kind not in AUTO_MIN_L:
+        return False
+    return scene.lattice.L >= AUTO_MIN_L[kind][scene.lattice.d]
 
 
-# smallest L per dimension where engine.far_field = auto chooses the deferred path (measured, see above)
-AUTO_MIN_L = {2: 1 << 30, 3: 1 << 30}
+# smallest L (per protocol, per d) where engine.far_field = auto chooses the deferred path. Measured
+# deferred/direct (2026-12-21, docs/performance.md 1b): 2D fixed stress 0.97 (L = 256), 1.14-1.7 (512),
+# 2.3 (1024); 2D extremal 0.88 (256), 0.99 (512), 2.2 (1024); 3D 1.07-1.22 (32), 2.1 (48), 1.7 (64).
+AUTO_MIN_L = {"fixed_stress": {2: 512, 3: 48}, "extremal": {2: 1024, 3: 48}}
+
 
 def defaults(d: int, L: int) -> dict:
     """Patch size b, near-box radius R, largest batch F and the flush's price in site updates per N of a

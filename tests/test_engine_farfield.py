@@ -241,3 +241,66 @@ def test_auto_keeps_the_direct_path_on_small_lattices():
     assert not pays(scene("lattice.L=512")) and not pays(scene("lattice.L=256", "protocol.kind=fixed_stress"))
     assert not pays(scene("lattice.L=1024", "protocol.kind=fixed_rate"))
     assert not pays(scene("lattice.L=1024", "engine.dynamics=auto"))
+
+
+# --- the numpy reference, on the deferred path --------------------------------------------------------------
+
+REFERENCE = ["extremal", "extremal-lattice", "extremal-3d", "laplacian", "fixed_stress-weakest",
+             "fixed_stress-propagator", "fixed_stress-propagator-A0.1", "fixed_stress-weakest-3d"]
+
+
+@pytest.mark.parametrize("name", REFERENCE)
+def test_deferred_path_matches_the_numpy_reference(name):
+    """tests/test_references.py's cases (the meanfield and same-centre ones are refused by the path) with
+    engine.far_field = deferred, patches of 2 and a near box of radius 1 so that these tiny lattices defer."""
+    from reference import reference_run
+    from test_references import CASES
+    sc = scene_from_dict({}, [*CASES[name], "engine.far_field=deferred"])
+    r = Realisation(sc, 1)
+    r.far = farfield.FarField(r.params.propagator, r.params.shape, r.dtype, b=2, R=1, F=16)
+    out = r.run().to_dict()
+    ref = reference_run(sc, 1)
+    av = ref["aval"]
+    assert av["S"].size == out["aval_S"].size == out["counts"][1] > 30
+    np.testing.assert_allclose(out["aval_S"], av["S"], rtol=1e-10)
+    np.testing.assert_allclose(out["aval_T"], av["T"], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(out["aval_sigma0"], av["sigma0"], rtol=0, atol=1e-11)
+    c = ref["counts"]
+    np.testing.assert_array_equal(out["counts"], [c["events"], c["avalanches"], c["kicks"], c["loads"]])
+    assert r.far.fi[farfield.F_FLUSHES] > 0 and r.far.fi[farfield.F_VIOLATIONS] == 0
+
+
+# --- statistics (slow) ---------------------------------------------------------------------------------------
+
+def _t_ok(a, b, what):
+    """Per observable: |mean difference| <= 3 of its standard errors over realisations (or equal)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    d = a.mean(axis=0) - b.mean(axis=0)
+    se = np.sqrt(a.var(axis=0, ddof=1) / len(a) + b.var(axis=0, ddof=1) / len(b))
+    ok = (np.abs(d) <= 3 * se) | (np.abs(d) <= 1e-9 * (np.abs(a.mean(axis=0)) + 1e-300))
+    assert np.all(ok), f"{what}: t = {np.max(np.abs(d) / np.where(se > 0, se, np.inf)):.2f}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("L", [64, 128])
+def test_observables_of_the_two_paths_agree(L):
+    """<S>, <Sigma>, the P(x) bins (extremal) and the flow rate (fixed stress above Sigma_c) of the two
+    paths over 4 realisations each, per observable within 3 standard errors."""
+    from epm_mpi.observables import signal_stats
+    from epm_mpi.protocols import run_realisation
+    ext = ("lattice.L=%d" % L, "run.warmup_strain=2", "run.strain=4", "observables.record=S,signal,px,avalanches")
+    flow = ("lattice.L=%d" % L, "protocol.kind=fixed_stress", "protocol.sigma=0.56", "run.warmup_strain=1",
+            "run.strain=2", "observables.record=flow")
+    for over, keys in ((ext, ("S_mean", "sigma_mean", "px")), (flow, ("gdot",))):
+        res = {p: [run_realisation(scene_from_dict({}, [*over, f"engine.far_field={p}"]), i) for i in range(4)]
+               for p in ("direct", "deferred")}
+        for k in keys:
+            def val(o):
+                if k == "S_mean":
+                    return o["aval_S"].mean()
+                if k == "sigma_mean":
+                    return signal_stats(o["signal_blocks"])["sigma_mean"]
+                if k == "px":
+                    return o["px_counts"] / max(o["px_counts"].sum(), 1)
+                return o["totals"][0] / o["totals"][1]  # strain per site over time: the flow rate
+            _t_ok([val(o) for o in res["direct"]], [val(o) for o in res["deferred"]], f"L={L} {k}")

@@ -237,8 +237,8 @@ def test_auto_keeps_the_direct_path_on_small_lattices():
         assert Realisation(scene(*over), 0).far is None
     pays = farfield.deferred_pays
     assert pays(scene("lattice.L=1024")) and pays(scene("lattice.d=3", "lattice.L=48"))
-    assert pays(scene("lattice.L=512", "protocol.kind=fixed_stress", "protocol.sigma=0.52"))
-    assert not pays(scene("lattice.L=512")) and not pays(scene("lattice.L=256", "protocol.kind=fixed_stress"))
+    assert pays(scene("lattice.L=1024", "protocol.kind=fixed_stress", "protocol.sigma=0.52"))
+    assert not pays(scene("lattice.L=512")) and not pays(scene("lattice.L=512", "protocol.kind=fixed_stress"))
     assert not pays(scene("lattice.L=1024", "protocol.kind=fixed_rate"))
     assert not pays(scene("lattice.L=1024", "engine.dynamics=auto"))
 

@@ -612,10 +612,10 @@ def deferred_pays(scene) -> bool:
     return scene.lattice.L >= AUTO_MIN_L[kind][scene.lattice.d]
 
 
-# smallest L (per protocol, per d) where engine.far_field = auto chooses the deferred path. Measured
-# deferred/direct (2026-12-21, docs/performance.md 1b): 2D fixed stress 0.97 (L = 256), 1.14-1.7 (512),
-# 2.3 (1024); 2D extremal 0.88 (256), 0.99 (512), 2.2 (1024); 3D 1.07-1.22 (32), 2.1 (48), 1.7 (64).
-AUTO_MIN_L = {"fixed_stress": {2: 512, 3: 48}, "extremal": {2: 1024, 3: 48}}
+# smallest L (per protocol, per d) where engine.far_field = auto chooses the deferred path: faster in every
+# run measured. deferred/direct (2026-12-21, docs/performance.md 1b): 2D 0.88-0.97 (L = 256), 0.6-1.7
+# (512: break-even, so direct), 2.0-3.1 (1024); 3D 1.07-1.22 (32), 2.1 (48), 1.36-1.84 (64).
+AUTO_MIN_L = {"fixed_stress": {2: 1024, 3: 48}, "extremal": {2: 1024, 3: 48}}
 
 
 def defaults(d: int, L: int) -> dict:

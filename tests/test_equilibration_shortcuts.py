@@ -130,3 +130,43 @@ def test_bad_equilibration_settings_are_refused_with_exit_2(tmp_path, capsys, ed
     err = capsys.readouterr().err
     assert rc == 2 and field in err, err
     assert not (tmp_path / "d").exists()
+
+
+def test_a_tiled_size_added_after_the_state_files_were_dropped_remakes_its_sources(tmp_path):
+    """A clone keeps the outputs, not the state files: a new size that tiles from L/2 has the L/2 state (and,
+    recursively, its own source) equilibrated again under another name, and the done outputs stay done."""
+    import shutil
+    f = tmp_path / "c.toml"
+    f.write_text(CAMP.replace('dynamics = "auto"\n', ''))
+    d = tmp_path / "dir"
+    cp.run_campaign(cp.load(f), d, SerialComm(), log=None)
+    shutil.rmtree(d / "equilibration")  # as in a fresh clone
+    f.write_text(CAMP.replace('dynamics = "auto"\n', '').replace("sizes = [8, 16]", "sizes = [8, 16, 32]")
+                 .replace("strain = 2.0", "strain = {8 = 2.0, 16 = 2.0, 32 = 0.5}"))
+    camp = cp.load(f)
+    lines = []
+    cp.run_campaign(camp, d, SerialComm(), log=lines.append)
+    assert sum("done, skipped" in m for m in lines) == 2
+    made = sorted(p.name for p in (d / "equilibration").glob("*.h5"))
+    assert made == ["fs_L16_sigma0.5.source.state.h5", "fs_L32_sigma0.5.state.h5", "fs_L8_sigma0.5.source.state.h5"]
+    rec = store.read_state_file(d / "equilibration" / "fs_L32_sigma0.5.state.h5")["record"]
+    assert rec["start"]["kind"] == "tiled" and rec["start"]["source"].endswith("fs_L16_sigma0.5.source.state.h5")
+    src = store.read_state_file(d / "equilibration" / "fs_L16_sigma0.5.source.state.h5")["record"]
+    assert src["start"]["source"].endswith("fs_L8_sigma0.5.source.state.h5")
+    assert (d / camp.runs[2].output).exists()
+    assert all(cp.status(r, d) == "done" for r in camp.runs)
+
+
+def test_a_tiled_start_has_its_own_floor_and_a_bad_one_is_refused(tmp_path, capsys):
+    f = tmp_path / "c.toml"
+    f.write_text(CAMP)
+    small, big = cp.load(f).runs
+    assert small.rule.min_strain_per_L == 1.0 and big.rule.min_strain_per_L == cp.spec.TILED_FLOOR == 0.25
+    f.write_text(CAMP.replace('dynamics = "auto"', "tiled_min_strain_per_L = 0.5"))
+    assert cp.load(f).runs[1].rule.min_strain_per_L == 0.5
+    for text in (CAMP.replace('dynamics = "auto"', "tiled_min_strain_per_L = -1.0"),
+                 CAMP.replace('start = "tiled"\ndynamics = "auto"', "tiled_min_strain_per_L = 0.5")):
+        f.write_text(text)
+        rc = cli.main(["campaign", "plan", str(f), "--dir", str(tmp_path / "d")])
+        err = capsys.readouterr().err
+        assert rc == 2 and "members[0].equilibration.tiled_min_strain_per_L" in err, err

@@ -213,7 +213,7 @@ def run_equilibrations(camp: Campaign, directory: Path, runs: list[Run], comm, l
     if comm.rank == 0:
         (directory / runs[0].state_file).parent.mkdir(parents=True, exist_ok=True)
     comm.barrier()
-    pending = list(runs)
+    pending = with_tiling_sources(camp, directory, runs)
     while pending:
         todo = {r.state_file for r in pending}
         wave = [r for r in pending if r.tile_from is None or r.tile_from not in todo]
@@ -224,14 +224,33 @@ def run_equilibrations(camp: Campaign, directory: Path, runs: list[Run], comm, l
         _equilibration_wave(wave, directory, comm, log, checkpoint_interval)
 
 
+def with_tiling_sources(camp: Campaign, directory: Path, runs: list[Run]) -> list[Run]:
+    """``runs`` and the equilibrations their tiled starts need made again: a source (the state of L/2) that
+    is neither on disk nor among ``runs`` (its output is done but state files are not kept) is equilibrated
+    again under another name, ``<its name>.source.state.h5`` (beside it; its output keeps the digest of the
+    state it was branched from, which the remade one need not have), and the run tiles that instead."""
+    import dataclasses
+    by_state = {r.state_file: r for r in camp.runs if r.branched}
+    out = list(runs)
+    i = 0
+    while i < len(out):
+        r = out[i]
+        made = {x.state_file for x in out}
+        if r.tile_from is not None and r.tile_from not in made and not (directory / r.tile_from).exists():
+            alt = r.tile_from[: -len(".state.h5")] + ".source.state.h5"
+            if alt not in made:
+                src = by_state.get(r.tile_from)
+                if src is None:
+                    raise CampaignError("members[].equilibration.start", "tiled",
+                                        f"a source state for {r.label}: nothing in the campaign makes {r.tile_from}")
+                out.append(dataclasses.replace(src, state_as=alt))
+            out[i] = dataclasses.replace(r, tile_from=alt)
+        i += 1
+    return out
+
+
 def _equilibration_wave(runs: list[Run], directory: Path, comm, log, checkpoint_interval: float) -> None:
     from .. import branching, ensemble
-    for r in runs:
-        if r.tile_from is not None and not (directory / r.tile_from).exists():
-            raise CampaignError("members[].equilibration.start", "tiled",
-                                f"the state of L/2 for {r.label}: {directory / r.tile_from} is missing (state "
-                                f"files are not kept with the outputs); move the L/2 output away so that it is "
-                                f"equilibrated again, or start this member fresh")
     done = []
     stopped = 0
     sig = ensemble._Signals().install()

@@ -71,6 +71,7 @@ class Run:
     eq_engine: tuple = ()          # the equilibration's own engine settings ((key, value), ...): approximate
     #                                dynamics or float32 for the equilibration only (members[i].equilibration)
     tile_from: str | None = None   # the state file (in the campaign directory) of L/2 its equilibration tiles
+    state_as: str | None = None    # another name for its state file: a tiling source made again (execute.py)
 
     @property
     def waiting(self) -> bool:
@@ -84,7 +85,7 @@ class Run:
     @property
     def state_file(self) -> str:
         """The equilibrated state a branched run starts from, relative to the campaign directory."""
-        return f"{EQUILIBRATION_DIR}/{self.stem}.state.h5"
+        return self.state_as or f"{EQUILIBRATION_DIR}/{self.stem}.state.h5"
 
     @property
     def equilibration_scene(self) -> _scene.Scene:
@@ -323,6 +324,7 @@ def parse(d: dict, path: Path) -> Campaign:
             per[key] = _per_size(f"{w}.{key}", m[key], sizes, integer)
         rule = _rule(w, m)
         eq_engine, eq_start = _equilibration_options(w, m)
+        tiled_floor = _tiled_floor(w, m)
         if eq_start == "tiled":  # every size but the smallest starts from the member's L/2; the smallest fresh
             odd = [L for L in sizes if L != min(sizes) and (L % 2 or L // 2 not in sizes)]
             if odd:
@@ -370,9 +372,12 @@ def parse(d: dict, path: Path) -> Campaign:
                 if out in outputs:
                     raise CampaignError(f"{w}.name", mname, f"output names must be distinct ({out} twice)")
                 outputs.add(out)
-                if rule is not None:
+                run_rule = rule
+                if rule is not None and eq_start == "tiled" and L != min(sizes):
+                    run_rule = dataclasses.replace(rule, min_strain_per_L=tiled_floor)
+                if run_rule is not None:
                     try:
-                        rule.validate(L)
+                        run_rule.validate(L)
                     except _scene.SceneError as exc:
                         raise CampaignError(f"{at}: {w}.{exc.field}", exc.value, exc.allowed) from None
                 if eq_engine:
@@ -381,7 +386,7 @@ def parse(d: dict, path: Path) -> Campaign:
                     except _scene.SceneError as exc:
                         raise CampaignError(f"{at}: {w}.equilibration ({exc.field})", exc.value,
                                             exc.allowed) from None
-                runs.append(Run(mname, i, L, prm, scene, out, rule, pos=len(runs), eq_engine=eq_engine,
+                runs.append(Run(mname, i, L, prm, scene, out, run_rule, pos=len(runs), eq_engine=eq_engine,
                                 tile_from=(f"{EQUILIBRATION_DIR}/{mname}_L{L // 2}{stem[len(f'{mname}_L{L}'):]}.state.h5"
                                            if eq_start == "tiled" and L != min(sizes) else None),
                                 **rel))
@@ -442,7 +447,7 @@ def _rule(w: str, m: dict):
     fields = {f.name: f for f in dataclasses.fields(Rule)}
     vals = {}
     for k, v in eq.items():
-        if k in EQUILIBRATION_OPTIONS:
+        if k in EQUILIBRATION_OPTIONS or k == "tiled_min_strain_per_L":
             continue
         if k not in fields:
             raise CampaignError(f"{w}.equilibration.{k}", v, f"unknown key; the rule has {', '.join(fields)}, "
@@ -454,6 +459,11 @@ def _rule(w: str, m: dict):
     return Rule(**vals) if branch else None
 
 
+#: The rule's floor (min_strain_per_L) of an equilibration from a tiled start, unless the member sets
+#: ``tiled_min_strain_per_L``: a quarter of the fresh floor, the value measured at 2D L = 128 and 256 at
+#: Sigma_c (docs/campaigns.md, "Cheaper equilibrations").
+TILED_FLOOR = 0.25
+
 #: Keys of [members.equilibration] beside the rule's: how the equilibration starts and what engine it runs
 #: (its branches run the member's scene as it is). docs/campaigns.md, "Cheaper equilibrations", says what each
 #: was measured to cost in bias.
@@ -462,6 +472,17 @@ EQUILIBRATION_OPTIONS = {
     "dynamics": ("exact", "auto", "stepped"),  # engine.dynamics of the equilibration only
     "precision": ("float64", "float32"),  # engine.precision of the equilibration only
 }
+
+
+def _tiled_floor(w: str, m: dict) -> float:
+    eq = m.get("equilibration", {}) if isinstance(m.get("equilibration", {}), dict) else {}
+    v = eq.get("tiled_min_strain_per_L", TILED_FLOOR)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+        raise CampaignError(f"{w}.equilibration.tiled_min_strain_per_L", v, "a number >= 0 (the floor of a "
+                            "tiled start, per unit of L)")
+    if "tiled_min_strain_per_L" in eq and eq.get("start") != "tiled":
+        raise CampaignError(f"{w}.equilibration.tiled_min_strain_per_L", v, 'only with start = "tiled"')
+    return float(v)
 
 
 def _equilibration_options(w: str, m: dict) -> tuple[tuple, str]:

@@ -96,7 +96,7 @@ def _tau_rows(rep):
     if s is None:
         return None, ""
     a = f", A={s.extra['A']:g}" if "A" in s.extra else ""
-    return s, f"tau (paper: overlap of sizes): not measured; tau [single size, L={s.extra.get('L')}{a}] = " \
+    return s, f"tau (the paper's, overlap of sizes): not measured\ntau [single size, L={s.extra.get('L')}{a}] = " \
               f"{s.value:.4g} [{s.lo:.4g}, {s.hi:.4g}], {status(s)}"
 
 
@@ -211,7 +211,7 @@ def fig_px(results, rep, outdir, out):
         ref = sc.value if sc is not None else max(o.extra.get("sigma", -math.inf) for o in px)
         e = min((o for o in px if o.extra["L"] == Lmax),
                 key=lambda o: (abs(o.extra.get("sigma", math.inf) - ref), o.extra.get("form") != "offset"))
-        title = (f"theta (paper: line through log P(x)): not measured at L={Lmax}; theta [{e.extra.get('form')}] = "
+        title = (f"theta (the paper's line through log P(x)): not measured at L={Lmax}\ntheta [{e.extra.get('form')}] = "
                  f"{e.value:.4g} [{e.lo:.4g}, {e.hi:.4g}], {status(e)}")
     elif e.extra.get("from") != "px":
         return
@@ -333,7 +333,10 @@ def fig_flow(rep, outdir, out):
     sc = float(ref.extra["sigma_c"])
     plt = _plt()
     fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 4.6))
-    near = pts[(pts[:, 1] > sc) & (pts[:, 2] > 0)]
+    # the points the fits may use: above Sigma_c by at least the lower end of the row's window (nearer,
+    # Sigma - Sigma_c is not resolved: the runs at Sigma_c)
+    lo = (ref.window.get("Sigma-Sigma_c") or [None])[0] or 0.0
+    near = pts[(pts[:, 1] - sc >= lo) & (pts[:, 1] > sc) & (pts[:, 2] > 0)]
     for L in sorted(set(near[:, 0])):
         p = near[near[:, 0] == L]
         o = np.argsort(p[:, 1])
@@ -377,7 +380,10 @@ def fig_tau_window(results, rep, outdir, out):
     for r in sorted(files, key=lambda r: (r["scene"].protocol.A, r["scene"].lattice.L)):
         L, A = r["scene"].lattice.L, r["scene"].protocol.A
         c, ed = _counts(r, "S_counts"), np.asarray(r["edges"]["S"])
-        his = np.geomspace(4 * lo, max(8 * lo, float(L) ** 1.5), 9)
+        # up to where the file's avalanches end (the S below which 99.9% of them lie)
+        cdf = np.cumsum(c) / c.sum()
+        top = float(ed[min(np.searchsorted(cdf[1:], 1 - 1e-3), ed.size - 1)])
+        his = np.geomspace(4 * lo, max(8 * lo, top), 10)
         vals = []
         for h in his:
             try:

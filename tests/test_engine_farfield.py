@@ -123,6 +123,15 @@ def test_shrunk_bounds_are_caught():
         assert_same_run(a, b, chunks=6)
 
 
+def test_a_violated_bound_stops_the_run():
+    """No departure bound at all (bound_scale 0): a deferred site crosses threshold unseen, the flush finds
+    it above threshold, and the run stops with an EngineError instead of going on with a wrong process."""
+    _, b = pair(CASES[0], bound_scale=0.0)
+    with pytest.raises(EngineError, match="deferred site"):
+        for _ in range(6):
+            b.advance(max_events=2000)
+
+
 def _deferred_sums(far, n0, n1, n2):
     """The exact deferred sum of every site: sum over the batch of amp * G_far(j - i), in math.fsum."""
     nf = int(far.fi[farfield.F_NF])

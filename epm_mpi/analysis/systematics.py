@@ -3,7 +3,8 @@
 With millions of avalanches the chi^2 of one global collapse measures the corrections to scaling, not the
 uncertainty of the exponent (2D d_f: chi^2 per point 127 at d_f = 1.09, where the moment ratios give 1.08
 and 1.12). What limits such an exponent is how it moves with the sizes and the window it is fitted on.
-The rule (docs/analysis.md, "Systematic intervals", fixed before the tables were looked at):
+The rule (docs/analysis.md, "Systematic intervals"; fixed before it was computed on a table, its
+convergence test changed once after, for synthetic cases, as said there):
 
 1. Fit the exponent on the full set of sizes at the row's window (the row's value), on every consecutive
    pair (L_k, L_k+1) (the pairwise values p_1 .. p_m, m = n - 1), on the set without the smallest size and

@@ -85,6 +85,17 @@ def test_small_patches_and_short_batches_give_the_same_trajectory(over):
     assert b.far.fi[farfield.F_VIOLATIONS] == 0
 
 
+@pytest.mark.parametrize("over, far", [
+    (("lattice.L=64", "protocol.kind=fixed_stress", "protocol.sigma=0.52"), dict(b=16, R=16, F=512)),
+    (("lattice.d=3", "lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=0.5"), dict(b=4, R=4, F=256)),
+], ids=["2d-defaults-of-L1024", "3d-defaults-of-L48"])
+def test_the_large_lattice_parameters_give_the_same_trajectory(over, far):
+    """The patch size, near box and batch auto uses on large lattices (farfield.defaults), on a small one."""
+    a, b = pair(over, **far)
+    assert_same_run(a, b, chunks=3)
+    assert b.far.fi[farfield.F_FLUSHES] > 0 and b.far.fi[farfield.F_VIOLATIONS] == 0
+
+
 def test_float32_follows_the_direct_float32_run():
     """float32: the deferred sum is rounded once into the stored stress, the direct path once per update, so
     the two runs differ by float32 roundings; they yield the same sites over a short run."""

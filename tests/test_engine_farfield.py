@@ -324,3 +324,16 @@ def test_observables_of_the_two_paths_agree(L):
                     return o["px_counts"] / max(o["px_counts"].sum(), 1)
                 return o["totals"][0] / o["totals"][1]  # strain per site over time: the flow rate
             _t_ok([val(o) for o in res["direct"]], [val(o) for o in res["deferred"]], f"L={L} {k}")
+
+
+@pytest.mark.parametrize("F", [16, 256])  # the kicks run across flushes, or within one batch
+def test_kick_limit_is_reported_on_the_deferred_path(F):
+    """Tiny kicks at a low stress never make a site unstable: the kick count survives the flushes between
+    kicks, and the run stops with the direct path's error after engine.max_kicks kicks."""
+    sc = scene_from_dict({}, ["lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=0.1", "protocol.A=1e-6",
+                              "engine.max_kicks=100", "run.warmup_strain=0", "run.strain=1",
+                              "engine.far_field=deferred"])
+    r = Realisation(sc, 0)
+    r.far = farfield.FarField(r.params.propagator, r.params.shape, r.dtype, F=F)
+    with pytest.raises(EngineError, match="max_kicks"):
+        r.run()

@@ -230,8 +230,9 @@ def _paper_markdown(paper: list[dict]) -> list[str]:
     for p in paper:
         e = p["estimate"]
         others = "; ".join(
-            (o["estimate"]["name"] + (f" [{o['estimate']['extra']['from']}]" if o["estimate"]["extra"].get("from")
-                                      else "") if o["role"] == "other" else o["method"])
+            (o["estimate"]["name"] + (f" [{o['estimate']['extra']['from']}" + (
+                f", {o['estimate']['extra']['form']}" if o["estimate"]["extra"].get("form") else "") + "]"
+                if o["estimate"]["extra"].get("from") else "") if o["role"] == "other" else o["method"])
             + f" {f(o['estimate']['value'])} [{f(o['estimate']['ci'][0])}, {f(o['estimate']['ci'][1])}]"
             + ("" if o["status"] == "accepted" else f" ({o['status']})")
             + (f" ({o['estimate']['source']})" if o["role"] == "other" and "L=" in o["estimate"]["source"]

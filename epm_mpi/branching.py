@@ -285,6 +285,10 @@ class EquilibrationCheckpoint:
             self.path.unlink()
         except FileNotFoundError:
             pass
+        try:
+            self.path.parent.rmdir()  # the <state>.checkpoint directory, when nothing else is in it
+        except OSError:
+            pass
 
 
 def equilibrate(scene: Scene, rule: Rule | None = None, report=None, checkpoint: EquilibrationCheckpoint | None

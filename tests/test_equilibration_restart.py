@@ -108,7 +108,7 @@ def test_sigterm_stops_equilibrate_with_exit_3_and_restart_gives_the_uninterrupt
     assert q.returncode == 2 and "protocol.sigma" in q.stderr and ck.exists() and not out.exists()
     q = run(["equilibrate", *ARGS, "-o", str(out), "--restart"], cwd=tmp_path)
     assert q.returncode == 0, q.stderr
-    assert not ck.exists()
+    assert not ck.exists() and not ck.parent.exists()  # no empty checkpoint directory left behind
     _same_state(store.read_state_file(ref), store.read_state_file(out))
 
 

@@ -160,6 +160,10 @@ min_strain_per_L = 2.0
     assert branching.checkpoint_path(d / r.state_file).exists() and not (d / r.state_file).exists()
     sessions = cp.read_log(d)["runs"][r.state_file]["sessions"]
     assert [s["outcome"] for s in sessions] == ["interrupted"] and sessions[0]["core_hours"] > 0
+    est = {k: {"events": 1.0, "core_hours": 1.0, "measured": True, "independent_core_hours": 1.0}
+           for k in (r.output, r.state_file)}
+    eq_row = cp.plan_rows(camp, d, est)[0]
+    assert eq_row["stage"] == "equilibration" and eq_row["status"].startswith("in progress (strain "), eq_row
     monkeypatch.undo()
     lines = []
     cp.run_campaign(camp, d, SerialComm(), log=lines.append)

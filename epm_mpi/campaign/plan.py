@@ -17,6 +17,33 @@ def families(camp: Campaign) -> dict:
     return fam
 
 
+def _equilibration_progress(state_file: Path) -> str | None:
+    """'in progress (strain S saved, T s)' when an equilibration checkpoint of ``state_file`` exists."""
+    import json
+
+    import numpy as np
+
+    from ..branching import checkpoint_path
+    ck = checkpoint_path(state_file)
+    if not ck.exists():
+        return None
+    try:
+        with np.load(ck, allow_pickle=False) as z:
+            head = json.loads(str(z["progress"][()]))
+        return f"in progress (strain {head['strain'] - head.get('strain0', 0.0):.4g} saved, {head['wall']:.0f} s)"
+    except (OSError, ValueError, KeyError):
+        return "in progress (checkpoint unreadable)"
+
+
+def equilibration_strain(r) -> float:
+    """The strain a branched run's equilibration is priced at: the member's warm-up from a fresh field; from a
+    tiled start the rule's floor from that start (min_strain_per_L L or min_blocks blocks), where the measured
+    tiled equilibrations stopped (docs/campaigns.md, "Cheaper equilibrations"). The rule decides the actual."""
+    if r.tile_from is None:
+        return r.scene.run.warmup_strain
+    return max(r.rule.min_strain_per_L * r.L, r.rule.min_blocks * r.rule.block_strain(r.L))
+
+
 def estimates(camp: Campaign, cache, force: bool = False, log=None) -> dict:
     """output -> {'events', 'core_hours', 'measured'} from the calibrated cost model. A branched run also
     has its equilibration (key: its state file; one realisation, the member's warm-up strain as the estimate
@@ -30,7 +57,7 @@ def estimates(camp: Campaign, cache, force: bool = False, log=None) -> dict:
             R, warm = r.scene.run.realisations, r.scene.run.warmup_strain
             out[r.output] = model.estimate(r.L, R, r.total_strain)
             if r.branched:
-                out[r.state_file] = model.estimate(r.L, 1, warm)
+                out[r.state_file] = model.estimate(r.L, 1, equilibration_strain(r))
                 out[r.output]["independent_core_hours"] = model.estimate(r.L, R, warm + r.scene.run.strain)[
                     "core_hours"]
     cache.save()
@@ -61,9 +88,11 @@ def plan_rows(camp: Campaign, directory: Path, est: dict) -> list[dict]:
             if eq == "to do" and run_status == "done":
                 # `campaign run` skips a finished output without its state (a clone without the state files)
                 eq = "done (not kept; its output is)"
+            elif eq == "to do":
+                eq = _equilibration_progress(directory / r.state_file) or eq
             rows.append({"member": r.member, "stage": "equilibration", "label": r.label + " (equilibration)",
                          "output": str(directory / r.state_file), "realisations": 1,
-                         "warmup_strain": r.scene.run.warmup_strain, "strain": 0.0, "events": q["events"],
+                         "warmup_strain": equilibration_strain(r), "strain": 0.0, "events": q["events"],
                          "core_hours": q["core_hours"], "calibrated_size": q["measured"], "status": eq})
         warm = decorrelation_strain(r.scene) if r.branched else r.scene.run.warmup_strain
         rows.append({"member": r.member, "stage": "branches" if r.branched else "independent", "label": r.label,
@@ -108,5 +137,6 @@ def format_plan(camp: Campaign, directory: Path, rows: list[dict], cache_file) -
         lines += [f"branched runs: {len(eq)} equilibrations {format_hours(eq_h)} (one rank each, side by side "
                   f"over the ranks) + branches {format_hours(br_h)} = {format_hours(eq_h + br_h)}, against "
                   f"{format_hours(indep)} with a warm-up per realisation (saves {format_hours(indep - eq_h - br_h)}; "
-                  f"the equilibrations' strain is the member's warm-up, the rule decides the actual)"]
+                  f"the equilibrations' strain is the member's warm-up, or from a tiled start the rule's floor; the rule "
+                  f"decides the actual)"]
     return "\n".join(lines) + "\n"

@@ -256,23 +256,45 @@ class EquilibrationCheckpoint:
         arrays["progress"] = np.array(json.dumps(head))
         _atomic_savez(self.path, arrays)
 
+    def _read(self, with_state: bool) -> tuple[dict, dict]:
+        """(the saved progress, the realisation's state arrays, empty unless ``with_state``); ValueError naming
+        the file when it is damaged or of another format."""
+        from .restart import _DAMAGED
+        try:
+            with np.load(self.path, allow_pickle=False) as z:  # members are read on access: the head alone is cheap
+                head = json.loads(str(z["progress"][()]))
+                state = ({k[len("state/"):]: z[k] for k in z.files if k.startswith("state/")} if with_state
+                         else {})
+        except _DAMAGED as exc:
+            raise ValueError(f"{self.path}: damaged equilibration checkpoint ({type(exc).__name__}: {exc})") \
+                from None
+        if not isinstance(head, dict) or head.get("format") != self.FORMAT \
+                or head.get("format_version") != self.FORMAT_VERSION:
+            h = head if isinstance(head, dict) else {}
+            raise ValueError(f"{self.path}: not an epm_mpi equilibration checkpoint of format version "
+                             f"{self.FORMAT_VERSION} (format {h.get('format')!r}, version "
+                             f"{h.get('format_version')!r})")
+        return head, state
+
+    def progress(self) -> dict:
+        """What the saved equilibration has done: ``strain``, the strain per site run since its start (a tiled
+        start carries its source's strain, which is not counted), and ``wall``, the seconds of every session
+        so far; read without the state arrays. ValueError naming the file when it is damaged, of another
+        format or lacks them."""
+        head, _ = self._read(with_state=False)
+        try:
+            return {"strain": float(head["strain"]) - float(head.get("strain0", 0.0)), "wall": float(head["wall"])}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{self.path}: equilibration checkpoint without its progress ({type(exc).__name__}: "
+                             f"{exc})") from None
+
     def load(self, scene: Scene, rule: "Rule"):
         """(the Realisation, its progress) saved for ``scene`` and ``rule``; ValueError naming the file and
         what differs when it is not this equilibration's (another scene, rule or format, or damaged)."""
         from .protocols import Realisation
-        from .restart import _DAMAGED, scene_differences
+        from .restart import scene_differences
         from .scene import scene_from_toml
-        try:
-            with np.load(self.path, allow_pickle=False) as z:
-                head = json.loads(str(z["progress"][()]))
-                state = {k[len("state/"):]: z[k] for k in z.files if k.startswith("state/")}
-        except _DAMAGED as exc:
-            raise ValueError(f"{self.path}: damaged equilibration checkpoint ({type(exc).__name__}: {exc})") \
-                from None
-        if head.get("format") != self.FORMAT or head.get("format_version") != self.FORMAT_VERSION:
-            raise ValueError(f"{self.path}: not an epm_mpi equilibration checkpoint of format version "
-                             f"{self.FORMAT_VERSION} (format {head.get('format')!r}, version "
-                             f"{head.get('format_version')!r})")
+        head, state = self._read(with_state=True)
         diff = scene_differences(scene_from_toml(head["scene_toml"]), scene, labels=("checkpoint", "now"))
         if json.dumps(head.get("rule")) != json.dumps(dataclasses.asdict(rule)):  # nan == nan here
             diff.append(f"equilibration rule: {head.get('rule')} (checkpoint) vs {dataclasses.asdict(rule)} (now)")

@@ -80,6 +80,24 @@ def test_a_checkpoint_of_another_scene_or_rule_is_refused(tmp_path):
         branching.EquilibrationCheckpoint(tmp_path / "bad.npz").load(sc, RULE)
 
 
+def test_the_saved_progress_is_read_through_the_checkpoint_and_a_damaged_one_is_said_unreadable(tmp_path):
+    from epm_mpi.campaign import plan
+    sc = scene_from_dict(FIXED)
+    state = tmp_path / "eq.state.h5"
+    ck = branching.EquilibrationCheckpoint(branching.checkpoint_path(state))
+    assert plan._equilibration_progress(state) is None
+    with pytest.raises(branching.Stopped) as exc:
+        branching.equilibrate(sc, RULE, checkpoint=ck, stop=_stop_after(3))
+    got = ck.progress()
+    assert got["strain"] == exc.value.strain > 0 and got["wall"] > 0  # a fresh start: from strain 0
+    assert plan._equilibration_progress(state) == f"in progress (strain {exc.value.strain:.4g} saved, " \
+                                                   f"{got['wall']:.0f} s)"
+    ck.path.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="damaged"):
+        ck.progress()
+    assert plan._equilibration_progress(state) == "in progress (checkpoint unreadable)"
+
+
 ARGS = ["--set", "lattice.L=16", "--set", "protocol.kind=fixed_stress", "--set", "protocol.sigma=0.5",
         "--min-strain-per-L", "8", "-q"]
 

@@ -19,20 +19,15 @@ def families(camp: Campaign) -> dict:
 
 def _equilibration_progress(state_file: Path) -> str | None:
     """'in progress (strain S saved, T s)' when an equilibration checkpoint of ``state_file`` exists."""
-    import json
-
-    import numpy as np
-
-    from ..branching import checkpoint_path
-    ck = checkpoint_path(state_file)
+    from ..branching import EquilibrationCheckpoint, checkpoint_path
+    ck = EquilibrationCheckpoint(checkpoint_path(state_file))
     if not ck.exists():
         return None
     try:
-        with np.load(ck, allow_pickle=False) as z:
-            head = json.loads(str(z["progress"][()]))
-        return f"in progress (strain {head['strain'] - head.get('strain0', 0.0):.4g} saved, {head['wall']:.0f} s)"
-    except (OSError, ValueError, KeyError):
+        p = ck.progress()
+    except ValueError:
         return "in progress (checkpoint unreadable)"
+    return f"in progress (strain {p['strain']:.4g} saved, {p['wall']:.0f} s)"
 
 
 def equilibration_strain(r) -> float:

@@ -114,6 +114,25 @@ def test_a_campaign_equilibrates_tiled_with_approximate_dynamics_and_fit_reports
     assert "equilibration started from the L = 8 state tiled (L = 16)" in text
 
 
+def test_a_tiled_run_names_the_state_of_its_own_sigma_at_half_its_size(tmp_path):
+    """tile_from is the state file of the member's run at L/2 with the same Sigma (a number, or a Sigma_c
+    expression), named by the function that names every state file; a remade source is named beside it."""
+    f = tmp_path / "c.toml"
+    f.write_text(CAMP.replace("sigma = [0.5]", 'sigma = [0.5, 0.51, "Sigma_c - 0.01"]')
+                 .replace("[base.run]", "[campaign]\nsigma_c = 0.53\n[base.run]"))
+    runs = cp.load(f).runs
+    key = lambda r: (r.sigma_expr, r.param)  # noqa: E731 - the expression run's Sigma is resolved alike at every L
+    assert len({key(r) for r in runs}) == 3 and len(runs) == 6
+    for r in runs:
+        if r.L == 8:
+            assert r.tile_from is None
+            continue
+        (src,) = [s for s in runs if s.L == r.L // 2 and key(s) == key(r)]
+        assert r.tile_from == src.state_file == src.scene.run.branch_from
+        assert src.remade_state_file != src.state_file
+        assert cp.spec.state_file_name(src.stem, remade_source=True) == src.remade_state_file
+
+
 @pytest.mark.parametrize("edit, field", [
     ('start = "tiled"', "members[0].equilibration.start"),  # with sizes [8, 12]: 12 has no L/2
     ('dynamics = "fast"', "members[0].equilibration.dynamics"),

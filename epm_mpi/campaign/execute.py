@@ -237,12 +237,12 @@ def with_tiling_sources(camp: Campaign, directory: Path, runs: list[Run]) -> lis
         r = out[i]
         made = {x.state_file for x in out}
         if r.tile_from is not None and r.tile_from not in made and not (directory / r.tile_from).exists():
-            alt = r.tile_from[: -len(".state.h5")] + ".source.state.h5"
+            src = by_state.get(r.tile_from)
+            if src is None:
+                raise CampaignError("members[].equilibration.start", "tiled",
+                                    f"a source state for {r.label}: nothing in the campaign makes {r.tile_from}")
+            alt = src.remade_state_file
             if alt not in made:
-                src = by_state.get(r.tile_from)
-                if src is None:
-                    raise CampaignError("members[].equilibration.start", "tiled",
-                                        f"a source state for {r.label}: nothing in the campaign makes {r.tile_from}")
                 out.append(dataclasses.replace(src, state_as=alt))
             out[i] = dataclasses.replace(r, tile_from=alt)
         i += 1

@@ -85,7 +85,13 @@ class Run:
     @property
     def state_file(self) -> str:
         """The equilibrated state a branched run starts from, relative to the campaign directory."""
-        return self.state_as or f"{EQUILIBRATION_DIR}/{self.stem}.state.h5"
+        return self.state_as or state_file_name(self.stem)
+
+    @property
+    def remade_state_file(self) -> str:
+        """The name its state is equilibrated again under when it is a tiling source no longer on disk
+        (``execute.with_tiling_sources``)."""
+        return state_file_name(self.stem, remade_source=True)
 
     @property
     def equilibration_scene(self) -> _scene.Scene:
@@ -111,7 +117,9 @@ class Run:
 
     @property
     def stem(self) -> str:
-        return self.output[:-3]
+        """Its output's name without ``.h5`` (:func:`output_stem`); its state file, scenes and chunks are named
+        from it."""
+        return self.output[:-len(".h5")]
 
     @property
     def total_strain(self) -> float:
@@ -142,11 +150,34 @@ class Campaign:
         return Path.cwd() / self.name
 
 
-# ---------------------------------------------------------------- parsing
+# ---------------------------------------------------------------- names
 def _num_name(v: float) -> str:
     return repr(float(v))  # shortest round-trip repr: distinct values give distinct names
 
 
+def param_label(param: tuple | None, sigma_expr: str | None = None) -> str:
+    """What a run's Sigma or fraction adds to its names: ``_sigma0.5``, ``_fraction0.1``, ``_sigmaSigma_c-0.01``
+    for a Sigma relative to Sigma_c (named by its expression, so the name is final before Sigma_c is known),
+    ``""`` for none."""
+    if sigma_expr is not None:
+        return f"_sigma{sigma_expr}"
+    return f"_{param[0]}{_num_name(param[1])}" if param else ""
+
+
+def output_stem(member: str, L: int, label: str) -> str:
+    """The name of a run's output without ``.h5`` (``label``: :func:`param_label`); every other file of the run
+    is named from it."""
+    return f"{member}_L{L}{label}"
+
+
+def state_file_name(stem: str, remade_source: bool = False) -> str:
+    """The state file of the run whose output stem is ``stem``, relative to the campaign directory;
+    ``remade_source``: the name under which that state is equilibrated again as a tiling source once it is
+    no longer on disk (beside it, so that the original name keeps meaning the state its output branched from)."""
+    return f"{EQUILIBRATION_DIR}/{stem}{'.source' if remade_source else ''}.state.h5"
+
+
+# ---------------------------------------------------------------- parsing
 def expr_name(offset: float) -> str:
     """The normalised expression of Sigma_c + offset, as in labels and output names: Sigma_c-0.01."""
     if offset == 0:
@@ -352,15 +383,16 @@ def parse(d: dict, path: Path) -> Campaign:
                         prm = ("sigma", relative_sigma(sigma_c, off))
                     else:  # validated at a placeholder Sigma, then set to nan until Sigma_c is fitted
                         prm = ("sigma", 0.5)
-                    stem = f"{mname}_L{L}_sigma{expr}"
+                    label = param_label(None, expr)
                     at = f"{w} (L={L}, sigma={expr}" + (f"={prm[1]:g}" if sigma_c is not None else "") + ")"
                 else:
-                    stem = f"{mname}_L{L}" + (f"_{prm[0]}{_num_name(prm[1])}" if prm else "")
+                    label = param_label(prm)
                     at = f"{w} (L={L}" + (f", {prm[0]}={prm[1]:g}" if prm else "") + ")"
+                stem = output_stem(mname, L, label)
                 if prm is not None:
                     sd = _merge(sd, {"protocol": {prm[0]: prm[1]}})
                 if rule is not None:
-                    sd = _merge(sd, {"run": {"branch_from": f"{EQUILIBRATION_DIR}/{stem}.state.h5"}})
+                    sd = _merge(sd, {"run": {"branch_from": state_file_name(stem)}})
                 try:
                     scene = _scene.scene_from_dict(sd)
                 except _scene.SceneError as exc:
@@ -386,10 +418,11 @@ def parse(d: dict, path: Path) -> Campaign:
                     except _scene.SceneError as exc:
                         raise CampaignError(f"{at}: {w}.equilibration ({exc.field})", exc.value,
                                             exc.allowed) from None
+                # a tiled start: the state of this member's run at L/2 with the same Sigma, by its name
+                tile_from = (state_file_name(output_stem(mname, L // 2, label))
+                             if eq_start == "tiled" and L != min(sizes) else None)
                 runs.append(Run(mname, i, L, prm, scene, out, run_rule, pos=len(runs), eq_engine=eq_engine,
-                                tile_from=(f"{EQUILIBRATION_DIR}/{mname}_L{L // 2}{stem[len(f'{mname}_L{L}'):]}.state.h5"
-                                           if eq_start == "tiled" and L != min(sizes) else None),
-                                **rel))
+                                tile_from=tile_from, **rel))
     for r in runs:
         if r.waiting:
             r.sigma_from = _sigma_source(r, runs, members)

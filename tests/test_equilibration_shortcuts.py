@@ -174,6 +174,15 @@ def test_a_tiled_size_added_after_the_state_files_were_dropped_remakes_its_sourc
     assert src["start"]["source"].endswith("fs_L8_sigma0.5.source.state.h5")
     assert (d / camp.runs[2].output).exists()
     assert all(cp.status(r, d) == "done" for r in camp.runs)
+    # the remade sources have no output of their own: the tiled run they were made for pays for them
+    log = cp.read_log(d)["runs"]
+    srcs = [f"equilibration/fs_L{L}_sigma0.5.source.state.h5" for L in (16, 8)]
+    spent = [cp.actual_core_hours(log[s]) for s in srcs]
+    assert all(c > 0 for c in spent)
+    assert cp.equilibration_core_hours(camp.runs[2], d) == pytest.approx(
+        cp.actual_core_hours(log[camp.runs[2].state_file]) + sum(spent), rel=1e-12)
+    for r in camp.runs[:2]:  # the sizes done before keep what their own equilibrations cost
+        assert cp.equilibration_core_hours(r, d) == cp.actual_core_hours(log[r.state_file]) > 0
 
 
 def test_a_tiled_start_has_its_own_floor_and_a_bad_one_is_refused(tmp_path, capsys):

@@ -263,7 +263,7 @@ def _equilibration_wave(runs: list[Run], directory: Path, comm, log, checkpoint_
                     f"-> {directory / r.state_file}")
             start = time.time()
             entry = {"state": r.state_file, "label": r.label, "start": _iso(start), "start_epoch": start,
-                     "resumed": resume}
+                     "resumed": resume, "tiled_from": r.tile_from, "remade_source": r.state_as is not None}
             try:
                 tiled = (branching.tiled_start(directory / r.tile_from, r.equilibration_scene)
                          if r.tile_from is not None else None)
@@ -298,9 +298,13 @@ def _equilibration_wave(runs: list[Run], directory: Path, comm, log, checkpoint_
         for d in (x for p in parts for x in p):
             entry = data["runs"].setdefault(d["state"], {"member": "equilibration", "label": d["label"],
                                                          "sessions": []})
+            if d["remade_source"]:  # made for the run that tiles it, which pays for it (equilibration_core_hours)
+                entry["remade_source"] = True
             session = {"start": d["start"], "start_epoch": d["start_epoch"], "ranks": 1, "outcome": d["outcome"],
                        "resumed": d["resumed"], "wall": d["wall"], "core_hours": d["wall"] / 3600.0,
                        "host": socket.gethostname(), "strain": d["strain"]}
+            if d["tiled_from"] is not None:
+                session["tiled_from"] = d["tiled_from"]
             if "stationary" in d:
                 session["stationary"] = d["stationary"]
             entry["sessions"].append(session)
@@ -312,15 +316,32 @@ def _equilibration_wave(runs: list[Run], directory: Path, comm, log, checkpoint_
 
 
 def equilibration_core_hours(run: Run, directory: Path) -> float | None:
-    """What a branched run's equilibration cost: its logged sessions, else the wall time in its state file."""
+    """What a branched run's equilibration cost: its logged sessions, else the wall time in its state file; and,
+    when it started tiled from a source made again for it (:func:`with_tiling_sources`: a source no output
+    pays for), what that source cost, with the sources it needed in turn (from the log)."""
+    runs = read_log(directory)["runs"]
+    own = _state_core_hours(run.state_file, runs, directory)
+    return None if own is None else own + _remade_sources_core_hours(run.state_file, runs)
+
+
+def _state_core_hours(state_file: str, runs: dict, directory: Path) -> float | None:
     from .. import store
-    entry = read_log(directory)["runs"].get(run.state_file, {})
+    entry = runs.get(state_file, {})
     if entry.get("sessions"):
         return actual_core_hours(entry)
     try:
-        return float(store.read_state_file(directory / run.state_file)["record"]["wall"]) / 3600.0
+        return float(store.read_state_file(directory / state_file)["record"]["wall"]) / 3600.0
     except (store.StateFileError, KeyError, TypeError, ValueError):
         return None
+
+
+def _remade_sources_core_hours(state_file: str, runs: dict, seen: frozenset = frozenset()) -> float:
+    """The logged cost of the remade sources the equilibration of ``state_file`` tiled (its sessions name them),
+    and of theirs. A source made again twice under one name (state files dropped twice) counts both makes."""
+    seen = seen | {state_file}
+    srcs = sorted({s["tiled_from"] for s in runs.get(state_file, {}).get("sessions", []) if s.get("tiled_from")})
+    return sum(actual_core_hours(runs[src]) + _remade_sources_core_hours(src, runs, seen)
+               for src in srcs if src not in seen and runs.get(src, {}).get("remade_source"))
 
 
 def _iso(t: float) -> str:

@@ -30,6 +30,7 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -151,9 +152,28 @@ class Stopped(Exception):
         self.path, self.strain = path, strain
 
 
+class StartState(Protocol):
+    """What a :class:`~epm_mpi.protocols.Realisation` starts from instead of a fresh field
+    (``Realisation(scene, index, branch=...)``): the engine arrays of :data:`BRANCH_KEYS`, and the strain per
+    site it runs before it records. Two kinds, not interchangeable:
+
+    - :class:`Branch`: an equilibrated state the realisations of an ensemble start from (``run.branch_from``),
+      each with its own stream; it discards ``run.decorrelation_strain`` before recording.
+    - :class:`TiledStart`: the *start of an equilibration* from a state of L/2, tiled; the equilibration records
+      nothing and its block rule decides when it is stationary, so it discards nothing. Its arrays are not a
+      stationary state of L, and it is no branch: nothing may record from it before an equilibration."""
+
+    arrays: dict  # BRANCH_KEYS -> array
+
+    def discard_strain(self, scene: Scene) -> float:
+        """Strain per site run before recording (the realisation's warm-up span)."""
+        ...
+
+
 @dataclass
 class TiledStart:
-    """An equilibration's start from the stationary state of L/2, tiled 2^d times (issue 28 (b)).
+    """An equilibration's start from the stationary state of L/2, tiled 2^d times (issue 28 (b)); a
+    :class:`StartState` for :func:`equilibrate` only (not a :class:`Branch`: see :class:`StartState`).
 
     Why it is a fair start: the stored stress, the plastic strain and the unstable flags are copied tile by
     tile, so every per-site statistic (the mean stress, P(x), the fraction at rest) is the source's at once;
@@ -171,7 +191,8 @@ class TiledStart:
     digest: str  # the source's digest
     record: dict  # the source's stationarity record
 
-    def decorrelation_strain(self, scene: Scene) -> float:
+    def discard_strain(self, scene: Scene) -> float:
+        """Nothing: the equilibration that starts here records nothing (its rule decides when it is done)."""
         return 0.0
 
     def describe(self) -> dict:
@@ -388,8 +409,8 @@ def equilibrate(scene: Scene, rule: Rule | None = None, report=None, checkpoint:
 
 
 def _tiled_realisation(scene: Scene, start: TiledStart):
-    """A Realisation of ``scene`` holding the tiled field, its unstable set, tree, row counts and conserved
-    modes rebuilt from it."""
+    """A Realisation of ``scene`` holding the tiled field (started through the :class:`StartState` protocol,
+    drawing the equilibration's stream), its unstable set, tree, row counts and conserved modes rebuilt from it."""
     from .engine import interface
     from .protocols import Realisation
     real = Realisation(scene, EQUILIBRATION_INDEX, branch=start)
@@ -412,7 +433,7 @@ def write_state(path, scene: Scene, real, record: dict) -> str:
 
 @dataclass
 class Branch:
-    """An equilibrated state that realisations start from."""
+    """An equilibrated state that realisations start from (a :class:`StartState`)."""
 
     path: str  # the state file
     scene: Scene  # the equilibration's scene
@@ -420,7 +441,8 @@ class Branch:
     digest: str  # sha256 of the arrays (store.state_digest)
     record: dict  # the equilibration's stationarity record
 
-    def decorrelation_strain(self, scene: Scene) -> float:
+    def discard_strain(self, scene: Scene) -> float:
+        """``run.decorrelation_strain`` of the branch's scene (its default when unset)."""
         return decorrelation_strain(scene)
 
     def provenance(self) -> dict:

@@ -162,8 +162,9 @@ class Realisation:
         self._start_run(s.run.warmup_strain)
 
     def _branched(self, branch, row_counts: np.ndarray, row_bounds: np.ndarray):
-        """Start from an equilibrated state (``branching.Branch``) with this realisation's own random stream,
-        and discard run.decorrelation_strain before recording."""
+        """Start from ``branch``, a ``branching.StartState`` (an equilibrated ``Branch``, or an equilibration's
+        ``TiledStart``), with this realisation's own random stream, and run the strain it says
+        (``discard_strain``: a branch's run.decorrelation_strain) before recording."""
         st = branch.arrays
         saved = np.asarray(st["rowc"])
         row_counts[: saved.shape[0]] = saved
@@ -175,7 +176,7 @@ class Realisation:
             int_scalars=np.array(st["ic"], dtype=np.int64), rng=rng)
         self.cmodes = np.array(st["cmodes"], dtype=np.complex128)
         g = float(self.state.scalars[core.GAMMA])
-        self._start_run(branch.decorrelation_strain(self.scene), origin=g)
+        self._start_run(branch.discard_strain(self.scene), origin=g)
 
     def _start_run(self, warmup_span: float, origin: float = 0.0):
         """The run's bookkeeping before its warm-up (fresh) or decorrelation (branched)."""

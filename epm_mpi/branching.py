@@ -144,11 +144,11 @@ def _trend(sums: np.ndarray, pieces: int) -> float:
 
 
 class Stopped(Exception):
-    """An equilibration stopped at a block boundary on request, its progress saved (resume it)."""
+    """An equilibration stopped at a block boundary on request, its progress saved. How to resume it is the
+    entry point's to say (`equilibrate --restart`; `campaign run` again)."""
 
     def __init__(self, path, strain: float):
-        super().__init__(f"equilibration stopped at strain {strain:.6g}; its progress is saved in {path} "
-                         f"(resume with --restart)")
+        super().__init__(f"equilibration stopped at strain {strain:.6g}; its progress is saved in {path}")
         self.path, self.strain = path, strain
 
 

@@ -273,7 +273,7 @@ def _equilibrate(args) -> int:
         digest = branching.write_state(out, scene, real, record)
         ck.discard()
     except branching.Stopped as exc:
-        print(f"epm_mpi: error: {exc}", file=sys.stderr)
+        print(f"epm_mpi: error: {exc} (resume with --restart)", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:  # noqa: BLE001 - one clear line
         log.debug("traceback", exc_info=True)
@@ -328,7 +328,7 @@ def _run(args) -> int:
     except (FileExistsError, CheckpointError, ensemble.SetupError) as exc:
         return fail(exc, EXIT_INPUT)
     except ensemble.Interrupted as exc:
-        return fail(exc, EXIT_INTERRUPTED)
+        return fail(f"{exc}{' (resume with --restart)' if exc.checkpoint else ''}", EXIT_INTERRUPTED)
     except ensemble.WriteError as exc:  # disk full / I/O error while writing: the checkpoint is kept
         return fail(exc, EXIT_FAIL)
     except Exception as exc:  # noqa: BLE001 - serial run: one clear line, traceback at debug level

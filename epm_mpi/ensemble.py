@@ -57,13 +57,14 @@ _TAG_PROGRESS, _TAG_STOP, _TAG_GO = 11, 12, 13
 
 
 class Interrupted(Exception):
-    """The run was stopped by a signal after its state was checkpointed (resume with --restart)."""
+    """The run was stopped by a signal after its state was checkpointed. How to resume is the entry point's
+    to say (`run --restart`; `campaign run` again), so the message says only what stopped and where it is."""
 
     def __init__(self, signum: int, checkpoint: str | None):
         self.signum = signum
         self.checkpoint = checkpoint
         name = signal.Signals(signum).name if signum else "a stop request"
-        where = f"; checkpoint in {checkpoint} (resume with --restart)" if checkpoint else ""
+        where = f"; checkpoint in {checkpoint}" if checkpoint else ""
         super().__init__(f"stopped by {name}{where}")
 
 

@@ -190,3 +190,51 @@ min_strain_per_L = 2.0
     sessions = cp.read_log(d)["runs"][r.state_file]["sessions"]
     assert [s["outcome"] for s in sessions] == ["interrupted", "done"] and sessions[1]["resumed"]
     assert (d / r.output).exists() and not branching.checkpoint_path(d / r.state_file).exists()
+
+
+CAMPAIGN = """
+[base.lattice]
+d = 2
+[base.run]
+seed = 3
+[[members]]
+name = "fs"
+protocol = "fixed_stress"
+sizes = [16]
+sigma = [0.5]
+realisations = 2
+warmup_strain = 1.0
+strain = 1.0
+branch = true
+"""
+
+
+@pytest.mark.parametrize("command", ["campaign run", "equilibrate", "run"])
+def test_a_stopped_run_says_how_to_resume_it_from_its_own_entry_point(tmp_path, monkeypatch, capsys, command):
+    """`campaign run` has no --restart: it says to run the campaign again; `run` and `equilibrate` say
+    --restart. Stopped as by a SIGTERM at the first check."""
+    from epm_mpi import cli, ensemble
+
+    class StopNow(ensemble._Signals):
+        @property
+        def stop(self):
+            return signal.SIGTERM
+
+        @stop.setter
+        def stop(self, value):
+            pass
+    monkeypatch.setattr(ensemble, "_Signals", StopNow)
+    if command == "campaign run":
+        f = tmp_path / "c.toml"
+        f.write_text(CAMPAIGN)
+        argv = ["campaign", "run", str(f), "--dir", str(tmp_path / "d")]
+    else:
+        argv = [command, "--set", "lattice.L=16", "--set", "protocol.kind=fixed_stress", "--set",
+                "protocol.sigma=0.5", "-o", str(tmp_path / "o.h5"), "--checkpoint-interval", "0"]
+    rc = cli.main(argv)
+    err = capsys.readouterr().err
+    assert rc == 3, err
+    if command == "campaign run":
+        assert "run the campaign again to resume" in err and "--restart" not in err, err
+    else:
+        assert "(resume with --restart)" in err and "campaign" not in err, err

@@ -11,7 +11,7 @@ import socket
 import time
 from pathlib import Path
 
-from .spec import Campaign, CampaignError, Run
+from .spec import EQUILIBRATION_DIR, Campaign, CampaignError, Run
 from .status import output_mismatch, status
 
 LOG_NAME = "campaign_log.json"
@@ -311,7 +311,7 @@ def _equilibration_wave(runs: list[Run], directory: Path, comm, log, checkpoint_
         write_log(directory, data)
     stopped = comm.allreduce_max(stopped)
     if stopped:
-        raise ensemble.Interrupted(stopped, "the equilibration checkpoints beside the state files")
+        raise ensemble.Interrupted(stopped, f"{directory / EQUILIBRATION_DIR} (beside each state file)")
     comm.barrier()
 
 

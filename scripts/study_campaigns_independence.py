@@ -16,7 +16,8 @@ variances: the ratio var(branched) / var(independent), the F-test probability of
 smaller if both came from one distribution (p_low: small means the branches are *more alike*, what a shared
 slow variable would do), the two-sided F-test probability, and a bootstrap 90% interval of the ratio over
 realisations. It also gives the difference of the means in units of its standard error: a branch state
-that is not stationary shifts every branch alike.
+that is not stationary shifts every branch alike. The observables, the pairs and the table are
+:mod:`epm_mpi.analysis.ensembles`'s (shared with study_campaigns_shortcuts.py); the test is this study's.
 """
 from __future__ import annotations
 
@@ -29,30 +30,7 @@ import sys
 import numpy as np
 from scipy import stats
 
-from epm_mpi import store
-from epm_mpi.analysis import fits
-from epm_mpi.analysis.common import Window
-from epm_mpi.observables import signal_stats
-
-
-def per_realisation(res: dict, px_window) -> dict:
-    """name -> array over realisations."""
-    R = res["realisations"]
-    N = res["scene"].N
-    strain, time = R["totals"][:, 0], R["totals"][:, 1]
-    aval = R["counts"][:, 1].astype(float)
-    out = {"<S>": np.where(aval > 0, strain * N / np.maximum(aval, 1), np.nan)}
-    if "signal_blocks" in R:
-        st = [signal_stats(b) for b in R["signal_blocks"]]
-        out["<Sigma>"] = np.array([s["sigma_mean"] for s in st])
-        out["deltaSigma"] = np.array([s["sigma_std"] for s in st])
-        out["<DeltaSigma>"] = np.array([s["mean_increment"] for s in st])
-    if res["scene"].protocol.kind == "fixed_stress":
-        out["strain rate"] = strain / time
-    if "px_counts" in R:
-        w = Window(*px_window)
-        out["P(x) slope"] = np.array([fits.fit_px_power(c, res["edges"]["x"], w)["theta"] for c in R["px_counts"]])
-    return out
+from epm_mpi.analysis import ensembles
 
 
 def compare(b: np.ndarray, f: np.ndarray, rng: np.random.Generator, n_boot: int = 2000) -> dict:
@@ -75,6 +53,12 @@ def compare(b: np.ndarray, f: np.ndarray, rng: np.random.Generator, n_boot: int 
             "var_ratio": float(ratio), "ratio_90": [float(lo), float(hi)], "p_low": p_low, "p_two_sided": p_two}
 
 
+COLUMNS = [("var ratio", 9, lambda r: f"{r['var_ratio']:.3f}"),
+           ("90% (boot.)", 16, lambda r: f"[{r['ratio_90'][0]:6.2f}, {r['ratio_90'][1]:6.2f}]"),
+           ("p_low", 7, lambda r: f"{r['p_low']:.3f}"), ("p_2side", 7, lambda r: f"{r['p_two_sided']:.3f}"),
+           ("mean diff/se", 12, lambda r: f"{r['mean_diff_sigma']:+.2f}")]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("files", nargs="+", help="pairs: BRANCHED.h5 INDEPENDENT.h5 ...")
@@ -86,24 +70,16 @@ def main(argv=None) -> int:
         ap.error("files come in pairs (branched, independent)")
     rng = np.random.default_rng(a.seed)
     out = {"machine": platform.processor() or platform.machine(), "px_window": list(a.px_window), "pairs": []}
-    for bpath, fpath in zip(a.files[::2], a.files[1::2]):
-        rb, rf = store.read_results(bpath), store.read_results(fpath)
-        if not rb["attrs"].get("branch_digest") or rf["attrs"].get("branch_digest"):
-            print(f"{bpath} must be branched and {fpath} not", file=sys.stderr)
+    for p in ensembles.pairs(a.files, lambda res: ensembles.per_realisation(res, a.px_window)):
+        if not p.res_first["attrs"].get("branch_digest") or p.res_second["attrs"].get("branch_digest"):
+            print(f"{p.first} must be branched and {p.second} not", file=sys.stderr)
             return 2
-        ob, of = per_realisation(rb, a.px_window), per_realisation(rf, a.px_window)
-        s = rb["scene"]
-        name = f"{s.lattice.d}D {s.protocol.kind} L={s.lattice.L}" + (
-            f" Sigma={s.protocol.sigma:g}" if s.protocol.kind == "fixed_stress" else "")
-        rows = {k: compare(ob[k], of[k], rng) for k in ob if k in of}
-        out["pairs"].append({"name": name, "branched": bpath, "independent": fpath, "observables": rows})
-        print(f"\n{name}: {bpath} ({rows[next(iter(rows))]['n_branched']} branched) vs {fpath} "
-              f"({rows[next(iter(rows))]['n_independent']} independent)")
-        print(f"  {'observable':13s} {'var ratio':>9s} {'90% (boot.)':>15s} {'p_low':>7s} {'p_2side':>7s} "
-              f"{'mean diff/se':>12s}")
-        for k, r in rows.items():
-            print(f"  {k:13s} {r['var_ratio']:9.3f} [{r['ratio_90'][0]:6.2f}, {r['ratio_90'][1]:6.2f}] "
-                  f"{r['p_low']:7.3f} {r['p_two_sided']:7.3f} {r['mean_diff_sigma']:+12.2f}")
+        name = ensembles.scene_name(p.res_first["scene"])
+        rows = ensembles.compared(p.first_obs, p.second_obs, lambda b, f: compare(b, f, rng))
+        out["pairs"].append({"name": name, "branched": p.first, "independent": p.second, "observables": rows})
+        n = rows[next(iter(rows))]
+        print(f"\n{name}: {p.first} ({n['n_branched']} branched) vs {p.second} ({n['n_independent']} independent)")
+        print("\n".join(ensembles.table_lines(rows, COLUMNS)))
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(out, fh, indent=1)

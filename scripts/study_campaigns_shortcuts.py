@@ -9,8 +9,9 @@ Does an equilibration shortcut bias its branches? (issue 28 (2))
 Each pair is one scene branched twice, with the same seed and realisation indices: from an exact, fresh-field
 equilibration (the control) and from an equilibration with a shortcut (approximate dynamics, float32, a tiled
 start; the shortcut file's ``branch_equilibration`` says which). Per realisation it computes the observables
-the table rests on (``study_campaigns_independence.per_realisation``: <S>, the strain rate, the P(x) slope on
---px-window; and <ln S> from the realisation's S histogram, bin centres geometric) and compares them: the
+the table rests on (``epm_mpi.analysis.ensembles``, shared with study_campaigns_independence.py: <S>, the
+strain rate, the P(x) slope on --px-window; and <ln S> from the realisation's S histogram, bin centres
+geometric) and compares them: the
 difference of the means in units of its standard error (Welch), its two-sided t-test p, and the F-test of the
 variance ratio (two-sided p). The equilibrations' cost comes from the state files' records when they are
 there (their strain and wall), else from the results files' provenance. A shortcut *holds* at a size when no
@@ -20,7 +21,6 @@ observables the chance that one of 4 independent normal deviates exceeds 2.5 is 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import math
 import platform
@@ -31,22 +31,15 @@ import numpy as np
 from scipy import stats
 
 from epm_mpi import branching, store
-
-_here = Path(__file__).resolve().parent
-_spec = importlib.util.spec_from_file_location("study_campaigns_independence", _here / "study_campaigns_independence.py")
-_independence = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_independence)
+from epm_mpi.analysis import ensembles
 
 Z_HOLD = 2.5
 P_F = 0.01
 
 
 def per_realisation(res: dict, px_window) -> dict:
-    out = _independence.per_realisation(res, px_window)
-    e = res["edges"]["S"]
-    centres = np.sqrt(e[1:] * e[:-1])
-    c = res["realisations"]["S_counts"][:, 1:-1].astype(float)  # drop the under- and overflow bins
-    out["<ln S>"] = (c * np.log(centres)).sum(1) / np.maximum(c.sum(1), 1)
+    out = ensembles.per_realisation(res, px_window)
+    out["<ln S>"] = ensembles.mean_log_size(res)
     return out
 
 
@@ -59,6 +52,11 @@ def compare(a: np.ndarray, b: np.ndarray) -> dict:
     return {"mean_control": float(a.mean()), "mean_shortcut": float(b.mean()),
             "diff_over_se": float((b.mean() - a.mean()) / se) if se else 0.0, "t_p": float(t.pvalue),
             "var_ratio": float(ratio), "F_p": float(2 * min(pf, 1 - pf)), "n": [int(a.size), int(b.size)]}
+
+
+COLUMNS = [("control", 11, lambda r: f"{r['mean_control']:.5g}"), ("shortcut", 11, lambda r: f"{r['mean_shortcut']:.5g}"),
+           ("diff/se", 8, lambda r: f"{r['diff_over_se']:+.2f}"), ("t p", 6, lambda r: f"{r['t_p']:.3f}"),
+           ("var ratio", 9, lambda r: f"{r['var_ratio']:.3f}"), ("F p", 6, lambda r: f"{r['F_p']:.3f}")]
 
 
 def equilibration(path: str, res: dict) -> dict:
@@ -83,27 +81,20 @@ def main(argv=None) -> int:
         ap.error("files come in pairs (control, shortcut)")
     out = {"machine": platform.processor() or platform.machine(), "px_window": list(a.px_window),
            "z_hold": Z_HOLD, "p_f": P_F, "pairs": []}
-    for cpath, spath in zip(a.files[::2], a.files[1::2]):
-        rc, rs = store.read_results(cpath), store.read_results(spath)
-        oc, os_ = per_realisation(rc, a.px_window), per_realisation(rs, a.px_window)
-        rows = {k: compare(oc[k], os_[k]) for k in oc if k in os_}
+    for p in ensembles.pairs(a.files, lambda res: per_realisation(res, a.px_window)):
+        rows = ensembles.compared(p.first_obs, p.second_obs, compare)
         holds = all(abs(r["diff_over_se"]) <= Z_HOLD and r["F_p"] >= P_F for r in rows.values())
-        eq_c, eq_s = equilibration(cpath, rc), equilibration(spath, rs)
-        s = rs["scene"]
-        name = f"{s.lattice.d}D {s.protocol.kind} L={s.lattice.L} Sigma={s.protocol.sigma:g}"
-        out["pairs"].append({"name": name, "control": cpath, "shortcut": spath, "observables": rows,
+        eq_c, eq_s = equilibration(p.first, p.res_first), equilibration(p.second, p.res_second)
+        name = ensembles.scene_name(p.res_second["scene"])
+        out["pairs"].append({"name": name, "control": p.first, "shortcut": p.second, "observables": rows,
                              "holds": holds, "equilibration_control": eq_c, "equilibration_shortcut": eq_s})
-        print(f"\n{name}: {spath} ({', '.join(eq_s['shortcuts']) or 'no shortcut'}) against {cpath}")
+        print(f"\n{name}: {p.second} ({', '.join(eq_s['shortcuts']) or 'no shortcut'}) against {p.first}")
         for lab, e in (("control", eq_c), ("shortcut", eq_s)):
             print(f"  equilibration {lab}: strain {e['strain']:.1f}"
                   + (f" ({e['strain_from_start']:.1f} from its start)" if e.get("strain_from_start") is not None
                      and e["start"].get("kind") == "tiled" else "")
                   + (f", wall {e['wall']:.0f} s" if e.get("wall") is not None else ""))
-        print(f"  {'observable':12s} {'control':>11s} {'shortcut':>11s} {'diff/se':>8s} {'t p':>6s} "
-              f"{'var ratio':>9s} {'F p':>6s}")
-        for k, r in rows.items():
-            print(f"  {k:12s} {r['mean_control']:11.5g} {r['mean_shortcut']:11.5g} {r['diff_over_se']:+8.2f} "
-                  f"{r['t_p']:6.3f} {r['var_ratio']:9.3f} {r['F_p']:6.3f}")
+        print("\n".join(ensembles.table_lines(rows, COLUMNS, name_width=12)))
         print(f"  holds: {holds} (|diff/se| <= {Z_HOLD} and F p >= {P_F} for every observable)")
     if a.json:
         with open(a.json, "w") as fh:

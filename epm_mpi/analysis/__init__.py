@@ -10,7 +10,8 @@ options, the report and the exponents of :mod:`.report`.
 
 Below them, the numerics on plain arrays: :mod:`.bootstrap` (resampling of realisations), :mod:`.fits`
 (theta, tau), :mod:`.overlap` (the overlap rule), :mod:`.collapse` (collapses, fits against L, HB, the
-relations' formulas), :mod:`.flow` (HB near Sigma_c, the flow-curve collapse), :mod:`.stationarity`.
+relations' formulas), :mod:`.flow` (HB near Sigma_c, the flow-curve collapse), :mod:`.stationarity`;
+:mod:`.ensembles` (two ensembles of one scene compared realisation by realisation: the branching studies).
 Beside them: :mod:`.table` (text / JSON / Markdown), :mod:`.plots` (PNG figures), :mod:`.main` (``fit`` and
 ``plot`` command lines). See docs/analysis.md and docs/architecture.md.
 """

@@ -114,7 +114,7 @@ class Realisation:
             kick_amplitude=p.A, eps=scene.model.eps, fixed_strain=self.spec.boundary == "fixed_strain",
             annealed=scene.model.kernel == "meanfield", n_target=max(1, round(p.fraction * self.N)),
             max_kicks=scene.engine.max_kicks, stepped=self.dynamics != "exact", dt=scene.engine.dt,
-            fft_threshold=0)
+            fft_threshold=0, threads=scene.engine.threads)
         # per-step yield buffers of the time-stepped dynamics (placeholders for exact)
         n_y = self.N if self.dynamics != "exact" else 1
         self.buffers = EngineBuffers(avalanches=np.zeros((BUFFER_ROWS, core.N_B)), trace=np.zeros(trace, np.int64),

@@ -479,6 +479,88 @@ def _rebuild(s, unst, tree, row_counts, row_bounds, thr, conv, add, w, cidx, cva
     return n, m
 
 
+@nb.njit(inline="always")  # a call per row cost 1.6x at 3D L = 32 (rows of 32 sites)
+def _kernel_row(s, unst, row_counts, row_bounds, G_doubled, row, d, n2, i2, a, amp, tn, u2, P):
+    """apply_kernel's work on one target row (d: the propagator row it takes); True if its unstable flags must
+    be rescanned. Touches only this row's sites, bounds and counts, so rows can run on different threads."""
+    g = _row_slice(d, n2, i2)
+    o = row * n2
+    # s_new = fl(s + fl(a G)) <= fl(B) <= B + u|B| + u|a G|, B = bound + largest kick (rounding is
+    # monotone); amp < 0 (never a yield) takes the looser |amp| max|G|
+    m = abs(amp) * row_bounds[RB_G_ABSMAX, d]
+    B = row_bounds[RB_BOUND, row] + (amp * row_bounds[RB_G_MAX, d] if amp >= 0.0 else m)
+    b = B + u2 * (abs(B) + m)
+    c = row_counts[RC_DEFERRED, row]
+    if b < tn and row_counts[RC_UNSTABLE, row] == 0:
+        if c < P:
+            row_bounds[RB_DEFERRED + 2 * c, row] = g
+            row_bounds[RB_DEFERRED + 2 * c + 1, row] = amp
+            row_counts[RC_DEFERRED, row] = c + 1
+            row_bounds[RB_BOUND, row] = b
+        elif c == 0:  # P = 0
+            for k in range(n2):
+                s[_unsigned(o + k)] += a * G_doubled[_unsigned(g + k)]
+            row_bounds[RB_BOUND, row] = b
+        else:
+            row_bounds[RB_BOUND, row] = _row_bound(
+                _apply_row(s, G_doubled, row_bounds, row_counts, row, n2, g, amp, tn), tn, u2)
+        return False
+    if c == 0:
+        zmin = _bits_top(s)
+        for k in range(n2):
+            new = s[_unsigned(o + k)] + a * G_doubled[_unsigned(g + k)]
+            s[_unsigned(o + k)] = new
+            zmin = min(zmin, _bits(tn - new))
+    else:
+        zmin = _apply_row(s, G_doubled, row_bounds, row_counts, row, n2, g, amp, tn)
+    row_bounds[RB_BOUND, row] = _row_bound(zmin, tn, u2)
+    if zmin > 0 and row_counts[RC_UNSTABLE, row] == 0:
+        return False
+    # most such rows hold an unstable site that stays unstable: a vectorised
+    # comparison with the flags skips them before the branchy update
+    mm = _count_zero(s)
+    for k in range(n2):
+        mm += _count_one(s, (s[_unsigned(o + k)] >= tn) != (unst[_unsigned(o + k)] != 0))
+    return mm != 0
+
+
+@nb.njit(inline="always")
+def _rescan_row(s, unst, tree, row_counts, row, n2, tn, nunst):
+    """The unstable flags of one row from its stresses, with the Fenwick tree and the counts; returns nunst."""
+    o = row * n2
+    for k in range(n2):
+        now = 1 if s[_unsigned(o + k)] >= tn else 0
+        if now != unst[_unsigned(o + k)]:
+            unst[_unsigned(o + k)] = now
+            if now:
+                fenwick_add(tree, o + k, 1)
+                row_counts[RC_UNSTABLE, row] += 1
+                nunst += 1
+            else:
+                fenwick_add(tree, o + k, -1)
+                row_counts[RC_UNSTABLE, row] -= 1
+                nunst -= 1
+    return nunst
+
+
+# Lattices from this many sites split an event's rows over numba's threads when engine.threads > 1
+# (interface.run_chunk decides); below it the launch of the threads (2-6 us measured here) would cost
+# more than half of the pass it divides. docs/performance.md, section 1c.
+PARALLEL_MIN_SITES = 1 << 15
+
+
+@nb.njit(parallel=True, cache=True, nogil=True, fastmath={"reassoc"}, error_model="numpy")
+def _kernel_rows_parallel(s, unst, row_counts, row_bounds, G_doubled, n0, n1, n2, i0, i1, i2, a, amp, tn, u2, P):
+    """_kernel_row over every row, the rows shared among the threads; each row's rescan flag in RC_NEAR (a
+    scratch row: weakest_stable writes it before it reads it)."""
+    for row in nb.prange(n0 * n1):
+        j0 = row // n1
+        j1 = row - j0 * n1
+        d = _source_row(j0, j1, i0, i1, n0, n1)
+        row_counts[RC_NEAR, row] = np.int32(_kernel_row(s, unst, row_counts, row_bounds, G_doubled, row, d, n2, i2,
+                                                        a, amp, tn, u2, P))
+
+
 @nb.njit(**_no_refcount_reassoc)
 def apply_kernel(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, site, amp, thr, nunst):
     """s_j += amp * G(j - site) for every j, in one pass that also updates the unstable set.
@@ -494,69 +576,41 @@ def apply_kernel(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, s
     bits(thr - s) (see ``_bits``): it says whether a site is at or past
     threshold and re-tightens the bound; they are rescanned for set changes
     only if some site is unstable now or was before.
+
+    apply_kernel_threaded is the same update with the rows shared among threads.
     """
     i0, i1, i2 = _coords(site, n1, n2)
     a = s.dtype.type(amp)
     tn = s.dtype.type(thr)
     u2 = 2.0 * _unit_roundoff(s)
-    aa = abs(amp)
     P = (row_bounds.shape[0] - RB_DEFERRED) // 2
     for j0 in range(n0):
         for j1 in range(n1):
-            d = _source_row(j0, j1, i0, i1, n0, n1)
             row = j0 * n1 + j1
-            g = _row_slice(d, n2, i2)
-            o = row * n2
-            # s_new = fl(s + fl(a G)) <= fl(B) <= B + u|B| + u|a G|, B = bound + largest kick (rounding is
-            # monotone); amp < 0 (never a yield) takes the looser |amp| max|G|
-            m = aa * row_bounds[RB_G_ABSMAX, d]
-            B = row_bounds[RB_BOUND, row] + (amp * row_bounds[RB_G_MAX, d] if amp >= 0.0 else m)
-            b = B + u2 * (abs(B) + m)
-            c = row_counts[RC_DEFERRED, row]
-            if b < tn and row_counts[RC_UNSTABLE, row] == 0:
-                if c < P:
-                    row_bounds[RB_DEFERRED + 2 * c, row] = g
-                    row_bounds[RB_DEFERRED + 2 * c + 1, row] = amp
-                    row_counts[RC_DEFERRED, row] = c + 1
-                    row_bounds[RB_BOUND, row] = b
-                elif c == 0:  # P = 0
-                    for k in range(n2):
-                        s[_unsigned(o + k)] += a * G_doubled[_unsigned(g + k)]
-                    row_bounds[RB_BOUND, row] = b
-                else:
-                    row_bounds[RB_BOUND, row] = _row_bound(
-                        _apply_row(s, G_doubled, row_bounds, row_counts, row, n2, g, amp, tn), tn, u2)
-                continue
-            if c == 0:
-                zmin = _bits_top(s)
-                for k in range(n2):
-                    new = s[_unsigned(o + k)] + a * G_doubled[_unsigned(g + k)]
-                    s[_unsigned(o + k)] = new
-                    zmin = min(zmin, _bits(tn - new))
-            else:
-                zmin = _apply_row(s, G_doubled, row_bounds, row_counts, row, n2, g, amp, tn)
-            row_bounds[RB_BOUND, row] = _row_bound(zmin, tn, u2)
-            if zmin > 0 and row_counts[RC_UNSTABLE, row] == 0:
-                continue
-            # most such rows hold an unstable site that stays unstable: a vectorised
-            # comparison with the flags skips them before the branchy update
-            mm = _count_zero(s)
-            for k in range(n2):
-                mm += _count_one(s, (s[_unsigned(o + k)] >= tn) != (unst[_unsigned(o + k)] != 0))
-            if mm == 0:
-                continue
-            for k in range(n2):
-                now = 1 if s[_unsigned(o + k)] >= tn else 0
-                if now != unst[_unsigned(o + k)]:
-                    unst[_unsigned(o + k)] = now
-                    if now:
-                        fenwick_add(tree, o + k, 1)
-                        row_counts[RC_UNSTABLE, row] += 1
-                        nunst += 1
-                    else:
-                        fenwick_add(tree, o + k, -1)
-                        row_counts[RC_UNSTABLE, row] -= 1
-                        nunst -= 1
+            d = _source_row(j0, j1, i0, i1, n0, n1)
+            if _kernel_row(s, unst, row_counts, row_bounds, G_doubled, row, d, n2, i2, a, amp, tn, u2, P):
+                nunst = _rescan_row(s, unst, tree, row_counts, row, n2, tn, nunst)
+    return nunst
+
+
+@nb.njit(**_no_refcount_reassoc)
+def apply_kernel_threaded(s, unst, tree, row_counts, row_bounds, G_doubled, n0, n1, n2, site, amp, thr, nunst):
+    """apply_kernel with the rows shared among numba's threads.
+
+    Each row's work is apply_kernel's (_kernel_row), so every stress, bound and
+    deferred list is bitwise the same; the few rows to rescan are rescanned after,
+    in row order, because the Fenwick tree is the one structure rows share.
+    Only the entry points of ``threaded()`` call it: a caller of a parallel
+    function cannot be cached by numba (0.68), and the one-thread path must stay cached.
+    """
+    i0, i1, i2 = _coords(site, n1, n2)
+    tn = s.dtype.type(thr)
+    P = (row_bounds.shape[0] - RB_DEFERRED) // 2
+    _kernel_rows_parallel(s, unst, row_counts, row_bounds, G_doubled, n0, n1, n2, i0, i1, i2, s.dtype.type(amp), amp,
+                          tn, 2.0 * _unit_roundoff(s), P)
+    for row in range(n0 * n1):
+        if row_counts[RC_NEAR, row] != 0:
+            nunst = _rescan_row(s, unst, tree, row_counts, row, n2, tn, nunst)
     return nunst
 
 
@@ -1093,3 +1147,42 @@ def bare_loop(s, G_doubled, n0, n1, n2, sites, amp):
                 o = (j0 * n1 + j1) * n2
                 for k in range(n2):
                     s[_unsigned(o + k)] += a * G_doubled[_unsigned(g + k)]
+
+
+_THREADED = {}
+
+
+def threaded():
+    """The entry points (run_chunk, finish_fft_step) compiled again with apply_kernel_threaded for apply_kernel:
+    one realisation's event updates on numba's threads (engine.threads > 1; interface.run_chunk sets the count).
+
+    Every engine function that calls apply_kernel, directly or through another, is recompiled from its own
+    source with that one name rebound, so the two variants cannot drift apart; the one-thread functions are
+    untouched and stay cached. The copies are not cached (a caller of a parallel function cannot be, see
+    apply_kernel_threaded): the first call in a process compiles them (tens of seconds).
+    """
+    if not _THREADED:
+        import types
+        mod = globals()
+        swap = {"apply_kernel": apply_kernel_threaded}
+
+        def calls_kernel(name, seen):
+            f = mod.get(name)
+            if name == "apply_kernel":
+                return True
+            if not isinstance(f, nb.core.registry.CPUDispatcher) or name in seen:
+                return False
+            seen.add(name)
+            return any(calls_kernel(n, seen) for n in f.py_func.__code__.co_names)
+
+        chain = [n for n, f in mod.items() if isinstance(f, nb.core.registry.CPUDispatcher)
+                 and n != "apply_kernel" and calls_kernel(n, set())]
+        scope = dict(mod)
+        for n in chain:
+            f = mod[n].py_func
+            opts = {k: v for k, v in mod[n].targetoptions.items() if k != "nopython"} | {"cache": False}
+            g = types.FunctionType(f.__code__, scope, f.__name__, f.__defaults__, f.__closure__)
+            swap[n] = nb.njit(**opts)(g)
+        scope.update(swap)  # the copies resolve their callees in this scope when they compile
+        _THREADED.update(swap)
+    return _THREADED

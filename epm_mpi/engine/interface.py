@@ -11,8 +11,10 @@ numba function, and its place in the one call below that passes it.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from . import core
@@ -64,11 +66,12 @@ class EngineParams:
     stepped: bool  # time-stepped dynamics (else exact Gillespie events)
     dt: float  # time step of the stepped dynamics
     fft_threshold: int  # yields per step from which a step is one FFT batch
+    threads: int = 1  # engine.threads: numba threads sharing each event's rows (core.threaded), >1 on large lattices
 
     def __post_init__(self):
         for name, kind in (("protocol", int), ("kick", int), ("kick_amplitude", float), ("eps", float),
                            ("fixed_strain", bool), ("annealed", bool), ("n_target", int), ("max_kicks", int),
-                           ("stepped", bool), ("dt", float), ("fft_threshold", int)):
+                           ("stepped", bool), ("dt", float), ("fft_threshold", int), ("threads", int)):
             object.__setattr__(self, name, kind(getattr(self, name)))
         object.__setattr__(self, "shape", tuple(int(n) for n in self.shape))
 
@@ -87,6 +90,16 @@ class EngineBuffers:
     yield_centre: np.ndarray  # ycentre: where each one's propagator is centred (annealed: a random centre)
 
 
+def _entry(params: EngineParams, name: str):
+    """core's entry point ``name``: the one-thread one, or with params.threads > 1 on a lattice of at least
+    core.PARALLEL_MIN_SITES sites the threaded one (core.threaded), numba's thread count set to params.threads
+    (at most NUMBA_NUM_THREADS: the cores numba found, unless the environment says otherwise)."""
+    if params.threads <= 1 or math.prod(params.shape) < core.PARALLEL_MIN_SITES:
+        return getattr(core, name)
+    nb.set_num_threads(min(params.threads, nb.config.NUMBA_NUM_THREADS))
+    return core.threaded().get(name, getattr(core, name))  # an entry point that never updates has no copy
+
+
 def run_chunk(state: EngineState, params: EngineParams, buffers: EngineBuffers, *, rest_target: float,
               limit_target: float, max_events: int) -> int:
     """core.run_chunk: advance until a stop condition; its code (layout.REST, STRAIN_LIMIT, ...).
@@ -95,7 +108,7 @@ def run_chunk(state: EngineState, params: EngineParams, buffers: EngineBuffers, 
     ``limit_target``.
     """
     p, st, b = params, state, buffers
-    return core.run_chunk(st.stress, st.plastic_strain, st.unstable, st.fenwick, st.row_counts, st.row_bounds,
+    return _entry(p, "run_chunk")(st.stress, st.plastic_strain, st.unstable, st.fenwick, st.row_counts, st.row_bounds,
                           p.propagator, *p.shape, st.scalars, st.int_scalars, st.rng,
                           p.protocol, p.kick, p.kick_amplitude, p.eps, p.fixed_strain, p.annealed, p.n_target,
                           p.max_kicks, b.avalanches, float(rest_target), float(limit_target), int(max_events),
@@ -107,7 +120,7 @@ def finish_fft_step(state: EngineState, params: EngineParams, buffers: EngineBuf
                     top_window: np.ndarray) -> None:
     """core.finish_fft_step: apply a step's convolution ``conv`` and finish the step run_chunk left (FFT_STEP)."""
     p, st, b = params, state, buffers
-    core.finish_fft_step(st.stress, st.plastic_strain, st.unstable, st.fenwick, st.row_counts, st.row_bounds,
+    _entry(p, "finish_fft_step")(st.stress, st.plastic_strain, st.unstable, st.fenwick, st.row_counts, st.row_bounds,
                          p.propagator, st.scalars, st.int_scalars, conv, b.yield_site, b.yield_dgamma, p.dt,
                          p.protocol, p.fixed_strain, p.annealed, p.n_target, top_window)
 

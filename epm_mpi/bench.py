@@ -431,6 +431,90 @@ def section_far(a):
                   f"{b['catchups']:.2f} | {'yes' if b['same'] else 'NO'} | {b['source']} |", flush=True)
 
 
+def bench_threads(d: int, L: int, kind: str, repeats: int, events: int | None, settle: float, threads: int):
+    """Events/s of one realisation on 1 and on ``threads`` threads (engine.threads), direct and deferred path,
+    the four runs of a repeat one after the other from the same state and random stream."""
+    import copy
+    from .engine import farfield, interface
+    r, source = _far_realisation(d, L, kind, "deferred")
+    if r is None:
+        return None
+    N, st = r.N, r.state
+    n_ev = events or int(min(20000, max(2000, 1e9 / N)))
+    fars = {1: r.far, threads: farfield.FarField(r.params.propagator, r.params.shape, r.dtype, threads=threads)}
+
+    def run(path, th, n):
+        st.int_scalars[core.NBUF] = 0
+        kw = dict(rest_target=1e300, limit_target=1e300, max_events=n)
+        t = time.perf_counter()
+        if path == "direct":
+            interface.run_chunk(st, r.params.replace(threads=th), r.buffers, **kw)
+        else:
+            farfield.run_chunk(st, r.params, r.buffers, fars[th], **kw)
+        return time.perf_counter() - t
+    run("deferred", 1, max(200, int(settle * N)))
+    snap = {k: v.copy() for k, v in vars(st).items() if isinstance(v, np.ndarray)}
+    rng0 = copy.deepcopy(st.rng.bit_generator.state)
+
+    def restore():
+        for k, v in snap.items():
+            getattr(st, k)[...] = v
+        st.rng.bit_generator.state = copy.deepcopy(rng0)
+        st.row_bounds[core.RB_BOUND] = np.inf
+    variants = [(p, th) for p in ("direct", "deferred") for th in (1, threads)]
+    for v in variants:  # compile (the threaded copies: uncached) and plan
+        restore()
+        run(*v, 50)
+    times = {v: [] for v in variants}
+    bitwise, same = True, True
+    for _ in range(repeats):
+        end = {}
+        for v in variants:
+            restore()
+            times[v].append(run(*v, n_ev))
+            end[v] = st.stress.copy()
+        bitwise &= bool(np.array_equal(end[("direct", 1)], end[("direct", threads)]))
+        same &= float(np.abs(end[("deferred", threads)] - end[("direct", 1)]).max()) < 1e-10
+    med = {v: statistics.median(x) for v, x in times.items()}
+
+    def ratio(p):
+        return statistics.median(a / b for a, b in zip(times[(p, 1)], times[(p, threads)]))
+    return {"d": d, "L": L, "N": N, "kind": kind, "source": source, "events": n_ev,
+            **{f"{p}_{th}": n_ev / med[(p, th)] for p, th in variants}, "direct_ratio": ratio("direct"),
+            "deferred_ratio": ratio("deferred"), "bitwise": bitwise, "same": same}
+
+
+def section_threads(a):
+    T = a.thread_count
+    print(f"\n## one realisation on 1 and {T} threads (engine.threads), exact dynamics, eshelby, float64, stationary "
+          f"states; median of {a.repeats} repeats, the four runs of each from the same state and random stream "
+          f"(direct: event rows shared among numba threads from "
+          f"{core.PARALLEL_MIN_SITES} sites; deferred: FFTW threads in the flushes)")
+    print(f"| d | L | N | protocol | events | direct 1 thr. ev/s | direct {T} thr. ev/s | direct {T}/1 | "
+          f"deferred 1 thr. ev/s | deferred {T} thr. ev/s | deferred {T}/1 | direct bitwise | deferred same run |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for item in filter(None, a.thread_sizes.split(",")):
+        d, L = map(int, item.split(":"))
+        for kind in a.far_protocols.split(","):
+            b = bench_threads(d, L, kind, a.repeats, a.far_events, a.far_settle, T)
+            if b is None:
+                print(f"| {d} | {L} | {L ** d} | {kind} | - | no state file to start from |")
+                continue
+            print(f"| {d} | {L} | {b['N']} | {kind} | {b['events']} | {b['direct_1']:.3g} | {b[f'direct_{T}']:.3g} | "
+                  f"{b['direct_ratio']:.2f} | {b['deferred_1']:.3g} | {b[f'deferred_{T}']:.3g} | "
+                  f"{b['deferred_ratio']:.2f} | {'yes' if b['bitwise'] else 'NO'} | {'yes' if b['same'] else 'NO'} |",
+                  flush=True)
+    print(f"numba threading layer: {_layer()}")
+
+
+def _layer() -> str:
+    import numba
+    try:
+        return numba.threading_layer()
+    except ValueError:  # not chosen until a parallel function has run
+        return "not yet chosen"
+
+
 def section_flow(a):
     for item, prec in ((i, p) for i in filter(None, a.flow.split(",")) for p in a.fft_precision.split(",")):
         d, L = map(int, item.split(":"))
@@ -503,7 +587,7 @@ def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m epm_mpi bench", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     g = ap.add_argument_group("sections (none given: --engine --fft)")
-    for name in ("engine", "fft", "tradeoff", "kicks", "ensemble"):
+    for name in ("engine", "fft", "tradeoff", "kicks", "ensemble", "threads"):
         g.add_argument(f"--{name}", action="store_true")
     ap.add_argument("--repeats", type=int, default=5)
     e = ap.add_argument_group("--engine")
@@ -518,6 +602,9 @@ def parser() -> argparse.ArgumentParser:
                    "[3000, 20000])")
     e.add_argument("--far-settle", type=float, default=0.05, help="strain per site run on the deferred path "
                    "before timing (a tiled start settles)")
+    h = ap.add_argument_group("--threads")
+    h.add_argument("--thread-count", type=int, default=2, help="threads against 1")
+    h.add_argument("--thread-sizes", default="2:256,2:512,2:1024,3:32,3:48,3:64", help="d:L,... lattices")
     f = ap.add_argument_group("--fft")
     f.add_argument("--fft-lattices", default="2:256", help="d:L,... flowing lattices")
     f.add_argument("--flow-fraction", type=float, default=0.01)
@@ -547,7 +634,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     a = parser().parse_args(argv)
-    if not (a.engine or a.fft or a.tradeoff or a.kicks or a.ensemble):
+    if not (a.engine or a.fft or a.tradeoff or a.kicks or a.ensemble or a.threads):
         a.engine = a.fft = True
     a.flow = a.fft_lattices
     print(f"machine: {machine()}")
@@ -562,6 +649,8 @@ def main(argv=None) -> int:
         section_kicks(a)
     if a.ensemble:
         section_ensemble(a)
+    if a.threads:
+        section_threads(a)
     return 0
 
 

@@ -129,7 +129,9 @@ class Engine:
     dt: float = _f(0.1, "time step of stepped and auto dynamics (unused by exact)")
     fft_threshold: int = _f(0, "auto: yields per step from which the FFT batch is used; 0 = measured once per "
                             "lattice (then results are reproducible only to rounding across machines)")
-    threads: int = _f(1, "FFTW threads of the FFT batch update and of the deferred far field's flushes")
+    threads: int = _f(1, "threads of one realisation: each event's row updates on the direct path (lattices of "
+                         "at least 100000 sites; bitwise the one-thread run), the FFTW transforms of the FFT batch "
+                         "update and of the deferred far field's flushes; at most the cores numba sees")
     fft_planning: str = _f("measure", "FFTW planner effort of the FFT batch: estimate | measure | patient "
                            "(patient plans for seconds per shape, once per machine with the wisdom cache; here its "
                            "steps were not measurably faster, see docs/performance.md)", choices=FFT_PLANNING)

@@ -70,3 +70,12 @@ def test_small_lattices_keep_the_one_thread_path():
     r = realisation(("lattice.L=32",), 2)
     assert 32 * 32 < core.PARALLEL_MIN_SITES
     assert interface._entry(r.params, "run_chunk") is core.run_chunk
+
+
+def test_bench_threads_row(monkeypatch):
+    """bench --threads: the four paired runs of a row, the direct pair bitwise, the deferred run the same run."""
+    from epm_mpi import bench
+    monkeypatch.setattr(core, "PARALLEL_MIN_SITES", 0)
+    b = bench.bench_threads(2, 64, "fixed_stress", repeats=1, events=800, settle=0.01, threads=2)
+    assert b is not None and b["bitwise"] and b["same"] and b["events"] == 800
+    assert min(b["direct_1"], b["direct_2"], b["deferred_1"], b["deferred_2"]) > 0

@@ -544,9 +544,10 @@ def _rescan_row(s, unst, tree, row_counts, row, n2, tn, nunst):
 
 
 # Lattices from this many sites split an event's rows over numba's threads when engine.threads > 1
-# (interface.run_chunk decides); below it the launch of the threads (2-6 us measured here) would cost
-# more than half of the pass it divides. docs/performance.md, section 1c.
-PARALLEL_MIN_SITES = 1 << 15
+# (interface.run_chunk decides). Measured here (docs/performance.md, section 1c), 2 threads against 1:
+# 0.8-1.1x at 2D L = 256 and 3D L = 32, where the launch of the threads and the serial part of an event
+# weigh as much as the half of the pass saved; 1.4-1.8x from 3D L = 48 (110592 sites) up.
+PARALLEL_MIN_SITES = 100_000
 
 
 @nb.njit(parallel=True, cache=True, nogil=True, fastmath={"reassoc"}, error_model="numpy")

@@ -317,6 +317,8 @@ FAR_STATES = {
                           "branching/states_3d/fixed_stress_L{L}_sigma0.5.state.h5"],
     (3, "extremal"): ["independence_3d/equilibration/extremal_L{L}.state.h5"],
 }
+# fixed rate starts from the extremal states (the lattice near Sigma_c) and flows from there during the settling
+FAR_STATES[(2, "fixed_rate")], FAR_STATES[(3, "fixed_rate")] = FAR_STATES[(2, "extremal")], FAR_STATES[(3, "extremal")]
 
 
 def _far_source(d: int, L: int, kind: str):
@@ -333,7 +335,7 @@ def _far_source(d: int, L: int, kind: str):
     return best
 
 
-def _far_realisation(d: int, L: int, kind: str, far_field: str):
+def _far_realisation(d: int, L: int, kind: str, far_field: str, precision: str = "float64"):
     """A Realisation of L holding the stationary state (tiled), or None when no state file exists."""
     from . import store
     from .engine import interface
@@ -346,7 +348,8 @@ def _far_realisation(d: int, L: int, kind: str, far_field: str):
     reps = L // Ls
     scene = scene_from_dict({}, [f"lattice.d={d}", f"lattice.L={L}", f"protocol.kind={kind}",
                                  f"protocol.sigma={s0.protocol.sigma}", "run.warmup_strain=0", "run.strain=1e9",
-                                 "observables.record=S", f"engine.far_field={far_field}"])
+                                 "observables.record=S", f"engine.far_field={far_field}",
+                                 f"engine.precision={precision}"])
     r = Realisation(scene, 0)
     e = r.state
 
@@ -363,15 +366,17 @@ def _far_realisation(d: int, L: int, kind: str, far_field: str):
     return r, f"{path.parent.parent.name}/{path.name}" + (f" tiled {reps}^{d}" if reps > 1 else "")
 
 
-def bench_far(d: int, L: int, kind: str, repeats: int, events: int | None, settle: float) -> dict | None:
+def bench_far(d: int, L: int, kind: str, repeats: int, events: int | None, settle: float,
+              precision: str = "float64") -> dict | None:
     """Events/s of the direct and the deferred path from the same state and random stream, side by side."""
     import copy
     from .engine import farfield, interface
-    r, source = _far_realisation(d, L, kind, "deferred")
+    r, source = _far_realisation(d, L, kind, "deferred", precision)
     if r is None:
         return None
     N = r.N
     st = r.state
+    tol = 1e-10 if precision == "float64" else 1e-4  # float32: the paths' float32 roundings differ from the first flush
     n_ev = events or int(min(20000, max(3000, 2e9 / N)))
 
     def run(far, n):
@@ -404,7 +409,7 @@ def bench_far(d: int, L: int, kind: str, repeats: int, events: int | None, settl
         restore()
         far.clear_counters()
         tf.append(run(far, n_ev))
-        same &= ev_ref == int(st.int_scalars[core.EVENTS]) and float(np.abs(st.stress - ref).max()) < 1e-10
+        same &= ev_ref == int(st.int_scalars[core.EVENTS]) and float(np.abs(st.stress - ref).max()) < tol
         work.append(far.fi[farfield.F_TOTAL_WORK] / n_ev)
         catch.append(far.fi[farfield.F_CATCHUPS] / n_ev)
     return {"d": d, "L": L, "N": N, "kind": kind, "source": source, "events": n_ev,
@@ -414,15 +419,17 @@ def bench_far(d: int, L: int, kind: str, repeats: int, events: int | None, settl
 
 
 def section_far(a):
-    print(f"\n## exact engine, direct against deferred far field (engine.far_field), eshelby, float64, stationary "
-          f"states; median of {a.repeats} paired repeats, each path from the same state and random stream")
+    print(f"\n## exact engine, direct against deferred far field (engine.far_field), eshelby, {a.far_precision}, "
+          f"stationary states; median of {a.repeats} paired repeats, each path from the same state and random stream"
+          + ("; 'same run': equal event counts, stresses within 1e-4 (float32)" if a.far_precision == "float32"
+             else ""))
     print("| d | L | N | protocol | Sigma | events | direct events/s | deferred events/s | deferred/direct | "
           "site updates/event (deferred) | /N | catch-ups/event | same run | start |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for item in filter(None, a.far_sizes.split(",")):
         d, L = map(int, item.split(":"))
         for kind in a.far_protocols.split(","):
-            b = bench_far(d, L, kind, a.repeats, a.far_events, a.far_settle)
+            b = bench_far(d, L, kind, a.repeats, a.far_events, a.far_settle, a.far_precision)
             if b is None:
                 print(f"| {d} | {L} | {L ** d} | {kind} | - | no state file to start from |")
                 continue
@@ -597,7 +604,8 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--warmup", type=float, default=5.0, help="warm-up strain before timing")
     e.add_argument("--far-sizes", default="2:64,2:128,2:256,2:512,2:1024,3:16,3:32,3:48,3:64",
                    help="d:L,... lattices of the direct/deferred far-field table (empty: no table)")
-    e.add_argument("--far-protocols", default="fixed_stress,extremal")
+    e.add_argument("--far-protocols", default="fixed_stress,extremal,fixed_rate")
+    e.add_argument("--far-precision", default="float64", choices=("float64", "float32"))
     e.add_argument("--far-events", type=int, default=None, help="events per timed repeat (default 2e9/N in "
                    "[3000, 20000])")
     e.add_argument("--far-settle", type=float, default=0.05, help="strain per site run on the deferred path "

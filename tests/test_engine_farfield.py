@@ -252,14 +252,20 @@ def test_unsupported_combinations_are_refused(over, word):
 
 def test_auto_keeps_the_direct_path_on_small_lattices():
     """The pinned scenes (small L) run the path they always ran; auto chooses deferred only where measured
-    faster, and never where it is refused or for fixed_rate."""
+    faster (per precision and protocol), and never where it is refused."""
     for over in (("lattice.L=64",), ("lattice.d=3", "lattice.L=16")):
         assert Realisation(scene(*over), 0).far is None
     pays = farfield.deferred_pays
     assert pays(scene("lattice.L=1024")) and pays(scene("lattice.d=3", "lattice.L=48"))
     assert pays(scene("lattice.L=1024", "protocol.kind=fixed_stress", "protocol.sigma=0.52"))
     assert not pays(scene("lattice.L=512")) and not pays(scene("lattice.L=512", "protocol.kind=fixed_stress"))
-    assert not pays(scene("lattice.L=1024", "protocol.kind=fixed_rate"))
+    assert pays(scene("lattice.L=1024", "protocol.kind=fixed_rate")) and pays(scene("lattice.d=3", "lattice.L=48",
+                                                                                   "protocol.kind=fixed_rate"))
+    assert not pays(scene("lattice.L=512", "protocol.kind=fixed_rate"))
+    # float32: the direct path is twice as fast, so only 3D from L = 48 (2D L = 1024 was 0.90-1.14)
+    assert not pays(scene("lattice.L=1024", "engine.precision=float32"))
+    assert pays(scene("lattice.d=3", "lattice.L=48", "engine.precision=float32"))
+    assert not pays(scene("lattice.d=3", "lattice.L=48", "engine.precision=float32", "protocol.kind=fixed_rate"))
     assert not pays(scene("lattice.L=1024", "engine.dynamics=auto"))
 
 

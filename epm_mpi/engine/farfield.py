@@ -602,20 +602,26 @@ def fft_error_coefficient(Gfar: np.ndarray) -> float:
 
 def deferred_pays(scene) -> bool:
     """engine.far_field = auto: the lattices where the deferred path was measured faster (docs/performance.md,
-    section 1b: bench --engine, paired runs from stationary states); everywhere else, and for fixed_rate
-    (not measured; a flowing state holds unstable sites in every patch), the direct path runs."""
+    section 1b: bench --engine, paired runs from stationary states), per precision and protocol; everywhere
+    else the direct path runs."""
     if far_field_unsupported(scene):
         return False
-    kind = scene.protocol.kind
-    if kind not in AUTO_MIN_L:
-        return False
-    return scene.lattice.L >= AUTO_MIN_L[kind][scene.lattice.d]
+    table = AUTO_MIN_L[scene.engine.precision].get(scene.protocol.kind, {})
+    return scene.lattice.d in table and scene.lattice.L >= table[scene.lattice.d]
 
 
-# smallest L (per protocol, per d) where engine.far_field = auto chooses the deferred path: faster in every
-# run measured. deferred/direct (2026-12-21, docs/performance.md 1b): 2D 0.88-0.97 (L = 256), 0.6-1.7
-# (512: break-even, so direct), 2.0-3.1 (1024); 3D 1.07-1.22 (32), 2.1 (48), 1.36-1.84 (64).
-AUTO_MIN_L = {"fixed_stress": {2: 1024, 3: 48}, "extremal": {2: 1024, 3: 48}}
+# smallest L (per precision, protocol and d) where engine.far_field = auto chooses the deferred path: faster
+# in every run measured (2026-12-21, docs/performance.md 1b), deferred/direct:
+# float64 fixed stress and extremal: 2D 0.88-0.97 (L = 256), 0.6-1.7 (512: break-even, so direct), 2.0-3.1
+#   (1024); 3D 1.07-1.22 (32), 2.1 (48), 1.36-1.84 (64);
+# float64 fixed rate: 2D 0.88-1.01 (512), 2.08-2.22 (1024); 3D 0.92 (32), 1.28-2.05 (48), 1.17-1.18 (64);
+# float32 fixed stress and extremal (the direct path is ~2x faster in float32, the FFT is float64 either way):
+#   2D 0.67-0.71 (512), 0.90-1.14 (1024: direct); 3D 0.71-0.75 (32), 1.21-1.42 (48), 0.99-1.14 (64:
+#   break-even); float32 fixed rate not measured (direct).
+AUTO_MIN_L = {
+    "float64": {"fixed_stress": {2: 1024, 3: 48}, "extremal": {2: 1024, 3: 48}, "fixed_rate": {2: 1024, 3: 48}},
+    "float32": {"fixed_stress": {3: 48}, "extremal": {3: 48}},
+}
 
 
 def defaults(d: int, L: int) -> dict:

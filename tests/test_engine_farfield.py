@@ -299,26 +299,34 @@ def test_deferred_path_matches_the_numpy_reference(name):
 # --- statistics (slow) ---------------------------------------------------------------------------------------
 
 def _t_ok(a, b, what):
-    """Per observable: |mean difference| <= 3 of its standard errors over realisations (or equal)."""
+    """Per observable: |mean difference| <= 3 of its standard errors over realisations (or equal). For an
+    array (the P(x) bins) the bound is Bonferroni's for a family-wise 1% over its m varying bins, from
+    Student's t with 2n - 2 degrees of freedom (4 realisations a side give t = 3 in ~2% of the bins by
+    chance: one of 50 bins crossed 3 in float32, where the paths' trajectories differ)."""
+    from scipy import stats
     a, b = np.asarray(a, float), np.asarray(b, float)
     d = a.mean(axis=0) - b.mean(axis=0)
     se = np.sqrt(a.var(axis=0, ddof=1) / len(a) + b.var(axis=0, ddof=1) / len(b))
-    ok = (np.abs(d) <= 3 * se) | (np.abs(d) <= 1e-9 * (np.abs(a.mean(axis=0)) + 1e-300))
+    m = int(np.count_nonzero(se > 0)) if d.ndim else 1
+    k = 3.0 if m <= 1 else max(3.0, float(stats.t.ppf(1 - 0.005 / m, len(a) + len(b) - 2)))
+    ok = (np.abs(d) <= k * se) | (np.abs(d) <= 1e-9 * (np.abs(a.mean(axis=0)) + 1e-300))
     assert np.all(ok), f"{what}: t = {np.max(np.abs(d) / np.where(se > 0, se, np.inf)):.2f}"
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("L", [64, 128])
-def test_observables_of_the_two_paths_agree(L):
+@pytest.mark.parametrize("L,precision", [(64, "float64"), (128, "float64"), (64, "float32")])
+def test_observables_of_the_two_paths_agree(L, precision):
     """<S>, <Sigma>, the P(x) bins (extremal) and the flow rate (fixed stress above Sigma_c) of the two
-    paths over 4 realisations each, per observable within 3 standard errors."""
+    paths over 4 realisations each, per observable within 3 standard errors. In float32 the trajectories part
+    after a few flushes (the rounding differs), so only this statistical check covers whole runs."""
     from epm_mpi.observables import signal_stats
     from epm_mpi.protocols import run_realisation
     ext = ("lattice.L=%d" % L, "run.warmup_strain=2", "run.strain=4", "observables.record=S,signal,px,avalanches")
     flow = ("lattice.L=%d" % L, "protocol.kind=fixed_stress", "protocol.sigma=0.56", "run.warmup_strain=1",
             "run.strain=2", "observables.record=flow")
     for over, keys in ((ext, ("S_mean", "sigma_mean", "px")), (flow, ("gdot",))):
-        res = {p: [run_realisation(scene_from_dict({}, [*over, f"engine.far_field={p}"]), i) for i in range(4)]
+        res = {p: [run_realisation(scene_from_dict({}, [*over, f"engine.far_field={p}",
+                                                        f"engine.precision={precision}"]), i) for i in range(4)]
                for p in ("direct", "deferred")}
         for k in keys:
             def val(o):
@@ -329,7 +337,7 @@ def test_observables_of_the_two_paths_agree(L):
                 if k == "px":
                     return o["px_counts"] / max(o["px_counts"].sum(), 1)
                 return o["totals"][0] / o["totals"][1]  # strain per site over time: the flow rate
-            _t_ok([val(o) for o in res["direct"]], [val(o) for o in res["deferred"]], f"L={L} {k}")
+            _t_ok([val(o) for o in res["direct"]], [val(o) for o in res["deferred"]], f"L={L} {precision} {k}")
 
 
 @pytest.mark.parametrize("F", [16, 256])  # the kicks run across flushes, or within one batch

@@ -544,8 +544,13 @@ def _campaign(argv) -> int:
             from . import cost
             est = cp.estimates(camp, cost.Cache(args.cost_cache), log=lambda m: print(m, file=sys.stderr))
             eq_time = cp.walltime_of(max(est[r.state_file]["core_hours"] for r in camp.runs if r.branched))
-        for path in cp.write_jobs(camp, directory, args.scheduler, args.ntasks, args.time, args.chunk, args.python,
-                                  equilibration_walltime=eq_time):
+        try:  # a tiled start whose source nothing makes (jobs.equilibration_tasks): refused before any file
+            written = cp.write_jobs(camp, directory, args.scheduler, args.ntasks, args.time, args.chunk, args.python,
+                                    equilibration_walltime=eq_time)
+        except cp.CampaignError as exc:
+            print(f"epm_mpi campaign: error: {args.file}: {exc}", file=sys.stderr)
+            return EXIT_INPUT
+        for path in written:
             print(path)
         return EXIT_OK
     if args.action == "fit":

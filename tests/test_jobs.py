@@ -62,3 +62,178 @@ def test_resubmission_resumes_from_the_checkpoint_restart_uses(tmp_path, script,
     assert "--checkpoint-interval" in args
     args = _launch(tmp_path, script, launcher, make_checkpoint=True)
     assert "--restart" in args, args  # $OUT.checkpoint is where epm_mpi.restart.default_dir puts it
+
+
+# ---------------------------------------------------------------- campaign jobs: tiled equilibrations (issue 28)
+# The member of tests/test_equilibration_shortcuts.py (start = "tiled", dynamics = "auto") at L = 8, 16, 32: the
+# L = 16 equilibration tiles the L = 8 state, the L = 32 one the L = 16 state.
+TILED = """
+[base.lattice]
+d = 2
+[base.run]
+seed = 3
+[[members]]
+name = "fs"
+protocol = "fixed_stress"
+sizes = [8, 16, 32]
+sigma = [0.5]
+realisations = 2
+warmup_strain = 1.0
+strain = {8 = 2.0, 16 = 2.0, 32 = 0.5}
+branch = true
+[members.equilibration]
+start = "tiled"
+dynamics = "auto"
+"""
+
+
+def _state(L, remade=False):
+    return f"equilibration/fs_L{L}_sigma0.5{'.source' if remade else ''}.state.h5"
+
+
+def _stub_python(tmp_path):
+    """A 'python' that records its arguments (one per line, a blank line between calls) and does nothing."""
+    stub = tmp_path / "bin" / "python"
+    stub.parent.mkdir(exist_ok=True)
+    stub.write_text('#!/bin/sh\nprintf "%s\\n" "$@" "" >> "$STUB_ARGS"\n')
+    stub.chmod(0o755)
+    return stub
+
+
+def _run_script(path, scheduler, task, extra_env=None):
+    env = dict(os.environ, SLURM_ARRAY_TASK_ID=str(task), PBS_ARRAY_INDEX=str(task), **(extra_env or {}))
+    p = subprocess.run([BASH, str(path)], env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout + p.stderr
+    return p
+
+
+def _calls(args_file):
+    text = args_file.read_text() if args_file.exists() else ""
+    return [c.split("\n") for c in text.split("\n\n") if c.strip()]
+
+
+@pytest.mark.skipif(BASH is None, reason="no bash")
+@pytest.mark.parametrize("scheduler, dep", [("slurm", "--dependency=afterok:"), ("pbs", "-W depend=afterok:")])
+def test_jobs_equilibrate_a_tiled_member_in_waves_from_its_source(tmp_path, scheduler, dep):
+    """campaign jobs equilibrates a tiled start as campaign run does: --tile-from the L/2 state, the tiled floor,
+    the member's equilibration scene, and in waves, each submitted after the one that makes its sources."""
+    from epm_mpi import campaign as cp
+    from epm_mpi import cli
+    from epm_mpi.scene import scene_from_toml
+    f = tmp_path / "c.toml"
+    f.write_text(TILED)
+    d = tmp_path / "d"
+    stub = _stub_python(tmp_path)
+    assert cli.main(["campaign", "jobs", str(f), "--scheduler", scheduler, "--dir", str(d),
+                     "--equilibration-time", "00:10:00", "--python", str(stub)]) == 0
+    jobs = d / "jobs"
+    assert not (jobs / f"equilibrate.{scheduler}.sh").exists()
+    waves = [jobs / f"equilibrate.wave{k}.{scheduler}.sh" for k in (1, 2, 3)]
+    args_file = tmp_path / "args"
+    want = {8: None, 16: _state(8), 32: _state(16)}
+    for L, w in zip((8, 16, 32), waves):
+        if args_file.exists():
+            args_file.unlink()
+        _run_script(w, scheduler, 0, {"STUB_ARGS": str(args_file)})
+        (args,) = _calls(args_file)  # one task per wave: this size's equilibration
+        assert args[args.index("equilibrate") + 1] == f"scenes/fs_L{L}_sigma0.5.equilibration.toml"
+        assert args[args.index("-o") + 1] == _state(L)
+        floor = args[args.index("--min-strain-per-L") + 1]
+        if want[L] is None:
+            assert "--tile-from" not in args and float(floor) == 1.0, args
+        else:
+            assert args[args.index("--tile-from") + 1] == want[L], args
+            assert float(floor) == cp.spec.TILED_FLOOR, args  # the tiled start's own floor, as campaign run
+        assert "--restart" not in args
+        sc = scene_from_toml((d / "scenes" / f"fs_L{L}_sigma0.5.equilibration.toml").read_text())
+        assert sc.engine.dynamics == "auto" and sc.run.realisations == 1  # the member's equilibration engine
+    # a checkpoint beside the state (where branching.checkpoint_path puts it): resubmitting resumes it
+    from epm_mpi import branching
+    ck = d / branching.checkpoint_path(_state(16))
+    ck.parent.mkdir(parents=True)
+    ck.write_text("")
+    args_file.unlink()
+    _run_script(waves[1], scheduler, 0, {"STUB_ARGS": str(args_file)})
+    (args,) = _calls(args_file)
+    assert "--restart" in args and args[args.index("--tile-from") + 1] == _state(8)
+    # the order: wave k after wave k - 1, every run array after all of them
+    sub = (jobs / f"submit_{scheduler}.sh").read_text().splitlines()
+    at = {k: next(i for i, ln in enumerate(sub) if f"equilibrate.wave{k}.{scheduler}.sh" in ln) for k in (1, 2, 3)}
+    assert at[1] < at[2] < at[3]
+    assert dep not in sub[at[1]]
+    assert f"{dep}$jeq1 " in sub[at[2]] and f"{dep}$jeq2 " in sub[at[3]]
+    arrays = [ln for ln in sub if "jobs/array" in ln]
+    assert arrays and all(f"{dep}$jeq1:$jeq2:$jeq3 " in ln and sub.index(ln) > at[3] for ln in arrays)
+
+
+def test_jobs_remake_a_tiled_source_that_is_no_longer_on_disk(tmp_path):
+    """Outputs of L = 8 and 16 done, their state files gone (a clone): the L = 32 run tiles remade sources,
+    <name>.source.state.h5, made in the waves before it (execute.with_tiling_sources decides, as for campaign
+    run); the done runs get no equilibration."""
+    from epm_mpi import campaign as cp
+    f = tmp_path / "c.toml"
+    f.write_text(TILED)
+    camp = cp.load(f)
+    d = tmp_path / "d"
+    d.mkdir()
+    for r in camp.runs[:2]:
+        (d / r.output).write_text("done")  # only its existence counts here
+    waves = cp.equilibration_tasks(camp, d)
+    assert [[(t["output"], t["tile_from"]) for t in w] for w in waves] == [
+        [(_state(8, True), None)], [(_state(16, True), _state(8, True))], [(_state(32), _state(16, True))]]
+    cp.write_jobs(camp, d, "slurm", 32, "01:00:00", 0, equilibration_walltime="00:10:00")
+    text = (d / "jobs" / "equilibrate.wave3.slurm.sh").read_text()
+    assert f"OUT={_state(32)};" in text and f"TILE={_state(16, True)};" in text
+    (d / camp.runs[2].output).write_text("done")
+    assert cp.equilibration_tasks(camp, d) == []  # nothing left to equilibrate
+
+
+def test_jobs_refuse_a_tiled_start_that_nothing_makes_with_exit_2(tmp_path, capsys, monkeypatch):
+    import dataclasses
+    from epm_mpi import campaign as cp
+    from epm_mpi import cli
+    f = tmp_path / "c.toml"
+    f.write_text(TILED)
+    camp = cp.load(f)
+    camp.runs[2] = dataclasses.replace(camp.runs[2], tile_from="equilibration/elsewhere.state.h5")
+    monkeypatch.setattr(cp, "load", lambda path: camp)
+    d = tmp_path / "d"
+    rc = cli.main(["campaign", "jobs", str(f), "--scheduler", "pbs", "--dir", str(d),
+                   "--equilibration-time", "00:10:00"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "members[].equilibration.start" in err, err
+    assert camp.runs[2].label in err and "equilibration/elsewhere.state.h5" in err, err
+    assert not d.exists()  # refused before any file
+
+
+@pytest.mark.skipif(BASH is None, reason="no bash")
+def test_the_job_scripts_equilibrate_tiled_as_campaign_run_does(tmp_path):
+    """The generated equilibration scripts, run for real wave by wave (one rank, no scheduler): each tiled state
+    records its start from the state the wave before wrote, with the member's dynamics, and ends where
+    campaign run's equilibration of the same campaign ends (same blocks, strain equal to rounding: FFTW's
+    plans may differ between processes, so the arrays are not compared bitwise)."""
+    import sys
+    from epm_mpi import campaign as cp
+    from epm_mpi import store
+    from epm_mpi.ensemble import SerialComm
+    f = tmp_path / "c.toml"
+    f.write_text(TILED)
+    camp = cp.load(f)
+    d = tmp_path / "jobs_dir"
+    cp.write_jobs(camp, d, "slurm", 32, "01:00:00", 0, python=sys.executable, equilibration_walltime="00:10:00")
+    for k in (1, 2, 3):
+        _run_script(d / "jobs" / f"equilibrate.wave{k}.slurm.sh", "slurm", 0)
+    ref = tmp_path / "run_dir"
+    cp.run_equilibrations(camp, ref, camp.runs, SerialComm())
+    for r in camp.runs:
+        st, want = store.read_state_file(d / r.state_file), store.read_state_file(ref / r.state_file)
+        rec = st["record"]
+        assert rec["stationary"] and rec["dynamics"] == "auto"
+        assert rec["rule"]["min_strain_per_L"] == r.rule.min_strain_per_L
+        if r.tile_from is None:
+            assert rec["start"] == {"kind": "fresh"}
+        else:
+            assert rec["start"]["kind"] == "tiled" and rec["start"]["source"] == r.tile_from
+            assert rec["start"]["source_digest"] == store.read_state_file(d / r.tile_from)["digest"]
+        assert len(rec["blocks"]) == len(want["record"]["blocks"])
+        assert rec["strain"] == pytest.approx(want["record"]["strain"], rel=1e-9)

@@ -213,7 +213,15 @@ def run_equilibrations(camp: Campaign, directory: Path, runs: list[Run], comm, l
     if comm.rank == 0:
         (directory / runs[0].state_file).parent.mkdir(parents=True, exist_ok=True)
     comm.barrier()
-    pending = with_tiling_sources(camp, directory, runs)
+    for wave in equilibration_waves(with_tiling_sources(camp, directory, runs)):
+        _equilibration_wave(wave, directory, comm, log, checkpoint_interval)
+
+
+def equilibration_waves(runs: list[Run]) -> list[list[Run]]:
+    """``runs`` (from :func:`with_tiling_sources`) in waves: a run whose tiled start needs the state of another
+    of them goes in a later wave than that run. ``campaign run`` runs the waves in order, and so do the job
+    scripts of ``campaign jobs`` (one equilibration array per wave, each after the one before)."""
+    pending, waves = list(runs), []
     while pending:
         todo = {r.state_file for r in pending}
         wave = [r for r in pending if r.tile_from is None or r.tile_from not in todo]
@@ -221,7 +229,8 @@ def run_equilibrations(camp: Campaign, directory: Path, runs: list[Run], comm, l
             raise CampaignError("members[].equilibration.start", "tiled",
                                 f"sources that can be made first; {pending[0].label} waits for {pending[0].tile_from}")
         pending = [r for r in pending if r not in wave]
-        _equilibration_wave(wave, directory, comm, log, checkpoint_interval)
+        waves.append(wave)
+    return waves
 
 
 def with_tiling_sources(camp: Campaign, directory: Path, runs: list[Run]) -> list[Run]:

@@ -56,10 +56,21 @@ def task_ranks(task: dict, ntasks: int) -> int:
     return min(ntasks, task["realisations"])
 
 
-def equilibration_tasks(camp: Campaign) -> list[dict]:
-    """One task per branched run: its equilibration, one rank, writing its state file."""
-    return [{"run": r, "scene": f"scenes/{r.stem}.equilibration.toml", "output": r.state_file}
-            for r in camp.runs if r.branched]
+def equilibration_tasks(camp: Campaign, directory: Path) -> list[list[dict]]:
+    """The equilibrations of the branched runs whose outputs are not in ``directory``, in waves: one task each
+    (one rank, writing its state file), a wave after the one that makes the states its tiled starts need.
+
+    The runs, their sources and the order are decided by the functions ``campaign run`` uses
+    (``execute.with_tiling_sources``: a source neither on disk nor made by a run is made again as
+    ``<name>.source.state.h5``, and CampaignError naming the run and the source when nothing in the campaign
+    makes it; ``execute.equilibration_waves``), so the job scripts make the state files ``campaign run`` would."""
+    from .execute import equilibration_waves, with_tiling_sources
+    runs = [r for r in camp.runs if r.branched and not (directory / r.output).exists()]
+    if not runs:
+        return []
+    return [[{"run": r, "scene": f"scenes/{r.stem}.equilibration.toml", "output": r.state_file,
+              "tile_from": r.tile_from} for r in wave]
+            for wave in equilibration_waves(with_tiling_sources(camp, directory, runs))]
 
 
 def walltime_of(core_hours: float, factor: float = 3.0, floor_minutes: float = 10.0) -> str:
@@ -79,8 +90,13 @@ def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, wal
     one array, since an array's tasks share one resource request: DIR/jobs/array.<scheduler>.sh when every
     task asks for the same, else DIR/jobs/array.<N>ranks.<scheduler>.sh per count N (largest first). The
     submit script submits every array, then the merge after all of them. Branched runs (member key ``branch``)
-    first need their equilibrations: DIR/jobs/equilibrate.<scheduler>.sh, one array task of one rank each
-    (``equilibration_walltime``, from the plan), and every array depends on it (afterok)."""
+    first need their equilibrations (:func:`equilibration_tasks`): DIR/jobs/equilibrate.<scheduler>.sh, one
+    array task of one rank each (``equilibration_walltime``, from the plan), and every array depends on it
+    (afterok). Tiled starts (``[members.equilibration] start = "tiled"``) need their L/2 state first: then one
+    equilibration array per wave, DIR/jobs/equilibrate.wave<k>.<scheduler>.sh, each submitted afterok the one
+    before (an array's tasks run side by side; a wave waits for the whole array before, as ``campaign run``
+    does), and every run array depends on all of them. CampaignError when a tiled start has no source."""
+    eq_waves = equilibration_tasks(camp, directory)  # first: a tiled start without a source writes nothing
     directory.mkdir(parents=True, exist_ok=True)
     (directory / "scenes").mkdir(exist_ok=True)
     (directory / "jobs").mkdir(exist_ok=True)
@@ -91,17 +107,20 @@ def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, wal
     for r in camp.runs:
         p = directory / "scenes" / f"{r.stem}.toml"
         p.write_text(f"# campaign {camp.name}: {r.label}\n" + r.scene.to_toml())
-    eq_tasks = equilibration_tasks(camp)
-    for t in eq_tasks:
-        r = t["run"]
-        (directory / t["scene"]).write_text(f"# campaign {camp.name}: the equilibration of {r.label}\n"
-                                            + r.equilibration_scene.to_toml())
-    if eq_tasks:
-        (directory / eq_tasks[0]["output"]).parent.mkdir(exist_ok=True)
-        ep = directory / "jobs" / f"equilibrate.{scheduler}.sh"
-        ep.write_text("\n".join(_equilibration_body(camp, directory, scheduler, eq_tasks,
-                                                    equilibration_walltime or walltime, python)))
+    eq_scripts = []  # one per wave, in order
+    for k, wave in enumerate(eq_waves, 1):
+        for t in wave:
+            r = t["run"]
+            (directory / t["scene"]).write_text(f"# campaign {camp.name}: the equilibration of {r.label}\n"
+                                                + r.equilibration_scene.to_toml())
+        (directory / wave[0]["output"]).parent.mkdir(exist_ok=True)
+        name = f"equilibrate.{scheduler}.sh" if len(eq_waves) == 1 else f"equilibrate.wave{k}.{scheduler}.sh"
+        ep = directory / "jobs" / name
+        ep.write_text("\n".join(_equilibration_body(camp, directory, scheduler, wave,
+                                                    equilibration_walltime or walltime, python,
+                                                    (k, len(eq_waves)))))
         written.append(ep)
+        eq_scripts.append(name)
     slurm = scheduler == "slurm"
     launch = "srun --kill-on-bad-exit=1" if slurm else "mpiexec"
     groups = {}
@@ -135,11 +154,16 @@ def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, wal
         written.append(mp)
     sub = ["#!/bin/bash", "set -euo pipefail", f"cd {_q(str(directory.resolve()))}"]
     after = ""
-    if eq_tasks:
-        sub += [f"jeq=$(sbatch --parsable jobs/equilibrate.{scheduler}.sh)" if slurm
-                else f"jeq=$(qsub jobs/equilibrate.{scheduler}.sh)",
-                'echo "equilibration array job $jeq (the arrays below wait for it)"']
-        after = " --dependency=afterok:$jeq" if slurm else " -W depend=afterok:$jeq"
+    jeqs = []  # the equilibration waves' job ids: each wave after the one before, the run arrays after all
+    for k, name in enumerate(eq_scripts, 1):
+        jeq = "jeq" if len(eq_scripts) == 1 else f"jeq{k}"
+        dep = "" if not jeqs else (f" --dependency=afterok:{jeqs[-1]}" if slurm else f" -W depend=afterok:{jeqs[-1]}")
+        sub += [f"{jeq}=$(sbatch --parsable{dep} jobs/{name})" if slurm else f"{jeq}=$(qsub{dep} jobs/{name})",
+                f'echo "equilibration array job ${jeq}' + (" (the arrays below wait for it)" if len(eq_scripts) == 1
+                                                            else f", wave {k} of {len(eq_scripts)}") + '"']
+        jeqs.append(f"${jeq}")
+    if jeqs:
+        after = f" --dependency=afterok:{':'.join(jeqs)}" if slurm else f" -W depend=afterok:{':'.join(jeqs)}"
     jids = []
     for ranks, name in arrays:
         jid = "jid" if len(arrays) == 1 else f"jid{ranks}"
@@ -158,33 +182,51 @@ def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, wal
 
 
 def _equilibration_body(camp: Campaign, directory: Path, scheduler: str, tasks: list[dict], walltime: str,
-                        python: str) -> list[str]:
-    """The equilibration array: one task per branched run, one rank, ``epm_mpi equilibrate`` with the
-    member's rule."""
+                        python: str, wave: tuple[int, int] = (1, 1)) -> list[str]:
+    """One equilibration array (wave ``wave[0]`` of ``wave[1]``): one task per run, one rank, ``epm_mpi
+    equilibrate`` as ``campaign run`` equilibrates (``execute._equilibration_wave``): the run's
+    ``equilibration_scene`` (its member's equilibration dynamics and precision are in that scene file), its
+    ``rule`` (a tiled start's own floor included) and, for a tiled start, ``--tile-from`` its source."""
     import dataclasses
+    from ..branching import checkpoint_path
     slurm = scheduler == "slurm"
     cases = []
     for i, t in enumerate(tasks):
         rule = t["run"].rule
         flags = " ".join(f"--{f.name.replace('_', '-')} {getattr(rule, f.name)!r}"
                          for f in dataclasses.fields(rule))
-        cases.append(f"  {i}) SCENE={_q(t['scene'])}; OUT={_q(t['output'])}; RULE={_q(flags)} ;;  # {t['run'].label}")
+        tile = t["tile_from"] or ""
+        cases.append(f"  {i}) SCENE={_q(t['scene'])}; OUT={_q(t['output'])}; RULE={_q(flags)}; TILE={_q(tile)}; "
+                     f"CK={_q(str(checkpoint_path(t['output'])))} ;;  # {t['run'].label}"
+                     + (f", tiled from {tile}" if tile else ""))
     n = len(tasks)
-    about = [f"# campaign {camp.name}: one equilibration per branched run, {n} tasks of one rank (one fresh",
-             "# realisation warmed up until its block rule says stationary; not checkpointed: resubmit to redo",
-             "# a killed one). The run arrays of jobs/submit_*.sh start after this array succeeded."]
+    k, waves = wave
+    about = [f"# campaign {camp.name}: one equilibration per branched run, {n} tasks of one rank (one realisation",
+             "# warmed up until its block rule says stationary, from a fresh field or, where TILE is set, from",
+             "# that state of L/2 tiled 2^d times). Each saves its progress every 300 s and on SIGTERM beside its",
+             "# state file ($CK): resubmitting this script resumes it (--restart) and skips finished ones."]
+    if waves > 1:  # a tiled start needs its L/2 state: the waves run one after another (execute.equilibration_waves)
+        about += [f"# Wave {k} of {waves}: jobs/submit_*.sh submits wave k after wave k - 1 succeeded (afterok), since",
+                  "# the tiled starts of a wave need the states of the waves before; the run arrays wait for all."]
+    else:
+        about.append("# The run arrays of jobs/submit_*.sh start after this array succeeded.")
+    job = f"epm-{camp.name}-equilibrate" + (f"-wave{k}" if waves > 1 else "")
     if slurm:
-        head = ["#!/bin/bash"] + about + [f"#SBATCH --job-name=epm-{camp.name}-equilibrate",
+        head = ["#!/bin/bash"] + about + [f"#SBATCH --job-name={job}",
                                           f"#SBATCH --array=0-{n - 1}", "#SBATCH --ntasks=1",
                                           f"#SBATCH --time={walltime}", "#SBATCH --output=jobs/epm-eq-%A_%a.log",
                                           "set -euo pipefail", "TASK=${SLURM_ARRAY_TASK_ID:?not an array task}"]
     else:
-        head = ["#!/bin/bash"] + about + [f"#PBS -N epm-{camp.name}-equilibrate", f"#PBS -J 0-{n - 1}",
+        head = ["#!/bin/bash"] + about + [f"#PBS -N {job}", f"#PBS -J 0-{n - 1}",
                                           "#PBS -l select=1:ncpus=1", f"#PBS -l walltime={walltime}",
                                           "set -euo pipefail",
                                           "TASK=${PBS_ARRAY_INDEX:-${PBS_ARRAYID:?not an array task}}"]
     return head + _task_lines(directory, cases) + [
-        f'{python} -m epm_mpi equilibrate "$SCENE" -o "$OUT" --quiet $RULE "$@"', ""]
+        'RESTART=""',
+        '[ -e "$CK" ] && RESTART="--restart"',
+        f'{python} -m epm_mpi equilibrate "$SCENE" -o "$OUT" --quiet --checkpoint-interval 300 $RULE '
+        '${TILE:+--tile-from "$TILE"} '
+        '$RESTART "$@"', ""]
 
 
 def _task_lines(directory: Path, cases: list[str]) -> list[str]:

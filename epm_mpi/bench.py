@@ -366,10 +366,24 @@ def _far_realisation(d: int, L: int, kind: str, far_field: str, precision: str =
     return r, f"{path.parent.parent.name}/{path.name}" + (f" tiled {reps}^{d}" if reps > 1 else "")
 
 
+def _restorer(st):
+    """A function putting the engine state ``st`` (arrays and random stream) back to what it is now, so that
+    the paths or thread counts compared start from the same state; row bounds unknown, as after a restart."""
+    import copy
+    snap = {k: v.copy() for k, v in vars(st).items() if isinstance(v, np.ndarray)}
+    rng0 = copy.deepcopy(st.rng.bit_generator.state)
+
+    def restore():
+        for k, v in snap.items():
+            getattr(st, k)[...] = v
+        st.rng.bit_generator.state = copy.deepcopy(rng0)
+        st.row_bounds[core.RB_BOUND] = np.inf
+    return restore
+
+
 def bench_far(d: int, L: int, kind: str, repeats: int, events: int | None, settle: float,
               precision: str = "float64") -> dict | None:
     """Events/s of the direct and the deferred path from the same state and random stream, side by side."""
-    import copy
     from .engine import farfield, interface
     r, source = _far_realisation(d, L, kind, "deferred", precision)
     if r is None:
@@ -390,14 +404,7 @@ def bench_far(d: int, L: int, kind: str, repeats: int, events: int | None, settl
         return time.perf_counter() - t
     far = r.far
     run(far, max(200, int(settle * N)))  # a tiled state settles; a stationary one just warms the caches
-    snap = {k: v.copy() for k, v in vars(st).items() if isinstance(v, np.ndarray)}
-    rng0 = copy.deepcopy(st.rng.bit_generator.state)
-
-    def restore():
-        for k, v in snap.items():
-            getattr(st, k)[...] = v
-        st.rng.bit_generator.state = copy.deepcopy(rng0)
-        st.row_bounds[core.RB_BOUND] = np.inf
+    restore = _restorer(st)
     restore()
     run(None, 50)  # compile
     td, tf, same, work, catch = [], [], True, [], []
@@ -441,7 +448,6 @@ def section_far(a):
 def bench_threads(d: int, L: int, kind: str, repeats: int, events: int | None, settle: float, threads: int):
     """Events/s of one realisation on 1 and on ``threads`` threads (engine.threads), direct and deferred path,
     the four runs of a repeat one after the other from the same state and random stream."""
-    import copy
     from .engine import farfield, interface
     r, source = _far_realisation(d, L, kind, "deferred")
     if r is None:
@@ -460,14 +466,7 @@ def bench_threads(d: int, L: int, kind: str, repeats: int, events: int | None, s
             farfield.run_chunk(st, r.params, r.buffers, fars[th], **kw)
         return time.perf_counter() - t
     run("deferred", 1, max(200, int(settle * N)))
-    snap = {k: v.copy() for k, v in vars(st).items() if isinstance(v, np.ndarray)}
-    rng0 = copy.deepcopy(st.rng.bit_generator.state)
-
-    def restore():
-        for k, v in snap.items():
-            getattr(st, k)[...] = v
-        st.rng.bit_generator.state = copy.deepcopy(rng0)
-        st.row_bounds[core.RB_BOUND] = np.inf
+    restore = _restorer(st)
     variants = [(p, th) for p in ("direct", "deferred") for th in (1, threads)]
     for v in variants:  # compile (the threaded copies: uncached) and plan
         restore()

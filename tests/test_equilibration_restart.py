@@ -130,13 +130,7 @@ def test_sigterm_stops_equilibrate_with_exit_3_and_restart_gives_the_uninterrupt
     _same_state(store.read_state_file(ref), store.read_state_file(out))
 
 
-def test_campaign_run_saves_a_stopped_equilibration_and_resumes_it(tmp_path, monkeypatch):
-    """A signal during a campaign's equilibration: Interrupted, the session logged as interrupted, and the
-    next `campaign run` resumes it to the state an uninterrupted one writes."""
-    from epm_mpi import campaign as cp
-    from epm_mpi import ensemble
-    from epm_mpi.ensemble import SerialComm
-    text = """
+CAMPAIGN = """
 [base.lattice]
 d = 2
 [base.run]
@@ -150,7 +144,16 @@ realisations = 2
 warmup_strain = 1.0
 strain = 1.0
 branch = true
-[members.equilibration]
+"""
+
+
+def test_campaign_run_saves_a_stopped_equilibration_and_resumes_it(tmp_path, monkeypatch):
+    """A signal during a campaign's equilibration: Interrupted, the session logged as interrupted, and the
+    next `campaign run` resumes it to the state an uninterrupted one writes."""
+    from epm_mpi import campaign as cp
+    from epm_mpi import ensemble
+    from epm_mpi.ensemble import SerialComm
+    text = CAMPAIGN + """[members.equilibration]
 min_strain_per_L = 2.0
 """
     f = tmp_path / "c.toml"
@@ -190,23 +193,6 @@ min_strain_per_L = 2.0
     sessions = cp.read_log(d)["runs"][r.state_file]["sessions"]
     assert [s["outcome"] for s in sessions] == ["interrupted", "done"] and sessions[1]["resumed"]
     assert (d / r.output).exists() and not branching.checkpoint_path(d / r.state_file).exists()
-
-
-CAMPAIGN = """
-[base.lattice]
-d = 2
-[base.run]
-seed = 3
-[[members]]
-name = "fs"
-protocol = "fixed_stress"
-sizes = [16]
-sigma = [0.5]
-realisations = 2
-warmup_strain = 1.0
-strain = 1.0
-branch = true
-"""
 
 
 @pytest.mark.parametrize("command", ["campaign run", "equilibrate", "run"])

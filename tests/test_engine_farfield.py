@@ -264,6 +264,8 @@ def test_auto_keeps_the_direct_path_on_small_lattices():
     assert not pays(scene("lattice.L=512", "protocol.kind=fixed_rate"))
     # float32: the direct path is twice as fast, so only 3D from L = 48 (2D L = 1024 was 0.90-1.14)
     assert not pays(scene("lattice.L=1024", "engine.precision=float32"))
+    assert not pays(scene("lattice.L=1024", "engine.precision=float32", "protocol.kind=fixed_stress",
+                          "protocol.sigma=0.52"))
     assert pays(scene("lattice.d=3", "lattice.L=48", "engine.precision=float32"))
     assert not pays(scene("lattice.d=3", "lattice.L=48", "engine.precision=float32", "protocol.kind=fixed_rate"))
     assert not pays(scene("lattice.L=1024", "engine.dynamics=auto"))

@@ -198,9 +198,9 @@ def _equilibrate_parser(sub, fmt):
     e = sub.add_parser("equilibrate", formatter_class=fmt, epilog=settings_help(),
                        help="warm one fresh field up until stationary and save its state (for run.branch_from)",
                        description=_wrap("Warm one fresh field of the scene up until the block rule says "
-                                         "stationary (epm_mpi.branching: no trend beyond z_max in the last half "
-                                         "of the run, split into sub_blocks pieces) and write its state, with the "
-                                         "stationarity record, to STATE.h5. Realisations branch from it with "
+                                         "stationary (epm_mpi.branching: no trend beyond --z-max in the last "
+                                         "--tested fraction of the run, split into --sub-blocks pieces) and "
+                                         "write its state, with the stationarity record, to STATE.h5. Realisations branch from it with "
                                          "--set run.branch_from=STATE.h5. One realisation: one process. Exit 1 "
                                          "(the state is still written) when max_strain is reached first."))
     _scene_args(e)
@@ -263,8 +263,10 @@ def _equilibrate(args) -> int:
     def report(r):
         last = r["last"]
         if last is not None:
-            log.info("strain %.4g (%d blocks): trend in the last half %s", r["strain"], r["blocks"],
-                     ", ".join(f"{k} {v:.2f} sigma" for k, v in last["z"].items()))
+            log.info("strain %.4g (%d blocks): trend in the last %.0f%% of the run (--tested %g) %s", r["strain"],
+                     r["blocks"], 100 * rule.tested, rule.tested, ", ".join(f"{k} {v:.2f} sigma" for k, v in last["z"].items()))
+    from . import jit
+    jit.announce(log)
     sig = ensemble._Signals().install()
     try:
         real, record = branching.equilibrate(scene, rule, report=None if args.quiet else report, checkpoint=ck,
@@ -273,7 +275,7 @@ def _equilibrate(args) -> int:
         digest = branching.write_state(out, scene, real, record)
         ck.discard()
     except branching.Stopped as exc:
-        print(f"epm_mpi: error: {exc} (resume with --restart)", file=sys.stderr)
+        print(f"epm_mpi: stopped: {exc} (resume with --restart)", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:  # noqa: BLE001 - one clear line
         log.debug("traceback", exc_info=True)
@@ -302,9 +304,9 @@ def _run(args) -> int:
     root = comm.rank == 0
     _setup_logging(comm.rank, comm.size, args.quiet)
 
-    def fail(msg, code):
+    def fail(msg, code):  # a signal's stop is no error: it checkpointed and resumes
         if root:
-            print(f"epm_mpi: error: {msg}", file=sys.stderr)
+            print(f"epm_mpi: {'stopped' if code == EXIT_INTERRUPTED else 'error'}: {msg}", file=sys.stderr)
         return code
 
     try:
@@ -336,6 +338,9 @@ def _run(args) -> int:
         return fail(f"{type(exc).__name__}: {exc}", EXIT_FAIL)
     if root:
         log.info("wrote %s", out)
+        from . import store
+        for w in store.file_measurement_warnings(out):
+            log.warning("%s: %s", out, w)
     return EXIT_OK
 
 
@@ -356,7 +361,7 @@ def _bench(argv) -> int:
 def stationarity_warnings(res: dict) -> list[str]:
     """The stationarity warnings of a results dict (epm_mpi.analysis.stationarity), never fatal for summary."""
     try:
-        from .analysis.stationarity import stationarity_warnings as check
+        from .analysis.methods.stationarity import stationarity_warnings as check
         return [str(w) for w in check(res)]
     except Exception as exc:  # noqa: BLE001 - a summary must still be printed
         log.debug("stationarity check failed", exc_info=True)
@@ -388,7 +393,8 @@ def _summary(args) -> int:
         print(f"epm_mpi: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
     summ = store.summarize(res)
-    summ["warnings"] = stationarity_warnings(res)
+    summ["warnings"] = store.measurement_warnings(res["scene"], summ["avalanches"], summ["flowing"],
+                                                  summ["n_realisations"]) + stationarity_warnings(res)
     text = json.dumps(summ, allow_nan=False) if args.json else format_summary(summ)
     try:
         print(text)
@@ -434,6 +440,14 @@ def format_summary(s: dict) -> str:
         lines.append("  flow (window: sigma, rate)")
         for w, (a, b) in enumerate(zip(s["flow"]["sigma"], s["flow"]["rate"])):
             lines.append(f"    {w:3d}: {a if a is None else f'{a:.6g}'}  {b if b is None else f'{b:.6g}'}")
+    if "branch" in s:
+        b = s["branch"]
+        strain = "-" if b["equilibration_strain"] is None else f"{b['equilibration_strain']:.6g}"
+        verdict = {True: "stationary", False: "NOT stationary"}.get(b["stationary"], "verdict unknown")
+        row("branch_from", f"{b['branch_from']} (digest {str(b['digest'])[:12]}; equilibrated over strain "
+                           f"{strain}, {verdict}; then {b['decorrelation_strain']:.6g} decorrelation strain)")
+        row("equilibration", "; ".join(b["shortcuts"]) if b["shortcuts"] else
+            "no shortcut (a fresh field, exact dynamics, float64)")
     for w in s.get("warnings", ()):
         lines.append(f"warning: {w}")
     return "\n".join(lines)
@@ -485,7 +499,13 @@ def _campaign_parser() -> tuple[argparse.ArgumentParser, dict]:
     j.add_argument("--chunk", type=int, default=0, metavar="M",
                    help="split runs of more than M realisations into chunks of M, one array task each, merged "
                         "afterwards (needs run.first_realisation and `epm_mpi merge`; default 0: no chunks)")
-    j.add_argument("--python", default="python", help="python command in the scripts (default python)")
+    j.add_argument("--python", default="python",
+                   help="python command in the scripts, run after the set-up (default python)")
+    j.add_argument("--setup", action="append", default=None, metavar="LINE",
+                   help="a shell line every job script runs first, before python (repeatable, in order: "
+                        "`--setup 'module load openmpi' --setup '. ~/venv/bin/activate'`); default: activate the "
+                        "Python that runs `campaign jobs` (its venv, else its directory first on PATH); "
+                        "--setup '' for none")
     j.add_argument("--equilibration-time", default=None, metavar="HH:MM:SS",
                    help="time limit of each equilibration task of branched members (default: from the plan, 3x "
                         "the largest estimated equilibration and at least 10 minutes; calibrates the cost model "
@@ -545,13 +565,17 @@ def _campaign(argv) -> int:
             est = cp.estimates(camp, cost.Cache(args.cost_cache), log=lambda m: print(m, file=sys.stderr))
             eq_time = cp.walltime_of(max(est[r.state_file]["core_hours"] for r in camp.runs if r.branched))
         try:  # a tiled start whose source nothing makes (jobs.equilibration_tasks): refused before any file
+            removed = []
             written = cp.write_jobs(camp, directory, args.scheduler, args.ntasks, args.time, args.chunk, args.python,
-                                    equilibration_walltime=eq_time)
+                                    equilibration_walltime=eq_time, setup=args.setup, removed=removed)
         except cp.CampaignError as exc:
             print(f"epm_mpi campaign: error: {args.file}: {exc}", file=sys.stderr)
             return EXIT_INPUT
         for path in written:
             print(path)
+        for path in removed:
+            print(f"epm_mpi campaign: removed {path}: written by an earlier `campaign jobs`, not part of this set",
+                  file=sys.stderr)
         return EXIT_OK
     if args.action == "fit":
         sources = [(camp, directory)]
@@ -604,7 +628,8 @@ def _campaign_run(cp, camp, directory, args) -> int:
 
     def fail(msg, code):
         if root:
-            print(f"epm_mpi campaign: error: {msg}", file=sys.stderr)
+            print(f"epm_mpi campaign: {'stopped' if code == EXIT_INTERRUPTED else 'error'}: {msg}",
+                  file=sys.stderr)
         return code
     try:
         camp = cp.run_campaign(camp, directory, comm, checkpoint_interval=args.checkpoint_interval, log=log.info,
@@ -633,7 +658,7 @@ def _campaign_fit(cp, sources, args, rest) -> int:
     from .analysis import main as amain
     from .analysis.common import AnalysisError
     from .analysis.pipeline import analyse
-    from .analysis.table import to_dict
+    from .analysis.output.table import to_dict
     outputs = {k: v for k, v in (("json", args.json), ("markdown", args.markdown)) if v is not None}
     if list(outputs.values()).count("-") > 1:
         print("epm_mpi campaign: error: --json and --markdown both print to standard output: give at least "
@@ -688,7 +713,7 @@ def _campaign_fit(cp, sources, args, rest) -> int:
                 stat.append(s)
         fit = to_dict(rep)
         if args.figures is not None:
-            from .analysis.figures import paper_figures
+            from .analysis.output.figures import paper_figures
             dims = {res["scene"].lattice.d for res in results.values()}
             paper_figures(list(sub.values()), rep, str(Path(args.figures) / f"{d}d") if len(dims) > 1
                           else args.figures)

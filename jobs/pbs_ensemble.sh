@@ -1,5 +1,5 @@
 #!/bin/bash
-# PBS/Torque template: the same as slurm_ensemble.sh.
+# PBS Pro template: the same as slurm_ensemble.sh (select= resources; Torque would need nodes=:ppn=).
 #
 # PBS has no early-warning signal: at the walltime it sends SIGTERM to every process of the job (every
 # rank checkpoints its unfinished realisation and the run exits with status 3), then SIGKILL after the
@@ -7,6 +7,7 @@
 # Resubmit the same script: it finds "$OUT.checkpoint" (the default checkpoint directory, see
 # epm_mpi/restart.py: default_dir) and resumes with --restart.
 #PBS -N epm
+#PBS -V
 #PBS -l select=2:ncpus=32:mpiprocs=32
 #PBS -l walltime=24:00:00
 set -euo pipefail

@@ -235,7 +235,7 @@ def test_job_writer_directives_tasks_chunks_and_merge(tmp_path, scheduler, prefi
     # --ntasks 1: every task (chunks of 2 and 1) asks for one rank, so one array holds them all
     rc = cli.main(["campaign", "jobs", str(_write(tmp_path, GOOD.replace("realisations = 4", "realisations = 5"))),
                    "--scheduler", scheduler, "--dir", str(d), "--ntasks", "1", "--time", "02:00:00",
-                   "--chunk", "2"])
+                   "--chunk", "2", "--setup", ""])  # no set-up: the stub launcher below stays first on PATH
     assert rc == 0
     arr = d / "jobs" / f"array.{scheduler}.sh"
     dirs = _directives(arr, prefix)
@@ -305,7 +305,8 @@ def test_each_job_task_asks_for_the_ranks_its_realisations_can_use(tmp_path, sch
     3 realisations, unchunked, asks for 3; --ntasks caps them all."""
     f = _write(tmp_path, GOOD.replace("realisations = 4", "realisations = 7"))
     d = tmp_path / "d"
-    assert cli.main(["campaign", "jobs", str(f), "--scheduler", scheduler, "--dir", str(d), "--chunk", "4"]) == 0
+    assert cli.main(["campaign", "jobs", str(f), "--scheduler", scheduler, "--dir", str(d), "--chunk", "4",
+                     "--setup", ""]) == 0  # no set-up: the stub launcher below stays first on PATH
     jobs = d / "jobs"
     assert not (jobs / f"array.{scheduler}.sh").exists()
     want = {4: ["chunks/ext_L8.r000000-000003.h5", "chunks/ext_L16.r000000-000003.h5"],

@@ -6,6 +6,7 @@ import os
 import re
 import shutil
 import subprocess
+from pathlib import Path
 
 import pytest
 
@@ -237,3 +238,174 @@ def test_the_job_scripts_equilibrate_tiled_as_campaign_run_does(tmp_path):
             assert rec["start"]["source_digest"] == store.read_state_file(d / r.tile_from)["digest"]
         assert len(rec["blocks"]) == len(want["record"]["blocks"])
         assert rec["strain"] == pytest.approx(want["record"]["strain"], rel=1e-9)
+
+
+# ---------------------------------------------------------------- campaign jobs submitted and run (issue 37)
+# Stand-ins for the scheduler: sbatch/qsub record each submission (script, dependencies, submission directory)
+# and print a job id; srun/mpiexec run their command; the python stand-in makes the file it would write and
+# fails when a file it reads is missing or the set-up did not run first. _schedule then runs every job's array
+# tasks as a scheduler would, in an order that honours only the recorded dependencies (the last ready job
+# first), so a missing dependency shows as a missing input.
+SUBMIT_STUB = r"""#!/bin/bash
+n=$(( $(cat "$STUB_DIR/count" 2>/dev/null || echo 0) + 1 )); echo $n > "$STUB_DIR/count"
+dep=""; script=""
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --dependency=*) dep="${1#--dependency=}" ;;
+    -W) shift; dep="${1#depend=}" ;;
+    --parsable) ;;
+    *) script="$1" ;;
+  esac
+  shift
+done
+printf '%s\t%s\t%s\t%s\n' "$n" "$dep" "$script" "$PWD" >> "$STUB_DIR/submitted"
+if [ "$(basename "$0")" = qsub ]; then grep -q '^#PBS -J' "$script" && echo "$n[].server" || echo "$n.server"
+else echo "$n"; fi
+"""
+LAUNCH_STUB = r"""#!/bin/bash
+while [ $# -gt 0 ] && [ "${1#-}" != "$1" ]; do shift; done
+exec "$@"
+"""
+PYTHON_STUB = r"""#!/bin/bash
+[ "${EPM_SETUP_RAN:-}" = 1 ] || { echo "the set-up did not run first" >&2; exit 7; }
+printf '%s ' "$@" >> "$STUB_DIR/python"; echo >> "$STUB_DIR/python"
+need() { [ -e "$1" ] || { echo "missing input $1" >&2; exit 8; }; }
+verb=$3; shift 3; out=""; inputs=()
+while [ $# -gt 0 ]; do
+  case "$1" in
+    -o) out=$2; shift ;;
+    --tile-from) need "$2"; shift ;;
+    --set|--min-strain-per-L|--max-strain|--block|--sub-blocks|--tested|--z-max|--min-blocks|--checkpoint-interval) shift ;;
+    -*) ;;
+    *) inputs+=("$1") ;;
+  esac
+  shift
+done
+for f in "${inputs[@]}"; do need "$f"; done
+if [ "$verb" = run ]; then
+  b=$(sed -n 's/^branch_from = "\(.*\)"$/\1/p' "${inputs[0]}")
+  [ -z "$b" ] || need "$b"
+fi
+mkdir -p "$(dirname "$out")"; echo "$verb" > "$out"
+"""
+
+
+def _stand_ins(tmp_path):
+    bindir = tmp_path / "bin"
+    bindir.mkdir(exist_ok=True)
+    for name, text in (("sbatch", SUBMIT_STUB), ("qsub", SUBMIT_STUB), ("srun", LAUNCH_STUB),
+                       ("mpiexec", LAUNCH_STUB), ("python", PYTHON_STUB)):
+        (bindir / name).write_text(text)
+        (bindir / name).chmod(0o755)
+    return bindir
+
+
+def _schedule(stub_dir, scheduler, env):
+    """Run every submitted job (each array task) once its recorded dependencies are done; returns the
+    submissions in the order they ran."""
+    subs = []
+    for line in (stub_dir / "submitted").read_text().splitlines():
+        n, dep, script, cwd = line.split("\t")
+        deps = [d.split("[")[0].split(".")[0] for d in dep.removeprefix("afterok:").split(":") if d]
+        subs.append({"id": n, "deps": deps, "script": script, "cwd": cwd})
+    done, order = set(), []
+    while len(order) < len(subs):
+        ready = [s for s in subs if s["id"] not in done and set(s["deps"]) <= done]
+        assert ready, f"a dependency cycle or an unknown job id: {subs}"
+        job = ready[-1]
+        text = (Path(job["cwd"]) / job["script"]).read_text()
+        m = re.search(r"^#(?:SBATCH --array=|PBS -J )0-(\d+)$", text, re.M)
+        for task in range(int(m.group(1)) + 1 if m else 1):
+            e = dict(env, SLURM_ARRAY_TASK_ID=str(task), PBS_ARRAY_INDEX=str(task))
+            e["SLURM_SUBMIT_DIR" if scheduler == "slurm" else "PBS_O_WORKDIR"] = job["cwd"]
+            # a scheduler runs its copy of the script from elsewhere: $0 says nothing of the campaign directory
+            copy = stub_dir / "spool.sh"
+            copy.write_text(text)
+            p = subprocess.run([BASH, str(copy)], cwd=stub_dir, env=e, capture_output=True, text=True, timeout=60)
+            assert p.returncode == 0, f"{job['script']} task {task}: {p.stdout}{p.stderr}"
+        done.add(job["id"])
+        order.append(job)
+    return order
+
+
+@pytest.mark.skipif(BASH is None, reason="no bash")
+@pytest.mark.parametrize("scheduler", ["slurm", "pbs"])
+def test_generated_job_scripts_run_as_written_in_their_dependency_order(tmp_path, scheduler):
+    """campaign jobs of the tiled campaign in chunks, the directory then moved (the scripts name no path of
+    the machine that wrote them): the submit script, run with stand-in sbatch/qsub, submits the three
+    equilibration waves, the run array and the merge; run in any order their dependencies allow, every job
+    finds its inputs (the state of the wave before, the branch state, the chunks), the set-up lines run
+    before python, and every output ends up made."""
+    from epm_mpi import campaign as cp
+    from epm_mpi import cli
+    f = tmp_path / "c.toml"
+    f.write_text(TILED)
+    bindir = _stand_ins(tmp_path)
+    d = tmp_path / "d"
+    assert cli.main(["campaign", "jobs", str(f), "--scheduler", scheduler, "--dir", str(d), "--chunk", "1",
+                     "--equilibration-time", "00:10:00", "--setup", f"export PATH={bindir}:$PATH",
+                     "--setup", "export EPM_SETUP_RAN=1"]) == 0
+    scripts = sorted((d / "jobs").glob("*.sh"))
+    assert len(scripts) == 3 + 1 + 1 + 1  # waves, the run array, the merge, the submit script
+    for s in scripts:
+        text = s.read_text()
+        assert str(d) not in text and "torque" not in text.lower().replace("not torque", "").replace(
+            "torque is not supported", ""), s
+        if scheduler == "pbs" and not s.name.startswith("submit"):
+            assert "\n#PBS -V\n" in text, s
+    moved = tmp_path / "moved"
+    shutil.move(d, moved)
+    stub_dir = tmp_path / "stub"
+    stub_dir.mkdir()
+    env = dict(os.environ, STUB_DIR=str(stub_dir))
+    env.pop("EPM_SETUP_RAN", None)
+    env["PATH"] = f"{bindir}{os.pathsep}{env['PATH']}"
+    p = subprocess.run([BASH, str(moved / "jobs" / f"submit_{scheduler}.sh")], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    # the jobs start without the stand-ins on PATH: the set-up must put them there (as a module load would)
+    order = _schedule(stub_dir, scheduler, dict(env, PATH=os.environ["PATH"]))
+    names = [Path(j["script"]).name for j in order]
+    assert names == [f"equilibrate.wave{k}.{scheduler}.sh" for k in (1, 2, 3)] + [
+        f"array.{scheduler}.sh", f"merge.{scheduler}.sh"], names
+    assert {j["cwd"] for j in order} == {str(moved)}  # submitted from the campaign directory, wherever it is
+    camp = cp.load(f)
+    for r in camp.runs:
+        assert (moved / r.output).read_text().strip() == "merge" and (moved / r.state_file).exists()
+
+
+def test_campaign_jobs_removes_the_scripts_of_an_earlier_call_it_does_not_write_again(tmp_path, capsys):
+    from epm_mpi import cli
+    f = tmp_path / "c.toml"
+    f.write_text(TILED)
+    d = tmp_path / "d"
+    base = ["campaign", "jobs", str(f), "--scheduler", "slurm", "--dir", str(d), "--equilibration-time", "00:10:00"]
+    assert cli.main(base + ["--chunk", "1"]) == 0
+    assert (d / "jobs" / "merge.slurm.sh").exists()
+    mine = d / "jobs" / "mine.slurm.sh"
+    mine.write_text("#!/bin/bash\necho a script of the user's\n")
+    capsys.readouterr()
+    assert cli.main(base) == 0
+    out = capsys.readouterr()
+    assert not (d / "jobs" / "merge.slurm.sh").exists() and "merge.slurm.sh" in out.err
+    assert mine.exists()  # not written by campaign jobs: left alone
+    assert sorted(p.name for p in (d / "jobs").glob("*.sh")) == sorted(
+        [f"equilibrate.wave{k}.slurm.sh" for k in (1, 2, 3)] + ["array.slurm.sh", "submit_slurm.sh", "mine.slurm.sh"])
+
+
+def test_job_scripts_activate_the_python_that_wrote_them_by_default(tmp_path):
+    import sys
+    from epm_mpi import campaign as cp
+    f = tmp_path / "c.toml"
+    f.write_text(TILED)
+    cp.write_jobs(cp.load(f), tmp_path / "d", "pbs", 32, "01:00:00", 0, equilibration_walltime="00:10:00")
+    lines = (tmp_path / "d" / "jobs" / "array.pbs.sh").read_text().splitlines()
+    import shlex
+    setup = cp.jobs.default_setup()
+    if sys.prefix != sys.base_prefix:  # the tests run in the project's venv
+        assert setup == [f". {shlex.quote(str(Path(sys.prefix) / 'bin' / 'activate'))}"]
+    else:
+        assert setup == [f"export PATH={shlex.quote(str(Path(sys.executable).parent))}:$PATH"]
+    at = lines.index(setup[0])
+    assert at < next(i for i, ln in enumerate(lines) if "-m epm_mpi" in ln)
+    assert lines[at - 2:at] == ["set -eo pipefail", "# set-up (campaign jobs --setup): run before anything else"]

@@ -10,6 +10,56 @@ from .spec import Campaign, Run
 
 # ---------------------------------------------------------------- jobs
 SCHEDULERS = ("slurm", "pbs")
+# every script this module writes, per scheduler: what a new call replaces (stale_scripts)
+GENERATED = ("array.{s}.sh", "array.*ranks.{s}.sh", "merge.{s}.sh", "equilibrate.{s}.sh",
+             "equilibrate.wave*.{s}.sh", "submit_{s}.sh")
+
+
+def default_setup() -> list[str]:
+    """The shell lines that give a job the Python (and its packages) that wrote the scripts: its venv's
+    activation when it runs in one, else its directory first on PATH. A batch job starts from a login
+    environment, where ``python`` may be another interpreter without epm_mpi."""
+    import sys
+    prefix = Path(sys.prefix)
+    activate = prefix / "bin" / "activate"
+    if sys.prefix != sys.base_prefix and activate.is_file():
+        return [f". {_q(str(activate))}"]
+    return [f"export PATH={_q(str(Path(sys.executable).parent))}:$PATH"]
+
+
+def _setup_lines(setup: list[str]) -> list[str]:
+    """``set -u`` only after the set-up: module and activation scripts read unset variables."""
+    out = ["set -eo pipefail"]
+    if setup:
+        out += ["# set-up (campaign jobs --setup): run before anything else"] + list(setup)
+    return out + ["set -u"]
+
+
+def _campaign_dir(env: str) -> str:
+    """Into the campaign directory without naming it: the scheduler's submission directory (submit_*.sh
+    submits from the campaign directory), else the directory above this script's (run by hand), so the
+    directory can be copied to a cluster as it is."""
+    return f'cd "${{{env}:-$(dirname "$0")/..}}"'
+
+
+def stale_scripts(directory: Path, scheduler: str, keep: list[Path]) -> list[Path]:
+    """Scripts an earlier ``campaign jobs`` wrote for this scheduler that the new set does not: a
+    different --chunk or --ntasks renames arrays, and a left-over array would run its tasks again. Only files
+    that start as this module's scripts do (``#!/bin/bash`` then ``# campaign ``, or a submit script)."""
+    import glob
+    jobs = directory / "jobs"
+    keep = {p.resolve() for p in keep}
+    out = []
+    for pattern in GENERATED:
+        for name in sorted(glob.glob(str(jobs / pattern.format(s=scheduler)))):
+            p = Path(name)
+            if p.resolve() in keep or not p.is_file():
+                continue
+            head = p.read_text(errors="replace").splitlines()[:3]
+            if head[:1] == ["#!/bin/bash"] and (any(ln.startswith("# campaign ") for ln in head)
+                                                 or p.name == f"submit_{scheduler}.sh"):
+                out.append(p)
+    return out
 
 
 def chunks(realisations: int, size: int) -> list[tuple[int, int]]:
@@ -82,7 +132,8 @@ def walltime_of(core_hours: float, factor: float = 3.0, floor_minutes: float = 1
 
 
 def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, walltime: str, chunk: int,
-               python: str = "python", equilibration_walltime: str | None = None) -> list[Path]:
+               python: str = "python", equilibration_walltime: str | None = None,
+               setup: list[str] | None = None, removed: list | None = None) -> list[Path]:
     """Write DIR/scenes/*.toml, the array job scripts, DIR/jobs/merge.<scheduler>.sh and
     DIR/jobs/submit_<scheduler>.sh.
 
@@ -95,7 +146,13 @@ def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, wal
     (afterok). Tiled starts (``[members.equilibration] start = "tiled"``) need their L/2 state first: then one
     equilibration array per wave, DIR/jobs/equilibrate.wave<k>.<scheduler>.sh, each submitted afterok the one
     before (an array's tasks run side by side; a wave waits for the whole array before, as ``campaign run``
-    does), and every run array depends on all of them. CampaignError when a tiled start has no source."""
+    does), and every run array depends on all of them. CampaignError when a tiled start has no source.
+
+    Every script but the submit script runs ``setup`` (shell lines; None: :func:`default_setup`) first. The
+    scripts name no absolute path of their own: submit_<scheduler>.sh submits from the campaign directory,
+    and each job goes to its submission directory. Scripts of an earlier call that this one does not write
+    are deleted (:func:`stale_scripts`), their paths appended to ``removed``."""
+    setup = default_setup() if setup is None else [ln for ln in setup if ln.strip()]
     eq_waves = equilibration_tasks(camp, directory)  # first: a tiled start without a source writes nothing
     directory.mkdir(parents=True, exist_ok=True)
     (directory / "scenes").mkdir(exist_ok=True)
@@ -118,7 +175,7 @@ def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, wal
         ep = directory / "jobs" / name
         ep.write_text("\n".join(_equilibration_body(camp, directory, scheduler, wave,
                                                     equilibration_walltime or walltime, python,
-                                                    (k, len(eq_waves)))))
+                                                    (k, len(eq_waves)), setup)))
         written.append(ep)
         eq_scripts.append(name)
     slurm = scheduler == "slurm"
@@ -132,19 +189,20 @@ def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, wal
         job = f"epm-{camp.name}" if len(groups) == 1 else f"epm-{camp.name}-{ranks}ranks"
         arr = directory / "jobs" / name
         arr.write_text("\n".join(_array_body(camp, directory, scheduler, groups[ranks], ranks, len(tasks), job,
-                                             walltime, launch, python)))
+                                             walltime, launch, python, setup)))
         written.append(arr)
         arrays.append((ranks, name))
     if merges:
         if slurm:
             mhead = ["#!/bin/bash", f"# campaign {camp.name}: merge the chunks of chunked runs (after the array job)",
                      f"#SBATCH --job-name=epm-{camp.name}-merge", "#SBATCH --ntasks=1", "#SBATCH --time=01:00:00",
-                     "#SBATCH --output=jobs/epm-merge-%j.log", "set -euo pipefail"]
+                     "#SBATCH --output=jobs/epm-merge-%j.log"] + _setup_lines(setup) + [
+                     _campaign_dir("SLURM_SUBMIT_DIR")]
         else:
             mhead = ["#!/bin/bash", f"# campaign {camp.name}: merge the chunks of chunked runs (after the array job)",
-                     f"#PBS -N epm-{camp.name}-merge", "#PBS -l select=1:ncpus=1", "#PBS -l walltime=01:00:00",
-                     "set -euo pipefail"]
-        mbody = mhead + [f"cd {_q(str(directory.resolve()))}"]
+                     f"#PBS -N epm-{camp.name}-merge", "#PBS -V", "#PBS -l select=1:ncpus=1",
+                     "#PBS -l walltime=01:00:00"] + _setup_lines(setup) + [_campaign_dir("PBS_O_WORKDIR")]
+        mbody = list(mhead)
         for m in merges:
             parts = " ".join(_q(p) for p in m["parts"])
             mbody.append(f"[ -e {_q(m['output'])} ] || {python} -m epm_mpi merge {parts} -o {_q(m['output'])}")
@@ -152,7 +210,9 @@ def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, wal
         mp = directory / "jobs" / f"merge.{scheduler}.sh"
         mp.write_text("\n".join(mbody))
         written.append(mp)
-    sub = ["#!/bin/bash", "set -euo pipefail", f"cd {_q(str(directory.resolve()))}"]
+    sub = ["#!/bin/bash", f"# campaign {camp.name}: submit every job, in dependency order, from the campaign "
+           "directory (their submission directory, where each job goes)", "set -euo pipefail",
+           'cd "$(dirname "$0")/.."']
     after = ""
     jeqs = []  # the equilibration waves' job ids: each wave after the one before, the run arrays after all
     for k, name in enumerate(eq_scripts, 1):
@@ -178,11 +238,15 @@ def write_jobs(camp: Campaign, directory: Path, scheduler: str, ntasks: int, wal
     written.append(sp)
     for p in written:
         p.chmod(0o755)
+    for p in stale_scripts(directory, scheduler, written):
+        p.unlink()
+        if removed is not None:
+            removed.append(p)
     return written
 
 
 def _equilibration_body(camp: Campaign, directory: Path, scheduler: str, tasks: list[dict], walltime: str,
-                        python: str, wave: tuple[int, int] = (1, 1)) -> list[str]:
+                        python: str, wave: tuple[int, int] = (1, 1), setup: list[str] = ()) -> list[str]:
     """One equilibration array (wave ``wave[0]`` of ``wave[1]``): one task per run, one rank, ``epm_mpi
     equilibrate`` as ``campaign run`` equilibrates (``execute._equilibration_wave``): the run's
     ``equilibration_scene`` (its member's equilibration dynamics and precision are in that scene file), its
@@ -214,14 +278,14 @@ def _equilibration_body(camp: Campaign, directory: Path, scheduler: str, tasks: 
     if slurm:
         head = ["#!/bin/bash"] + about + [f"#SBATCH --job-name={job}",
                                           f"#SBATCH --array=0-{n - 1}", "#SBATCH --ntasks=1",
-                                          f"#SBATCH --time={walltime}", "#SBATCH --output=jobs/epm-eq-%A_%a.log",
-                                          "set -euo pipefail", "TASK=${SLURM_ARRAY_TASK_ID:?not an array task}"]
+                                          f"#SBATCH --time={walltime}", "#SBATCH --output=jobs/epm-eq-%A_%a.log"
+                                          ] + _setup_lines(setup) + [_campaign_dir("SLURM_SUBMIT_DIR"),
+                                                                     "TASK=${SLURM_ARRAY_TASK_ID:?not an array task}"]
     else:
-        head = ["#!/bin/bash"] + about + [f"#PBS -N {job}", f"#PBS -J 0-{n - 1}",
-                                          "#PBS -l select=1:ncpus=1", f"#PBS -l walltime={walltime}",
-                                          "set -euo pipefail",
-                                          "TASK=${PBS_ARRAY_INDEX:-${PBS_ARRAYID:?not an array task}}"]
-    return head + _task_lines(directory, cases) + [
+        head = ["#!/bin/bash"] + about + [f"#PBS -N {job}", "#PBS -V", f"#PBS -J 0-{n - 1}",
+                                          "#PBS -l select=1:ncpus=1", f"#PBS -l walltime={walltime}"
+                                          ] + _setup_lines(setup) + [_campaign_dir("PBS_O_WORKDIR"), PBS_TASK]
+    return head + _task_lines(cases) + [
         'RESTART=""',
         '[ -e "$CK" ] && RESTART="--restart"',
         f'{python} -m epm_mpi equilibrate "$SCENE" -o "$OUT" --quiet --checkpoint-interval 300 $RULE '
@@ -229,11 +293,16 @@ def _equilibration_body(camp: Campaign, directory: Path, scheduler: str, tasks: 
         '$RESTART "$@"', ""]
 
 
-def _task_lines(directory: Path, cases: list[str]) -> list[str]:
-    """The part every array script shares: into the campaign directory, pick the task's case, and exit 0
-    when its output exists already (resubmitting an array finishes what is left)."""
-    return [f"cd {_q(str(directory.resolve()))}",
-            "export NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.numba_cache}",
+# PBS Pro numbers array tasks PBS_ARRAY_INDEX (#PBS -J); Torque's arrays (qsub -t, PBS_ARRAYID, afterokarray
+# dependencies) differ in all three, and these scripts are not written for it.
+PBS_TASK = "TASK=${PBS_ARRAY_INDEX:?not a PBS Pro array task (#PBS -J; Torque is not supported)}"
+
+
+def _task_lines(cases: list[str]) -> list[str]:
+    """The part every array script shares (after the set-up and the cd into the campaign directory): pick
+    the task's case, and exit 0 when its output exists already (resubmitting an array finishes what is
+    left)."""
+    return ["export NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.numba_cache}",
             'case "$TASK" in'] + cases + [
             '  *) echo "no task $TASK" >&2; exit 2 ;;',
             "esac",
@@ -241,7 +310,7 @@ def _task_lines(directory: Path, cases: list[str]) -> list[str]:
 
 
 def _array_body(camp: Campaign, directory: Path, scheduler: str, tasks: list[dict], ranks: int, n_all: int,
-                job: str, walltime: str, launch: str, python: str) -> list[str]:
+                job: str, walltime: str, launch: str, python: str, setup: list[str] = ()) -> list[str]:
     """The lines of one array job script: ``tasks`` (numbered 0.. in this array), ``ranks`` ranks each."""
     slurm = scheduler == "slurm"
     cases = []
@@ -267,24 +336,22 @@ def _array_body(camp: Campaign, directory: Path, scheduler: str, tasks: list[dic
                 f"#SBATCH --ntasks={ranks}",
                 f"#SBATCH --time={walltime}",
                 "#SBATCH --signal=USR1@300",
-                "#SBATCH --output=jobs/epm-%A_%a.log",
-                "set -euo pipefail",
-                'cd "${SLURM_SUBMIT_DIR:-.}"',
+                "#SBATCH --output=jobs/epm-%A_%a.log"] + _setup_lines(setup) + [
+                _campaign_dir("SLURM_SUBMIT_DIR"),
                 "TASK=${SLURM_ARRAY_TASK_ID:?not an array task}"]
     else:
         head = ["#!/bin/bash"] + about + [
-                "# PBS Pro -J (Torque: qsub -t and PBS_ARRAYID). As jobs/pbs_ensemble.sh: SIGTERM at the walltime",
+                "# PBS Pro (#PBS -J arrays; not Torque). As jobs/pbs_ensemble.sh: SIGTERM at the walltime",
                 "# (checkpoint, exit 3), periodic checkpoints bound what the later SIGKILL loses. Resubmit: finished",
                 "# outputs are skipped, interrupted ones resume from OUT.checkpoint with --restart.",
                 f"#PBS -N {job}",
+                "#PBS -V",
                 f"#PBS -J 0-{n - 1}",
                 f"#PBS -l select=1:ncpus={ranks}:mpiprocs={ranks}",
-                f"#PBS -l walltime={walltime}",
-                "set -euo pipefail",
-                'cd "${PBS_O_WORKDIR:-.}"',
-                "TASK=${PBS_ARRAY_INDEX:-${PBS_ARRAYID:?not an array task}}"]
+                f"#PBS -l walltime={walltime}"] + _setup_lines(setup) + [
+                _campaign_dir("PBS_O_WORKDIR"), PBS_TASK]
     return head + ["# the campaign directory: outputs, scenes/ and chunks/ are relative to it"] + \
-        _task_lines(directory, cases) + [
+        _task_lines(cases) + [
         'RESTART=""',
         '[ -e "$OUT.checkpoint/info.json" ] && RESTART="--restart"',
         f'{launch} {python} -m epm_mpi run "$SCENE" -o "$OUT" --quiet --checkpoint-interval 600 $RESTART $SETS "$@"',

@@ -7,7 +7,7 @@ A = 1 and A = 0.1, per size, each pair of amplitudes fitted on the same window.
 SPEC §2(a): the paper reports that tau at Sigma_c does not depend on A; smaller A triggers smaller avalanches,
 so the small-S part of rho(S) and <S> are not required to agree. The quantity to compare is tau on a common
 window, and the question is whether the gap closes with L. Each file's tau is the package's binned ML fit
-(epm_mpi.analysis.fits.fit_tau_binned); intervals are percentile bootstraps over realisations, the two
+(epm_mpi.analysis.methods.fits.fit_tau_binned); intervals are percentile bootstraps over realisations, the two
 amplitudes resampled independently (they are independent runs), the gap from paired replicates.
 
     python scripts/study_model_kick_amplitude.py --pair 128 A1.h5 A01.h5 --pair 256 A1.h5 A01.h5 [--json OUT.json]
@@ -23,7 +23,7 @@ import numpy as np
 
 from epm_mpi import store
 from epm_mpi.analysis.common import Window
-from epm_mpi.analysis.fits import fit_tau_binned
+from epm_mpi.analysis.methods.fits import fit_tau_binned
 
 #: The windows compared: the single-size rule's [10, L] and one shared by every size, [10, 100].
 S_MIN, SHARED_HI = 10.0, 100.0

@@ -4,7 +4,10 @@ import pytest
 
 from analysis_synth import S_EDGES, collapsing_histograms, signal_blocks_from_samples
 from epm_mpi.analysis import AnalysisError, Resampler, Window, stationarity_warnings
-from epm_mpi.analysis import collapse as col
+from epm_mpi.analysis.methods import collapse as col
+from epm_mpi.analysis.methods import fits
+from epm_mpi.analysis.methods import flow as fl
+from epm_mpi.analysis.output import relations
 from epm_mpi.observables import FLOW_FIELDS
 
 CONF = 0.99  # see test_analysis_fits.py
@@ -69,11 +72,11 @@ def test_nu_and_sigma_c():
     Ls = np.array([16, 32, 64, 128, 256])
     nu, sc, k = 1.4, 0.57, -1.5
     sbs = [_extremal_blocks(rng, L, nu, sc, k, 10) for L in Ls]
-    from epm_mpi.analysis.critical_stress import _sig_stats
+    from epm_mpi.analysis.exponents.critical_stress import _sig_stats
 
     def stat(idx):
         st = [_sig_stats(s, i) for s, i in zip(sbs, idx)]
-        f = col.fit_nu_sigma_c(Ls, [x["sigma_mean"] for x in st], [x["sigma_std"] for x in st])
+        f = fits.fit_nu_sigma_c(Ls, [x["sigma_mean"] for x in st], [x["sigma_std"] for x in st])
         return f["nu"], f["sigma_c"]
     e_nu, e_sc = Resampler(200, CONF, 2).run(("nu", "Sigma_c"), stat, [(f"L{L}", 10) for L in Ls])
     assert e_nu.lo <= nu <= e_nu.hi and abs(e_nu.value - nu) < 0.1, (e_nu.value, e_nu.lo, e_nu.hi)
@@ -82,7 +85,7 @@ def test_nu_and_sigma_c():
 
 def test_nu_single_size_raises():
     with pytest.raises(AnalysisError, match="2 distinct"):
-        col.fit_nu_sigma_c([32], [0.5], [0.01])
+        fits.fit_nu_sigma_c([32], [0.5], [0.01])
 
 
 # --- beta from the flow curve ----------------------------------------------------------------
@@ -100,7 +103,7 @@ def _flow_stat(fws, sigma_c, window=Window()):
     def stat(idx):
         pts = np.array([(f[i][:, :, 2].sum() / f[i][:, :, 0].sum(), f[i][:, :, 1].sum() / f[i][:, :, 0].sum())
                         for f, i in zip(fws, idx)])
-        r = col.fit_herschel_bulkley(pts[:, 0], pts[:, 1], sigma_c, window)
+        r = fl.fit_herschel_bulkley(pts[:, 0], pts[:, 1], sigma_c, window)
         return (r["beta"],) if sigma_c is not None else (r["beta"], r["sigma_c"])
     return stat
 
@@ -126,15 +129,15 @@ def test_beta_and_sigma_c_free():
 
 def test_beta_no_point_above_sigma_c_raises():
     with pytest.raises(AnalysisError, match="Sigma > Sigma_c"):
-        col.fit_herschel_bulkley([0.5, 0.55], [0.01, 0.02], 0.6)
+        fl.fit_herschel_bulkley([0.5, 0.55], [0.01, 0.02], 0.6)
 
 
 # --- scaling relations -----------------------------------------------------------------------
 
 def test_scaling_relations_values():
-    assert col.tau_prediction(0.5, 1.5, 2) == pytest.approx(2 - (1 / 3) * (2 / 1.5))
-    assert col.beta_prediction(0.6, 1.1, 2) == pytest.approx(1 + 0.6 / 0.9)
-    assert col.nu_prediction(1.1, 2) == pytest.approx(1 / 0.9)
+    assert relations.tau_prediction(0.5, 1.5, 2) == pytest.approx(2 - (1 / 3) * (2 / 1.5))
+    assert relations.beta_prediction(0.6, 1.1, 2) == pytest.approx(1 + 0.6 / 0.9)
+    assert relations.nu_prediction(1.1, 2) == pytest.approx(1 / 0.9)
 
 
 def test_derived_estimate_keeps_replicates():

@@ -11,9 +11,8 @@ import pytest
 
 from analysis_synth import power_samples, signal_blocks_from_samples
 from epm_mpi.analysis import Resampler, Window
-from epm_mpi.analysis import collapse as col
-from epm_mpi.analysis import fits
-from epm_mpi.analysis.critical_stress import _sig_stats
+from epm_mpi.analysis.exponents.critical_stress import _sig_stats
+from epm_mpi.analysis.methods import fits
 
 N_SETS = 200
 
@@ -59,7 +58,7 @@ def test_nu_interval_coverage_at_10_realisations():
 
         def stat(idx):
             st = [_sig_stats(b, i) for b, i in zip(sbs, idx)]
-            return col.fit_nu_sigma_c(Ls, [x["sigma_mean"] for x in st], [x["sigma_std"] for x in st])["nu"]
+            return fits.fit_nu_sigma_c(Ls, [x["sigma_mean"] for x in st], [x["sigma_std"] for x in st])["nu"]
         e = Resampler(200, 0.95, s).run("nu", stat, [(f"L{L}", 10) for L in Ls])
         covered += e.lo <= nu <= e.hi
     assert _within(covered, N_SETS, 0.94, 200), covered

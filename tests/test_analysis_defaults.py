@@ -9,11 +9,10 @@ import pytest
 
 from analysis_synth import S_EDGES, collapsing_histograms, power_samples, results_dict, scene
 from epm_mpi.analysis import Resampler, Window
-from epm_mpi.analysis import collapse as col
-from epm_mpi.analysis import fits
+from epm_mpi.analysis.methods import fits, moments
 from epm_mpi.analysis.common import MICROSCOPIC
 from epm_mpi.analysis.pipeline import Options, analyse
-from epm_mpi.analysis.table import to_dict, to_markdown
+from epm_mpi.analysis.output.table import to_dict, to_markdown
 from epm_mpi.observables import bin_counts
 
 CONF = 0.99
@@ -159,15 +158,15 @@ def test_moment_ratios_recover_df():
     Ls = [16, 32, 64, 128]
     rng = np.random.default_rng(5)
     H = collapsing_histograms(rng, Ls, 1.3, 1.25, n_real=12, n_per_real=6000)
-    sums = [col.moment_sums_from_counts(h, S_EDGES) for h in H]
+    sums = [moments.moment_sums_from_counts(h, S_EDGES) for h in H]
     for k in (1, 2):
-        e = col.moment_ratio_estimate(sums, Ls, k, Resampler(100, CONF, 0), [f"L{L}" for L in Ls])
+        e = moments.moment_ratio_estimate(sums, Ls, k, Resampler(100, CONF, 0), [f"L{L}" for L in Ls])
         assert e.lo <= 1.3 <= e.hi and abs(e.value - 1.3) < 0.06, (k, e.value, e.lo, e.hi)
         assert e.gof["value"] < 6  # the bin-centre approximation keeps the line within its errors
     # histogram bin centres against the raw samples they were binned from
     x = [power_samples(rng, 4000, 1.25, 1.0, L ** 1.3) for L in Ls]
-    raw = [col.moment_sums_from_samples([s]) for s in x]
-    binned = [col.moment_sums_from_counts(bin_counts(s, S_EDGES)[None, :], S_EDGES) for s in x]
+    raw = [moments.moment_sums_from_samples([s]) for s in x]
+    binned = [moments.moment_sums_from_counts(bin_counts(s, S_EDGES)[None, :], S_EDGES) for s in x]
     slope = lambda s: np.polyfit(np.log(Ls), [np.log(a[0, 3] / a[0, 2]) for a in s], 1)[0]  # noqa: E731
     assert slope(binned) == pytest.approx(slope(raw), abs=0.03)
 

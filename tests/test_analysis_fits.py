@@ -4,7 +4,7 @@ import pytest
 
 from analysis_synth import S_EDGES, X_EDGES, power_samples, px_samples, signal_blocks_from_samples
 from epm_mpi.analysis import AnalysisError, Resampler, Window
-from epm_mpi.analysis import fits
+from epm_mpi.analysis.methods import fits
 from epm_mpi.observables import bin_counts
 
 N_BOOT = 200

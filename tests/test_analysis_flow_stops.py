@@ -15,7 +15,7 @@ import pytest
 
 from epm_mpi import store
 from epm_mpi.analysis import Resampler, fit_main, results_from_realisations
-from epm_mpi.analysis.flow_points import is_flow_point, stops_and_kicks
+from epm_mpi.analysis.exponents.flow_points import is_flow_point, stops_and_kicks
 from epm_mpi.analysis.pipeline import Options, analyse
 from epm_mpi.analysis.common import Window
 from epm_mpi.protocols import run_realisation

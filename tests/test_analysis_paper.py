@@ -9,14 +9,14 @@ import pytest
 from analysis_synth import (S_EDGES, collapsing_histograms, extremal_files, fixed_stress_sizes, flow_files,
                             flow_rate, results_dict, scene)
 from epm_mpi.analysis import Resampler, Window
-from epm_mpi.analysis import collapse as col
-from epm_mpi.analysis import flow as fl
-from epm_mpi.analysis import overlap as ov
-from epm_mpi.analysis.bootstrap import Estimate
+from epm_mpi.analysis.methods import collapse as col
+from epm_mpi.analysis.methods import flow as fl
+from epm_mpi.analysis.methods import overlap as ov
+from epm_mpi.analysis.methods.bootstrap import Estimate
 from epm_mpi.analysis.common import AnalysisError, Refused
 from epm_mpi.analysis.pipeline import Options, analyse
-from epm_mpi.analysis.tau import tau_from_overlap
-from epm_mpi.analysis.table import format_text, to_dict, to_markdown
+from epm_mpi.analysis.exponents.tau import tau_from_overlap
+from epm_mpi.analysis.output.table import format_text, to_dict, to_markdown
 
 CONF = 0.99  # see test_analysis_fits.py
 TAU, D_F = 1.3, 1.5
@@ -109,7 +109,7 @@ def test_overlap_needs_the_free_normalisation():
     # every pull in the window is pushed one way (the sizes "disagree" by the normalisation alone, and
     # with more avalanches would disagree everywhere); fitted, the pulls are centred (docs/analysis.md)
     fs = fixed_stress_sizes(np.random.default_rng(9), [128, 256], TAU, D_F, n_real=16, n=20000)
-    from epm_mpi.analysis.tau import _size_data
+    from epm_mpi.analysis.exponents.tau import _size_data
     a, b = (_size_data(r) for r in fs)
     R = Resampler(100, CONF, 0)
     free = ov.tau_overlap_estimate(a, b, R)
@@ -237,7 +237,7 @@ def test_hb_near_sigma_c_recovers_beta_where_the_whole_curve_does_not():
     old = next(x for x in rep.rows if x.name == "beta" and x.extra.get("from") == "HB, largest L")
     assert not old.lo <= BETA <= old.hi and old.value < BETA - 0.03
     # the scaling relation compares with the paper's beta
-    from epm_mpi.analysis.relations import scaling_relations
+    from epm_mpi.analysis.output.relations import scaling_relations
     from epm_mpi.analysis.report import Exponents
     rels = scaling_relations(Exponents(beta=old, beta_near=e), 2, Options())
     assert next(r for r in rels if r.relation.startswith("beta")).measured is e
@@ -365,7 +365,7 @@ def test_the_new_windows_are_command_line_windows():
 
 def test_theta_of_the_paper_is_p_of_x_at_the_largest_L_and_the_sigma_nearest_sigma_c():
     from epm_mpi.analysis.report import Exponents, Options
-    from epm_mpi.analysis.theta import pick_theta
+    from epm_mpi.analysis.exponents.theta import pick_theta
     th = lambda v, L, s, form: Estimate("theta", v, v - .01, v + .01, .95, 10,  # noqa: E731
                                         extra={"L": L, "sigma": s, "form": form, "from": "px"})
     px = [th(0.60, 256, 0.50, "offset"), th(0.63, 256, 0.5219, "power"), th(0.64, 256, 0.5219, "offset"),

@@ -8,7 +8,7 @@ import pytest
 from epm_mpi.analysis import AnalysisError, Resampler, fit_main, plot_main, results_from_realisations
 from epm_mpi.analysis import stationarity_warnings
 from epm_mpi.analysis.pipeline import Options, analyse
-from epm_mpi.analysis.table import format_text, to_json, to_markdown
+from epm_mpi.analysis.output.table import format_text, to_json, to_markdown
 from epm_mpi.protocols import run_realisation
 from epm_mpi.scene import scene_from_dict
 
@@ -186,7 +186,7 @@ def test_fits_against_L_flag_corrections_to_scaling():
 
 def test_each_estimate_is_a_function_with_a_typed_result(tiny):
     """The estimate functions, called alone, give the rows analyse puts in the table; they refuse by raising."""
-    from epm_mpi.analysis import critical_stress, cutoff, tau as tau_mod
+    from epm_mpi.analysis.exponents import critical_stress, cutoff, tau as tau_mod
     from epm_mpi.analysis.common import NotApplicable, Refused, Window
     res = {name: results_from_realisations(s, d, name) for name, (s, d) in tiny.items()}
     wide = Options(windows={"S": Window(1.0, None)})
@@ -216,7 +216,8 @@ def test_each_estimate_is_a_function_with_a_typed_result(tiny):
 def _paper_estimates_alone():
     """tau_from_overlap, collapse_tau_fixed, beta_near_sigma_c and flow_collapse alone give analyse's rows
     (synthetic data large enough for each to give a number; their inputs are analyse's own estimates)."""
-    from epm_mpi.analysis import Estimate, beta, cutoff, tau as tau_mod
+    from epm_mpi.analysis import Estimate
+    from epm_mpi.analysis.exponents import beta, cutoff, flow_points, tau as tau_mod
     from analysis_synth import S_EDGES, collapsing_histograms, extremal_files, fixed_stress_sizes, flow_files
     rng = np.random.default_rng(21)
     fs = fixed_stress_sizes(rng, [128, 256], 1.3, 1.5, n_real=8, n=20000)
@@ -235,7 +236,7 @@ def _paper_estimates_alone():
     same(tau, rep.paper["tau"])
     d_f = cutoff.collapse_tau_fixed(ext, rep.paper["tau"], opt, Resampler(*seed))
     same(d_f, rep.paper["d_f"])
-    points = beta.FlowPoints(windows=[r["realisations"]["flow_windows"] for r in flows],
+    points = flow_points.FlowPoints(windows=[r["realisations"]["flow_windows"] for r in flows],
                              keys=[r["path"] for r in flows], Ls=np.array([r["scene"].lattice.L for r in flows], float))
     nu, sigma_c = rep.get("nu"), rep.get("Sigma_c")
     same(beta.beta_near_sigma_c(points, sigma_c, opt, Resampler(*seed), nu),

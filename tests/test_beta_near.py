@@ -4,8 +4,8 @@ finite-size rounding gamma_dot = L^(-beta/nu) G((Sigma - Sigma_c) L^(1/nu))."""
 import numpy as np
 import pytest
 
-from epm_mpi.analysis import flow as fl
-from epm_mpi.analysis.beta_near import collapse_systematic, hb_systematic, scaling_x, unrounded_fit
+from epm_mpi.analysis.methods import flow as fl
+from epm_mpi.analysis.methods.flow_systematics import collapse_systematic, hb_systematic, scaling_x, unrounded_fit
 from epm_mpi.analysis.common import Refused, Window
 
 from analysis_synth import flow_rate

@@ -205,3 +205,60 @@ def test_the_layer_check_catches_an_arrow_down(tmp_path):
     assert arrows_down(import_graph(pkg)) == []
     (pkg / "top.py").write_text("def f():\n    from . import low\n")  # the top row reaching down
     assert arrows_down(import_graph(pkg)) == [("pkg.top", "pkg.low")]
+
+
+#: The rooms of ``epm_mpi/analysis/`` (docs/architecture.md, "analysis"), lowest first, and the analysis modules
+#: each may import besides its own room: the numerics on arrays know only the shared errors and windows; an
+#: exponent's module knows the numerics and the report it fills; the output knows every estimate; the router
+#: and the command lines at the root know all. Modules outside ``analysis`` are the layer table's business.
+ANALYSIS = f"{PACKAGE.name}.analysis"
+ANALYSIS_ROOMS = {
+    "methods": {"common"},
+    "exponents": {"common", "report", "methods"},
+    "output": {"common", "report", "methods", "exponents"},
+}
+
+
+def analysis_room(module: str) -> str | None:
+    """``methods``, ``exponents``, ``output``, or the root module's own name (``common``, ``pipeline``, ...)."""
+    if not module.startswith(ANALYSIS + "."):
+        return None
+    return module[len(ANALYSIS) + 1:].split(".")[0]
+
+
+def analysis_arrows_down(graph: dict[str, set[str]]) -> list[str]:
+    out = []
+    for m in sorted(graph):
+        room = analysis_room(m)
+        if room not in ANALYSIS_ROOMS:
+            continue
+        for t in sorted(graph[m]):
+            there = analysis_room(t)
+            if there is not None and there != room and there not in ANALYSIS_ROOMS[room]:
+                out.append(f"{m} ({room}) imports {t} ({there})")
+    return out
+
+
+def test_analysis_methods_know_no_estimate_and_estimates_know_no_output():
+    graph = import_graph()
+    rooms = {analysis_room(m) for m in graph}
+    assert set(ANALYSIS_ROOMS) <= rooms, f"analysis/ lacks a room: {sorted(set(ANALYSIS_ROOMS) - rooms)}"
+    down = analysis_arrows_down(graph)
+    assert not down, "analysis imports against its rooms (methods < exponents < output):\n" + "\n".join(down)
+
+
+def test_the_room_check_catches_a_method_reading_an_estimate():
+    """The check above on made-up graphs: a method importing an exponent's module, an exponent importing the
+    table, and a method importing the report are each caught; the allowed arrows are not."""
+    a = ANALYSIS
+    ok = {f"{a}.methods.fits": {f"{a}.common", f"{a}.methods.bootstrap"},
+          f"{a}.exponents.tau": {f"{a}.methods.fits", f"{a}.report", f"{a}.exponents.theta"},
+          f"{a}.output.table": {f"{a}.exponents", f"{a}.methods.bootstrap"},
+          f"{a}.pipeline": {f"{a}.output.relations", f"{a}.exponents.tau"}}
+    assert analysis_arrows_down(ok) == []
+    bad = {f"{a}.methods.fits": {f"{a}.exponents.theta", f"{a}.report"},
+           f"{a}.exponents.tau": {f"{a}.output.table"}}
+    assert analysis_arrows_down(bad) == [
+        f"{a}.exponents.tau (exponents) imports {a}.output.table (output)",
+        f"{a}.methods.fits (methods) imports {a}.exponents.theta (exponents)",
+        f"{a}.methods.fits (methods) imports {a}.report (report)"]

@@ -249,7 +249,7 @@ def test_help_documents_merge(capsys):
 def test_a_fit_depends_on_the_ensemble_not_on_where_its_file_lies(runs, tmp_path):
     """The bootstrap resamples a file by its scene and realisation indices: the merged file, the file of one
     run and a copy of it elsewhere give the same intervals, bit for bit; another ensemble does not."""
-    from epm_mpi.analysis.bootstrap import Resampler
+    from epm_mpi.analysis.methods.bootstrap import Resampler
     from epm_mpi.analysis.pipeline import analyse
     merged = tmp_path / "AB.h5"
     assert cli.main(["merge", str(runs["A"]), str(runs["B"]), "-o", str(merged)]) == 0

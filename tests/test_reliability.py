@@ -584,7 +584,7 @@ def test_summary_reports_stationarity_warnings(tmp_path, capsys, monkeypatch):
     warn = [i for i, ln in enumerate(text) if ln.startswith("warning: ")]
     assert warn and warn[0] > 0 and all(text[i].startswith("warning: ") for i in range(warn[0], len(text)))
     # what summary prints is what the analysis module says
-    from epm_mpi.analysis import stationarity
+    from epm_mpi.analysis.methods import stationarity
     monkeypatch.setattr(stationarity, "stationarity_warnings", lambda res: [f"{res['path']}: drifts"])
     assert cli.main(["summary", str(out), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["warnings"] == [f"{out}: drifts"]

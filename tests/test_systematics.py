@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from epm_mpi.analysis.common import Window
-from epm_mpi.analysis import collapse as col
-from epm_mpi.analysis.systematics import (Systematic, collapse_quality_interval, collapse_systematic,
+from epm_mpi.analysis.methods import collapse as col
+from epm_mpi.analysis.methods.systematics import (Systematic, collapse_quality_interval, collapse_systematic,
                                           systematic_interval)
 
 from analysis_synth import S_EDGES

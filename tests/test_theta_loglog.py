@@ -2,10 +2,11 @@
 import numpy as np
 import pytest
 
-from epm_mpi.analysis import fits
-from epm_mpi.analysis.bootstrap import Resampler
+from epm_mpi.analysis.exponents.theta import FORM, loglog_window, theta_loglog_estimate
+from epm_mpi.analysis.methods import fits
+from epm_mpi.analysis.methods.bootstrap import Resampler
 from epm_mpi.analysis.common import Refused, Window
-from epm_mpi.analysis.theta_loglog import FORM, fit_px_loglog, loglog_window, theta_loglog_estimate
+from epm_mpi.analysis.methods.fits import fit_px_loglog
 
 from analysis_synth import X_EDGES
 

@@ -16,8 +16,8 @@ from typing import NamedTuple
 import numpy as np
 
 from ..observables import signal_stats
-from . import fits
 from .common import Window
+from .methods import fits
 
 
 def per_realisation(res: dict, px_window) -> dict:

@@ -43,7 +43,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _setup(args):
-    from .bootstrap import Resampler
+    from .methods.bootstrap import Resampler
     from .pipeline import WINDOW_NAMES, Options
     windows = {}
     for w in args.window:
@@ -51,7 +51,7 @@ def _setup(args):
         if name not in WINDOW_NAMES:
             raise AnalysisError(f"--window {w!r}: unknown window {name!r}; windows are {', '.join(WINDOW_NAMES)}")
         windows[name] = win
-    # the paper's line (theta_loglog) is always fitted: it is theta's paper row
+    # the paper's line (form loglog) is always fitted: it is theta's paper row
     forms = ("loglog", "offset", "power") if args.px_form == "both" else ("loglog", args.px_form)
     if not args.max_collapse_chi2 > 0:
         raise AnalysisError(f"--max-collapse-chi2 {args.max_collapse_chi2}: must be a positive number")
@@ -120,7 +120,7 @@ def fit_main(argv: list[str]) -> int:
         return prepared
     args, opt, resampler, results = prepared
     from .pipeline import analyse
-    from .table import format_text, to_json, to_markdown
+    from .output.table import format_text, to_json, to_markdown
     try:
         report = analyse(results, opt, resampler)
     except AnalysisError as exc:
@@ -159,13 +159,11 @@ def plot_main(argv: list[str]) -> int:
         return prepared
     args, opt, resampler, results = prepared
     from .pipeline import analyse
-    from .figures import paper_figures
-    from .plots import plot_all
+    from .output.figures import plot_all
     try:
         report = analyse(results, opt, resampler)
+        # every file and estimator, then the figure of every paper measurement (titled with its row)
         paths = plot_all(results, report, args.output)
-        # the figure of every paper measurement, from the same report (titled with its row)
-        paths += paper_figures(results, report, args.output)
     except AnalysisError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

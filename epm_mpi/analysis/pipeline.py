@@ -4,16 +4,17 @@ Files are classified by the analysis role of their protocol (``registry.ANALYSIS
 is sent to the estimates it feeds:
 
 * extremal files (one per L and d): <Sigma>(L), deltaSigma(L), <DeltaSigma>(L) per file, nu and Sigma_c
-  (:mod:`.critical_stress`); theta from <DeltaSigma>(L) (:mod:`.theta`); d_f and z from the collapses of
-  S_counts and T_counts and from moment ratios (:mod:`.cutoff`);
-* fixed-stress files: tau per file and from the overlap of the two largest sizes at each Sigma (:mod:`.tau`)
-  and theta from P(x) per file (:mod:`.theta`); d_f from the rho(S, L) collapse of the extremal files with
-  that tau fixed (:mod:`.cutoff`);
-* files with ``flow_windows``: one flow-curve point each (:mod:`.flow_points`); beta at the largest L, near
-  Sigma_c over every size and from the flow-curve collapse (:mod:`.beta`);
-* then the scaling relations (:mod:`.relations`) and the rows measured the model paper's way (:mod:`.paper`).
+  (:mod:`.exponents.critical_stress`); theta from <DeltaSigma>(L) (:mod:`.exponents.theta`); d_f and z from the
+  collapses of S_counts and T_counts and from moment ratios (:mod:`.exponents.cutoff`);
+* fixed-stress files: tau per file and from the overlap of the two largest sizes at each Sigma
+  (:mod:`.exponents.tau`) and theta from P(x) per file (:mod:`.exponents.theta`); d_f from the rho(S, L)
+  collapse of the extremal files with that tau fixed (:mod:`.exponents.cutoff`);
+* files with ``flow_windows``: one flow-curve point each (:mod:`.exponents.flow_points`); beta at the largest
+  L, near Sigma_c over every size and from the flow-curve collapse (:mod:`.exponents.beta`);
+* then the scaling relations (:mod:`.output.relations`) and the rows measured the model paper's way (each
+  exponent module's ``paper_row``, gathered by :func:`~.exponents.add_paper_rows`).
 
-Each estimate is one function of its module returning an :class:`~.bootstrap.Estimate` or a small dataclass
+Each estimate is one function of its module returning an :class:`~.methods.bootstrap.Estimate` or a small dataclass
 of them, or raising (:mod:`.report` says how a refusal is recorded). :func:`analyse` calls them in table
 order through :func:`~.report.attempt` and keeps in :class:`~.report.Exponents` the estimates others read.
 
@@ -30,19 +31,19 @@ from functools import partial
 import numpy as np
 
 from .. import registry
-from . import flow as fl
-from .beta import add_flow
-from .bootstrap import Resampler
 from .common import MICROSCOPIC, AnalysisError, label, n_realisations
-from .critical_stress import ExtremalSizes, goodness_of_L_fits, nu_and_sigma_c, signal_statistics
-from .cutoff import DURATION_AXIS, SIZE_AXIS, add_cutoff_exponent, add_d_f_tau_fixed
-from .flow_points import rule_sigma_c
-from .paper import add_paper_rows
-from .relations import add_predictions
+from .exponents import add_paper_rows
+from .exponents.beta import add_flow
+from .exponents.critical_stress import ExtremalSizes, goodness_of_L_fits, nu_and_sigma_c, signal_statistics
+from .exponents.cutoff import DURATION_AXIS, SIZE_AXIS, add_cutoff_exponent, add_d_f_tau_fixed
+from .exponents.flow_points import rule_sigma_c
+from .exponents.tau import add_tau_overlaps, tau_of_file
+from .exponents.theta import theta_from_increment, theta_from_px
+from .methods import flow as fl
+from .methods.bootstrap import Resampler
+from .methods.stationarity import stationarity_warnings
+from .output.relations import add_predictions
 from .report import Exponents, Options, Report, attempt
-from .stationarity import stationarity_warnings
-from .tau import add_tau_overlaps, tau_of_file
-from .theta import theta_from_increment, theta_from_px
 
 #: ``analyse``'s argument and result, and the windows an ``Options`` takes, are this module's public API.
 __all__ = ["analyse", "Options", "Report", "WINDOW_NAMES", "FEW_REALISATIONS", "split_ensemble_warnings"]

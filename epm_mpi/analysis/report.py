@@ -2,8 +2,8 @@
 the :class:`Exponents` that later estimates read, and :func:`attempt`, which runs one estimate and records
 why it gave no number.
 
-Every estimate module reads these (:mod:`.critical_stress`, :mod:`.theta`, :mod:`.tau`, :mod:`.cutoff`,
-:mod:`.flow_points`, :mod:`.beta`, :mod:`.relations`, :mod:`.paper`); :mod:`.pipeline` makes them and routes
+Every estimate module reads these (:mod:`.exponents`, :mod:`.output.relations`); :mod:`.pipeline` makes them
+and routes
 the files. Nothing here estimates.
 
 An estimate refuses by raising: :class:`~.common.NotApplicable` when its data are absent (*skipped*: listed,
@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .bootstrap import Estimate
 from .common import AnalysisError, NotApplicable, Refused, Window
+from .methods.bootstrap import Estimate
 
 #: chi2 per overlapping point above which a collapse is refused: none by default, the systematic-interval rule
 #: decides (docs/analysis.md, "Systematic intervals"); --max-collapse-chi2 still refuses above a given Q.
@@ -48,7 +48,7 @@ class Report:
     skipped: list = field(default_factory=list)
     errors: list = field(default_factory=list)
     files: list = field(default_factory=list)
-    data: dict = field(default_factory=dict)          # what the plots need
+    data: dict = field(default_factory=dict)          # what the figures need
 
     paper: dict = field(default_factory=dict)          # exponent -> its estimate by the paper's method (or why none)
 

@@ -75,7 +75,7 @@ def stationarity(camp: Campaign, directory: Path, results: dict, z_max: float) -
     Only a series of strain blocks can be checked (the extremal signal, flow windows): an output that
     records none (a fixed-stress run of S, T and P(x) histograms alone) is counted as unchecked, and a
     member with no checked output says so instead of passing a check it never had."""
-    from ..analysis.stationarity import check, stationarity_warnings
+    from ..analysis.methods.stationarity import check, stationarity_warnings
     out = []
     for m in camp.members():
         ws, n, unchecked = [], 0, 0
@@ -138,7 +138,7 @@ def attach_core_hours_of(rows: list[dict], sources: list[tuple[Campaign, Path, d
     """:func:`attach_core_hours` over the outputs of several campaigns fitted together (``campaign fit
     --with``): each source is (campaign, its directory, its results by output name). ``sigma_c``: the one
     the analysis decided flow points by (``Report.data["flow_sigma_c"]``), so beta costs the table's points."""
-    from ..analysis.flow_points import is_flow_point
+    from ..analysis.exponents.flow_points import is_flow_point
     files = []  # (run, its results, what it cost) of every finished output
     for camp, directory, results in sources:
         log = read_log(directory)["runs"]

@@ -7,12 +7,12 @@ from dataclasses import dataclass
 from functools import partial
 from typing import Callable
 
-from . import collapse as col
-from .bootstrap import Estimate, Resampler
-from .common import AnalysisError
-from .report import Exponents, Options, Report
-from .tau import tau_for_collapse
-from .theta import pick_theta
+from ..common import AnalysisError
+from ..exponents.tau import tau_for_collapse
+from ..exponents.theta import pick_theta
+from ..methods.bootstrap import Estimate, Resampler
+from ..report import Exponents, Options, Report
+
 
 @dataclass(frozen=True)
 class ScalingRelation:
@@ -32,23 +32,26 @@ def scaling_relations(exps: Exponents, d: int, opt: Options) -> list[ScalingRela
     beta_measured = exps.beta_near or exps.beta
     return [
         ScalingRelation("tau = 2 - theta/(theta+1) d/d_f", "tau (predicted)", (("theta", theta), ("d_f", exps.d_f)),
-                        partial(_tau_relation, d=d), tau_measured),
+                        partial(tau_prediction, d=d), tau_measured),
         ScalingRelation("beta = 1 + z/(d-d_f)", "beta (predicted)", (("z", exps.z), ("d_f", exps.d_f)),
-                        partial(_beta_relation, d=d), beta_measured),
-        ScalingRelation("nu = 1/(d-d_f)", "nu (predicted)", (("d_f", exps.d_f),), partial(_nu_relation, d=d), exps.nu),
+                        partial(beta_prediction, d=d), beta_measured),
+        ScalingRelation("nu = 1/(d-d_f)", "nu (predicted)", (("d_f", exps.d_f),), partial(nu_prediction, d=d), exps.nu),
     ]
 
 
-def _tau_relation(theta, d_f, d):
-    return col.tau_prediction(theta, d_f, d)
+def tau_prediction(theta, d_f, d):
+    """tau = 2 - theta/(theta+1) d/d_f."""
+    return 2.0 - theta / (theta + 1.0) * d / d_f
 
 
-def _beta_relation(z, d_f, d):
-    return col.beta_prediction(z, d_f, d)
+def beta_prediction(z, d_f, d):
+    """beta = 1 + z/(d - d_f)."""
+    return 1.0 + z / (d - d_f)
 
 
-def _nu_relation(d_f, d):
-    return col.nu_prediction(d_f, d)
+def nu_prediction(d_f, d):
+    """nu = 1/(d - d_f)."""
+    return 1.0 / (d - d_f)
 
 
 def add_predictions(rep: Report, resampler: Resampler, exps: Exponents, d, opt: Options) -> None:

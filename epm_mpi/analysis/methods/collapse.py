@@ -1,4 +1,4 @@
-"""Finite-size scaling: collapses of rho(S, L), rho(T, L); nu and Sigma_c; beta; scaling relations.
+"""Finite-size scaling collapses of rho(S, L) and rho(T, L), point estimate and bootstrap.
 
 Collapse of a size distribution (S, or T with z in place of d_f):
 rho(S, L) = S^-tau f(S / L^d_f), i.e. L^(d_f tau) rho(S, L) = g(S / L^d_f).
@@ -12,15 +12,12 @@ It is minimised with Nelder-Mead from the best point of a coarse grid.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from scipy.interpolate import CubicSpline, PchipInterpolator
 from scipy.optimize import minimize
 
+from ..common import AnalysisError, Window, geometric_centres
 from .bootstrap import Estimate, Resampler
-from .common import AnalysisError, Window, geometric_centres
-from .fits import fit_loglog, line_chi2_dof
 
 MIN_COUNT = 5          # bins with fewer counts are left out of a collapse
 MIN_OVERLAP = 5        # overlapping points needed for a quality value
@@ -213,153 +210,3 @@ def collapse_estimate_tau_fixed(hists: list[np.ndarray], edges, Ls, resampler: R
                       source="L = " + ",".join(str(int(v)) for v in Ls))
     e.extra.update({"quality": point["quality"], "tau_fixed": tau.value, "tau_fixed_ci": [tau.lo, tau.hi]})
     return e
-
-
-# --- d_f and z from moment ratios ------------------------------------------------------------
-
-MOMENT_POWERS = 4  # sums of S^0 .. S^3 per realisation: ratios <S^(k+1)>/<S^k> for k = 1, 2
-
-
-def moment_sums_from_samples(samples: list[np.ndarray]) -> np.ndarray:
-    """(n_real, MOMENT_POWERS): per realisation, the sums of S^j over its avalanches (raw samples)."""
-    return np.array([[np.sum(np.asarray(x, float) ** j) for j in range(MOMENT_POWERS)] for x in samples],
-                    float).reshape(-1, MOMENT_POWERS)
-
-
-def moment_sums_from_counts(counts: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """The same from per-realisation histograms (n_real, bins + 2), every avalanche at its bin's geometric
-    centre. Underflow (S below the first edge, e.g. T = 0) adds nothing to the powers j >= 1; overflow
-    would be lost, so it is refused."""
-    counts = np.asarray(counts, float)
-    if counts.ndim != 2 or counts.shape[1] != edges.size + 1:
-        raise AnalysisError(f"moment ratios: expected histograms of shape (n_real, {edges.size + 1}), "
-                            f"got {counts.shape}")
-    if counts[:, -1].any():
-        raise AnalysisError(f"moment ratios: {int(counts[:, -1].sum())} avalanche(s) above the last bin edge "
-                            f"{edges[-1]:.3g}; their moments are unknown")
-    c = geometric_centres(edges)
-    return counts[:, 1:-1] @ np.stack([c ** j for j in range(MOMENT_POWERS)], axis=1)
-
-
-def _log_ratio(sums: np.ndarray, idx, k: int) -> float:
-    t = sums[idx].sum(axis=0)
-    if not t[k] > 0:
-        raise AnalysisError(f"moment ratios: no avalanche of nonzero size in a resample (sum of S^{k} = 0)")
-    return math.log(t[k + 1] / t[k])
-
-
-def moment_ratio_estimate(sums: list[np.ndarray], Ls, k: int, resampler: Resampler, keys: list[str],
-                          name: str = "d_f", what: str = "S") -> Estimate:
-    """d_f (or z) as the log-log slope of <S^(k+1)>/<S^k> against L.
-
-    With rho(S, L) = S^-tau f(S/L^d_f) and k + 1 > tau, <S^k> ~ L^(d_f (k + 1 - tau)), so the ratio grows
-    as L^d_f whatever tau; it is dominated by the avalanches near the cut-off and needs no window in S.
-    ``sums``: per L, (n_real, MOMENT_POWERS) from :func:`moment_sums_from_samples` or ``_counts``.
-    Bootstrap over realisations (stratified by L); the goodness of fit of the line, with the bootstrap
-    errors of the per-L log ratios, widens the interval (``Estimate.apply_scale_factor``)."""
-    if not 1 <= k <= MOMENT_POWERS - 2:
-        raise AnalysisError(f"moment ratios: k = {k} is not one of 1..{MOMENT_POWERS - 2}")
-    Ls = np.asarray(Ls, float)
-    if np.unique(Ls).size < 2:
-        raise AnalysisError(f"{name} from moment ratios needs at least 2 distinct L, got L = "
-                            f"{sorted(set(int(v) for v in Ls))}")
-    logL = np.log(Ls)
-
-    def stat(idx):
-        y = [_log_ratio(s, i, k) for s, i in zip(sums, idx)]
-        return float(np.polyfit(logL, y, 1)[0])
-
-    groups = list(zip(keys, [s.shape[0] for s in sums]))
-    est = resampler.run(name, stat, groups,
-                        method=f"<{what}^{k + 1}>/<{what}^{k}> ~ L^{name}, log-log least squares",
-                        window={"L": [float(Ls.min()), float(Ls.max())], what: "all"},
-                        source="L = " + ",".join(str(int(v)) for v in Ls))
-    y = np.array([_log_ratio(s, np.arange(s.shape[0]), k) for s in sums])
-    with np.errstate(all="ignore"):
-        sy = []
-        for (key, n), s in zip(groups, sums):
-            reps = []
-            for i in resampler.indices(key, n):
-                try:
-                    reps.append(_log_ratio(s, i, k))
-                except AnalysisError:
-                    pass
-            sy.append(float(np.std(reps, ddof=1)) if len(reps) > 1 else math.nan)
-    est.apply_scale_factor("chi2/dof", line_chi2_dof(logL, y, np.array(sy)))
-    est.extra.update({"from": f"moments k={k}", "k": k, "L": Ls, "log_ratio": y, "log_ratio_err": np.array(sy)})
-    return est
-
-
-# --- nu and Sigma_c from the extremal stress signal ------------------------------------------
-
-def fit_nu_sigma_c(Ls, sigma_mean, sigma_std) -> dict:
-    """nu from deltaSigma(L) ~ L^(-1/nu); Sigma_c as the intercept of <Sigma>(L) against deltaSigma(L)."""
-    Ls, m, s = (np.asarray(v, float) for v in (Ls, sigma_mean, sigma_std))
-    slope, icpt = fit_loglog(Ls, s)
-    if slope >= 0:
-        raise AnalysisError(f"nu: deltaSigma(L) does not decrease with L (log-log slope {slope:.3g})")
-    b, a = np.polyfit(s, m, 1)
-    return {"nu": -1.0 / slope, "sigma_c": float(a), "k": float(b), "amp": math.exp(icpt)}
-
-
-# --- beta from the flow curve -----------------------------------------------------------------
-
-def fit_herschel_bulkley(sigma, rate, sigma_c: float | None, window: Window = Window()) -> dict:
-    """gamma_dot = A (Sigma - Sigma_c)^beta by least squares in log-log.
-
-    ``sigma_c`` None: fitted too (3 parameters, needs >= 4 points). ``window`` on Sigma - Sigma_c."""
-    sigma, rate = np.asarray(sigma, float), np.asarray(rate, float)
-    if sigma_c is not None:
-        dx = sigma - sigma_c
-        ok = (dx > 0) & (rate > 0) & np.isfinite(rate)
-        if window.lo is not None:
-            ok &= dx >= window.lo
-        if window.hi is not None:
-            ok &= dx <= window.hi
-        if ok.sum() < 2:
-            raise AnalysisError(f"beta: {int(ok.sum())} flow-curve point(s) with Sigma - Sigma_c in "
-                                f"{window} and Sigma > Sigma_c = {sigma_c:.4g} (need 2); points at Sigma = "
-                                f"{np.round(sigma, 4).tolist()}")
-        beta, la = np.polyfit(np.log(dx[ok]), np.log(rate[ok]), 1)
-        return {"beta": float(beta), "A": math.exp(la), "sigma_c": float(sigma_c), "n": int(ok.sum()),
-                "used": [float(dx[ok].min()), float(dx[ok].max())]}
-    ok = (rate > 0) & np.isfinite(rate)
-    if ok.sum() < 4:
-        raise AnalysisError(f"beta with Sigma_c free: {int(ok.sum())} flowing points, need at least 4")
-    s, r = sigma[ok], rate[ok]
-
-    def cost(p):
-        sigma_c_fit, beta, la = p
-        dx = s - sigma_c_fit
-        if np.any(dx <= 0):
-            return 1e10 + float(np.sum(np.maximum(-dx, 0)))
-        return float(np.sum((np.log(r) - la - beta * np.log(dx)) ** 2))
-
-    best = None
-    for frac in (0.5, 0.9, 0.99):
-        sigma_c_start = s.min() - (1 - frac) * (s.max() - s.min()) - 1e-3
-        b0, la0 = np.polyfit(np.log(s - sigma_c_start), np.log(r), 1)
-        res = minimize(cost, [sigma_c_start, b0, la0], method="Nelder-Mead", options={"xatol": 1e-8, "fatol": 1e-12,
-                                                                            "maxiter": 4000})
-        if best is None or res.fun < best.fun:
-            best = res
-    sigma_c_fit, beta, la = map(float, best.x)
-    return {"beta": beta, "A": math.exp(la), "sigma_c": sigma_c_fit, "n": int(ok.sum()),
-            "used": [float(s.min() - sigma_c_fit), float(s.max() - sigma_c_fit)]}
-
-
-# --- scaling relations ------------------------------------------------------------------------
-
-def tau_prediction(theta, d_f, d):
-    """tau = 2 - theta/(theta+1) d/d_f."""
-    return 2.0 - theta / (theta + 1.0) * d / d_f
-
-
-def beta_prediction(z, d_f, d):
-    """beta = 1 + z/(d - d_f)."""
-    return 1.0 + z / (d - d_f)
-
-
-def nu_prediction(d_f, d):
-    """nu = 1/(d - d_f)."""
-    return 1.0 / (d - d_f)

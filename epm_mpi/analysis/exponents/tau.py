@@ -1,6 +1,6 @@
 """tau, from the fixed-stress files: per file in a window of S (:func:`tau_of_file`: maximum likelihood on the
 raw sizes when recorded, else on the histogram), and from the overlap of the two largest sizes at one Sigma
-(:func:`tau_from_overlap`, the model paper's tau: the rule is :mod:`.overlap`); which tau the collapse with
+(:func:`tau_from_overlap`, the model paper's tau: the rule is :mod:`..methods.overlap`); which tau the collapse with
 tau fixed takes (:func:`tau_for_collapse`).
 """
 from __future__ import annotations
@@ -10,13 +10,16 @@ from functools import partial
 
 import numpy as np
 
-from ..observables import bin_counts
-from . import fits
-from . import overlap as ov
-from .bootstrap import Estimate, Resampler
-from .common import (MICROSCOPIC, AnalysisError, NotApplicable, Refused, Window, fixed_stress_source, label, need,
-                     need_ragged)
-from .report import Exponents, Options, Report, attempt
+from ...observables import bin_counts
+from ..common import (MICROSCOPIC, AnalysisError, NotApplicable, Refused, Window, fixed_stress_source, label, need,
+                      need_ragged)
+from ..methods import fits
+from ..methods import overlap as ov
+from ..methods.bootstrap import Estimate, Resampler
+from ..report import Exponents, Options, Report, attempt
+
+#: tau as the model paper measures it.
+PAPER = {"tau": "fixed stress at Sigma_c: ML fit where rho(S) of the two largest sizes overlap"}
 
 TAU_MIN_SPAN = 10.0    # the default tau window must span a decade, else tau is refused
 
@@ -163,3 +166,8 @@ def tau_for_collapse(exps: Exponents, opt: Options) -> Estimate | None:
         sig = float(e.extra.get("sigma", math.nan))
         return (abs(sig - ref) if ref is not None else -sig, -e.extra["L"])
     return min(exps.tau_per_file, key=key)
+
+
+def paper_row(exps: Exponents) -> dict:
+    """The paper's tau: from the overlap of the two largest sizes, Sigma nearest Sigma_c."""
+    return {"tau": exps.tau}

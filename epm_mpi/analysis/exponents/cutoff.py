@@ -5,7 +5,9 @@ collapse with tau free (:func:`collapse`, refused above ``--max-collapse-chi2``)
 <X^(k+1)>/<X^k> against L (:func:`moment_ratios`), which stand in when the collapse is refused
 (:func:`add_cutoff_exponent`); and d_f from the rho(S, L) collapse with tau fixed to the fixed-stress tau
 (:func:`collapse_tau_fixed`, the model paper's d_f; :func:`add_d_f_tau_fixed`). The collapse itself is
-:mod:`.collapse`.
+:mod:`..methods.collapse` and :mod:`..methods.moments`; the rule that accepts a collapse
+(:func:`collapse_verdict`: the systematic interval of :mod:`..methods.systematics`) and the paper's rows
+(``PAPER``, :func:`paper_row`) are here.
 """
 from __future__ import annotations
 
@@ -13,12 +15,19 @@ import math
 from dataclasses import dataclass
 from functools import partial
 
-from . import collapse as col
-from . import rules
-from .bootstrap import Estimate, Resampler
-from .common import MICROSCOPIC, AnalysisError, NotApplicable, Refused, Window, label, need
-from .report import Exponents, Options, Report, attempt
+import numpy as np
+
+from ..common import MICROSCOPIC, AnalysisError, NotApplicable, Refused, Window, label, need
+from ..methods import collapse as col
+from ..methods import moments
+from ..methods.bootstrap import Estimate, Resampler
+from ..methods.systematics import collapse_quality_interval, collapse_systematic, noise, widen_to_systematic
+from ..report import Exponents, Options, Report, attempt
 from .tau import tau_for_collapse
+
+#: d_f and z as the model paper measures them.
+PAPER = {"d_f": "collapse of rho(S, L) (extremal) with tau fixed to the fixed-stress tau",
+         "z": "collapse of rho(T, L) (extremal)"}
 
 #: What each duration histogram measures (said in the rows of z).
 DURATIONS = {"T_onset_counts": "T from the onset (load) to the last yield",
@@ -69,6 +78,24 @@ def _data_of(axis: CollapseAxis, counts: str) -> str:
     return f"{counts}: {DURATIONS[counts]}" if axis is DURATION_AXIS else counts
 
 
+def collapse_verdict(e: Estimate, hists: list, edges: list, Ls: list, window: Window, what: str,
+                     tau: float | None) -> str | None:
+    """The systematic-interval rule (docs/analysis.md, "Systematic intervals") for a rho(S, L) / rho(T, L)
+    collapse row ``e`` fitted on the per-realisation histograms ``hists`` (one per L); ``tau`` fixed, or None
+    (fitted with the exponent: each subset refits it). States the interval in ``e``; the refusal reason, or
+    None when the rule accepts."""
+    by_L = {int(L): np.asarray(h, float).sum(axis=0) for L, h in zip(Ls, hists)}
+    ed = {int(L): np.asarray(x, float) for L, x in zip(Ls, edges)}
+    sysm = collapse_systematic(by_L, ed, window, e.value, noise(e), what=what, tau=tau)
+    widen_to_systematic(e, sysm)
+    if tau is not None:
+        try:
+            e.extra["quality_interval"] = list(collapse_quality_interval(by_L, ed, window, e.value, what, tau))
+        except Exception:  # noqa: BLE001 - a comparison only, never a reason to lose the row
+            pass
+    return None if sysm.accepted else f"systematic-interval rule: {sysm.reason}"
+
+
 def collapse(files: list[dict], axis: CollapseAxis, opt: Options, resampler: Resampler) -> Collapse:
     """The rho(X, L) collapse: the cut-off exponent and tau; refused above --max-collapse-chi2."""
     what, counts = axis.what, counts_of(axis, files)
@@ -87,7 +114,7 @@ def collapse(files: list[dict], axis: CollapseAxis, opt: Options, resampler: Res
         e.extra["from"] = "collapse"
         e.source += f" ({_data_of(axis, counts)})"
     # the systematic interval (size subsets, window scan) and its verdict: docs/analysis.md
-    why = rules.collapse_verdict(exponent, hs, edges, Ls, w, what, None)
+    why = collapse_verdict(exponent, hs, edges, Ls, w, what, None)
     if why:
         raise Refused(f"the rho({what}, L) collapse gives {axis.exponent} = {exponent.value:.4g}: {why}; raise the "
                       f"lower end of --window {axis.window}={w.lo:g}: or drop the smallest L (--window "
@@ -124,16 +151,16 @@ def moment_ratios(files: list[dict], axis: CollapseAxis, resampler: Resampler) -
     sums = []
     for r in files:
         if raw in r.get("ragged", {}):
-            sums.append(col.moment_sums_from_samples(r["ragged"][raw]))
+            sums.append(moments.moment_sums_from_samples(r["ragged"][raw]))
         else:
-            sums.append(col.moment_sums_from_counts(need(r, counts, f"{sym} from moment ratios"), r["edges"][what]))
+            sums.append(moments.moment_sums_from_counts(need(r, counts, f"{sym} from moment ratios"), r["edges"][what]))
     Ls = [r["scene"].lattice.L for r in files]
     if len(set(Ls)) < 2:
         raise NotApplicable(f"{sym} from moment ratios needs extremal files at 2 or more sizes, got L = {Ls}")
     used = raw if all(raw in r.get("ragged", {}) for r in files) else counts
     out = []
     for k in (1, 2):
-        e = col.moment_ratio_estimate(sums, Ls, k, resampler, [label(r) for r in files], name=sym, what=what)
+        e = moments.moment_ratio_estimate(sums, Ls, k, resampler, [label(r) for r in files], name=sym, what=what)
         e.source += f" ({used}" + (f": {DURATIONS[counts]})" if axis is DURATION_AXIS else ")")
         out.append(e)
     return MomentRatios(*out)
@@ -157,7 +184,7 @@ def collapse_tau_fixed(files: list[dict], tau: Estimate, opt: Options, resampler
     e.extra["from"] = "collapse, tau fixed"
     e.extra["tau_from"] = f"tau [{tau.extra.get('from', '')}] {tau.source}"
     e.source += f" ({axis.counts}; tau from {tau.source})"
-    why = rules.collapse_verdict(e, hs, edges, Ls, w, "S", tau.value)
+    why = collapse_verdict(e, hs, edges, Ls, w, "S", tau.value)
     if why:
         raise Refused(f"the rho(S, L) collapse with tau fixed to {tau.value:.4g} gives d_f = {e.value:.4g}: {why}; "
                       f"raise the lower end of --window {axis.window}={w.lo:g}: or drop the smallest L (--window "
@@ -230,3 +257,10 @@ def add_d_f_tau_fixed(rep: Report, files: list[dict], opt: Options, resampler: R
                             f"and the moment ratio <S^3>/<S^2> ({m.value:.4g} [{m.lo:.4g}, {m.hi:.4g}]) disagree "
                             f"beyond their intervals: the tau of fixed stress may not be the tau of the extremal "
                             f"files, or a size is not yet in its scaling regime")
+
+
+def paper_row(rep: Report) -> dict:
+    """The paper's z: the rho(T, L) collapse (its d_f, the collapse with tau fixed, is set by
+    :func:`add_d_f_tau_fixed`, refused or not)."""
+    return {"z": next((e for e in rep.rows if e.name == "z" and e.extra.get("from", "").startswith("collapse")),
+                      None)}

@@ -44,7 +44,7 @@ from typing import Callable
 
 import numpy as np
 
-from .common import AnalysisError
+from ..common import AnalysisError
 
 RULE = ("spread over consecutive size pairs, without the smallest, without the largest and the window scan, "
         "extended by the last pairwise step in the direction of the drift; accepted when the last pairwise step "
@@ -171,6 +171,13 @@ def quality_interval(quality: Callable[[float], float], value: float, step: floa
     return float(min(ends)), float(max(ends))
 
 
+def noise(e) -> float:
+    """The row ``e``'s statistical half-width: its bootstrap interval before the chi2 widening (what the rule
+    compares the systematic steps with)."""
+    lo, hi = e.gof.get("ci_unscaled", [e.lo, e.hi]) if e.gof else [e.lo, e.hi]
+    return 0.5 * (hi - lo)
+
+
 def widen_to_systematic(e, sysm: Systematic) -> None:
     """Give the row ``e`` (an Estimate) the systematic interval: its interval becomes the hull of
     ``sysm`` and its bootstrap interval before the chi^2 widening; the bootstrap (widened and not) stays in
@@ -196,7 +203,7 @@ def collapse_systematic(hists: dict, edges: dict, window, value: float, noise: f
     """The rule for the rho(S, L) (or rho(T, L)) collapse: ``hists`` and ``edges`` map each L to its summed
     histogram and edges; ``tau`` fixed (the paper's collapse) or fitted with the exponent."""
     from . import collapse as col
-    from .common import Window
+    from ..common import Window
 
     def fit(sizes, key):
         w = window if key is None else Window(window.lo * scan[key], window.hi)

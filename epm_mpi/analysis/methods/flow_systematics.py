@@ -28,8 +28,8 @@ import math
 
 import numpy as np
 
+from ..common import AnalysisError, Refused, Window
 from . import flow as fl
-from .common import AnalysisError, Refused, Window
 from .systematics import PAIR_REPLICATES, Systematic, systematic_interval
 
 X_BOUND = 2.0

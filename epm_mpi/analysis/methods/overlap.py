@@ -39,9 +39,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..common import MICROSCOPIC, AnalysisError, Refused, Window
 from . import fits
 from .bootstrap import Estimate, Resampler
-from .common import MICROSCOPIC, AnalysisError, Refused, Window
 
 PULL_MAX = 2.0         # |pull| below which two densities agree
 #: Consecutive bins with |pull| >= PULL_MAX that end a run: a systematic departure (below its cut-off the

@@ -29,10 +29,12 @@ import warnings
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
-from ..observables import SIGNAL_FIELDS
+from ...observables import SIGNAL_FIELDS
+from ..common import AnalysisError, Window, bins_in_window
 from .bootstrap import Estimate, Resampler
-from .common import AnalysisError, Window, bins_in_window
 
+#: non-empty bins the line through log P(x) needs
+LINE_MIN_BINS = 4
 MIN_SAMPLES = 20      # samples (or counts) inside a window below which no exponent is fitted
 _I_N = SIGNAL_FIELDS.index("n")
 _I_INC = SIGNAL_FIELDS.index("increment")
@@ -311,3 +313,40 @@ def theta_increment_estimate(Ls: list[int], sums: list[np.ndarray], d: int, resa
                         source="extremal, L = " + ",".join(str(int(v)) for v in Ls))
     est.extra.update({"L": Ls, "mean_increment": m})
     return est
+
+
+def fit_nu_sigma_c(Ls, sigma_mean, sigma_std) -> dict:
+    """nu and Sigma_c from the extremal stress signal: nu from deltaSigma(L) ~ L^(-1/nu); Sigma_c as the
+    intercept of <Sigma>(L) against deltaSigma(L)."""
+    Ls, m, s = (np.asarray(v, float) for v in (Ls, sigma_mean, sigma_std))
+    slope, icpt = fit_loglog(Ls, s)
+    if slope >= 0:
+        raise AnalysisError(f"nu: deltaSigma(L) does not decrease with L (log-log slope {slope:.3g})")
+    b, a = np.polyfit(s, m, 1)
+    return {"nu": -1.0 / slope, "sigma_c": float(a), "k": float(b), "amp": math.exp(icpt)}
+
+
+def fit_px_loglog(counts: np.ndarray, edges: np.ndarray, window: Window) -> dict:
+    """Weighted LSQ of log P(x) on log x over the non-empty bins wholly inside ``window``.
+
+    ``counts``: one histogram with underflow and overflow (len(edges)+1). Returns theta, its standard
+    error, the intercept (log of the prefactor), chi2/dof, the bins used and the window."""
+    c, e, total = _window_counts(counts, edges, window, "theta from log P(x) against log x")
+    a, b = e[:-1], e[1:]
+    keep = c > 0
+    if keep.sum() < LINE_MIN_BINS:
+        raise AnalysisError(f"theta from log P(x) against log x: {int(keep.sum())} non-empty bins in "
+                            f"[{e[0]:.3g}, {e[-1]:.3g}], need {LINE_MIN_BINS}")
+    x = np.log(np.sqrt(a * b))[keep]
+    y = np.log(c[keep] / (total * (b - a)[keep]))
+    w = c[keep]                               # 1 / var(log density) = count (Poisson)
+    W, Wx, Wy = w.sum(), (w * x).sum(), (w * y).sum()
+    Wxx, Wxy = (w * x * x).sum(), (w * x * y).sum()
+    det = W * Wxx - Wx * Wx
+    slope = (W * Wxy - Wx * Wy) / det
+    icpt = (Wxx * Wy - Wx * Wxy) / det
+    se = math.sqrt(W / det)
+    dof = int(keep.sum()) - 2
+    chi2 = float((w * (y - icpt - slope * x) ** 2).sum())
+    return {"theta": float(slope), "se": se, "intercept": float(icpt), "chi2_dof": chi2 / dof if dof > 0 else math.nan,
+            "bins": int(keep.sum()), "window": [float(e[0]), float(e[-1])], "n": float(c.sum())}

@@ -3,20 +3,22 @@
 A file with ``flow_windows`` is a point (:func:`is_flow_point`: with a Sigma_c, every fixed-stress file
 above it; :func:`flow_files` says which are left out and why); its stops and kicks are counted
 (:func:`stops_and_kicks`), and its Sigma and gamma_dot bootstrapped over its realisations
-(:func:`flow_point`: the rows that close the table). beta from these points is :mod:`.beta`.
+(:func:`flow_point`: the rows that close the table); every point of every size in one :class:`FlowPoints`. beta
+from these points is :mod:`.beta`.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from functools import partial
 
 import numpy as np
 
-from .. import registry
-from ..observables import FLOW_FIELDS
-from .bootstrap import Estimate, Resampler
-from .common import AnalysisError, label, n_realisations
-from .report import Exponents, Options, Report
+from ... import registry
+from ...observables import FLOW_FIELDS
+from ..common import AnalysisError, label, n_realisations
+from ..methods.bootstrap import Estimate, Resampler
+from ..report import Exponents, Options, Report
 
 _FT = FLOW_FIELDS.index("time")
 _FG = FLOW_FIELDS.index("dgamma")
@@ -179,3 +181,39 @@ def flow_files(rep: Report, files: list[dict], opt: Options, exps: Exponents) ->
                 f"whether each is a flow-curve point is decided by the value {sigma_c:.5g}; give --sigma-c to "
                 f"decide otherwise")
     return keep
+
+
+@dataclass
+class FlowPoints:
+    """Every flow-curve point (one file each) of every size: what beta near Sigma_c and the collapse read."""
+
+    windows: list           # flow_windows (n_real, windows, fields) per point
+    keys: list              # file labels
+    Ls: np.ndarray          # the size of each point
+    stops: list = field(default_factory=list)  # stops_and_kicks of each point (empty: unknown)
+
+    @property
+    def groups(self) -> list[tuple[str, int]]:
+        return [(k, fw.shape[0]) for k, fw in zip(self.keys, self.windows)]
+
+    def stopped(self, mask, sigma) -> list[str]:
+        """The points selected by ``mask`` whose realisations stopped in their recorded part, described."""
+        return [stops_text(k, int(L), float(s), info)
+                for k, L, s, info, m in zip(self.keys, self.Ls, sigma, self.stops, mask)
+                if m and (info.get("stops") or 0) > 0]
+
+    def points(self, idx) -> np.ndarray:
+        """(n_points, 2): Sigma and gamma_dot from the resampled realisations ``idx`` of every file."""
+        return np.array([sigma_and_rate(fw, i) for fw, i in zip(self.windows, idx)])
+
+    def log_rate_errors(self, resampler: Resampler) -> np.ndarray:
+        """Bootstrap standard deviation of log gamma_dot per point (nan where it cannot be formed)."""
+        out = []
+        for (key, n), fw in zip(self.groups, self.windows):
+            reps = []
+            for i in resampler.indices(key, n):
+                g = sigma_and_rate(fw, i)[1]
+                if g > 0:
+                    reps.append(math.log(g))
+            out.append(float(np.std(reps, ddof=1)) if len(reps) > 1 else math.nan)
+        return np.array(out)

@@ -24,7 +24,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .common import MIN_REALISATIONS, AnalysisError, check_realisations
+from ..common import MIN_REALISATIONS, AnalysisError, check_realisations
 
 #: Exceptions that make one replicate fail (the replicate is dropped and counted) rather than the estimate.
 _REPLICATE_ERRORS = (AnalysisError, ValueError, ArithmeticError, RuntimeError, np.linalg.LinAlgError)

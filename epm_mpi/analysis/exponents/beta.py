@@ -8,24 +8,30 @@
   from the extremal fit.
 
 The HB windows start at the width of Sigma_c's interval (:func:`unresolved_width`). :func:`add_flow` runs them
-and returns the flow-point rows. The fits themselves are :mod:`.flow` and :mod:`.collapse`.
+and returns the flow-point rows. The rules that accept them are here (:func:`flow_collapse_verdict`,
+:func:`hb_unrounded`: the systematic interval of :mod:`..methods.flow_systematics`), as is the paper's row
+(``PAPER``: the flow-curve collapse). The fits themselves are :mod:`..methods.flow`.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
 
-from . import collapse as col
-from . import flow as fl
-from . import rules
-from .bootstrap import Estimate, Resampler
-from .common import AnalysisError, NotApplicable, Refused, Window, label, need
+from ..common import AnalysisError, NotApplicable, Refused, Window, label, need
+from ..methods import flow as fl
+from ..methods import flow_systematics as fsys
+from ..methods.bootstrap import Estimate, Resampler
+from ..methods.systematics import noise, widen_to_systematic
+from ..report import Exponents, Options, Report, attempt
 from .critical_stress import ExtremalSizes
-from .flow_points import flow_files, flow_point, sigma_and_rate, stops_and_kicks, stops_text
-from .report import Exponents, Options, Report, attempt
+from .flow_points import FlowPoints, flow_files, flow_point, sigma_and_rate, stops_and_kicks
+
+#: beta as the model paper measures it; the row is set by the flow-curve collapse (refused ones shown).
+PAPER = {"beta": "flow-curve collapse gamma_dot L^(beta/nu) vs (Sigma - Sigma_c) L^(1/nu) near Sigma_c, several "
+                 "sizes (Herschel-Bulkley on the unrounded points beside)"}
 
 #: (Sigma - Sigma_c) L^(1/nu) below which beta near Sigma_c warns of finite-size rounding: the scaling
 #: variable of order one is where the size of the system, not the distance to Sigma_c, sets the rate.
@@ -61,7 +67,7 @@ class FlowCurve:
         else:
             sigma_c = self.sigma_c_given if self.sigma_c_mode == "given" else None
             p = self.points(idx)
-        return col.fit_herschel_bulkley(p[:, 0], p[:, 1], sigma_c, self.fit_window or self.window)["beta"]
+        return fl.fit_herschel_bulkley(p[:, 0], p[:, 1], sigma_c, self.fit_window or self.window)["beta"]
 
 
 def beta_of_flow(curve: FlowCurve, sigma_c: Estimate | None, resampler: Resampler) -> Estimate:
@@ -77,46 +83,10 @@ def beta_of_flow(curve: FlowCurve, sigma_c: Estimate | None, resampler: Resample
         sigma_c_point = curve.sigma_c_given
     else:
         sigma_c_point = sigma_c.value if curve.sigma_c_mode == "extremal" else None
-    e.extra.update(col.fit_herschel_bulkley(p[:, 0], p[:, 1], sigma_c_point, wf))
+    e.extra.update(fl.fit_herschel_bulkley(p[:, 0], p[:, 1], sigma_c_point, wf))
     e.extra["from"] = "HB, largest L"  # the first beta of the package; the paper's is beta_near_sigma_c
     e.window = {"Sigma-Sigma_c": [wf.lo, wf.hi], "points used": e.extra["used"]}
     return e
-
-
-@dataclass
-class FlowPoints:
-    """Every flow-curve point (one file each) of every size: what beta near Sigma_c and the collapse read."""
-
-    windows: list           # flow_windows (n_real, windows, fields) per point
-    keys: list              # file labels
-    Ls: np.ndarray          # the size of each point
-    stops: list = field(default_factory=list)  # stops_and_kicks of each point (empty: unknown)
-
-    @property
-    def groups(self) -> list[tuple[str, int]]:
-        return [(k, fw.shape[0]) for k, fw in zip(self.keys, self.windows)]
-
-    def stopped(self, mask, sigma) -> list[str]:
-        """The points selected by ``mask`` whose realisations stopped in their recorded part, described."""
-        return [stops_text(k, int(L), float(s), info)
-                for k, L, s, info, m in zip(self.keys, self.Ls, sigma, self.stops, mask)
-                if m and (info.get("stops") or 0) > 0]
-
-    def points(self, idx) -> np.ndarray:
-        """(n_points, 2): Sigma and gamma_dot from the resampled realisations ``idx`` of every file."""
-        return np.array([sigma_and_rate(fw, i) for fw, i in zip(self.windows, idx)])
-
-    def log_rate_errors(self, resampler: Resampler) -> np.ndarray:
-        """Bootstrap standard deviation of log gamma_dot per point (nan where it cannot be formed)."""
-        out = []
-        for (key, n), fw in zip(self.groups, self.windows):
-            reps = []
-            for i in resampler.indices(key, n):
-                g = sigma_and_rate(fw, i)[1]
-                if g > 0:
-                    reps.append(math.log(g))
-            out.append(float(np.std(reps, ddof=1)) if len(reps) > 1 else math.nan)
-        return np.array(out)
 
 
 def _sigma_c_input(sigma_c) -> tuple[list, float, str]:
@@ -248,7 +218,7 @@ def flow_collapse(points: FlowPoints, nu: Estimate, sigma_c, opt: Options, resam
     e.extra.update({"from": "flow collapse", "quality": q, "window_rule": rule, "nu": nu.value, "sigma_c": sc0, "sigma_c_from": how,
                     "n_points": point["n_points"], "window_moved": moved,
                     "stopped_points": points.stopped(fl.flow_curve_mask(points.Ls, p[:, 0], rate, sc0, w), p[:, 0])})
-    why = rules.flow_collapse_verdict(e, points.Ls, p[:, 0], rate, var, sc0, nu.value, w)
+    why = flow_collapse_verdict(e, points.Ls, p[:, 0], rate, var, sc0, nu.value, w)
     if why:
         raise Refused(f"the flow-curve collapse gives beta = {e.value:.4g}: {why}", shown=[e])
     if q > opt.max_collapse_chi2:
@@ -256,6 +226,47 @@ def flow_collapse(points: FlowPoints, nu: Estimate, sigma_c, opt: Options, resam
                       f"{opt.max_collapse_chi2:g} (--max-collapse-chi2): the curves do not collapse with nu = "
                       f"{nu.value:.4g} and Sigma_c = {sc0:.4g}; narrow --window flowcollapse=:HI (the curve bends "
                       f"far from Sigma_c) or drop the smallest L", shown=[e])
+    return e
+
+
+def flow_collapse_verdict(e: Estimate, Ls, sigma, rate, var_log_rate, sigma_c: float, nu: float,
+                          window: Window) -> str | None:
+    """The systematic-interval rule for the flow-curve collapse row ``e``: the interval stated in ``e``; the
+    refusal reason, or None when the rule accepts."""
+    sysm = fsys.collapse_systematic(Ls, sigma, rate, var_log_rate, sigma_c, nu, window, e.value, noise(e))
+    widen_to_systematic(e, sysm)
+    return None if sysm.accepted else f"systematic-interval rule: {sysm.reason}"
+
+
+def hb_unrounded(points: FlowPoints, sigma_c, sc0: float, paired: list, nu: Estimate, window: Window,
+                 resampler: Resampler, how: str) -> Estimate:
+    """beta from HB near Sigma_c on the points with (Sigma - Sigma_c) L^(1/nu) >= ``X_BOUND``
+    (``flow_systematics.unrounded_fit``), bootstrapped over every flow file (Sigma_c replicate by replicate
+    when fitted), with the systematic interval."""
+    err = points.log_rate_errors(resampler)
+    p = points.points([np.arange(fw.shape[0]) for fw in points.windows])
+    Ls = np.asarray(points.Ls, float)
+    point = fsys.unrounded_fit(Ls, p[:, 0], p[:, 1], sc0, nu.value, window, err)
+    used = point["mask"]
+
+    def stat(idx, *sc):
+        q = points.points(idx)[used]
+        return fl.fit_hb_near(q[:, 0], q[:, 1], sc[0] if sc else sc0, Window())["beta"]
+
+    e = resampler.run("beta", stat, points.groups, paired=paired,
+                      method=f"Herschel-Bulkley Sigma = Sigma_c + A gamma_dot^(1/beta) on the points with "
+                             f"(Sigma - Sigma_c) L^(1/nu) >= {point['x_bound']:g} ({point['mode']}); Sigma_c {how}",
+                      window={"Sigma-Sigma_c": [window.lo, window.hi], "points used": point["used"]},
+                      source=f"flow L={','.join(str(L) for L in point['sizes'])}, {point['n']} of "
+                             f"{len(points.keys)} points")
+    sysm = fsys.hb_systematic(Ls, p[:, 0], p[:, 1], sc0, nu.value, window, point, noise(e), err)
+    widen_to_systematic(e, sysm)
+    e.extra.update({"from": "HB near Sigma_c, unrounded", "A": point["A"], "A_sigma": point["A_sigma"],
+                    "sigma_c": sc0, "n": point["n"], "used": point["used"], "x_bound": point["x_bound"],
+                    "x_min": point["x_min"], "mode": point["mode"], "why": point["why"],
+                    "beta_per_L": point["per_L"], "sigma_c_from": how})
+    if not sysm.accepted:
+        e.mark_refused(f"systematic-interval rule: {sysm.reason}")
     return e
 
 
@@ -336,7 +347,7 @@ def _beta_near(rep: Report, pts: list, stops: dict, opt: Options, resampler: Res
         w_near, _ = _hb_window(opt.window("flownear"), sigma_c, fl.NEAR_HI)
         paired, sc0, how = _sigma_c_input(sigma_c)
         hb = attempt(rep, "beta near Sigma_c on unrounded points",
-                     partial(rules.hb_unrounded, points, sigma_c, sc0, paired, exps.nu, w_near, resampler, how))
+                     partial(hb_unrounded, points, sigma_c, sc0, paired, exps.nu, w_near, resampler, how))
         if hb:
             rep.rows.append(hb)
     if exps.nu is None:

@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import json
 
-from .bootstrap import Estimate
+from ..exponents import PAPER_METHODS
+from ..methods.bootstrap import Estimate
 
 _HEAD = ("quantity", "value", "CI", "fit quality", "window", "window moved", "method", "data", "n_real")
 _BY_HEAD = ("exponent", "estimator", "value", "CI", "status", "fit quality", "window", "window moved", "data")
@@ -69,7 +70,6 @@ def by_exponent(report) -> list[dict]:
     other estimator of it, refused ones included and marked, then the scaling-relation prediction."""
     out = []
     paper = getattr(report, "paper", {}) or {}
-    from .paper import PAPER_METHODS
     for exp, names in EXPONENT_ROWS.items():
         p = paper.get(exp)
         out.append({"exponent": exp, "role": "paper", "method": PAPER_METHODS.get(exp, ""),

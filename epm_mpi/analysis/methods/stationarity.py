@@ -21,9 +21,9 @@ import numpy as np
 from scipy.stats import norm
 from scipy.stats import t as t_dist
 
-from ..observables import FLOW_FIELDS, SIGNAL_FIELDS
-from ..trend import block_trend
-from .common import label
+from ...observables import FLOW_FIELDS, SIGNAL_FIELDS
+from ...trend import block_trend
+from ..common import label
 
 Z_MAX = 3.0
 _S = {k: i for i, k in enumerate(SIGNAL_FIELDS)}

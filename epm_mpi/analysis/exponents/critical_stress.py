@@ -14,12 +14,15 @@ from functools import partial
 
 import numpy as np
 
-from ..observables import signal_stats
-from . import collapse as col
-from . import fits
-from .bootstrap import Estimate, Resampler
-from .common import AnalysisError, NotApplicable, label, need
-from .report import Exponents, Report
+from ...observables import signal_stats
+from ..common import AnalysisError, NotApplicable, label, need
+from ..methods import fits
+from ..methods.bootstrap import Estimate, Resampler
+from ..report import Exponents, Report
+
+#: nu and Sigma_c as the model paper measures them.
+PAPER = {"nu": "deltaSigma(L) ~ L^(-1/nu) (extremal)",
+         "Sigma_c": "<Sigma>(L) extrapolated to deltaSigma -> 0 (extremal)"}
 
 POOR_FIT = 4.0         # chi2/dof of a fit against L above which it is flagged
 
@@ -47,7 +50,7 @@ class ExtremalSizes:
     def nu_sigma_c(self, idx) -> tuple[float, float]:
         """(nu, Sigma_c) from the resampled realisations ``idx`` of every file."""
         st = [_sig_stats(b, i) for b, i in zip(self.blocks, idx)]
-        f = col.fit_nu_sigma_c(self.Ls, [x["sigma_mean"] for x in st], [x["sigma_std"] for x in st])
+        f = fits.fit_nu_sigma_c(self.Ls, [x["sigma_mean"] for x in st], [x["sigma_std"] for x in st])
         return f["nu"], f["sigma_c"]
 
 
@@ -134,3 +137,8 @@ def goodness_of_L_fits(rep: Report, Ls: np.ndarray, exps: Exponents) -> None:
                                 f"{','.join(str(int(v)) for v in Ls)} (chi2/dof = {c:.3g}): corrections to scaling; "
                                 f"its interval is widened by sqrt(chi2/dof) = {math.sqrt(c):.3g}; "
                                 f"drop the smallest L (--window L={int(Ls[1])}:)")
+
+
+def paper_row(exps: Exponents) -> dict:
+    """The paper's nu and Sigma_c: the fit against L of the extremal files."""
+    return {"nu": exps.nu, "Sigma_c": exps.sigma_c}

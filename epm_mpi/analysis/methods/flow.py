@@ -21,8 +21,8 @@ import math
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
+from ..common import AnalysisError, Window
 from . import collapse as col
-from .common import AnalysisError, Window
 
 NEAR_HI = 0.05                              # default upper end of Sigma - Sigma_c near Sigma_c
 SCAN_FACTORS = (0.5, 0.7, 1.0, 1.4, 2.0)    # of the upper end, in the reported scan
@@ -52,7 +52,7 @@ def fit_hb_near(sigma, rate, sigma_c: float, window: Window, log_rate_err=None) 
     """Sigma - Sigma_c = A_sigma gamma_dot^(1/beta) on the points with Sigma - Sigma_c in ``window`` (and > 0).
 
     Least squares of log(Sigma - Sigma_c) against log gamma_dot, pooling every size given. Also returns A
-    of the form gamma_dot = A (Sigma - Sigma_c)^beta (``collapse.fit_herschel_bulkley``'s convention, for
+    of the form gamma_dot = A (Sigma - Sigma_c)^beta (``fit_herschel_bulkley``'s convention, for
     the figures), and, with ``log_rate_err`` (errors of log gamma_dot per point), the chi^2/dof of the line
     (residuals in log(Sigma - Sigma_c), errors (1/beta) log_rate_err)."""
     sigma, rate = np.asarray(sigma, float), np.asarray(rate, float)
@@ -230,3 +230,47 @@ def fit_flow_collapse(Ls, sigma, rate, var_log_rate, sigma_c: float | None, nu: 
         raise AnalysisError("flow-curve collapse: the rescaled curves of different L do not overlap for any "
                             f"trial beta (fewer than {col.MIN_OVERLAP} overlapping points)")
     return {"beta": beta, "nu": nu_f, "sigma_c": sc_f, "quality": q, "n_points": n_points}
+
+
+def fit_herschel_bulkley(sigma, rate, sigma_c: float | None, window: Window = Window()) -> dict:
+    """gamma_dot = A (Sigma - Sigma_c)^beta by least squares in log-log.
+
+    ``sigma_c`` None: fitted too (3 parameters, needs >= 4 points). ``window`` on Sigma - Sigma_c."""
+    sigma, rate = np.asarray(sigma, float), np.asarray(rate, float)
+    if sigma_c is not None:
+        dx = sigma - sigma_c
+        ok = (dx > 0) & (rate > 0) & np.isfinite(rate)
+        if window.lo is not None:
+            ok &= dx >= window.lo
+        if window.hi is not None:
+            ok &= dx <= window.hi
+        if ok.sum() < 2:
+            raise AnalysisError(f"beta: {int(ok.sum())} flow-curve point(s) with Sigma - Sigma_c in "
+                                f"{window} and Sigma > Sigma_c = {sigma_c:.4g} (need 2); points at Sigma = "
+                                f"{np.round(sigma, 4).tolist()}")
+        beta, la = np.polyfit(np.log(dx[ok]), np.log(rate[ok]), 1)
+        return {"beta": float(beta), "A": math.exp(la), "sigma_c": float(sigma_c), "n": int(ok.sum()),
+                "used": [float(dx[ok].min()), float(dx[ok].max())]}
+    ok = (rate > 0) & np.isfinite(rate)
+    if ok.sum() < 4:
+        raise AnalysisError(f"beta with Sigma_c free: {int(ok.sum())} flowing points, need at least 4")
+    s, r = sigma[ok], rate[ok]
+
+    def cost(p):
+        sigma_c_fit, beta, la = p
+        dx = s - sigma_c_fit
+        if np.any(dx <= 0):
+            return 1e10 + float(np.sum(np.maximum(-dx, 0)))
+        return float(np.sum((np.log(r) - la - beta * np.log(dx)) ** 2))
+
+    best = None
+    for frac in (0.5, 0.9, 0.99):
+        sigma_c_start = s.min() - (1 - frac) * (s.max() - s.min()) - 1e-3
+        b0, la0 = np.polyfit(np.log(s - sigma_c_start), np.log(r), 1)
+        res = minimize(cost, [sigma_c_start, b0, la0], method="Nelder-Mead", options={"xatol": 1e-8, "fatol": 1e-12,
+                                                                            "maxiter": 4000})
+        if best is None or res.fun < best.fun:
+            best = res
+    sigma_c_fit, beta, la = map(float, best.x)
+    return {"beta": beta, "A": math.exp(la), "sigma_c": sigma_c_fit, "n": int(ok.sum()),
+            "used": [float(s.min() - sigma_c_fit), float(s.max() - sigma_c_fit)]}

@@ -19,12 +19,10 @@ compare it with the table without reading pixels.
 * ``tau_window.png``: tau against the upper end of the S window at the Sigma nearest Sigma_c, per size and
   kick amplitude A (A = 1 and A = 0.1 when both were fitted together).
 
-:func:`plot_all` (``plot`` only) draws beside them every file and every estimator: ``signal.png`` (the
-extremal stress-strain signal), ``rho_S.png`` / ``rho_T.png`` (every size, the collapse with tau free),
-``tau_fit.png`` (rho(S) of every fixed-stress file with its ML power laws), ``px.png`` (P(x) of every file
-with the ML forms), ``sigma_L.png`` (the figure ``sigma_c_nu.png``, under the name ``plot`` has always
-written), ``flow.png`` (the flow curves with HB at the largest L, and their collapse), ``stationarity.png``
-(the block series of every file).
+:func:`plot_all` (``plot``) adds every file and estimator: ``signal.png``, ``rho_S.png`` / ``rho_T.png``
+(every size, the collapse with tau free), ``tau_fit.png``, ``px.png`` (every fixed-stress file with its ML
+fits), ``flow.png`` (the flow curves with HB, their collapse), ``stationarity.png``, and ``sigma_L.png``: the
+figure ``sigma_c_nu.png`` under the name ``plot`` has always written it.
 """
 from __future__ import annotations
 
@@ -212,20 +210,8 @@ def fig_rho(results, rep, outdir, paths, what):
 
 # ---------------------------------------------------------------- theta: P(x)
 def fig_px_sigma_c(results, rep, outdir, paths, out):
-    e = rep.paper.get("theta")
-    title = pn.describe("theta", e)
-    if e is None:  # the paper's line refused at the largest L: P(x) is drawn with the forms that were fitted
-        px = [o for o in rep.rows if o.name == "theta" and o.extra.get("from") == "px"]
-        if not px:
-            return
-        Lmax = max(o.extra["L"] for o in px)
-        sc = rep.paper.get("Sigma_c")
-        ref = sc.value if sc is not None else max(o.extra.get("sigma", -math.inf) for o in px)
-        e = min((o for o in px if o.extra["L"] == Lmax),
-                key=lambda o: (abs(o.extra.get("sigma", math.inf) - ref), o.extra.get("form") != "offset"))
-        title = (f"theta (the paper's line through log P(x)): not measured at L={Lmax}\ntheta [{e.extra.get('form')}] = "
-                 f"{e.value:.4g} [{e.lo:.4g}, {e.hi:.4g}], {pn.status(e)}")
-    elif e.extra.get("from") != "px":
+    e, title = pn.theta_row(rep)
+    if e is None or e.extra.get("from") != "px":
         return
     files = [r for r in pn.nearest(results, e.extra.get("sigma")) if pn.summed(r, "px_counts") is not None]
     if not files:
@@ -307,11 +293,7 @@ def fig_sigma_c_nu(rep, outdir, paths, out, names):
 # ---------------------------------------------------------------- beta: the flow curves
 def fig_flow_sigma_c(rep, outdir, paths, out):
     pts = rep.data.get("flow")
-    row = rep.paper.get("beta")
-    hb = next((o for o in rep.rows if o.name == "beta" and str(o.extra.get("from", "")).startswith("HB near")),
-              None)
-    coll = next((o for o in rep.rows if o.name == "beta" and str(o.extra.get("from", "")).startswith("flow collapse")),
-                None)
+    row, hb, coll = pn.beta_rows(rep)
     nu = rep.paper.get("nu")
     ref = row or hb or coll
     if pts is None or not len(pts) or ref is None or ref.extra.get("sigma_c") is None:

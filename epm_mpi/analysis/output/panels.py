@@ -99,6 +99,32 @@ def tau_row(rep):
               f"{s.value:.4g} [{s.lo:.4g}, {s.hi:.4g}], {status(s)}"
 
 
+def theta_row(rep):
+    """(the row drawn, the title): the paper's theta (the line), else, refused at the largest L, the form
+    fitted there at the Sigma nearest Sigma_c (the offset form first) with the paper's row said missing."""
+    e = rep.paper.get("theta")
+    if e is not None:
+        return e, describe("theta", e)
+    px = [o for o in rep.rows if o.name == "theta" and o.extra.get("from") == "px"]
+    if not px:
+        return None, ""
+    Lmax = max(o.extra["L"] for o in px)
+    sc = rep.paper.get("Sigma_c")
+    ref = sc.value if sc is not None else max(o.extra.get("sigma", -math.inf) for o in px)
+    e = min((o for o in px if o.extra["L"] == Lmax),
+            key=lambda o: (abs(o.extra.get("sigma", math.inf) - ref), o.extra.get("form") != "offset"))
+    return e, (f"theta (the paper's line through log P(x)): not measured at L={Lmax}\ntheta [{e.extra.get('form')}] = "
+               f"{e.value:.4g} [{e.lo:.4g}, {e.hi:.4g}], {status(e)}")
+
+
+def beta_rows(rep):
+    """The paper's beta (the flow collapse), HB near Sigma_c and the flow-curve collapse, each or None."""
+    def first(start):
+        return next((o for o in rep.rows if o.name == "beta" and str(o.extra.get("from", "")).startswith(start)),
+                    None)
+    return rep.paper.get("beta"), first("HB near"), first("flow collapse")
+
+
 def sizes(results, key, what):
     """(L, x, rho) of every extremal file with a non-empty histogram ``key``."""
     curves = [(r["scene"].lattice.L, density_curve(r, key, what)) for r in by_kind(results, "extremal")]

@@ -153,21 +153,17 @@ class Stopped(Exception):
 
 
 class StartState(Protocol):
-    """What a :class:`~epm_mpi.protocols.Realisation` starts from instead of a fresh field
-    (``Realisation(scene, index, branch=...)``): the engine arrays of :data:`BRANCH_KEYS`, and the strain per
-    site it runs before it records. Two kinds, not interchangeable:
+    """The engine arrays (:data:`BRANCH_KEYS`) a :class:`~epm_mpi.protocols.Realisation` starts from instead of
+    a fresh field. Two kinds, given to it by two different arguments, since they are not interchangeable:
 
-    - :class:`Branch`: an equilibrated state the realisations of an ensemble start from (``run.branch_from``),
-      each with its own stream; it discards ``run.decorrelation_strain`` before recording.
-    - :class:`TiledStart`: the *start of an equilibration* from a state of L/2, tiled; the equilibration records
-      nothing and its block rule decides when it is stationary, so it discards nothing. Its arrays are not a
-      stationary state of L, and it is no branch: nothing may record from it before an equilibration."""
+    - ``branch=``, a :class:`Branch`: an equilibrated state the realisations of an ensemble start from
+      (``run.branch_from``), each with its own stream; it discards ``run.decorrelation_strain`` before
+      recording.
+    - ``start=``, a :class:`TiledStart`: the *start of an equilibration* from a state of L/2, tiled; its arrays
+      are not a stationary state of L, so nothing may record from it; the equilibration's block rule decides
+      when it is stationary, and nothing is discarded."""
 
     arrays: dict  # BRANCH_KEYS -> array
-
-    def discard_strain(self, scene: Scene) -> float:
-        """Strain per site run before recording (the realisation's warm-up span)."""
-        ...
 
 
 @dataclass
@@ -190,10 +186,6 @@ class TiledStart:
     arrays: dict  # BRANCH_KEYS -> array, tiled to L
     digest: str  # the source's digest
     record: dict  # the source's stationarity record
-
-    def discard_strain(self, scene: Scene) -> float:
-        """Nothing: the equilibration that starts here records nothing (its rule decides when it is done)."""
-        return 0.0
 
     def describe(self) -> dict:
         return {"kind": "tiled", "source": self.path, "source_digest": self.digest,
@@ -409,11 +401,11 @@ def equilibrate(scene: Scene, rule: Rule | None = None, report=None, checkpoint:
 
 
 def _tiled_realisation(scene: Scene, start: TiledStart):
-    """A Realisation of ``scene`` holding the tiled field (started through the :class:`StartState` protocol,
-    drawing the equilibration's stream), its unstable set, tree, row counts and conserved modes rebuilt from it."""
+    """A Realisation of ``scene`` holding the tiled field (its ``start``, drawing the equilibration's stream),
+    its unstable set, tree, row counts and conserved modes rebuilt from it."""
     from .engine import interface
     from .protocols import Realisation
-    real = Realisation(scene, EQUILIBRATION_INDEX, branch=start)
+    real = Realisation(scene, EQUILIBRATION_INDEX, start=start)
     st = real.state
     st.row_counts[...] = 0
     nunst = interface.rebuild_unstable(st, float(st.scalars[core.THR]))

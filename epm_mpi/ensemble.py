@@ -272,6 +272,16 @@ class _Signals:
 
 
 # ---------------------------------------------------------------- the run
+def duration(seconds: float) -> str:
+    """A time left in the unit a reader plans with (s, min, h, days, years)."""
+    for unit, size, limit in (("s", 1, 120), ("min", 60, 120 * 60), ("h", 3600, 72 * 3600),
+                              ("days", 86400, 730 * 86400)):
+        if seconds < limit:
+            return f"{seconds / size:.0f} {unit}"
+    years = seconds / (365.25 * 86400)
+    return f"{years:.0f} years" if years < 1e4 else f"{years:.1e} years"
+
+
 class _Progress:
     """Root-side view of every rank's progress, shown with tqdm when wanted."""
 
@@ -309,13 +319,13 @@ class _Progress:
             self.last_log = now
             el = now - self.t0
             eta = self.time_left(now, f)
-            eta = f" (about {eta:.0f} s left)" if eta is not None else " (estimating the time left)"
+            eta = f" (about {duration(eta)} left)" if eta is not None else " (estimating the time left)"
             log.info("progress: %d/%d realisations done, strain %.4g/%.4g, %.0f s%s", d, self.n,
                      f * self.per, self.n * self.per, el, eta)
         if self.bar is not None:
             # tqdm's own {remaining} would use the rate since the start, compile included
             left = self.time_left(now, f)
-            left = f"about {left:.0f} s left" if left is not None else "estimating the time left"
+            left = f"about {duration(left)} left" if left is not None else "estimating the time left"
             self.bar.n = round(f, 3)
             self.bar.set_postfix_str(f"{d}/{self.n} done, strain {f * self.per:.4g}/{self.n * self.per:.4g}, "
                                      f"{left}", refresh=False)
@@ -552,8 +562,16 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
                 "SetupError": SetupError}.get(verdict[0], RuntimeError)
         raise kind(verdict[1])
     ckpt = Checkpoint(ckdir, scene)
+    idle = comm.size - scene.run.realisations
+    if comm.rank == 0 and idle > 0:  # realisations, not sites, are spread over ranks
+        log.warning("%d of the %d ranks idle: %d realisation%s, one rank each at most (ask for at most %d ranks, "
+                    "or more realisations)", idle, comm.size, scene.run.realisations,
+                    "s" if scene.run.realisations != 1 else "", scene.run.realisations)
     if comm.rank == 0 and verdict[1]:
         log.info("resuming from %s: %s", ckdir, verdict[1])
+    if comm.rank == 0:
+        from . import jit
+        jit.announce(log)
     if scene.run.branch_from:
         branch = comm.bcast(branch, root=0)
 

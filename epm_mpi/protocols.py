@@ -98,7 +98,8 @@ class Realisation:
     """One realisation: the engine's ``state`` (advanced in place), its ``params`` and ``buffers``
     (engine/interface.py), the stage of the run, and the observables fed from them."""
 
-    def __init__(self, scene: Scene, index: int, trace: int = 0, _state: dict | None = None, branch=None):
+    def __init__(self, scene: Scene, index: int, trace: int = 0, _state: dict | None = None, branch=None,
+                 start=None):
         self.scene = scene
         self.index = int(index)
         d, L = scene.lattice.d, scene.lattice.L
@@ -134,8 +135,18 @@ class Realisation:
             self.params = self.params.replace(fft_threshold=self._fft_threshold(*row_arrays))
         self.cmask = kernels.conserved_modes(d, L, scene.model.kernel, scene.model.discretisation)
         self.obs = Observables(scene)
+        if branch is not None and start is not None:
+            raise ValueError("a realisation starts from a branch or from an equilibration's start, not both")
         if _state is None and branch is not None:
-            self._branched(branch, *row_arrays)
+            from .branching import Branch
+            if not isinstance(branch, Branch):
+                raise TypeError(f"branch: a branching.Branch (an equilibrated state), not {type(branch).__name__}")
+            origin = self._from_arrays(branch.arrays, *row_arrays)
+            self._start_run(branch.discard_strain(self.scene), origin=origin)
+        elif _state is None and start is not None:
+            # an equilibration's start (branching.TiledStart): its block rule, not a warm-up, decides when
+            # it is stationary, so nothing is discarded here
+            self._start_run(0.0, origin=self._from_arrays(start.arrays, *row_arrays))
         elif _state is None:
             self._fresh(*row_arrays)
         else:
@@ -161,11 +172,9 @@ class Realisation:
         self.cmodes = self._modes()[self.cmask]
         self._start_run(s.run.warmup_strain)
 
-    def _branched(self, branch, row_counts: np.ndarray, row_bounds: np.ndarray):
-        """Start from ``branch``, a ``branching.StartState`` (an equilibrated ``Branch``, or an equilibration's
-        ``TiledStart``), with this realisation's own random stream, and run the strain it says
-        (``discard_strain``: a branch's run.decorrelation_strain) before recording."""
-        st = branch.arrays
+    def _from_arrays(self, st: dict, row_counts: np.ndarray, row_bounds: np.ndarray) -> float:
+        """The engine state of ``st`` (``branching.BRANCH_KEYS``: a branch's or a tiled start's arrays) with this
+        realisation's own random stream; returns the total plastic strain it starts at."""
         saved = np.asarray(st["rowc"])
         row_counts[: saved.shape[0]] = saved
         rng = np.random.Generator(np.random.PCG64(realisation_seed(self.scene, self.index)))
@@ -175,8 +184,7 @@ class Realisation:
             row_counts=row_counts, row_bounds=row_bounds, scalars=np.array(st["sc"], dtype=np.float64),
             int_scalars=np.array(st["ic"], dtype=np.int64), rng=rng)
         self.cmodes = np.array(st["cmodes"], dtype=np.complex128)
-        g = float(self.state.scalars[core.GAMMA])
-        self._start_run(branch.discard_strain(self.scene), origin=g)
+        return float(self.state.scalars[core.GAMMA])
 
     def _start_run(self, warmup_span: float, origin: float = 0.0):
         """The run's bookkeeping before its warm-up (fresh) or decorrelation (branched)."""

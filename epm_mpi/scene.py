@@ -191,8 +191,10 @@ class Scene:
         return out
 
     def to_toml(self) -> str:
+        """Every setting, defaults included: a stored scene must say exactly what ran, and a later change of
+        a default must not change what an old file is read as."""
         import tomli_w
-        d = self.to_dict()
+        d = self.to_dict(every=True)
         # TOML has no nan: write the "unset" marker as a string the loader understands.
         for sec in d.values():
             for k, v in sec.items():
@@ -386,6 +388,9 @@ def _choice(name, value, choices):
         raise SceneError(name, value, "one of " + ", ".join(map(str, choices)))
 
 
+MAX_SITE_STRAIN = 2.0 ** 50
+
+
 def _finite(name, value, lo=-math.inf, hi=math.inf, lo_open=False, what=None):
     bad = not math.isfinite(value) or value < lo or value > hi or (lo_open and value <= lo)
     if bad:
@@ -469,6 +474,14 @@ def validate(s: Scene) -> None:
             raise SceneError("run.decorrelation_strain", r.decorrelation_strain,
                              "only with run.branch_from (a fresh field warms up for run.warmup_strain)")
         _finite("run.decorrelation_strain", r.decorrelation_strain, lo=0.0)
+    # A site's yield adds O(1/N) to the strain per site, which a float64 total of N * strain beyond ~2^50 no
+    # longer registers: such a run could never reach its budget (and would take longer than any queue allows).
+    for name, v in (("run.strain", r.strain), ("run.warmup_strain", r.warmup_strain),
+                    ("run.decorrelation_strain", 0.0 if math.isnan(r.decorrelation_strain) else r.decorrelation_strain)):
+        if v * s.N > MAX_SITE_STRAIN:
+            raise SceneError(name, v, f"at most {MAX_SITE_STRAIN / s.N:.3g} at L = {s.lattice.L} ({s.lattice.d}D): "
+                             f"2^50 / N site-strains, beyond which a float64 strain total stops counting single "
+                             "yields (and the run would not end in any wall time)")
     o = s.observables
     for name in o.record:
         _choice("observables.record", name, OBSERVABLES)

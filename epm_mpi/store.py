@@ -103,7 +103,7 @@ def _write_header(f, scene: Scene, attrs: dict, indices: np.ndarray) -> None:
     for k, v in attrs.items():
         f.attrs[k] = v
     g = f.create_group("scene")
-    for sec, vals in scene.to_dict().items():
+    for sec, vals in scene.to_dict(every=True).items():
         sg = g.create_group(sec)
         for k, v in vals.items():
             sg.attrs[k] = _scene_attr(v)
@@ -391,7 +391,7 @@ def summarize(res: dict) -> dict:
     counts = m.get("counts", np.zeros(4, np.int64))
     totals = m.get("totals", np.zeros(3))
     out = {
-        "scene": _jsonable_scene(res["scene_dict"]),
+        "scene": _jsonable_scene(scene.to_dict(every=True)),
         "n_realisations": n,
         "first_realisation": int(real["index"][0]) if n else None,
         "last_realisation": int(real["index"][-1]) if n else None,
@@ -450,7 +450,65 @@ def summarize(res: dict) -> dict:
             out[name] = {"edges": [float(v) for v in e[ek]],
                          "density": [float(v) for v in _obs.density(m[key], e[ek])],
                          "underflow": int(m[key][0]), "overflow": int(m[key][-1])}
+    branch = branch_summary(res["attrs"], scene)
+    if branch is not None:
+        out["branch"] = branch
     return out
+
+
+AVALANCHE_RECORDS = ("S", "T", "px", "avalanches", "signal")
+
+
+def measurement_warnings(scene: Scene, avalanches: int, flowing: int, n: int) -> list[str]:
+    """Why a finished file may measure nothing: it records avalanche statistics but none was recorded, or
+    every realisation flowed (so nothing but the flow it does not record was seen)."""
+    if n == 0:
+        return []
+    rec = scene.record
+    sigma = (f" (protocol.sigma = {scene.protocol.sigma:g}: above Sigma_c the stress never comes to rest; lower "
+             "it, or record \"flow\")") if scene.protocol.kind == "fixed_stress" else ""
+    flowed = f"every realisation flowed ({flowing} of {n})"
+    empty = [r for r in rec if r in AVALANCHE_RECORDS]
+    if avalanches == 0 and empty:
+        return [f"no avalanche was recorded in {n} realisation{'s' if n != 1 else ''}"
+                + (f", {flowed}" if flowing == n else "")
+                + f": {', '.join(empty)} {'is' if len(empty) == 1 else 'are'} empty{sigma}"]
+    if flowing == n and "flow" not in rec:
+        return [f"{flowed} and observables.record = {list(rec)} has no \"flow\": the avalanches recorded come "
+                f"from before the flow set in{sigma}"]
+    return []
+
+
+def file_measurement_warnings(path) -> list[str]:
+    """:func:`measurement_warnings` of a results file from its scene and merged counts only (a production
+    file's per-realisation arrays are not read)."""
+    import h5py
+    with h5py.File(path, "r") as f:
+        scene = scene_from_toml(_plain(f.attrs["scene_toml"]))
+        counts = f["merged/counts"][()] if "merged/counts" in f else np.zeros(4, np.int64)
+        flowing = int(np.sum(f["merged/flowing"][()])) if "merged/flowing" in f else 0
+        n = int(f["realisations/index"].shape[0])
+    return measurement_warnings(scene, int(counts[1]), flowing, n)
+
+
+def branch_summary(attrs: dict, scene: Scene) -> dict | None:
+    """Where a branched file's realisations started (``run.branch_from``): the state file, its digest, the
+    equilibration's strain and verdict, and what it did other than a fresh exact float64 warm-up (the
+    shortcuts); None for a file that did not branch."""
+    if not scene.run.branch_from and "branch_digest" not in attrs:
+        return None
+    from .branching import decorrelation_strain, shortcuts
+    eq = attrs.get("branch_equilibration")
+    try:
+        eq = json.loads(eq) if isinstance(eq, str) else (eq or {})
+    except ValueError:
+        eq = {}
+    return {"branch_from": scene.run.branch_from or eq.get("path"),
+            "digest": attrs.get("branch_digest"),
+            "equilibration_strain": _num(eq["strain"]) if isinstance(eq.get("strain"), (int, float)) else None,
+            "stationary": eq.get("stationary"),
+            "decorrelation_strain": _num(decorrelation_strain(scene)),
+            "shortcuts": shortcuts(eq) if eq else ["no equilibration record in the file"]}
 
 
 # ---------------------------------------------------------------- state files (branching)

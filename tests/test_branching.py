@@ -122,10 +122,11 @@ def test_branched_run_is_the_same_on_one_and_two_ranks(state_file, tmp_path):
         assert eq["stationary"] and eq["strain"] > 0
 
 
-def test_a_run_without_branch_writes_no_branch_setting(tmp_path):
+def test_a_run_without_branch_stores_its_empty_branch_setting(tmp_path):
+    """The stored scene says exactly what ran (issue 37): the unset branch settings too."""
     sc = _scene()
-    assert "branch_from" not in sc.to_toml() and "decorrelation_strain" not in sc.to_toml()
-    assert "branch_from" in sc.to_dict(every=True)["run"]
+    assert 'branch_from = ""' in sc.to_toml() and 'decorrelation_strain = "nan"' in sc.to_toml()
+    assert "branch_from" not in sc.to_dict()["run"]
 
 
 def test_restart_refuses_a_changed_state_file(state_file, tmp_path):

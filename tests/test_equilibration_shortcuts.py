@@ -72,6 +72,20 @@ def test_a_tiled_start_is_refused_from_a_state_of_another_size_or_scene(source):
                                                                                      "sigma": 0.51}}))
 
 
+def test_a_tiled_start_is_an_equilibration_start_not_a_branch(source):
+    """A tiled start goes to a Realisation as ``start=``: ``branch=`` takes only an equilibrated Branch (a
+    tiled field is not stationary at L, and nothing may record from it), and the start discards nothing."""
+    from epm_mpi.protocols import Realisation
+    p, small, _ = source[2]
+    big = scene_from_dict({"lattice": {"L": 2 * small.lattice.L}, **FS})
+    tiled = branching.tiled_start(p, big)
+    assert not hasattr(tiled, "discard_strain")
+    with pytest.raises(TypeError, match="Branch"):
+        Realisation(big, 0, branch=tiled)
+    real = Realisation(big, 0, start=tiled)
+    assert real.warmup_span == 0.0 and real.gamma_origin == float(tiled.arrays["sc"][branching.core.GAMMA])
+
+
 CAMP = """
 [base.lattice]
 d = 2

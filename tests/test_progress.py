@@ -40,14 +40,15 @@ def test_no_estimate_before_the_first_measured_rate(monkeypatch, caplog):
     p.update(0, 0, 33.84 / 4050.0)
     lines = _lines(caplog)
     assert len(lines) == 2
-    assert all("estimating the time left" in s and "s left)" not in s for s in lines)
+    assert all("estimating the time left" in s and "about" not in s for s in lines)
     # from here the chunks run at the compiled speed: 0.1 realisation per second
     clock.t = 58.0
     f0 = 33.84 / 4050.0
     p.update(0, 1, f0 + 1.0)
     last = _lines(caplog)[-1]
     assert "about" in last
-    left = float(last.split("about ")[1].split(" s left")[0])
+    left = p.time_left(58.0, f0 + 1.0)
+    assert f"(about {ensemble.duration(left)} left)" in last  # in minutes here: 163 s
     # rate 1.0 / (58 - 47) realisation/s -> (16 - f) / rate; the compile-inclusive rate would say ~570 s
     assert left == pytest.approx((16 - f0 - 1.0) * 11.0, rel=1e-3)
 
@@ -66,7 +67,7 @@ def test_every_working_rank_must_have_reported(monkeypatch, caplog):
     clock.t = 60.0
     p.update(0, 1, 1.5)
     assert p.time_left(60.0, 0.01 + 1.5) == pytest.approx(10.0 * (16 - 1.51) / (1.51 - 0.51))
-    assert "s left)" in _lines(caplog)[-1]
+    assert " left)" in _lines(caplog)[-1] and "estimating" not in _lines(caplog)[-1]
 
 
 def test_fewer_realisations_than_ranks(monkeypatch):

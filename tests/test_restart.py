@@ -122,6 +122,7 @@ def test_sigterm_checkpoints_exits_3_and_resumes(tmp_path, reference):
     _, err = p.communicate(timeout=60)
     assert p.returncode == 3, err
     assert "SIGTERM" in err and "--restart" in err
+    assert "epm_mpi: stopped:" in err and "error" not in err, err  # a stop is no failure: it resumes
     assert _files(ck, "state-*.npz"), "the unfinished realisation was not saved on SIGTERM"
     assert not out.exists()
     # a restart with another scene is refused, naming the setting

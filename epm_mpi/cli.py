@@ -512,6 +512,15 @@ def _campaign_parser() -> tuple[argparse.ArgumentParser, dict]:
                         "where its cache lacks it)")
     j.add_argument("--cost-cache", default=None, metavar="PATH", help="cost model cache (as for plan)")
     f = subs["fit"]
+    from .analysis.main import EXIT_RULE
+    f.epilog = ("Every fit option (--window, --n-resamples, ...: `python -m epm_mpi fit --help`) is passed on. "
+                + EXIT_RULE.format(no_output=", or no finished output", strict_extra=", or an output is missing"))
+    f.add_argument("--wide", action="store_true",
+                   help="print the text table one line a row however wide (default: rows that do not fit the "
+                        "terminal are printed as blocks, one cell a field)")
+    f.add_argument("--strict", action="store_true",
+                   help="exit 1 when any row failed or was refused or an output is missing, not only when no "
+                        "table could be made")
     # One fit can feed both outputs: with FILE each is written there (after the fit succeeded), without
     # it printed; the bootstrap of a production table takes minutes, so it should not run twice.
     f.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
@@ -670,10 +679,11 @@ def _campaign_fit(cp, sources, args, rest) -> int:
                   file=sys.stderr)
             return EXIT_INPUT
     done = [(i, r, p) for i, (camp, directory) in enumerate(sources) for r, p in cp.finished_outputs(camp, directory)]
+    missing = [m for camp, directory in sources for m in cp.missing_outputs(camp, directory)]
     for camp, directory in sources:
         if not cp.finished_outputs(camp, directory):
             print(f"epm_mpi campaign: error: no finished outputs of {camp.name} in {directory} (run `campaign run` "
-                  "first)", file=sys.stderr)
+                  "first): no table made", file=sys.stderr)
             return EXIT_FAIL
     fp = amain._Parser(prog="epm_mpi campaign fit")
     amain._common(fp)
@@ -721,15 +731,22 @@ def _campaign_fit(cp, sources, args, rest) -> int:
     name = "+".join(camp.name for camp, _ in sources)
     texts = {"json": lambda: json.dumps({"campaign": name, "dir": str(sources[0][1]),
                                          "campaigns": [{"name": c.name, "dir": str(p)} for c, p in sources],
-                                         "tables": parts},
+                                         "missing": missing, "tables": parts},
                                         indent=1, allow_nan=False) + "\n",
-             "markdown": lambda: cp.format_fit_markdown(name, parts)}
+             "markdown": lambda: cp.format_fit_markdown(name, parts, missing)}
     if not outputs:
-        sys.stdout.write(cp.format_fit_text(name, parts))
+        sys.stdout.write(cp.format_fit_text(name, parts, missing, amain.text_width(args.wide)))
     for flag, path in outputs.items():
         if path == "-":
             sys.stdout.write(texts[flag]())
         else:  # an old table survives a failed write
             from .restart import atomic_text
             atomic_text(Path(path), texts[flag]())
-    return EXIT_OK
+    made = any(p["table"] for p in parts)
+    failed = sum(len(p["fit"]["errors"]) for p in parts)
+    code = amain.exit_status(made, bool(missing or failed), args.strict)
+    if missing or failed or not made:  # counts only: the messages are in the output
+        print(f"epm_mpi campaign fit: {len(missing)} outputs missing, {failed} estimates refused or failed (each "
+              f"listed with its reason in the output); exit {code} ({'table made' if made else 'no table'}"
+              f"{', --strict' if args.strict and made else ''})", file=sys.stderr)
+    return code

@@ -641,8 +641,9 @@ def test_fit_window_outside_the_data_is_reported(tmp_path_factory, capsys, windo
         (d / "s.toml").write_text(TINY.replace("[run]", '[protocol]\nkind = "fixed_stress"\n[run]'))
         assert cli.main(["run", str(d / "s.toml"), "-o", str(out), "-q"]) == 0
         capsys.readouterr()
-    got = cli.main(["fit", str(out), "--window", window])
-    err = capsys.readouterr().err
+    got = cli.main(["fit", str(out), "--window", window, "--wide"])  # --wide: each message on one line
+    cap = capsys.readouterr()
+    err = cap.out + cap.err  # bad options on stderr; a failed estimate in the table, with its reason (issue 37)
     assert got == rc, err
     assert "Traceback" not in err
     for w in words:

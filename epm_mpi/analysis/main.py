@@ -96,20 +96,48 @@ def _prepare(p, argv, check=None):
         return int(exc.code or 0)
 
 
+EXIT_RULE = ("exit status: 0 when a table was made, even if some of its rows failed or were refused (each is listed "
+             "in the output with its reason); 1 when no table could be made (not one estimate{no_output}); 2 for "
+             "bad input (options, unreadable files); with --strict, also 1 when any row failed or was refused"
+             "{strict_extra}.")
+
+
+def exit_status(made: bool, problems: bool, strict: bool) -> int:
+    """The one rule of ``fit`` and ``campaign fit`` (:data:`EXIT_RULE`)."""
+    return 0 if made and not (strict and problems) else 1
+
+
+def _table_options(p) -> None:
+    """The options ``fit`` and ``campaign fit`` share beyond the analysis ones (:func:`_common`)."""
+    p.add_argument("--wide", action="store_true",
+                   help="print each table as one line a row however wide (default: rows that do not fit the "
+                        "terminal width are printed as blocks, one cell a field)")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 when any row failed or was refused (and, for campaign fit, when an output is "
+                        "missing), not only when no table could be made")
+
+
+def text_width(wide: bool) -> int | None:
+    """The width a text table is wrapped to: the terminal's ($COLUMNS, else 100 off a terminal); None with
+    ``--wide``."""
+    import shutil
+    return None if wide else shutil.get_terminal_size((100, 24)).columns
+
+
 def fit_main(argv: list[str]) -> int:
     """``fit FILE.h5 [...] [--json] [--markdown] [--json-file P] [--markdown-file P] [--window NAME=LO:HI ...]``.
 
-    Prints the text table (stdout); ``--json`` / ``--markdown`` print those
-    formats instead; ``--json-file`` / ``--markdown-file`` also write them to a
-    file. Exit status: 0 if
-    every applicable estimate was computed, 1 if some failed (reasons printed),
-    2 for bad arguments or unreadable files."""
-    p = _Parser(prog="epm_mpi fit", description="Critical exponents with bootstrap intervals from result files.")
+    Prints the text table (stdout); ``--json`` / ``--markdown`` print those formats instead; ``--json-file``
+    / ``--markdown-file`` also write them to a file. Every format carries the warnings and errors, printed
+    there once (not again on stderr); the exit status follows :data:`EXIT_RULE`."""
+    p = _Parser(prog="epm_mpi fit", description="Critical exponents with bootstrap intervals from result files.",
+                epilog=EXIT_RULE.format(no_output="", strict_extra=""))
     _common(p)
     p.add_argument("--json", action="store_true", help="print JSON instead of the text table")
     p.add_argument("--markdown", action="store_true", help="print a Markdown table instead of the text table")
     p.add_argument("--json-file", metavar="PATH", help="also write the JSON to PATH")
     p.add_argument("--markdown-file", metavar="PATH", help="also write the Markdown table to PATH")
+    _table_options(p)
     def refuse_inputs_as_outputs(args):
         for dest in (args.json_file, args.markdown_file):
             if dest is not None and dest in args.files:
@@ -131,7 +159,7 @@ def fit_main(argv: list[str]) -> int:
     if args.markdown:
         sys.stdout.write(to_markdown(report))
     if not (args.json or args.markdown):
-        sys.stdout.write(format_text(report))
+        sys.stdout.write(format_text(report, text_width(args.wide)))
     try:
         if args.json_file:
             _write(to_json(report) + "\n", args.json_file)
@@ -140,13 +168,19 @@ def fit_main(argv: list[str]) -> int:
     except OSError as exc:
         print(f"error: cannot write {exc.filename}: {exc.strerror}", file=sys.stderr)
         return 2
-    for w in report.warnings:
-        print(f"warning: {w}", file=sys.stderr)
-    for e in report.errors:
-        print(f"error: {e}", file=sys.stderr)
-    if not report.rows:
-        return 1
-    return 1 if report.errors else 0
+    problems = bool(report.errors) or any(e.refused for e in report.rows)
+    code = exit_status(bool(report.rows), problems, args.strict)
+    if problems or not report.rows:
+        print(f"epm_mpi fit: {problem_count(report)}; exit {code} ({'no table' if not report.rows else 'table made'}"
+              f"{', --strict' if args.strict and report.rows else ''})", file=sys.stderr)
+    return code
+
+
+def problem_count(report) -> str:
+    """One line of counts for stderr, the messages themselves being in the table."""
+    refused = sum(e.refused for e in report.rows)
+    return (f"{len(report.rows)} estimates ({refused} refused), {len(report.errors)} failed, "
+            f"{len(report.warnings)} warnings: each listed with its reason in the output")
 
 
 def plot_main(argv: list[str]) -> int:

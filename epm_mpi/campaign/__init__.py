@@ -38,7 +38,7 @@ from .jobs import (SCHEDULERS, chunk_output, chunks, equilibration_tasks, job_ta
 from .sigma_c import RECORD_NAME as SIGMA_C_RECORD
 from .sigma_c import resolve as resolve_sigma_c
 from .fit import (TABLE_NAMES, attach_core_hours, attach_core_hours_of, drop_smallest, finished_outputs, format_fit_markdown,
-                  format_fit_text, paper_rows, stationarity, table)
+                  format_fit_text, missing_outputs, paper_rows, stationarity, table)
 
 __all__ = ["CAMPAIGN_KEYS", "EQUILIBRATION_DIR", "FIXED_STRESS_RECORD", "MEMBER_KEYS", "OWNED", "RULES", "TOP_KEYS",
            "Campaign", "CampaignError", "Run", "load", "parse",
@@ -50,4 +50,4 @@ __all__ = ["CAMPAIGN_KEYS", "EQUILIBRATION_DIR", "FIXED_STRESS_RECORD", "MEMBER_
            "SCHEDULERS", "chunk_output", "chunks", "equilibration_tasks", "walltime_of", "job_tasks", "task_ranks",
            "write_jobs",
            "TABLE_NAMES", "attach_core_hours", "attach_core_hours_of", "drop_smallest", "finished_outputs", "format_fit_markdown",
-           "format_fit_text", "paper_rows", "stationarity", "table", "SIGMA_C_RECORD", "resolve_sigma_c"]
+           "format_fit_text", "missing_outputs", "paper_rows", "stationarity", "table", "SIGMA_C_RECORD", "resolve_sigma_c"]

@@ -17,6 +17,15 @@ def finished_outputs(camp: Campaign, directory: Path) -> list[tuple[Run, Path]]:
     return [(r, directory / r.output) for r in camp.runs if (directory / r.output).exists()]
 
 
+def missing_outputs(camp: Campaign, directory: Path) -> list[dict]:
+    """The runs whose outputs the fit lacks: not run yet (or deleted), and those that wait for Sigma_c."""
+    out = [{"campaign": camp.name, "label": r.label, "output": str(directory / r.output), "why": "not run yet"}
+           for r in camp.runs if not (directory / r.output).exists()]
+    out += [{"campaign": camp.name, "label": r.label, "output": str(directory / r.output),
+             "why": f"waits for Sigma_c from {r.sigma_from}"} for r in getattr(camp, "waiting", ())]
+    return out
+
+
 TABLE_NAMES = ("Sigma_c", "nu", "theta", "tau", "d_f", "z", "beta", "tau (collapse)", "tau_T (collapse)")
 
 
@@ -262,8 +271,10 @@ def _quality(row: dict) -> str:
     return f"{g['statistic']} = {g['value']:.3g}" + (f", CI x{g['scale']:.3g}" if g.get("scale", 1.0) > 1 else "")
 
 
-def format_fit_markdown(name: str, parts: list[dict]) -> str:
+def format_fit_markdown(name: str, parts: list[dict], missing: list[dict] = ()) -> str:
     out = [f"# campaign {name}: exponent table", ""]
+    if missing:
+        out += ["**Missing outputs**", ""] + [f"- {m['label']} -> {m['output']}: {m['why']}" for m in missing] + [""]
     for p in parts:
         out += [f"## {p['d']}D", ""]
         if p.get("paper"):
@@ -297,20 +308,37 @@ def format_fit_markdown(name: str, parts: list[dict]) -> str:
     return "\n".join(out)
 
 
-def format_fit_text(name: str, parts: list[dict]) -> str:
+def format_fit_text(name: str, parts: list[dict], missing: list[dict] = (), width: int | None = None) -> str:
+    """The text of ``campaign fit``: the outputs it lacks, then per dimension the table (wrapped to ``width``;
+    None: one line a row), stationarity, the estimates refused (also marked in the table) or failed, each
+    with its reason, the warnings and what was skipped; every message once."""
+    from ..analysis.output.table import bullets, grid
     out = [f"campaign {name}"]
+    if missing:
+        out += ["", f"missing outputs ({len(missing)}; `campaign plan` lists them, `campaign run` makes them):"]
+        out += bullets([f"{m['label']} -> {m['output']}: {m['why']}" for m in missing], width)
     for p in parts:
         out.append(f"\n{p['d']}D ({len(p['fit']['files'])} files)")
         head = ("quantity", "value", "CI", "drift", "drift from", "data")
         f = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731
-        body = [(r["name"] + (f" ({r['extra']['form']})" if r["extra"].get("form") else ""), f(r["value"]),
+        body = [(r["name"] + (f" ({r['extra']['form']})" if r["extra"].get("form") else "")
+                 + (" (refused)" if r["extra"].get("refused") else ""), f(r["value"]),
                  f"[{f(r['ci'][0])}, {f(r['ci'][1])}]", f(r["drift"]), r["drift_from"], r["sizes"])
                 for r in p["table"]]
-        w = [max(len(x) for x in col) for col in zip(head, *body)]
-        fmt = lambda t: "  ".join(x.ljust(n) for x, n in zip(t, w)).rstrip()  # noqa: E731
-        out += [fmt(head), fmt(tuple("-" * n for n in w))] + [fmt(b) for b in body]
+        if body:
+            out += grid(head, body, width)
+        else:
+            out.append("no estimates: every one failed (the reasons below)")
         out.append("stationarity:")
+        said = {w for s in p["stationarity"] for w in s["warnings"]}  # the fit warns of these too
         for s in p["stationarity"]:
-            out.append(f"  {s['member']}: {s['verdict']}" + "".join(f"\n    - {w}" for w in s["warnings"])
-                       + "".join(f"\n    - {e}" for e in s.get("equilibration", [])))
+            out.append(f"  {s['member']}: {s['verdict']}")
+            out += bullets(list(s["warnings"]) + list(s.get("equilibration", [])), width, 4)
+        # a refused estimate is in the table marked (refused) and here with its reason, as a failed one
+        for title, items in (("refused or failed, with the reason", p["fit"]["errors"]),
+                             ("warnings", [w for w in p["fit"]["warnings"] if w not in said]),
+                             ("skipped", p["fit"]["skipped"])):
+            if items:
+                out.append(f"{title}:")
+                out += bullets(items, width)
     return "\n".join(out) + "\n"

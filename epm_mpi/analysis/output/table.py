@@ -116,13 +116,26 @@ def _conf(report) -> str:
     return f"{100 * e.confidence:g}% bootstrap intervals over realisations, {e.n_resamples} resamples"
 
 
-def _grid(head, rows) -> list[str]:
+def grid(head, rows, width: int | None = None, indent: int = 0) -> list[str]:
+    """Columns padded to their widest cell; when that is wider than ``width`` (None: never), one block a
+    row instead: its first cell, then ``column: cell`` pairs wrapped to ``width`` beneath it, so that a
+    terminal shows every cell without wrapping a line into the next."""
+    import textwrap
     w = [max(len(str(x)) for x in col) for col in zip(head, *rows)]
     line = lambda r: "  ".join(str(x).ljust(n) for x, n in zip(r, w)).rstrip()  # noqa: E731
-    return [line(head), "  ".join("-" * n for n in w)] + [line(r) for r in rows]
+    if width is None or indent + sum(w) + 2 * (len(w) - 1) <= width:
+        return [line(head), "  ".join("-" * n for n in w)] + [line(r) for r in rows]
+    out = []
+    for r in rows:
+        out.append(str(r[0]))
+        pairs = [f"{h}: {x}" for h, x in zip(head[1:], r[1:]) if str(x) not in ("", "-")]
+        out += textwrap.wrap(";  ".join(pairs), max(20, width - indent - 4), initial_indent="    ",
+                             subsequent_indent="    ", break_on_hyphens=False)
+    return out
 
 
-def format_text(report) -> str:
+def format_text(report, width: int | None = None) -> str:
+    """The tables, wrapped to ``width`` columns (None: as wide as their cells, ``fit --wide``)."""
     out = []
     out.append("files:")
     for f in report.files:
@@ -133,24 +146,34 @@ def format_text(report) -> str:
     out.append("")
     if report.rows:
         out.append("estimates (" + _conf(report) + "):")
-        out.extend("  " + s for s in _grid(_HEAD, [_row(e) for e in report.rows]))
+        out.extend("  " + s for s in grid(_HEAD, [_row(e) for e in report.rows], width, 2))
     else:
         out.append("no estimates")
     if report.predictions:
         out.append("")
         out.append("scaling relations (prediction from the independent exponents vs measured):")
-        out.extend("  " + s for s in _grid(("relation", "predicted [CI]", "measured [CI]", "from", "measured in"),
-                                           _pred_rows(report)))
+        out.extend("  " + s for s in grid(("relation", "predicted [CI]", "measured [CI]", "from", "measured in"),
+                                          _pred_rows(report), width, 2))
     if report.rows:
         out.append("")
         out.append("by exponent (the paper's method first, the other estimators beside it):")
-        out.extend("  " + s for s in _grid(_BY_HEAD, [_by_row(r) for r in by_exponent(report)]))
+        out.extend("  " + s for s in grid(_BY_HEAD, [_by_row(r) for r in by_exponent(report)], width, 2))
     for title, items in (("warnings", report.warnings), ("errors", report.errors), ("skipped", report.skipped)):
         if items:
             out.append("")
             out.append(f"{title}:")
-            out.extend(f"  - {s}" for s in items)
+            out.extend(bullets(items, width))
     return "\n".join(out) + "\n"
+
+
+def bullets(items, width: int | None = None, indent: int = 2) -> list[str]:
+    """``- item`` lines, each wrapped to ``width`` (None: not wrapped) with its continuation indented."""
+    import textwrap
+    pad = " " * indent
+    if width is None:
+        return [f"{pad}- {s}" for s in items]
+    return [ln for s in items for ln in textwrap.wrap(str(s), max(20, width), initial_indent=f"{pad}- ",
+                                                      subsequent_indent=f"{pad}  ", break_on_hyphens=False)]
 
 
 def to_dict(report) -> dict:

@@ -467,6 +467,25 @@ def shortcuts(provenance: dict) -> list[str]:
     return out
 
 
+def summary(attrs: dict, scene: Scene) -> dict | None:
+    """Where a branched file's realisations started (``run.branch_from``): the state file, its digest, the
+    equilibration's strain and verdict, and what it did other than a fresh exact float64 warm-up (the
+    shortcuts); None for a file that did not branch."""
+    if not scene.run.branch_from and "branch_digest" not in attrs:
+        return None
+    eq = attrs.get("branch_equilibration")
+    try:
+        eq = json.loads(eq) if isinstance(eq, str) else (eq or {})
+    except ValueError:
+        eq = {}
+    return {"branch_from": scene.run.branch_from or eq.get("path"),
+            "digest": attrs.get("branch_digest"),
+            "equilibration_strain": store._num(eq["strain"]) if isinstance(eq.get("strain"), (int, float)) else None,
+            "stationary": eq.get("stationary"),
+            "decorrelation_strain": store._num(decorrelation_strain(scene)),
+            "shortcuts": shortcuts(eq) if eq else ["no equilibration record in the file"]}
+
+
 def differences(eq: Scene, scene: Scene) -> list[str]:
     """The settings in which a branch's scene departs from its equilibration where it must not."""
     from .restart import scene_differences

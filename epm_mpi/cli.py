@@ -393,6 +393,10 @@ def _summary(args) -> int:
         print(f"epm_mpi: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
     summ = store.summarize(res)
+    from . import branching
+    branch = branching.summary(res["attrs"], res["scene"])
+    if branch is not None:
+        summ["branch"] = branch
     summ["warnings"] = store.measurement_warnings(res["scene"], summ["avalanches"], summ["flowing"],
                                                   summ["n_realisations"]) + stationarity_warnings(res)
     text = json.dumps(summ, allow_nan=False) if args.json else format_summary(summ)

@@ -138,8 +138,7 @@ class Realisation:
         if branch is not None and start is not None:
             raise ValueError("a realisation starts from a branch or from an equilibration's start, not both")
         if _state is None and branch is not None:
-            from .branching import Branch
-            if not isinstance(branch, Branch):
+            if not callable(getattr(branch, "discard_strain", None)):  # a TiledStart has none: it goes as start=
                 raise TypeError(f"branch: a branching.Branch (an equilibrated state), not {type(branch).__name__}")
             origin = self._from_arrays(branch.arrays, *row_arrays)
             self._start_run(branch.discard_strain(self.scene), origin=origin)

@@ -450,9 +450,6 @@ def summarize(res: dict) -> dict:
             out[name] = {"edges": [float(v) for v in e[ek]],
                          "density": [float(v) for v in _obs.density(m[key], e[ek])],
                          "underflow": int(m[key][0]), "overflow": int(m[key][-1])}
-    branch = branch_summary(res["attrs"], scene)
-    if branch is not None:
-        out["branch"] = branch
     return out
 
 
@@ -490,25 +487,6 @@ def file_measurement_warnings(path) -> list[str]:
         n = int(f["realisations/index"].shape[0])
     return measurement_warnings(scene, int(counts[1]), flowing, n)
 
-
-def branch_summary(attrs: dict, scene: Scene) -> dict | None:
-    """Where a branched file's realisations started (``run.branch_from``): the state file, its digest, the
-    equilibration's strain and verdict, and what it did other than a fresh exact float64 warm-up (the
-    shortcuts); None for a file that did not branch."""
-    if not scene.run.branch_from and "branch_digest" not in attrs:
-        return None
-    from .branching import decorrelation_strain, shortcuts
-    eq = attrs.get("branch_equilibration")
-    try:
-        eq = json.loads(eq) if isinstance(eq, str) else (eq or {})
-    except ValueError:
-        eq = {}
-    return {"branch_from": scene.run.branch_from or eq.get("path"),
-            "digest": attrs.get("branch_digest"),
-            "equilibration_strain": _num(eq["strain"]) if isinstance(eq.get("strain"), (int, float)) else None,
-            "stationary": eq.get("stationary"),
-            "decorrelation_strain": _num(decorrelation_strain(scene)),
-            "shortcuts": shortcuts(eq) if eq else ["no equilibration record in the file"]}
 
 
 # ---------------------------------------------------------------- state files (branching)

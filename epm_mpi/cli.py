@@ -338,9 +338,6 @@ def _run(args) -> int:
         return fail(f"{type(exc).__name__}: {exc}", EXIT_FAIL)
     if root:
         log.info("wrote %s", out)
-        from . import store
-        for w in store.file_measurement_warnings(out):
-            log.warning("%s: %s", out, w)
     return EXIT_OK
 
 

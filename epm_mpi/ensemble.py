@@ -628,6 +628,9 @@ def run_to_file(scene: Scene, output, comm=None, *, overwrite: bool = False, res
     clash = comm.bcast(clash, root=0)  # also keeps every rank until the file is in place
     if clash:
         raise FileExistsError(clash)
+    if comm.rank == 0:  # said here, so that campaign runs and job scripts say it too
+        for w in store.file_measurement_warnings(out):
+            log.warning("%s: %s", out, w)
     return out if comm.rank == 0 else None
 
 

@@ -474,7 +474,7 @@ def _campaign_parser() -> tuple[argparse.ArgumentParser, dict]:
                        ("jobs", "write batch job scripts"), ("report", "estimated vs actual core-hours"),
                        ("fit", "the exponent table over the campaign's outputs")):
         s = sub.add_parser(name, help=what, formatter_class=fmt)
-        s.add_argument("file", metavar="CAMPAIGN.toml")
+        s.add_argument("file", metavar="CAMPAIGN.toml", help="the campaign file (docs/campaigns.md)")
         s.add_argument("--dir", default=None, help="campaign directory (default ./NAME)")
         subs[name] = s
     for name in ("plan", "report"):
@@ -491,7 +491,9 @@ def _campaign_parser() -> tuple[argparse.ArgumentParser, dict]:
                              help="run only the runs with L <= this (the cheap part first; run again without it "
                                   "for the rest)")
     j = subs["jobs"]
-    j.add_argument("--scheduler", choices=("slurm", "pbs"), required=True)
+    j.add_argument("--scheduler", choices=("slurm", "pbs"), required=True,
+                   help="the batch system the scripts are for: slurm (sbatch, srun) or pbs (PBS Pro: qsub, #PBS -J "
+                        "arrays; not Torque)")
     j.add_argument("--ntasks", type=int, default=32, metavar="N",
                    help="the most MPI ranks an array task asks for (default 32): each task asks for "
                         "min(N, its realisations), one rank per realisation, so --chunk 4 asks for 4; tasks of "
@@ -514,8 +516,9 @@ def _campaign_parser() -> tuple[argparse.ArgumentParser, dict]:
     j.add_argument("--cost-cache", default=None, metavar="PATH", help="cost model cache (as for plan)")
     f = subs["fit"]
     from .analysis.main import EXIT_RULE
-    f.epilog = ("Every fit option (--window, --n-resamples, ...: `python -m epm_mpi fit --help`) is passed on. "
-                + EXIT_RULE.format(no_output=", or no finished output", strict_extra=", or an output is missing"))
+    f.epilog = _wrap("Every fit option (--window, --n-resamples, ...: `python -m epm_mpi fit --help`) is passed "
+                     "on.\n\n" + EXIT_RULE.format(no_output=", or no finished output",
+                                                  strict_extra=", or an output is missing"))
     f.add_argument("--wide", action="store_true",
                    help="print the text table one line a row however wide (default: rows that do not fit the "
                         "terminal are printed as blocks, one cell a field)")

@@ -155,3 +155,19 @@ def test_cold_reads_the_cache_of_the_driver_kernel(tmp_path):
     again = subprocess.run([sys.executable, "-c", code],
                            env=dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "c")), capture_output=True, text=True)
     assert again.stdout.strip() == "False", again.stderr
+
+
+def test_every_option_outside_bench_has_a_help_text():
+    import argparse
+    missing = []
+
+    def scan(p, name):
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for n, sp in a.choices.items():
+                    scan(sp, f"{name} {n}")
+            elif not a.help and a.dest != "help":
+                missing.append(f"{name} {'/'.join(a.option_strings) or a.dest}")
+    scan(cli._parser(), "epm_mpi")
+    scan(cli._campaign_parser()[0], "epm_mpi campaign")
+    assert not missing, missing

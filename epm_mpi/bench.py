@@ -407,7 +407,8 @@ def bench_far(d: int, L: int, kind: str, repeats: int, events: int | None, settl
     restore = _restorer(st)
     restore()
     run(None, 50)  # compile
-    td, tf, same, work, catch = [], [], True, [], []
+    td, tf, same, work, catch, prof, flushes = [], [], True, [], [], [], []
+    hz = cycle_rate()
     for _ in range(repeats):
         restore()
         td.append(run(None, n_ev))
@@ -419,20 +420,53 @@ def bench_far(d: int, L: int, kind: str, repeats: int, events: int | None, settl
         same &= ev_ref == int(st.int_scalars[core.EVENTS]) and float(np.abs(st.stress - ref).max()) < tol
         work.append(far.fi[farfield.F_TOTAL_WORK] / n_ev)
         catch.append(far.fi[farfield.F_CATCHUPS] / n_ev)
+        flushes.append(far.fi[farfield.F_FLUSHES])
+        us = {k: 1e6 * far.fi[farfield.F_CYC + i] / hz / n_ev for i, k in enumerate(farfield.PHASES)}
+        us["FFT"] = 1e6 * far.fft_seconds / n_ev
+        us["rest"] = 1e6 * tf[-1] / n_ev - sum(us.values())
+        prof.append(us)
+    mem = far.table_bytes()
     return {"d": d, "L": L, "N": N, "kind": kind, "source": source, "events": n_ev,
             "direct": n_ev / statistics.median(td), "deferred": n_ev / statistics.median(tf),
             "ratio": statistics.median(a / b for a, b in zip(td, tf)), "work": statistics.median(work),
-            "catchups": statistics.median(catch), "same": same, "sigma": r.sigma()}
+            "catchups": statistics.median(catch), "same": same, "sigma": r.sigma(),
+            "profile": {k: statistics.median(p[k] for p in prof) for k in prof[0]},
+            "direct_us": 1e6 * statistics.median(td) / n_ev, "batch": n_ev / max(statistics.median(flushes), 1),
+            "tables_MB": mem["tables"] / 2 ** 20, "old_tables_MB": 48 * N / 2 ** 20}
+
+
+def cycle_rate() -> float:
+    """Cycles per second of the counter the deferred path's phase profile reads (farfield._cycles)."""
+    from .engine import farfield
+    c0, t0 = _read_cycles(), time.perf_counter()
+    time.sleep(0.05)
+    return (_read_cycles() - c0) / (time.perf_counter() - t0)
+
+
+def _read_cycles() -> int:
+    from .engine import farfield
+    global _READ
+    if _READ is None:
+        import numba as nb
+        _READ = nb.njit(lambda: farfield._cycles())
+    return int(_READ())
+
+
+_READ = None
 
 
 def section_far(a):
+    if not any(filter(None, a.far_sizes.split(","))):
+        return  # no lattice asked for: no table
     print(f"\n## exact engine, direct against deferred far field (engine.far_field), eshelby, {a.far_precision}, "
           f"stationary states; median of {a.repeats} paired repeats, each path from the same state and random stream"
           + ("; 'same run': equal event counts, stresses within 1e-4 (float32)" if a.far_precision == "float32"
              else ""))
     print("| d | L | N | protocol | Sigma | events | direct events/s | deferred events/s | deferred/direct | "
-          "site updates/event (deferred) | /N | catch-ups/event | same run | start |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "site updates/event (deferred) | /N | catch-ups/event | events/batch | tables MB (before) | same run | "
+          "start |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    profiles = []
     for item in filter(None, a.far_sizes.split(",")):
         d, L = map(int, item.split(":"))
         for kind in a.far_protocols.split(","):
@@ -442,7 +476,20 @@ def section_far(a):
                 continue
             print(f"| {d} | {L} | {b['N']} | {kind} | {b['sigma']:.4f} | {b['events']} | {b['direct']:.3g} | "
                   f"{b['deferred']:.3g} | {b['ratio']:.2f} | {b['work']:.3g} | {b['work'] / b['N']:.3f} | "
-                  f"{b['catchups']:.2f} | {'yes' if b['same'] else 'NO'} | {b['source']} |", flush=True)
+                  f"{b['catchups']:.2f} | {b['batch']:.0f} | {b['tables_MB']:.2f} ({b['old_tables_MB']:.1f}) | "
+                  f"{'yes' if b['same'] else 'NO'} | {b['source']} |", flush=True)
+            profiles.append(b)
+    if not profiles:
+        return
+    keys = list(profiles[0]["profile"])
+    print(f"\n### where the deferred path's time goes: us per event, median of the {a.repeats} repeats "
+          "(cycle counter per phase; the FFT pair by wall clock; rest = the Gillespie step, kicks and the driver)")
+    print("| d | L | protocol | direct us/event | deferred us/event | " + " | ".join(keys) + " |")
+    print("|---" * (5 + len(keys)) + "|")
+    for b in profiles:
+        p = b["profile"]
+        print(f"| {b['d']} | {b['L']} | {b['kind']} | {b['direct_us']:.1f} | {b['direct_us'] / b['ratio']:.1f} | "
+              + " | ".join(f"{p[k]:.2f}" for k in keys) + " |", flush=True)
 
 
 def bench_threads(d: int, L: int, kind: str, repeats: int, events: int | None, settle: float, threads: int):

@@ -101,6 +101,22 @@ def _exact_zero_sum(G: np.ndarray) -> None:
     G[far] -= math.fsum(G.ravel())
 
 
+def symmetrised(G: np.ndarray) -> np.ndarray:
+    """G with every value taken from its orbit's representative under the kernel's symmetries: each axis
+    flip r_a -> -r_a and the swap of the two shear axes x, y (SPEC §1's xy-shear kernel has them in 2D and
+    3D; so has the laplacian). The transform leaves rounding-level asymmetry (~1e-17); made exact here, once,
+    the deferred far field (engine/farfield.py) can read a folded table of 1/8 (2D) or 1/16 (3D) of the
+    lattice and get the very values the direct path reads from the full one. For odd L the zero-sum residue
+    (put on the farthest site afterwards, which no flip fixes there) leaves G symmetric only to ~1e-20."""
+    L = G.shape[0]
+    f = np.minimum(np.arange(L), L - np.arange(L))
+    fx, fy = f[:, None], f[None, :]
+    hi, lo = np.maximum(fx, fy), np.minimum(fx, fy)
+    if G.ndim == 2:
+        return np.ascontiguousarray(G[hi, lo])
+    return np.ascontiguousarray(G[hi[:, :, None], lo[:, :, None], f[None, None, :]])
+
+
 def conserved_modes(d: int, L: int, kernel: str, discretisation: str = "continuum") -> np.ndarray:
     """Boolean mask on the rfftn grid of the modes no yield or kick can change, k = 0 included."""
     shape = (L,) * (d - 1) + (L // 2 + 1,)
@@ -121,6 +137,7 @@ def _build(d: int, L: int, kernel: str, discretisation: str, meanfield_std: floa
         G = _irfftn(eshelby_fourier(d, L, discretisation), shape)
         G /= -G.flat[0]
         G.flat[0] = -1.0
+        G = symmetrised(G)
         _exact_zero_sum(G)
     elif kernel == "laplacian":
         G = np.zeros(shape)

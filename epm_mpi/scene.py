@@ -410,6 +410,8 @@ def far_field_unsupported(scene) -> str:
         return f"runs exact dynamics only (engine.dynamics = {scene.engine.dynamics})"
     if scene.model.kernel == "meanfield":
         return "is not built for the meanfield kernel (its noise field moves its centre at every event)"
+    if scene.lattice.L % 2:
+        return f"needs an even lattice.L (got {scene.lattice.L}): its folded propagator rests on G(r) = G(L - r)"
     if scene.protocol.kind == "fixed_stress" and scene.protocol.kick == "propagator_same_centre":
         return "is not built for protocol.kick = propagator_same_centre (its repeat count reads the whole field)"
     return ""

@@ -143,10 +143,20 @@ def test_a_violated_bound_stops_the_run():
             b.advance(max_events=2000)
 
 
-def _deferred_sums(far, n0, n1, n2):
-    """The exact deferred sum of every site: sum over the batch of amp * G_far(j - i), in math.fsum."""
+def _far_part(G_doubled, far):
+    """G outside the near box of radius far.R (R0 = 0 in 2D), from the engine's full propagator."""
+    n0, n1, n2 = far.shape
+    G = np.asarray(G_doubled, np.float64).reshape(n0, n1, 2 * n2)[:, :, :n2]
+    r = [np.minimum(np.arange(n), n - np.arange(n)) for n in (n0, n1, n2)]
+    R0 = far.R if far.d == 3 else 0
+    near = (r[0][:, None, None] <= R0) & (r[1][None, :, None] <= far.R) & (r[2][None, None, :] <= far.R)
+    return np.where(near, 0.0, G)
+
+
+def _deferred_sums(far, G_doubled, n0, n1, n2):
+    """The exact deferred sum of every site: sum over the batch of amp * G_far(j - i)."""
     nf = int(far.fi[farfield.F_NF])
-    G = far.Gfar.reshape(n0, n1, 2 * n2)[:, :, :n2]
+    G = _far_part(G_doubled, far)
     out = np.zeros((n0, n1, n2))
     for e in range(nf):
         i0, i1, i2 = far.fev[e, 1:]
@@ -178,7 +188,7 @@ def test_no_deferred_site_is_unstable_once_its_updates_are_applied(seed, d, even
         row_counts[core.RC_UNSTABLE, j // L] += 1
     nunst = int(unst.sum())
     ex, elist, B, smax, *_ = far.arrays()
-    farfield.ff_rebatch(s, unst, thr, s, False, ex, elist, B, smax, far.fi, far.ffs, shape[1], shape[2], far.geo)
+    farfield.ff_rebatch(s, unst, thr, s, False, ex, elist, B, smax, far.fi, far.ffs, *shape, far.geo, far.pof)
     s0 = s.copy()
     direct = s.copy()
     G = G_doubled.reshape(shape[0], shape[1], 2 * L)[:, :, :L]
@@ -189,9 +199,9 @@ def test_no_deferred_site_is_unstable_once_its_updates_are_applied(seed, d, even
         amp = float(rng.choice([-1.0, 1.0]) * rng.exponential(0.3))
         i0, i1, i2 = core._coords(site, shape[1], L)
         direct += amp * np.roll(G, (i0, i1, i2), axis=(0, 1, 2)).reshape(-1)
-        nunst = farfield.ff_apply(s, unst, tree, row_counts, G_doubled, *shape, site, amp, thr, nunst, *far.arrays())
+        nunst = farfield.ff_apply(s, unst, tree, row_counts, *shape, site, amp, thr, nunst, *far.arrays())
         deferred = ~far.exact_sites()
-        D = _deferred_sums(far, *shape)
+        D = _deferred_sums(far, G_doubled, *shape)
         assert np.all((s + D)[deferred] < thr), "a deferred site is unstable"
         centre, spread = far.B[0, pq[deferred]], far.B[1, pq[deferred]] * (1 + 2e-9) + 1e-13
         assert np.all(np.abs(D[deferred] - centre) <= spread), "a patch bound does not hold"
@@ -199,7 +209,7 @@ def test_no_deferred_site_is_unstable_once_its_updates_are_applied(seed, d, even
         np.testing.assert_allclose(s[~deferred], direct[~deferred], rtol=0, atol=1e-12)
         np.testing.assert_array_equal(unst, (direct >= thr).astype(np.uint8))
         assert nunst == unst.sum()
-    D = _deferred_sums(far, *shape)
+    D = _deferred_sums(far, G_doubled, *shape)
     nf = int(far.fi[farfield.F_NF])
     conv = far.conv.sources(core.scatter_sources, np.ascontiguousarray(far.fev[:nf, 0]), far.famp, nf).copy()
     err = np.abs(conv - D).max()
@@ -228,7 +238,7 @@ def test_fft_error_bound_against_the_measured_error():
         nf = 256
         src = rng.integers(L ** d, size=nf)
         amp = 0.9 + 0.2 * rng.random(nf)
-        G = far.Gfar.reshape(shape[0], shape[1], 2 * L)[:, :, :L]
+        G = _far_part(G_doubled, far)
         exact = np.zeros(shape)
         for e in range(nf):
             exact += amp[e] * np.roll(G, core._coords(int(src[e]), shape[1], L), axis=(0, 1, 2))
@@ -243,6 +253,7 @@ def test_fft_error_bound_against_the_measured_error():
     (("engine.dynamics=stepped",), "exact dynamics"),
     (("model.kernel=meanfield",), "meanfield"),
     (("protocol.kind=fixed_stress", "protocol.kick=propagator_same_centre"), "propagator_same_centre"),
+    (("lattice.L=15",), "even lattice.L"),
 ])
 def test_unsupported_combinations_are_refused(over, word):
     with pytest.raises(SceneError, match=word) as e:
@@ -283,7 +294,10 @@ def test_deferred_path_matches_the_numpy_reference(name):
     engine.far_field = deferred, patches of 2 and a near box of radius 1 so that these tiny lattices defer."""
     from reference import reference_run
     from test_references import CASES
-    sc = scene_from_dict({}, [*CASES[name], "engine.far_field=deferred"])
+    # the path needs an even L (its folded propagator): the odd-L cases run one site larger here
+    over = [o if not o.startswith("lattice.L=") or int(o[10:]) % 2 == 0 else f"lattice.L={int(o[10:]) + 1}"
+            for o in CASES[name]]
+    sc = scene_from_dict({}, [*over, "engine.far_field=deferred"])
     r = Realisation(sc, 1)
     r.far = farfield.FarField(r.params.propagator, r.params.shape, r.dtype, b=2, R=1, F=16)
     out = r.run().to_dict()

@@ -47,6 +47,7 @@ propagator_same_centre kick.
 from __future__ import annotations
 
 import math
+import time
 
 import numba as nb
 import numpy as np
@@ -56,7 +57,7 @@ from numba.extending import intrinsic
 
 from ..scene import far_field_unsupported  # the rule is the settings' (scene.validate refuses by it)
 from . import core, fft
-from .core import (_coords, _mark_unstable, _no_refcount, _opts, _row_slice, _sigma, _source_row, _start_avalanche,
+from .core import (_coords, _mark_unstable, _no_refcount, _opts, _sigma, _source_row, _start_avalanche, _unsigned,
                    fenwick_add, fenwick_select)
 from .layout import (AV_DRIVE, AV_EVENTS, AV_S, AV_T0, AV_T1, AVALANCHES, B_DRIVE, B_EVENTS, B_GAMMA0, B_S,
                      B_SIGMA0, B_T, B_T_ONSET, B_TIME0, BUFFER_FULL, EVENTS, EXTREMAL, FIXED_RATE, GAMMA,
@@ -70,22 +71,24 @@ VIOLATED = 101  # internal: a deferred site was found unstable (the driver raise
 # int state fi: slots
 F_NE = 0  # exact sites listed in elist
 F_NF = 1  # events in the batch
-F_WORK = 2  # site updates of the batch so far (the cost model's units)
+F_WORK = 2  # the batch's cost so far, in the price units of PRICES (tenths of ns): the flush rule's
 F_FLUSH_NOW = 3  # 1: the cost model asks for a flush before the next event
 F_KICKS = 4  # propagator kicks of the restart under way (kept across a flush in the middle of the kicks)
 F_VIOLATIONS = 5  # flushed deferred sites found at or above threshold (must stay 0)
 F_TOTAL_WORK = 6  # site updates since the counters were cleared (bench: updates per event)
 F_CATCHUPS = 7  # sites caught up since the counters were cleared
 F_FLUSHES = 8  # flushes since the counters were cleared
-F_SORTED = 9  # elist[:F_SORTED] is in patch order
+F_SORTED = 9  # elist[:F_SORTED] is in site order
 F_APPLIES = 10  # events applied (yields and kicks) since the counters were cleared
 F_EXACT_WORK = 11  # of F_TOTAL_WORK: exact-site updates
 F_CATCHUP_WORK = 12  # of F_TOTAL_WORK: catch-up terms
-F_CYC = 13  # cycles per phase of ff_apply (exact sites, near box, patch bounds, catch-ups): bench profiles
-N_FI = 17
+F_CYC = 13  # cycles per phase (PHASES, in this order): the profile bench --engine prints
+PHASES = ("exact", "near", "bounds", "catch-ups", "weakest", "flush pass")
+N_FI = F_CYC + len(PHASES)
 # geometry geo: slots
-G_B0, G_B, G_R0, G_R, G_Q0, G_Q1, G_Q2, G_FMAX, G_FLUSH_COST = range(9)
-N_GEO = 9
+G_B0, G_B, G_R0, G_R, G_Q0, G_Q1, G_Q2, G_FMAX, G_FLUSH_COST, G_H, G_D3 = range(11)
+G_P_EXACT, G_P_NEAR, G_P_BOUND, G_P_CATCH, G_P_SCAN = range(11, 16)  # prices (PRICES) of each unit of work
+N_GEO = 16
 # float state ffs: slots
 FS_SABS = 0  # sum of |amplitude| over the batch
 FS_FFT_C = 1  # FFT rounding bound per unit of sum |amplitude| (fft_error_coefficient)
@@ -106,6 +109,23 @@ def _cycles(typingctx):
     return nb.types.int64(), codegen
 
 
+@intrinsic
+def _prefetch(typingctx, arr, idx):
+    """Ask for the cache line of arr[idx] ahead of its use (llvm.prefetch, read, into L2: locality 2). The
+    bounds pass reads one short run of its tables per patch row, rows scattered by the event: the hardware
+    prefetcher does not see them coming, and one miss at a time left the pass waiting on memory."""
+    def codegen(context, builder, sig, args):
+        aryty = sig.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
+        i8p, i32 = ir.IntType(8).as_pointer(), ir.IntType(32)
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]),
+                                            "llvm.prefetch.p0i8")
+        builder.call(fn, [builder.bitcast(ptr, i8p), ir.Constant(i32, 0), ir.Constant(i32, 2), ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+    return nb.types.none(arr, nb.types.intp), codegen
+
+
 @nb.njit(inline="always")
 def _margin(ffs, thr):
     return ffs[FS_FFT_C] * ffs[FS_SABS] + 8.0 * ffs[FS_U] * (abs(thr) + 2.0)
@@ -119,22 +139,66 @@ def _patch_coords(q, geo):
     return q0, q1, q - (q0 * Q1 + q1) * Q2
 
 
+@nb.njit(inline="always")
+def _fold(r, n):
+    """|r| the shorter way round a periodic axis of n sites, for r in (-n, n)."""
+    f = r if r >= 0 else -r
+    g = n - f
+    return f if f <= g else g
+
+
+@nb.njit(inline="always")
+def _tri(f, g):
+    """Index of the unordered pair (f, g) in a triangle: the swap of the two shear axes folded."""
+    a = f if f >= g else g
+    c = g if f >= g else f
+    return ((a * (a + 1)) >> 1) + c
+
+
+@nb.njit(inline="always")
+def _folded(j0, j1, j2, i0, i1, i2, n0, n1, n2, H, d3):
+    """Index in the folded propagator (FarField.fold) of G(j - i): per axis the separation the shorter way,
+    the shear pair (x, y: axes 0, 1 in 3D, 1, 2 in 2D where axis 0 has one site) unordered."""
+    f1 = _fold(j1 - i1, n1)
+    f2 = _fold(j2 - i2, n2)
+    if d3:
+        return _tri(_fold(j0 - i0, n0), f1) * H + f2
+    return _tri(f1, f2)
+
+
+@nb.njit(inline="always")
+def _near(j0, j1, j2, i0, i1, i2, n0, n1, n2, R0, R):
+    """j within the near box of i (applied at once to every site: no deferred part)."""
+    return _fold(j0 - i0, n0) <= R0 and _fold(j1 - i1, n1) <= R and _fold(j2 - i2, n2) <= R
+
+
 @nb.njit(**_no_refcount)
-def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, Gfar, fev, famp, fi):
+def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, Gf64, fev, famp, fi, geo):
     """Deferred site j caught up (the batch's far field added in one rounding) and listed exact; returns nunst
     (it is unstable if the catch-up says so: the event under way pushed it over)."""
     nf = fi[F_NF]
     j0, j1, j2 = _coords(j, n1, n2)
+    H, d3, R0, R = geo[G_H], geo[G_D3], geo[G_R0], geo[G_R]
     acc = 0.0
-    for e in range(nf):
-        acc += famp[e] * Gfar[_row_slice(_source_row(j0, j1, fev[e, 1], fev[e, 2], n0, n1), n2, fev[e, 3]) + j2]
+    if d3:
+        for e in range(nf):
+            f0, f1, f2 = _fold(j0 - fev[e, 1], n0), _fold(j1 - fev[e, 2], n1), _fold(j2 - fev[e, 3], n2)
+            g = Gf64[_unsigned(_tri(f0, f1) * H + f2)]
+            # the near box took this event's propagator at once: only the far part is owed (a select, not a
+            # branch; adding +-0 leaves the sum as skipping the term did)
+            acc += famp[e] * (0.0 if f0 <= R0 and f1 <= R and f2 <= R else g)
+    else:
+        for e in range(nf):
+            f1, f2 = _fold(j1 - fev[e, 2], n1), _fold(j2 - fev[e, 3], n2)
+            g = Gf64[_unsigned(_tri(f1, f2))]
+            acc += famp[e] * (0.0 if f1 <= R and f2 <= R else g)
     s[j] = s.dtype.type(np.float64(s[j]) + acc)
     ex[j] = 1
     k = fi[F_NE]
     elist[k, 0] = j
     elist[k, 1], elist[k, 2], elist[k, 3] = j0, j1, j2
     fi[F_NE] = k + 1
-    fi[F_WORK] += nf
+    fi[F_WORK] += nf * geo[G_P_CATCH]
     fi[F_TOTAL_WORK] += nf
     fi[F_CATCHUP_WORK] += nf
     fi[F_CATCHUPS] += 1
@@ -147,22 +211,7 @@ def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, 
 
 
 @nb.njit(**_no_refcount)
-def _patch_smax(s, q, ex, n1, n2, geo):
-    """The largest stored stress of the deferred sites of patch q (-inf: none)."""
-    b0, b = geo[G_B0], geo[G_B]
-    q0, q1, q2 = _patch_coords(q, geo)
-    mx = -np.inf
-    for j0 in range(q0 * b0, (q0 + 1) * b0):
-        for j1 in range(q1 * b, (q1 + 1) * b):
-            o = (j0 * n1 + j1) * n2
-            for j2 in range(q2 * b, (q2 + 1) * b):
-                if ex[o + j2] == 0 and s[o + j2] > mx:
-                    mx = s[o + j2]
-    return mx
-
-
-@nb.njit(**_no_refcount)
-def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, Gfar, fev, famp, fi, geo,
+def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, Gf64, fev, famp, fi, geo,
                     smax):
     """Make exact every deferred site of patch q with s >= level; then recompute the patch's smax."""
     b0, b = geo[G_B0], geo[G_B]
@@ -175,12 +224,12 @@ def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, 
                 j = o + j2
                 if ex[j] == 0:
                     if s[j] >= level:
-                        nunst = _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, Gfar,
-                                            fev, famp, fi)
+                        nunst = _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, Gf64,
+                                            fev, famp, fi, geo)
                     elif s[j] > mx:
                         mx = s[j]
     smax[q] = mx
-    fi[F_WORK] += b0 * b * b
+    fi[F_WORK] += b0 * b * b * geo[G_P_SCAN]
     fi[F_TOTAL_WORK] += b0 * b * b
     return nunst
 
@@ -188,7 +237,7 @@ def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, 
 @nb.njit(**_no_refcount)
 def _sort_exact(elist, ne, n1, n2):
     """The exact list in site order (heapsort in place: the callers allocate nothing), so that an event walks
-    the stress, the flags and the propagator forwards instead of gathering at random."""
+    the stress and the flags forwards instead of gathering at random."""
     for start in range(ne // 2 - 1, -1, -1):
         _sift(elist, start, ne)
     for end in range(ne - 1, 0, -1):
@@ -212,9 +261,49 @@ def _sift(a, root, end):
         root = child
 
 
+@nb.njit(inline="always")
+def _hit(smax, c, d, lim):
+    """A patch whose deferred sites could reach threshold: one expression, so that the count of the bounds
+    pass and the scan of its hit rows agree to the last bit."""
+    return smax + c + _B_SLACK * d >= lim
+
+
+@nb.njit(inline="always")
+def _bound_run(B0, B1, smax, GVc, GVv, p, g, n, amp, aa, lim):
+    """Patches p .. p+n-1 of a patch row take the event's centre kick and departure bound (table entries
+    g .. g+n-1); returns how many could reach threshold. A count, not a max: it vectorises (no NaN order)."""
+    cnt = 0
+    for t in range(n):
+        u, v = _unsigned(p + t), _unsigned(g + t)  # no wraparound select: the loop vectorises (core._unsigned)
+        c = B0[u] + amp * np.float64(GVc[v])
+        d = B1[u] + aa * np.float64(GVv[v])
+        B0[u] = c
+        B1[u] = d
+        cnt += np.int64(_hit(smax[u], c, d, lim))
+    return cnt
+
+
 @nb.njit(**_no_refcount)
-def ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, thr, nunst,
-             ex, elist, B, smax, GVc, GVv, Gfar, fev, famp, fi, ffs, geo, pof):
+def _apply_exact(s, unst, tree, row_counts, Gf, elist, ne, n0, n1, n2, i0, i1, i2, a, tn, nunst, H, d3):
+    """Every exact site takes the whole propagator now, as in the direct path (the folded table: it stays in
+    cache where the full one made every update a miss)."""
+    for k in range(ne):
+        j = _unsigned(elist[k, 0])
+        _prefetch(s, elist[min(k + 16, ne - 1), 0])  # the sites are sparse: each its own line, a miss to hide
+        v = s[j] + a * Gf[_unsigned(_folded(elist[k, 1], elist[k, 2], elist[k, 3], i0, i1, i2, n0, n1, n2, H, d3))]
+        s[j] = v
+        now = 1 if v >= tn else 0
+        if now != unst[j]:
+            unst[j] = now
+            fenwick_add(tree, j, 1 if now else -1)
+            row_counts[RC_UNSTABLE, j // n2] += 1 if now else -1
+            nunst += 1 if now else -1
+    return nunst
+
+
+@nb.njit(**_no_refcount)
+def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
+             ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs, geo, pof):
     """One event of amplitude amp at site (thr: the threshold after it): the direct update's unstable set."""
     i0, i1, i2 = _coords(site, n1, n2)
     a = s.dtype.type(amp)
@@ -230,44 +319,36 @@ def ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, thr, n
     famp[nf] = amp
     fi[F_NF] = nf + 1
     ffs[FS_SABS] += abs(amp)
-    # 1. every exact site takes the whole propagator now, as in the direct path (coordinates kept with the
-    #    site: an integer division per site cost more than the update; kept in site order, see _sort_exact)
+    # 1. the exact sites (kept in site order, see _sort_exact: the stress and flags are then walked forwards)
     c0 = _cycles()
     ne = fi[F_NE]
     if ne - fi[F_SORTED] > max(64, fi[F_SORTED]):
         _sort_exact(elist, ne, n1, n2)
         fi[F_SORTED] = ne
-    for k in range(ne):
-        j = elist[k, 0]
-        v = s[j] + a * G_doubled[_row_slice(_source_row(elist[k, 1], elist[k, 2], i0, i1, n0, n1), n2, i2)
-                                 + elist[k, 3]]
-        s[j] = v
-        now = 1 if v >= tn else 0
-        if now != unst[j]:
-            unst[j] = now
-            fenwick_add(tree, j, 1 if now else -1)
-            row_counts[RC_UNSTABLE, j // n2] += 1 if now else -1
-            nunst += 1 if now else -1
+    nunst = _apply_exact(s, unst, tree, row_counts, Gf, elist, ne, n0, n1, n2, i0, i1, i2, a, tn, nunst, geo[G_H],
+                         geo[G_D3])
     c1 = _cycles()
     fi[F_CYC] += c1 - c0
-    # 2. the near box of every deferred site, now (no integer division: patches are looked up in pof)
+    # 2. the near box of every deferred site, now, from its own small dense table (no integer division:
+    #    patches are looked up in pof)
     R0, R = geo[G_R0], geo[G_R]
     Q1, Q2 = geo[G_Q1], geo[G_Q2]
+    w2 = 2 * R + 1
     for a0 in range(-R0, R0 + 1):
         j0 = i0 + a0
         j0 = j0 + n0 if j0 < 0 else (j0 - n0 if j0 >= n0 else j0)
         for a1 in range(-R, R + 1):
             j1 = i1 + a1
             j1 = j1 + n1 if j1 < 0 else (j1 - n1 if j1 >= n1 else j1)
-            g = _row_slice(_source_row(j0, j1, i0, i1, n0, n1), n2, i2)
+            g = ((a0 + R0) * w2 + a1 + R) * w2 + R
             o = (j0 * n1 + j1) * n2
             qrow = (pof[0, j0] * Q1 + pof[1, j1]) * Q2
             for a2 in range(-R, R + 1):
                 j2 = i2 + a2
                 j2 = j2 + n2 if j2 < 0 else (j2 - n2 if j2 >= n2 else j2)
-                j = o + j2
+                j = _unsigned(o + j2)
                 if ex[j] == 0:
-                    v = s[j] + a * G_doubled[g + j2]
+                    v = s[j] + a * Gnear[_unsigned(g + a2)]
                     s[j] = v
                     q = qrow + pof[2, j2]
                     if v > smax[q]:
@@ -275,15 +356,15 @@ def ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, thr, n
     c2 = _cycles()
     fi[F_CYC + 1] += c2 - c1
     # 3. patch bounds: the deferred sum at the patch's centre site (exact, signed) and a bound on how far any
-    #    site of the patch can depart from it (the event's largest variation of G_far over the patch); a patch
-    #    whose deferred sites could reach threshold catches up those near it
+    #    site of the patch can depart from it (the event's largest variation of G_far over the patch); the
+    #    patch rows holding a patch whose deferred sites could reach threshold are listed in hits
     Q0 = geo[G_Q0]
     h0, h = b0 // 2, b // 2
     aa = abs(amp)
     lim = thr - _margin(ffs, thr)
-    hits = 0
+    B0, B1 = B[0], B[1]
     # the centres' columns h + q2 b - i2 are one phase of G_far: GVc[phase, row, k] holds the centre kick and
-    # GVv[phase, row, k] the departure bound of sample k (doubled in k), one contiguous run per patch row
+    # GVv[phase, row, k] the departure bound of sample k, one contiguous run per patch row, wrapped once
     c2s = h - i2
     c2s = c2s + n2 if c2s < 0 else c2s
     ph = c2s % b
@@ -291,47 +372,52 @@ def ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, thr, n
     nrows = n0 * n1
     for q0 in range(Q0):
         for q1 in range(Q1):
+            g = (ph * nrows + _source_row(q0 * b0 + h0, q1 * b + h, i0, i1, n0, n1)) * Q2
+            for k in range(0, Q2, 16):  # 16 float32 a line
+                _prefetch(GVc, g + k)
+                _prefetch(GVv, g + k)
+    nh = 0
+    for q0 in range(Q0):
+        for q1 in range(Q1):
             r = _source_row(q0 * b0 + h0, q1 * b + h, i0, i1, n0, n1)
-            g = (ph * nrows + r) * 2 * Q2 + k0
+            g = (ph * nrows + r) * Q2
             base = (q0 * Q1 + q1) * Q2
-            top = -np.inf
-            # a max over the row rather than a count: 1.7x faster per patch measured alone
-            for q2 in range(Q2):
-                c = B[0, base + q2] + amp * GVc[g + q2]
-                d = B[1, base + q2] + aa * GVv[g + q2]
-                B[0, base + q2] = c
-                B[1, base + q2] = d
-                top = max(top, smax[base + q2] + c + _B_SLACK * d)
-            hits += np.int32(top >= lim)
+            cnt = _bound_run(B0, B1, smax, GVc, GVv, base, g + k0, Q2 - k0, amp, aa, lim)
+            cnt += _bound_run(B0, B1, smax, GVc, GVv, base + Q2 - k0, g, k0, amp, aa, lim)
+            hits[nh] = q0 * Q1 + q1
+            nh += 1 if cnt else 0
     c3 = _cycles()
     fi[F_CYC + 2] += c3 - c2
-    if hits:
-        hr = ffs[FS_HEADROOM]
-        for q in range(B.shape[1]):
-            if smax[q] + B[0, q] + _B_SLACK * B[1, q] >= lim:
-                level = lim - B[0, q] - hr * _B_SLACK * B[1, q]
-                nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, Gfar,
+    hr = ffs[FS_HEADROOM]
+    for t in range(nh):
+        base = hits[t] * Q2
+        for q in range(base, base + Q2):
+            if _hit(smax[q], B0[q], B1[q], lim):
+                level = lim - B0[q] - hr * _B_SLACK * B1[q]
+                nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, Gf64,
                                         fev, famp, fi, geo, smax)
     fi[F_CYC + 3] += _cycles() - c3
-    # cost model: flush once this event's work exceeds the batch's mean work per event, flush included
-    w = ne + B.shape[1] + (2 * R0 + 1) * (2 * R + 1) * (2 * R + 1)
-    fi[F_TOTAL_WORK] += w
+    # cost model: flush once this event's cost exceeds the batch's mean cost per event, flush included
+    box = (2 * R0 + 1) * (2 * R + 1) * (2 * R + 1)
+    P = B.shape[1]
+    fi[F_TOTAL_WORK] += ne + P + box
     fi[F_EXACT_WORK] += ne
     fi[F_APPLIES] += 1
-    w += fi[F_WORK] - work0  # and the catch-ups of this event
-    fi[F_WORK] += w - (fi[F_WORK] - work0)
+    fi[F_WORK] += ne * geo[G_P_EXACT] + box * geo[G_P_NEAR] + P * geo[G_P_BOUND]
+    w = fi[F_WORK] - work0  # this event's, its catch-ups included
     if fi[F_NF] >= geo[G_FMAX] or w * fi[F_NF] > fi[F_WORK] + geo[G_FLUSH_COST]:
         fi[F_FLUSH_NOW] = 1
     return nunst
 
 
 @nb.njit(**_no_refcount)
-def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, B, smax, Gfar, fev, famp, fi, ffs, geo):
+def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, B, smax, Gf64, fev, famp, fi, ffs, geo):
     """The stable site of largest stress (-1 if none): the one a full scan of the current field finds.
 
     Every deferred site whose x could be at or below the best exact candidate's is caught up first (its
     lower bound: thr - s_j - centre sum - departure bound - margin).
     """
+    c0 = _cycles()
     tn = s.dtype.type(thr)
     m = _margin(ffs, thr)
     c = np.inf
@@ -350,7 +436,7 @@ def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, B, smax, G
     nunst = 0
     if bq >= 0 and blb <= c:
         ne0 = fi[F_NE]
-        nunst = _catch_up_patch(s, unst, tree, row_counts, bq, smax[bq], n0, n1, n2, tn, nunst, ex, elist, Gfar,
+        nunst = _catch_up_patch(s, unst, tree, row_counts, bq, smax[bq], n0, n1, n2, tn, nunst, ex, elist, Gf64,
                                 fev, famp, fi, geo, smax)
         for k in range(ne0, fi[F_NE]):
             j = elist[k, 0]
@@ -360,7 +446,7 @@ def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, B, smax, G
         if thr - smax[q] - B[0, q] - _B_SLACK * B[1, q] - m <= c:
             ne0 = fi[F_NE]
             level = thr - c - B[0, q] - _B_SLACK * B[1, q] - m
-            nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, Gfar,
+            nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, Gf64,
                                     fev, famp, fi, geo, smax)
             for k in range(ne0, fi[F_NE]):
                 j = elist[k, 0]
@@ -374,15 +460,17 @@ def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, B, smax, G
             bv = s[j]
             best = j
     fi[F_VIOLATIONS] += nunst  # a deferred site is stable by its bound: a catch-up here never finds one unstable
+    fi[F_CYC + 4] += _cycles() - c0
     return best
 
 
 @nb.njit(**_opts)
-def ff_rebatch(s, unst, thr, conv, add, ex, elist, B, smax, fi, ffs, n1, n2, geo):
-    """Start a batch on the current field, patch by patch in one pass: with ``add``, every deferred site first
-    takes the finished batch's convolution (exact sites have it; a deferred site landing at or above threshold
-    is a violation); then exact = every site within the margin of threshold (the unstable ones included),
-    each patch's smax taken over the rest, bounds 0."""
+def ff_rebatch(s, unst, thr, conv, add, ex, elist, B, smax, fi, ffs, n0, n1, n2, geo, pof):
+    """Start a batch on the current field in one row-major pass: with ``add``, every deferred site first takes
+    the finished batch's convolution (exact sites have it; a deferred site landing at or above threshold is a
+    violation); then exact = every site within the margin of threshold (the unstable ones included), each
+    patch's smax taken over the rest, bounds 0. The exact list comes out in site order."""
+    c0 = _cycles()
     tn = s.dtype.type(thr)
     viol = 0
     if add:
@@ -390,49 +478,59 @@ def ff_rebatch(s, unst, thr, conv, add, ex, elist, B, smax, fi, ffs, n1, n2, geo
         fi[F_TOTAL_WORK] += s.size
     ffs[FS_SABS] = 0.0
     lim = np.float64(thr) - _margin(ffs, thr)
-    b0, b = geo[G_B0], geo[G_B]
+    b = geo[G_B]
+    Q1, Q2 = geo[G_Q1], geo[G_Q2]
+    smax[:] = -np.inf
     ne = 0
-    for q in range(B.shape[1]):
-        q0, q1, q2 = _patch_coords(q, geo)
-        mx = -np.inf
-        for j0 in range(q0 * b0, (q0 + 1) * b0):
-            for j1 in range(q1 * b, (q1 + 1) * b):
-                o = (j0 * n1 + j1) * n2
-                for j2 in range(q2 * b, (q2 + 1) * b):
-                    j = o + j2
+    for j0 in range(n0):
+        for j1 in range(n1):
+            o = (j0 * n1 + j1) * n2
+            if add:
+                # a select, not a branch: the row's add vectorises (the exact sites keep their current value)
+                for j2 in range(n2):
+                    j = _unsigned(o + j2)
                     v = s[j]
-                    if add and ex[j] == 0:
-                        v = s.dtype.type(np.float64(v) + conv[j])
-                        s[j] = v
-                        viol += np.int32(v >= tn)
-                    if np.float64(v) >= lim or unst[j] != 0:
+                    w = s.dtype.type(np.float64(v) + conv[j])
+                    deferred = ex[j] == 0
+                    v = w if deferred else v
+                    s[j] = v
+                    viol += np.int64(deferred and v >= tn)
+            qrow = (pof[0, j0] * Q1 + pof[1, j1]) * Q2
+            for q2 in range(Q2):
+                mx = -np.inf
+                for j2 in range(q2 * b, (q2 + 1) * b):
+                    j = _unsigned(o + j2)
+                    v = np.float64(s[j])
+                    if v >= lim or unst[j] != 0:
                         ex[j] = 1
                         elist[ne, 0] = j
                         elist[ne, 1], elist[ne, 2], elist[ne, 3] = j0, j1, j2
                         ne += 1
                     else:
                         ex[j] = 0
-                        mx = max(mx, np.float64(v))
-        smax[q] = mx
+                        mx = max(mx, v)
+                q = qrow + q2
+                smax[q] = max(smax[q], mx)
     fi[F_VIOLATIONS] += viol
     fi[F_NE] = ne
-    fi[F_SORTED] = 0  # listed patch by patch: ff_apply sorts it once it is worth it
+    fi[F_SORTED] = ne  # row-major: already in site order
     fi[F_NF] = 0
     fi[F_WORK] = 0
     fi[F_FLUSH_NOW] = 0
     B[...] = 0.0
+    fi[F_CYC + 5] += _cycles() - c0
 
 
 @nb.njit(**_no_refcount)
-def _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, site, amp, fixed_strain, plastic,
-              trace, ex, elist, B, smax, GVc, GVv, Gfar, fev, famp, fi, ffs, geo, pof):
+def _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, site, amp, fixed_strain, plastic,
+              trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs, geo, pof):
     """core._apply_event / _plastic_event (a yield when ``plastic``, else a kick) on the deferred path."""
     if plastic:
         gpl[site] += amp
     if fixed_strain:
         sc[THR] += amp / s.size
-    ic[NUNST] = ff_apply(s, unst, tree, row_counts, G_doubled, n0, n1, n2, site, amp, sc[THR], ic[NUNST],
-                         ex, elist, B, smax, GVc, GVv, Gfar, fev, famp, fi, ffs, geo, pof)
+    ic[NUNST] = ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, sc[THR], ic[NUNST],
+                         ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs, geo, pof)
     if not plastic:
         return
     sc[GAMMA] += amp
@@ -449,9 +547,9 @@ def _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, sit
 
 
 @nb.njit(**_opts)
-def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain,
+def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain,
            n_target, max_kicks, buf, rest_target, limit_target, max_events, trace,
-           ex, elist, B, smax, GVc, GVv, Gfar, fev, famp, fi, ffs, geo, pof):
+           ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs, geo, pof):
     """core.run_chunk (exact dynamics) on the deferred path; returns BATCH_FULL when the batch waits for its FFT.
 
     Every random draw and every bookkeeping step is the one of core.run_chunk and core._at_rest, in order.
@@ -471,7 +569,7 @@ def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, k
             if kind == FIXED_RATE:
                 if ic[IN_AVALANCHE] == 0:
                     _start_avalanche(sc, ic, 0.0)
-                _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gfar, fev,
+                _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gf64, fev,
                            famp, fi, ffs, geo)
                 if ic[NUNST] == 0:
                     code = STRAIN_LIMIT
@@ -500,7 +598,7 @@ def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, k
                 code = BUFFER_FULL
                 break
             if kind == EXTREMAL or kick == KICK_WEAKEST:
-                j = ff_weakest(s, unst, tree, row_counts, n0, n1, n2, sc[THR], ex, elist, B, smax, Gfar, fev, famp,
+                j = ff_weakest(s, unst, tree, row_counts, n0, n1, n2, sc[THR], ex, elist, B, smax, Gf64, fev, famp,
                                fi, ffs, geo)
                 if j < 0:
                     code = NOT_FINITE
@@ -515,8 +613,9 @@ def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, k
                     _start_avalanche(sc, ic, sc[THR] - s[j])
                     e = eps * (2.0 * rng.random() - 1.0)
                     dg = (s[j] + 1.0 - sc[THR]) + e
-                    _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, j, dg, fixed_strain,
-                              True, trace, ex, elist, B, smax, GVc, GVv, Gfar, fev, famp, fi, ffs, geo, pof)
+                    _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, j, dg, fixed_strain,
+                              True, trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs,
+                              geo, pof)
                     ic[KICKS] += 1
             else:
                 # random propagator kicks (core.random_kicks); a flush may fall between two of them
@@ -526,8 +625,9 @@ def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, k
                     if fi[F_FLUSH_NOW]:
                         break
                     i = int(rng.random() * N)
-                    _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, i, A, False, False,
-                              trace, ex, elist, B, smax, GVc, GVv, Gfar, fev, famp, fi, ffs, geo, pof)
+                    _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, i, A, False, False,
+                              trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs, geo,
+                              pof)
                     fi[F_KICKS] += 1
                 if ic[NUNST] == 0:
                     if fi[F_FLUSH_NOW]:
@@ -550,23 +650,23 @@ def ff_run(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, rng, k
         site = fenwick_select(tree, int(rng.random() * n))
         e = eps * (2.0 * rng.random() - 1.0)
         dg = (s[site] + 1.0 - sc[THR]) + e
-        _ff_event(s, gpl, unst, tree, row_counts, G_doubled, n0, n1, n2, sc, ic, site, dg, fixed_strain, True, trace,
-                  ex, elist, B, smax, GVc, GVv, Gfar, fev, famp, fi, ffs, geo, pof)
+        _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, site, dg, fixed_strain, True, trace,
+                  ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs, geo, pof)
         if kind == FIXED_RATE:
-            _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gfar, fev, famp,
+            _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gf64, fev, famp,
                        fi, ffs, geo)
     ic[REASON] = code
     return code
 
 
 @nb.njit(**_no_refcount)
-def _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gfar, fev, famp, fi, ffs,
+def _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gf64, fev, famp, fi, ffs,
                geo):
     """core._top_up: k missing unstable sites are k loads of the weakest stable site (the same as its k-th
     selection)."""
     k = n_target - ic[NUNST]
     for _ in range(k):
-        j = ff_weakest(s, unst, tree, row_counts, n0, n1, n2, sc[THR], ex, elist, B, smax, Gfar, fev, famp, fi,
+        j = ff_weakest(s, unst, tree, row_counts, n0, n1, n2, sc[THR], ex, elist, B, smax, Gf64, fev, famp, fi,
                        ffs, geo)
         if j < 0:
             return
@@ -624,41 +724,94 @@ AUTO_MIN_L = {
 }
 
 
+# The batch rule's prices, in tenths of a nanosecond per unit of work (ff_apply's cost model), and the flush's
+# per site (the FFT pair and the row-major pass): measured by bench --engine's phase profile (the medians of
+# the rows at 2D L = 512, 1024 and 3D L = 64, 96; docs/performance.md 1b). Constants, not measured at start-up:
+# when a batch flushes decides how each deferred sum is rounded, and a realisation must give the same bits
+# on every machine and rank (merge, restart, rank-count invariance).
+PRICES = {  # d: exact-site update, near-box site, patch bound, catch-up term, patch scan site; flush per site
+    2: dict(exact=60, near=15, bound=12, catch=50, scan=15, flush=110),
+    3: dict(exact=60, near=15, bound=12, catch=50, scan=15, flush=140),
+}
+
+
 def defaults(d: int, L: int) -> dict:
-    """Patch size b, near-box radius R, largest batch F and the flush's price in site updates per N of a
-    lattice: the best of a few tried per size (docs/performance.md, section 1b; bench --engine)."""
+    """Patch size b, near-box radius R, largest batch F of a lattice: the best of a few tried per size
+    (docs/performance.md, section 1b; bench --engine)."""
     if d == 2:
-        return dict(b=8, R=10, F=256, flush_cost=12.0) if L <= 512 else dict(b=16, R=16, F=512, flush_cost=12.0)
-    return dict(b=4, R=4, F=256, flush_cost=12.0)
+        return dict(b=8, R=10, F=256) if L <= 512 else dict(b=16, R=16, F=512)
+    return dict(b=4, R=4, F=256)
+
+
+def fold(G: np.ndarray, d: int) -> np.ndarray:
+    """The propagator's values on its fundamental domain, in _folded's order: per axis 0 .. L/2, the shear
+    pair (x, y) as a triangle. 1/8 of the lattice in 2D, 1/16 in 3D (2D L = 1024: 1.05 MB; 3D L = 96: 0.47 MB),
+    so that the random reads of the exact updates and catch-ups hit the cache. G must be exactly symmetric
+    (kernels.symmetrised): FarField checks that the table gives back every value of G."""
+    L = G.shape[-1]
+    H = L // 2 + 1
+    a = np.arange(H)
+    hi, lo = np.meshgrid(a, a, indexing="ij")
+    keep = lo <= hi
+    hi, lo = hi[keep], lo[keep]  # row-major over (hi, lo <= hi): index hi (hi + 1) / 2 + lo, as _tri
+    order = np.argsort(hi * (hi + 1) // 2 + lo)
+    hi, lo = hi[order], lo[order]
+    if d == 2:
+        return np.ascontiguousarray(G.reshape(L, L)[hi, lo])
+    return np.ascontiguousarray(G.reshape(L, L, L)[hi[:, None], lo[:, None], a[None, :]].reshape(-1))
+
+
+def unfold(table: np.ndarray, d: int, L: int) -> np.ndarray:
+    """The full (L,)*d propagator a folded table stands for: the inverse of fold on a symmetric G."""
+    f = np.minimum(np.arange(L), L - np.arange(L))
+    fx, fy = f[:, None], f[None, :]
+    tri = np.maximum(fx, fy) * (np.maximum(fx, fy) + 1) // 2 + np.minimum(fx, fy)
+    if d == 2:
+        return table[tri]
+    return table[tri[:, :, None] * (L // 2 + 1) + f[None, None, :]]
 
 
 class FarField:
     """The deferred path's arrays for one realisation (derived data: never saved, rebuilt at each chunk)."""
 
     def __init__(self, G_doubled: np.ndarray, shape: tuple, dtype, *, b: int | None = None, R: int | None = None,
-                 F: int | None = None, flush_cost: float | None = None, bound_scale: float = 1.0,
-                 headroom: float = 1.2, planning: str = "measure", threads: int = 1):
+                 F: int | None = None, bound_scale: float = 1.0, headroom: float = 1.2, planning: str = "measure",
+                 threads: int = 1, prices: dict | None = None):
         n0, n1, n2 = (int(n) for n in shape)
         d = 2 if n0 == 1 else 3
         L = n2
+        if L % 2:
+            raise ValueError(f"the deferred far field needs an even L (got L = {L}): its folded table rests on "
+                             "G(r) = G(L - r)")
         dflt = defaults(d, L)
         b = int(b or dflt["b"])
         R = int(R if R is not None else dflt["R"])
         F = int(F or dflt["F"])
-        flush_cost = float(flush_cost if flush_cost is not None else dflt["flush_cost"])
         b = min(b, L)
         while L % b:
             b -= 1
         R = min(R, (L - 1) // 2)  # the box must not wrap onto itself
+        R0 = R if d == 3 else 0
         self.shape = (n0, n1, n2)
         self.d, self.b, self.R, self.F = d, b, R, F
         N = n0 * n1 * n2
-        G = np.asarray(G_doubled, dtype=np.float64).reshape(n0, n1, 2 * n2)[:, :, :n2].copy()
+        kshape = (n1, n2) if d == 2 else (n0, n1, n2)
+        G = np.asarray(G_doubled).reshape(n0, n1, 2 * n2)[:, :, :n2]
+        # the folded tables: in the stress dtype for exact updates (the direct path's very values), in float64
+        # for catch-ups (the deferred sum is float64, as the FFT's)
+        self.Gf = fold(np.ascontiguousarray(G, dtype=dtype).reshape(kshape), d)
+        self.Gf64 = fold(np.ascontiguousarray(G, dtype=np.float64).reshape(kshape), d)
+        if not np.array_equal(unfold(self.Gf, d, L).reshape(G.shape), G):
+            raise ValueError("the deferred far field needs a propagator with the kernel's symmetries to the last "
+                             "bit (kernels.symmetrised)")
+        G = np.asarray(G, dtype=np.float64)
         r = [np.minimum(np.arange(n), n - np.arange(n)) for n in (n0, n1, n2)]
-        near = (r[0][:, None, None] <= (R if d == 3 else 0)) & (r[1][None, :, None] <= R) & (r[2][None, None, :] <= R)
+        near = (r[0][:, None, None] <= R0) & (r[1][None, :, None] <= R) & (r[2][None, None, :] <= R)
         Gfar = np.where(near, 0.0, G)
-        # doubled along the last axis like the engine's propagator: a catch-up reads contiguous runs
-        self.Gfar = np.ascontiguousarray(np.concatenate([Gfar, Gfar], axis=2).reshape(-1))
+        # the near box as its own dense table, [a0 + R0, a1 + R, a2 + R] = G(a): every event reads all of it
+        box = [np.arange(-R0, R0 + 1) % n0, np.arange(-R, R + 1) % n1, np.arange(-R, R + 1) % n2]
+        self.Gnear = np.ascontiguousarray(np.asarray(G_doubled).reshape(n0, n1, 2 * n2)[:, :, :n2][np.ix_(*box)]
+                                          .reshape(-1), dtype=dtype)
         b0 = b if d == 3 else 1
         Q = (n0 // b0, n1 // b, n2 // b)
         # Var(r) = max over the patch's offsets w from its centre site of |G_far(r + w) - G_far(r)|, w_a in
@@ -676,16 +829,26 @@ class FarField:
         var = np.maximum(hi - Gfar, Gfar - lo)
         # bound_scale < 1 is the planted fault of the tests (docs/mutations.md), never used otherwise
         var = var * bound_scale
-        # GVc, GVv: G_far and Var sampled at the patch centres' columns, phase by phase (see ff_apply)
+        # GVc, GVv: G_far and Var sampled at the patch centres' columns, phase by phase (see ff_apply), in
+        # float32: the centre kick rounded to nearest, its rounding error added to the departure bound and the
+        # sum rounded up, so that centre -+ bound still holds every site's deferred sum (half the bytes to stream)
         rows_g, rows_v = Gfar.reshape(n0 * n1, n2), var.reshape(n0 * n1, n2)
-        GVc, GVv = np.zeros((b, n0 * n1, 2 * Q[2])), np.zeros((b, n0 * n1, 2 * Q[2]))
+        GVc, GVv = np.zeros((b, n0 * n1, Q[2]), np.float32), np.zeros((b, n0 * n1, Q[2]), np.float32)
         for ph in range(b):
             cols = ph + b * np.arange(Q[2])
-            GVc[ph] = np.concatenate([rows_g[:, cols], rows_g[:, cols]], axis=1)
-            GVv[ph] = np.concatenate([rows_v[:, cols], rows_v[:, cols]], axis=1)
+            c32 = rows_g[:, cols].astype(np.float32)
+            v = (rows_v[:, cols] + np.abs(rows_g[:, cols] - c32.astype(np.float64))) * (1.0 + 2.0 ** -50)
+            v32 = v.astype(np.float32)
+            v32 = np.where(v32.astype(np.float64) < v, np.nextafter(v32, np.float32(np.inf)), v32)
+            GVc[ph], GVv[ph] = c32, v32
         self.GVc, self.GVv = GVc.reshape(-1), GVv.reshape(-1)
         P = Q[0] * Q[1] * Q[2]
-        self.geo = np.array([b0, b, R if d == 3 else 0, R, Q[0], Q[1], Q[2], F, int(flush_cost * N)], np.int64)
+        pr = dict(PRICES[d], **(prices or {}))
+        self.prices = pr
+        self.geo = np.zeros(N_GEO, np.int64)
+        self.geo[:G_H] = [b0, b, R0, R, Q[0], Q[1], Q[2], F, int(pr["flush"] * N)]
+        self.geo[G_H], self.geo[G_D3] = L // 2 + 1, int(d == 3)
+        self.geo[G_P_EXACT:G_P_SCAN + 1] = [pr["exact"], pr["near"], pr["bound"], pr["catch"], pr["scan"]]
         # the patch of each coordinate, per axis (rows 0, 1, 2)
         self.pof = np.zeros((3, max(n0, n1, n2)), np.int64)
         for ax, (n, bb) in enumerate(((n0, b0), (n1, b), (n2, b))):
@@ -694,21 +857,31 @@ class FarField:
         self.elist = np.zeros((N, 4), np.int64)  # the exact sites: index, its three coordinates
         self.B = np.zeros((2, P))  # per patch: the deferred sum at its centre site, the bound on departures
         self.smax = np.full(P, -np.inf)
+        self.hits = np.zeros(Q[0] * Q[1], np.int64)  # the patch rows an event's bounds found at threshold
         self.fev = np.zeros((F + 1, 4), np.int64)
         self.famp = np.zeros(F + 1)
         self.fsite = self.fev[:, 0]
         self.fi = np.zeros(N_FI, np.int64)
         self.ffs = np.zeros(N_FS)
-        kshape = (n1, n2) if d == 2 else (n0, n1, n2)
         # the FFT's rounding, and that of the centre sums (<= F u sum|amp| max|G_far|, doubled)
         self.ffs[FS_FFT_C] = fft_error_coefficient(Gfar.reshape(kshape)) + 2.0 * F * 2.0 ** -53 * np.abs(Gfar).max()
         self.ffs[FS_HEADROOM] = headroom
         self.ffs[FS_U] = 2.0 ** -24 if np.dtype(dtype) == np.float32 else 2.0 ** -53
         self.conv = fft.Convolver(Gfar.reshape(kshape), threads, planning, "float64")
+        self.fft_seconds = 0.0  # wall time in the FFT pair since the counters were cleared (the bench's profile)
 
     def arrays(self):
-        return (self.ex, self.elist, self.B, self.smax, self.GVc, self.GVv, self.Gfar, self.fev, self.famp,
-                self.fi, self.ffs, self.geo, self.pof)
+        return (self.ex, self.elist, self.B, self.smax, self.GVc, self.GVv, self.Gf, self.Gf64, self.Gnear,
+                self.hits, self.fev, self.famp, self.fi, self.ffs, self.geo, self.pof)
+
+    def table_bytes(self) -> dict:
+        """Bytes of the propagator-derived tables of this path (the folded ones, the near box, the bound
+        tables), and of its per-site and per-patch state."""
+        tables = sum(a.nbytes for a in (self.Gf, self.Gf64, self.Gnear, self.GVc, self.GVv))
+        if self.Gf.dtype == np.float64:
+            tables -= self.Gf64.nbytes  # the same values: numpy keeps two copies, but one would do
+        state = sum(a.nbytes for a in (self.ex, self.elist, self.B, self.smax, self.hits, self.fev, self.famp))
+        return {"tables": tables, "state": state, "fft_spectrum": self.conv.Khat.nbytes}
 
     def exact_sites(self) -> np.ndarray:
         """Per site: True where it is exact (current), False where its far field is deferred."""
@@ -716,24 +889,26 @@ class FarField:
 
     def clear_counters(self):
         self.fi[[F_TOTAL_WORK, F_CATCHUPS, F_FLUSHES, F_APPLIES, F_EXACT_WORK, F_CATCHUP_WORK]] = 0
-        self.fi[F_CYC:F_CYC + 4] = 0
+        self.fi[F_CYC:F_CYC + len(PHASES)] = 0
+        self.fft_seconds = 0.0
 
     def flush(self, state) -> None:
         nf = int(self.fi[F_NF])
         st = state
-        n1, n2 = self.shape[1], self.shape[2]
         if nf == 0:
             self.fi[F_FLUSH_NOW] = 0
             return
         src = np.ascontiguousarray(self.fev[:nf, 0])
+        t = time.perf_counter()
         conv = self.conv.sources(core.scatter_sources, src, self.famp, nf)
+        self.fft_seconds += time.perf_counter() - t
         ff_rebatch(st.stress, st.unstable, st.scalars[THR], conv, True, self.ex, self.elist, self.B, self.smax,
-                   self.fi, self.ffs, n1, n2, self.geo)
+                   self.fi, self.ffs, *self.shape, self.geo, self.pof)
 
     def reset(self, state) -> None:
         st = state
         ff_rebatch(st.stress, st.unstable, st.scalars[THR], st.stress, False, self.ex, self.elist, self.B, self.smax,
-                   self.fi, self.ffs, self.shape[1], self.shape[2], self.geo)
+                   self.fi, self.ffs, *self.shape, self.geo, self.pof)
 
 
 class BoundViolation(RuntimeError):
@@ -755,7 +930,7 @@ def run_chunk(state, params, buffers, far: FarField, *, rest_target: float, limi
         if left <= 0:  # core.run_chunk checks the budget first: a batch that ends on it ends the call
             code = MAX_EVENTS
             break
-        code = ff_run(st.stress, st.plastic_strain, st.unstable, st.fenwick, st.row_counts, p.propagator, *p.shape,
+        code = ff_run(st.stress, st.plastic_strain, st.unstable, st.fenwick, st.row_counts, *p.shape,
                       st.scalars, ic, st.rng, p.protocol, p.kick, p.kick_amplitude, p.eps, p.fixed_strain,
                       p.n_target, p.max_kicks, b.avalanches, float(rest_target), float(limit_target), left, b.trace,
                       *far.arrays())

@@ -82,13 +82,15 @@ F_SORTED = 9  # elist[:F_SORTED] is in site order
 F_APPLIES = 10  # events applied (yields and kicks) since the counters were cleared
 F_EXACT_WORK = 11  # of F_TOTAL_WORK: exact-site updates
 F_CATCHUP_WORK = 12  # of F_TOTAL_WORK: catch-up terms
-F_CYC = 13  # cycles per phase (PHASES, in this order): the profile bench --engine prints
+F_BATCH_CATCHUPS = 13  # sites caught up in this batch (the flush rule's growth of the next event's cost)
+F_CYC = 14  # cycles per phase (PHASES, in this order): the profile bench --engine prints
 PHASES = ("exact", "near", "bounds", "catch-ups", "weakest", "flush pass")
 N_FI = F_CYC + len(PHASES)
 # geometry geo: slots
 G_B0, G_B, G_R0, G_R, G_Q0, G_Q1, G_Q2, G_FMAX, G_FLUSH_COST, G_H, G_D3 = range(11)
 G_P_EXACT, G_P_NEAR, G_P_BOUND, G_P_CATCH, G_P_SCAN = range(11, 16)  # prices (PRICES) of each unit of work
-N_GEO = 16
+G_NROWS, G_ROW = 16, 17  # rows of the bound tables (folded), and their length: Q2, or 2 Q2 where doubled
+N_GEO = 18
 # float state ffs: slots
 FS_SABS = 0  # sum of |amplitude| over the batch
 FS_FFT_C = 1  # FFT rounding bound per unit of sum |amplitude| (fft_error_coefficient)
@@ -167,6 +169,14 @@ def _folded(j0, j1, j2, i0, i1, i2, n0, n1, n2, H, d3):
 
 
 @nb.njit(inline="always")
+def _bound_row(r0, r1, n0, n1, d3):
+    """The folded row of the bound tables for a patch-centre row at (r0, r1) from the event."""
+    if d3:
+        return _tri(_fold(r0, n0), _fold(r1, n1))
+    return _fold(r1, n1)
+
+
+@nb.njit(inline="always")
 def _near(j0, j1, j2, i0, i1, i2, n0, n1, n2, R0, R):
     """j within the near box of i (applied at once to every site: no deferred part)."""
     return _fold(j0 - i0, n0) <= R0 and _fold(j1 - i1, n1) <= R and _fold(j2 - i2, n2) <= R
@@ -202,6 +212,7 @@ def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, 
     fi[F_TOTAL_WORK] += nf
     fi[F_CATCHUP_WORK] += nf
     fi[F_CATCHUPS] += 1
+    fi[F_BATCH_CATCHUPS] += 1
     if s[j] >= tn and unst[j] == 0:
         unst[j] = 1
         fenwick_add(tree, j, 1)
@@ -308,7 +319,6 @@ def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
     i0, i1, i2 = _coords(site, n1, n2)
     a = s.dtype.type(amp)
     tn = s.dtype.type(thr)
-    work0 = fi[F_WORK]
     b0, b = geo[G_B0], geo[G_B]
     # the event joins the batch (its far field, for deferred sites, waits for the flush)
     nf = fi[F_NF]
@@ -369,21 +379,24 @@ def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
     c2s = c2s + n2 if c2s < 0 else c2s
     ph = c2s % b
     k0 = c2s // b
-    nrows = n0 * n1
+    nrows, w = geo[G_NROWS], geo[G_ROW]
+    d3 = geo[G_D3]
     for q0 in range(Q0):
         for q1 in range(Q1):
-            g = (ph * nrows + _source_row(q0 * b0 + h0, q1 * b + h, i0, i1, n0, n1)) * Q2
+            g = (ph * nrows + _bound_row(q0 * b0 + h0 - i0, q1 * b + h - i1, n0, n1, d3)) * w + k0
             for k in range(0, Q2, 16):  # 16 float32 a line
                 _prefetch(GVc, g + k)
                 _prefetch(GVv, g + k)
     nh = 0
     for q0 in range(Q0):
         for q1 in range(Q1):
-            r = _source_row(q0 * b0 + h0, q1 * b + h, i0, i1, n0, n1)
-            g = (ph * nrows + r) * Q2
+            g = (ph * nrows + _bound_row(q0 * b0 + h0 - i0, q1 * b + h - i1, n0, n1, d3)) * w
             base = (q0 * Q1 + q1) * Q2
-            cnt = _bound_run(B0, B1, smax, GVc, GVv, base, g + k0, Q2 - k0, amp, aa, lim)
-            cnt += _bound_run(B0, B1, smax, GVc, GVv, base + Q2 - k0, g, k0, amp, aa, lim)
+            if w > Q2:  # doubled rows: one run
+                cnt = _bound_run(B0, B1, smax, GVc, GVv, base, g + k0, Q2, amp, aa, lim)
+            else:
+                cnt = _bound_run(B0, B1, smax, GVc, GVv, base, g + k0, Q2 - k0, amp, aa, lim)
+                cnt += _bound_run(B0, B1, smax, GVc, GVv, base + Q2 - k0, g, k0, amp, aa, lim)
             hits[nh] = q0 * Q1 + q1
             nh += 1 if cnt else 0
     c3 = _cycles()
@@ -397,15 +410,19 @@ def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
                 nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, Gf64,
                                         fev, famp, fi, geo, smax)
     fi[F_CYC + 3] += _cycles() - c3
-    # cost model: flush once this event's cost exceeds the batch's mean cost per event, flush included
+    # cost model: flush once the next event's expected cost exceeds the batch's mean cost per event, flush
+    # included. Expected, not this event's own: one event with a patch full of catch-ups would otherwise end
+    # the batch early. The next event updates every exact site and catches up as many sites per event as the
+    # batch has so far, each a sum over the batch: c nf = C terms.
     box = (2 * R0 + 1) * (2 * R + 1) * (2 * R + 1)
     P = B.shape[1]
     fi[F_TOTAL_WORK] += ne + P + box
     fi[F_EXACT_WORK] += ne
     fi[F_APPLIES] += 1
-    fi[F_WORK] += ne * geo[G_P_EXACT] + box * geo[G_P_NEAR] + P * geo[G_P_BOUND]
-    w = fi[F_WORK] - work0  # this event's, its catch-ups included
-    if fi[F_NF] >= geo[G_FMAX] or w * fi[F_NF] > fi[F_WORK] + geo[G_FLUSH_COST]:
+    fixed = box * geo[G_P_NEAR] + P * geo[G_P_BOUND]
+    fi[F_WORK] += ne * geo[G_P_EXACT] + fixed
+    nxt = fixed + fi[F_NE] * geo[G_P_EXACT] + fi[F_BATCH_CATCHUPS] * geo[G_P_CATCH]
+    if fi[F_NF] >= geo[G_FMAX] or nxt * fi[F_NF] > fi[F_WORK] + geo[G_FLUSH_COST]:
         fi[F_FLUSH_NOW] = 1
     return nunst
 
@@ -516,6 +533,7 @@ def ff_rebatch(s, unst, thr, conv, add, ex, elist, B, smax, fi, ffs, n0, n1, n2,
     fi[F_SORTED] = ne  # row-major: already in site order
     fi[F_NF] = 0
     fi[F_WORK] = 0
+    fi[F_BATCH_CATCHUPS] = 0
     fi[F_FLUSH_NOW] = 0
     B[...] = 0.0
     fi[F_CYC + 5] += _cycles() - c0
@@ -739,8 +757,8 @@ def defaults(d: int, L: int) -> dict:
     """Patch size b, near-box radius R, largest batch F of a lattice: the best of a few tried per size
     (docs/performance.md, section 1b; bench --engine)."""
     if d == 2:
-        return dict(b=8, R=10, F=256) if L <= 512 else dict(b=16, R=16, F=512)
-    return dict(b=4, R=4, F=256)
+        return dict(b=8, R=10, F=2048) if L <= 512 else dict(b=16, R=16, F=2048)
+    return dict(b=4, R=4, F=2048)
 
 
 def fold(G: np.ndarray, d: int) -> np.ndarray:
@@ -829,11 +847,26 @@ class FarField:
         var = np.maximum(hi - Gfar, Gfar - lo)
         # bound_scale < 1 is the planted fault of the tests (docs/mutations.md), never used otherwise
         var = var * bound_scale
+        # the row axes' symmetries (each flip; the swap in 3D, where both are row axes) made exact on Var too, by
+        # a max over the images (a bound no tighter than needed: the patch's offsets are one site longer on the
+        # negative side), so that the bound tables need only the folded rows: 1/2 in 2D, ~1/8 in 3D
+        flips = [lambda x: x] + [lambda x, a=a: np.roll(np.flip(x, axis=a), 1, axis=a) for a in ((1,) if d == 2 else (0, 1))]
+        for f in flips[1:]:
+            var = np.maximum(var, f(var))
+        if d == 3:
+            var = np.maximum(var, var.transpose(1, 0, 2))
+        H = L // 2 + 1
+        a = np.arange(H)
+        hi, lo = np.meshgrid(a, a, indexing="ij")
+        keep = lo <= hi
+        order = np.argsort((hi * (hi + 1) // 2 + lo)[keep])
+        rows = (hi[keep][order] * n1 + lo[keep][order]) if d == 3 else a  # each folded row's representative
+        self.nrows = rows.size
         # GVc, GVv: G_far and Var sampled at the patch centres' columns, phase by phase (see ff_apply), in
         # float32: the centre kick rounded to nearest, its rounding error added to the departure bound and the
         # sum rounded up, so that centre -+ bound still holds every site's deferred sum (half the bytes to stream)
-        rows_g, rows_v = Gfar.reshape(n0 * n1, n2), var.reshape(n0 * n1, n2)
-        GVc, GVv = np.zeros((b, n0 * n1, Q[2]), np.float32), np.zeros((b, n0 * n1, Q[2]), np.float32)
+        rows_g, rows_v = Gfar.reshape(n0 * n1, n2)[rows], var.reshape(n0 * n1, n2)[rows]
+        GVc, GVv = np.zeros((b, rows.size, Q[2]), np.float32), np.zeros((b, rows.size, Q[2]), np.float32)
         for ph in range(b):
             cols = ph + b * np.arange(Q[2])
             c32 = rows_g[:, cols].astype(np.float32)
@@ -841,13 +874,17 @@ class FarField:
             v32 = v.astype(np.float32)
             v32 = np.where(v32.astype(np.float64) < v, np.nextafter(v32, np.float32(np.inf)), v32)
             GVc[ph], GVv[ph] = c32, v32
+        if Q[2] <= 32:
+            # short rows (3D): doubled, so that a patch row is one run of the vector loop rather than two
+            # short ones (its split and remainders cost more than the bytes saved)
+            GVc, GVv = np.concatenate([GVc, GVc], axis=2), np.concatenate([GVv, GVv], axis=2)
         self.GVc, self.GVv = GVc.reshape(-1), GVv.reshape(-1)
         P = Q[0] * Q[1] * Q[2]
         pr = dict(PRICES[d], **(prices or {}))
         self.prices = pr
         self.geo = np.zeros(N_GEO, np.int64)
         self.geo[:G_H] = [b0, b, R0, R, Q[0], Q[1], Q[2], F, int(pr["flush"] * N)]
-        self.geo[G_H], self.geo[G_D3] = L // 2 + 1, int(d == 3)
+        self.geo[G_H], self.geo[G_D3], self.geo[G_NROWS], self.geo[G_ROW] = L // 2 + 1, int(d == 3), self.nrows, GVc.shape[2]
         self.geo[G_P_EXACT:G_P_SCAN + 1] = [pr["exact"], pr["near"], pr["bound"], pr["catch"], pr["scan"]]
         # the patch of each coordinate, per axis (rows 0, 1, 2)
         self.pof = np.zeros((3, max(n0, n1, n2)), np.int64)

@@ -96,6 +96,49 @@ def test_the_large_lattice_parameters_give_the_same_trajectory(over, far):
     assert b.far.fi[farfield.F_FLUSHES] > 0 and b.far.fi[farfield.F_VIOLATIONS] == 0
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("over", [
+    ("lattice.L=1024", "protocol.kind=fixed_stress", "protocol.sigma=0.52"),
+    ("lattice.L=1024",),
+    ("lattice.d=3", "lattice.L=96", "protocol.kind=fixed_stress", "protocol.sigma=0.5"),
+    ("lattice.d=3", "lattice.L=96"),
+], ids=["2d-L1024-fixed_stress", "2d-L1024-extremal", "3d-L96-fixed_stress", "3d-L96-extremal"])
+def test_the_largest_lattices_give_the_direct_trajectory(over):
+    """The sizes the deferred path is for (its defaults: farfield.defaults), from a fresh field: the same yields,
+    unstable set and stresses to 1e-12 as the direct path, through several flushes."""
+    a, b = pair(over)
+    b.far.clear_counters()
+    assert_same_run(a, b, chunks=2, events=1500)
+    assert b.far.fi[farfield.F_FLUSHES] >= 2 and b.far.fi[farfield.F_VIOLATIONS] == 0
+
+
+@pytest.mark.parametrize("d,L", [(2, 8), (2, 16), (3, 6), (3, 8)])
+def test_the_folded_table_gives_back_every_value_of_the_propagator(d, L):
+    """fold keeps one value per orbit of the kernel's symmetries; unfold, the engine's index (_folded, as the
+    exact updates read it) and the table agree with the full propagator at every separation."""
+    G = kernels.propagator(d, L)
+    table = farfield.fold(G, d)
+    H = L // 2 + 1
+    assert table.size == (H * (H + 1) // 2) * (H if d == 3 else 1)
+    np.testing.assert_array_equal(farfield.unfold(table, d, L), G)
+    shape = (1, L, L) if d == 2 else (L, L, L)
+    G3 = G.reshape(shape)
+    rng = np.random.default_rng(L)
+    for _ in range(200):
+        i, j = rng.integers(0, shape, size=(2, 3))
+        k = farfield._folded(*j, *i, *shape, H, d == 3)
+        assert table[k] == G3[tuple((j - i) % shape)]
+
+
+def test_a_propagator_without_the_symmetries_is_refused():
+    """The folded table would read other values than the direct path: refused where it is built."""
+    G_doubled = np.array(kernels._doubled(2, 16, "eshelby", "continuum", 0.5, 0, "float64"))
+    G_doubled[0, 1, 3] += 1e-16
+    G_doubled[0, 1, 19] += 1e-16
+    with pytest.raises(ValueError, match="symmetries"):
+        farfield.FarField(G_doubled.reshape(-1), (1, 16, 16), np.float64)
+
+
 def test_float32_follows_the_direct_float32_run():
     """float32: the deferred sum is rounded once into the stored stress, the direct path once per update, so
     the two runs differ by float32 roundings; they yield the same sites over a short run."""

@@ -180,3 +180,34 @@ def test_engine_layout_rows_are_shifted_propagator():
     assert G_doubled.shape == (1, L, 2 * L)
     for i2 in range(L):
         np.testing.assert_array_equal(G_doubled[0, 2, L - i2: 2 * L - i2], np.roll(G[2], i2))
+
+
+def _images(G):
+    """G read at every image of r under the kernel's symmetries: each axis flip, and the swap of x and y."""
+    out = []
+    d = G.ndim
+    for flips in range(2 ** d):
+        H = G
+        for a in range(d):
+            if flips >> a & 1:
+                H = np.roll(np.flip(H, axis=a), 1, axis=a)  # H(r) = G(-r_a)
+        out += [H, np.swapaxes(H, 0, 1)]
+    return out
+
+
+@pytest.mark.parametrize("kernel,disc", [("eshelby", "continuum"), ("eshelby", "lattice"), ("laplacian", "continuum")])
+@pytest.mark.parametrize("d,L", [(2, 2), (2, 8), (2, 64), (3, 4), (3, 12)])
+def test_even_L_propagators_are_exactly_symmetric(kernel, disc, d, L):
+    """Every axis flip and the x-y swap leave G unchanged to the last bit (kernels.symmetrised): the deferred
+    far field's folded table then holds exactly the direct path's values; the sum rules survive it."""
+    G = kernels.propagator(d, L, kernel, disc)
+    for k, H in enumerate(_images(G)):
+        assert np.array_equal(H, G), f"image {k} differs by {np.abs(H - G).max():.3g}"
+    assert G.flat[0] == -1.0 and abs(math.fsum(G.ravel())) < 1e-15
+
+
+@pytest.mark.parametrize("d,L", [(2, 7), (3, 5)])
+def test_odd_L_propagators_are_symmetric_to_the_zero_sum_residue(d, L):
+    G = kernels.propagator(d, L)
+    for H in _images(G):
+        np.testing.assert_allclose(H, G, rtol=0, atol=1e-15)

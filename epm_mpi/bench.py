@@ -295,6 +295,8 @@ def section_kicks(a):
 
 
 def section_engine(a):
+    if not any(filter(None, a.sizes.split(","))):
+        return  # no lattice asked for: no table
     print(f"\n## exact engine: extremal dynamics, eshelby kernel, stationary state after warm-up strain "
           f"{a.warmup}; median of {a.repeats} repeats")
     print("| d | L | N | precision | events/s | site updates/s | bare loop updates/s | engine/bare |")
@@ -636,22 +638,37 @@ def section_ensemble(a):
     print(f"weak-scaling throughput ratio {a.np} ranks / 1 rank: {rn / r1:.2f} (ideal {a.np})")
 
 
+SECTION_HELP = {
+    "engine": "tables 1 and 1b: the exact engine against its bare loop; direct against deferred far field, with "
+              "the deferred path's phase profile and table memory",
+    "fft": "table 2: stepped dynamics, direct against FFT batch updates",
+    "tradeoff": "table 3: what each fast path does to the observables",
+    "kicks": "table 6: the fixed-stress kick rules",
+    "ensemble": "table 4: a two-rank ensemble run through the CLI",
+    "threads": "table 1c: one realisation on 1 and on --thread-count threads",
+}
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m epm_mpi bench", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     g = ap.add_argument_group("sections (none given: --engine --fft)")
     for name in ("engine", "fft", "tradeoff", "kicks", "ensemble", "threads"):
-        g.add_argument(f"--{name}", action="store_true")
-    ap.add_argument("--repeats", type=int, default=5)
+        g.add_argument(f"--{name}", action="store_true", help=SECTION_HELP[name])
+    ap.add_argument("--repeats", type=int, default=5, help="timed repeats per row; the tables quote medians "
+                    "(default 5)")
     e = ap.add_argument_group("--engine")
     e.add_argument("--sizes", default="2:64,2:128,2:256,3:16,3:32,3:64", help="d:L,... lattices")
-    e.add_argument("--precision", default="float64,float32")
+    e.add_argument("--precision", default="float64,float32", help="stress precisions of the engine table, "
+                   "comma-separated (default float64,float32)")
     e.add_argument("--events", type=int, default=None, help="events per timed repeat (default ~4e8/N)")
     e.add_argument("--warmup", type=float, default=5.0, help="warm-up strain before timing")
     e.add_argument("--far-sizes", default="2:64,2:128,2:256,2:512,2:1024,3:16,3:32,3:48,3:64",
                    help="d:L,... lattices of the direct/deferred far-field table (empty: no table)")
-    e.add_argument("--far-protocols", default="fixed_stress,extremal,fixed_rate")
-    e.add_argument("--far-precision", default="float64", choices=("float64", "float32"))
+    e.add_argument("--far-protocols", default="fixed_stress,extremal,fixed_rate",
+                   help="protocols of the far-field table, comma-separated (default all three)")
+    e.add_argument("--far-precision", default="float64", choices=("float64", "float32"),
+                   help="stress precision of the far-field table (default float64)")
     e.add_argument("--far-events", type=int, default=None, help="events per timed repeat (default 2e9/N in "
                    "[3000, 20000])")
     e.add_argument("--far-settle", type=float, default=0.05, help="strain per site run on the deferred path "
@@ -661,27 +678,31 @@ def parser() -> argparse.ArgumentParser:
     h.add_argument("--thread-sizes", default="2:256,2:512,2:1024,3:32,3:48,3:64", help="d:L,... lattices")
     f = ap.add_argument_group("--fft")
     f.add_argument("--fft-lattices", default="2:256", help="d:L,... flowing lattices")
-    f.add_argument("--flow-fraction", type=float, default=0.01)
-    f.add_argument("--flow-strain", type=float, default=0.05)
+    f.add_argument("--flow-fraction", type=float, default=0.01, help="fixed-rate unstable fraction of the flowing "
+                   "lattices (default 0.01)")
+    f.add_argument("--flow-strain", type=float, default=0.05, help="strain timed per repeat (default 0.05)")
     f.add_argument("--dt", default="0.1,0.2,0.5", help="time steps dt,...")
     f.add_argument("--fft-precision", default="float64", help="float64,float32: one table each")
     t = ap.add_argument_group("--tradeoff")
-    t.add_argument("--tradeoff-L", type=int, default=64)
-    t.add_argument("--realisations", type=int, default=8)
-    t.add_argument("--tradeoff-strain", type=float, default=60.0)
-    t.add_argument("--tradeoff-warmup", type=float, default=30.0)
-    t.add_argument("--flow-sigma", type=float, default=0.6)
+    t.add_argument("--tradeoff-L", type=int, default=64, help="2D lattice of the speed/accuracy table (default 64)")
+    t.add_argument("--realisations", type=int, default=8, help="realisations per variant (default 8)")
+    t.add_argument("--tradeoff-strain", type=float, default=60.0, help="recorded strain per realisation "
+                   "(default 60)")
+    t.add_argument("--tradeoff-warmup", type=float, default=30.0, help="warm-up strain per realisation "
+                   "(default 30)")
+    t.add_argument("--flow-sigma", type=float, default=0.6, help="Sigma of the flow-rate rows (default 0.6)")
     k = ap.add_argument_group("--kicks")
     k.add_argument("--kick-sizes", default="2:64,2:128,2:256,3:16,3:32", help="d:L,... lattices")
     k.add_argument("--kick-A", default="1,0.1", help="kick amplitudes A,...")
-    k.add_argument("--kick-rules", default="propagator,propagator_same_centre")
+    k.add_argument("--kick-rules", default="propagator,propagator_same_centre",
+                   help="protocol.kick rules compared, comma-separated")
     k.add_argument("--kick-sigma2", type=float, default=0.5, help="Sigma of the 2D rows")
     k.add_argument("--kick-sigma3", type=float, default=0.48, help="Sigma of the 3D rows")
-    k.add_argument("--kick-avalanches", type=int, default=200)
-    k.add_argument("--kick-warmup", type=float, default=5.0)
+    k.add_argument("--kick-avalanches", type=int, default=200, help="avalanches timed per row (default 200)")
+    k.add_argument("--kick-warmup", type=float, default=5.0, help="warm-up strain before timing (default 5)")
     m = ap.add_argument_group("--ensemble")
-    m.add_argument("--np", type=int, default=2)
-    m.add_argument("--per-rank", type=int, default=2)
+    m.add_argument("--np", type=int, default=2, help="MPI ranks of the ensemble run (default 2)")
+    m.add_argument("--per-rank", type=int, default=2, help="realisations per rank (default 2)")
     m.add_argument("--set", action="append", default=None, help="scene overrides of the ensemble scene")
     return ap
 

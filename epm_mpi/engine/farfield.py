@@ -31,18 +31,29 @@ the direct path, so its unstable flag is decided on its current stress. Unstable
 A patch is scanned only when its largest stored stress plus its bound reaches the threshold; it then
 catches up its sites within ``headroom`` times its departure bound.
 
+Tables. G is exactly symmetric under each axis flip and the x-y swap (kernels.symmetrised), so exact updates
+and catch-ups read one folded table (``fold``: 1/8 of the lattice in 2D, 1/16 in 3D) that stays in cache,
+the very values the direct path reads from the full one; the near box reads its own dense table. The bound
+tables (the centre kick and departure bound of every patch centre, phase by phase) are float32 (the centre
+kick's rounding is added to the departure bound, rounded up) and folded over the row axes. The bound pass is
+a count that vectorises and lists the patch rows it found at threshold; only those are scanned.
+
 The weakest-site search (extremal loads, fixed-rate top-ups, weakest kicks) takes the smallest x among
 exact stable sites and catches up every deferred site whose lower bound thr - s_j - B[0] - B[1] - m on x
 could be at or below it: the site found is the one a full scan of the current field finds.
 
-At every flush each exact site keeps its value (it has all its updates), every deferred site takes
-fl(s_j + conv_j), and a flushed site that lands at or above threshold is counted as a bound violation
+At every flush (one row-major pass) each exact site keeps its value (it has all its updates), every
+deferred site takes fl(s_j + conv_j), and a flushed site that lands at or above threshold is counted as a
+bound violation
 (``F_VIOLATIONS``; the driver raises BoundViolation). Every call of ``run_chunk`` below ends with a flush
 (the deferral invariant of layout.py): between calls the stress field is the current one and a checkpoint
 is as before. Supported: extremal, fixed stress with kick = propagator or weakest, fixed rate; exact
 dynamics; eshelby or laplacian kernel; 2D and 3D; float64 and float32 stress (the FFT is float64 either
 way). Refused (scene.far_field_unsupported): stepped/auto dynamics, the meanfield kernel, the
-propagator_same_centre kick.
+propagator_same_centre kick, odd L (G(r) = G(L - r) is what the folded table rests on).
+
+A batch flushes when the next event's expected cost, in the nanosecond prices of PRICES (exact updates and
+catch-up terms grow with the batch), exceeds the batch's mean cost per event with the flush's price included.
 """
 from __future__ import annotations
 

@@ -295,6 +295,8 @@ def section_kicks(a):
 
 
 def section_engine(a):
+    if not any(filter(None, a.sizes.split(","))):
+        return  # no lattice asked for: no table
     print(f"\n## exact engine: extremal dynamics, eshelby kernel, stationary state after warm-up strain "
           f"{a.warmup}; median of {a.repeats} repeats")
     print("| d | L | N | precision | events/s | site updates/s | bare loop updates/s | engine/bare |")
@@ -407,7 +409,8 @@ def bench_far(d: int, L: int, kind: str, repeats: int, events: int | None, settl
     restore = _restorer(st)
     restore()
     run(None, 50)  # compile
-    td, tf, same, work, catch = [], [], True, [], []
+    td, tf, same, work, catch, prof, flushes = [], [], True, [], [], [], []
+    hz = cycle_rate()
     for _ in range(repeats):
         restore()
         td.append(run(None, n_ev))
@@ -419,20 +422,53 @@ def bench_far(d: int, L: int, kind: str, repeats: int, events: int | None, settl
         same &= ev_ref == int(st.int_scalars[core.EVENTS]) and float(np.abs(st.stress - ref).max()) < tol
         work.append(far.fi[farfield.F_TOTAL_WORK] / n_ev)
         catch.append(far.fi[farfield.F_CATCHUPS] / n_ev)
+        flushes.append(far.fi[farfield.F_FLUSHES])
+        us = {k: 1e6 * far.fi[farfield.F_CYC + i] / hz / n_ev for i, k in enumerate(farfield.PHASES)}
+        us["FFT"] = 1e6 * far.fft_seconds / n_ev
+        us["rest"] = 1e6 * tf[-1] / n_ev - sum(us.values())
+        prof.append(us)
+    mem = far.table_bytes()
     return {"d": d, "L": L, "N": N, "kind": kind, "source": source, "events": n_ev,
             "direct": n_ev / statistics.median(td), "deferred": n_ev / statistics.median(tf),
             "ratio": statistics.median(a / b for a, b in zip(td, tf)), "work": statistics.median(work),
-            "catchups": statistics.median(catch), "same": same, "sigma": r.sigma()}
+            "catchups": statistics.median(catch), "same": same, "sigma": r.sigma(),
+            "profile": {k: statistics.median(p[k] for p in prof) for k in prof[0]},
+            "direct_us": 1e6 * statistics.median(td) / n_ev, "batch": n_ev / max(statistics.median(flushes), 1),
+            "tables_MB": mem["tables"] / 2 ** 20, "old_tables_MB": 48 * N / 2 ** 20}
+
+
+def cycle_rate() -> float:
+    """Cycles per second of the counter the deferred path's phase profile reads (farfield._cycles)."""
+    from .engine import farfield
+    c0, t0 = _read_cycles(), time.perf_counter()
+    time.sleep(0.05)
+    return (_read_cycles() - c0) / (time.perf_counter() - t0)
+
+
+def _read_cycles() -> int:
+    from .engine import farfield
+    global _READ
+    if _READ is None:
+        import numba as nb
+        _READ = nb.njit(lambda: farfield._cycles())
+    return int(_READ())
+
+
+_READ = None
 
 
 def section_far(a):
+    if not any(filter(None, a.far_sizes.split(","))):
+        return  # no lattice asked for: no table
     print(f"\n## exact engine, direct against deferred far field (engine.far_field), eshelby, {a.far_precision}, "
           f"stationary states; median of {a.repeats} paired repeats, each path from the same state and random stream"
           + ("; 'same run': equal event counts, stresses within 1e-4 (float32)" if a.far_precision == "float32"
              else ""))
     print("| d | L | N | protocol | Sigma | events | direct events/s | deferred events/s | deferred/direct | "
-          "site updates/event (deferred) | /N | catch-ups/event | same run | start |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "site updates/event (deferred) | /N | catch-ups/event | events/batch | tables MB (before) | same run | "
+          "start |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    profiles = []
     for item in filter(None, a.far_sizes.split(",")):
         d, L = map(int, item.split(":"))
         for kind in a.far_protocols.split(","):
@@ -442,7 +478,20 @@ def section_far(a):
                 continue
             print(f"| {d} | {L} | {b['N']} | {kind} | {b['sigma']:.4f} | {b['events']} | {b['direct']:.3g} | "
                   f"{b['deferred']:.3g} | {b['ratio']:.2f} | {b['work']:.3g} | {b['work'] / b['N']:.3f} | "
-                  f"{b['catchups']:.2f} | {'yes' if b['same'] else 'NO'} | {b['source']} |", flush=True)
+                  f"{b['catchups']:.2f} | {b['batch']:.0f} | {b['tables_MB']:.2f} ({b['old_tables_MB']:.1f}) | "
+                  f"{'yes' if b['same'] else 'NO'} | {b['source']} |", flush=True)
+            profiles.append(b)
+    if not profiles:
+        return
+    keys = list(profiles[0]["profile"])
+    print(f"\n### where the deferred path's time goes: us per event, median of the {a.repeats} repeats "
+          "(cycle counter per phase; the FFT pair by wall clock; rest = the Gillespie step, kicks and the driver)")
+    print("| d | L | protocol | direct us/event | deferred us/event | " + " | ".join(keys) + " |")
+    print("|---" * (5 + len(keys)) + "|")
+    for b in profiles:
+        p = b["profile"]
+        print(f"| {b['d']} | {b['L']} | {b['kind']} | {b['direct_us']:.1f} | {b['direct_us'] / b['ratio']:.1f} | "
+              + " | ".join(f"{p[k]:.2f}" for k in keys) + " |", flush=True)
 
 
 def bench_threads(d: int, L: int, kind: str, repeats: int, events: int | None, settle: float, threads: int):
@@ -589,22 +638,37 @@ def section_ensemble(a):
     print(f"weak-scaling throughput ratio {a.np} ranks / 1 rank: {rn / r1:.2f} (ideal {a.np})")
 
 
+SECTION_HELP = {
+    "engine": "tables 1 and 1b: the exact engine against its bare loop; direct against deferred far field, with "
+              "the deferred path's phase profile and table memory",
+    "fft": "table 2: stepped dynamics, direct against FFT batch updates",
+    "tradeoff": "table 3: what each fast path does to the observables",
+    "kicks": "table 6: the fixed-stress kick rules",
+    "ensemble": "table 4: a two-rank ensemble run through the CLI",
+    "threads": "table 1c: one realisation on 1 and on --thread-count threads",
+}
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m epm_mpi bench", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     g = ap.add_argument_group("sections (none given: --engine --fft)")
     for name in ("engine", "fft", "tradeoff", "kicks", "ensemble", "threads"):
-        g.add_argument(f"--{name}", action="store_true")
-    ap.add_argument("--repeats", type=int, default=5)
+        g.add_argument(f"--{name}", action="store_true", help=SECTION_HELP[name])
+    ap.add_argument("--repeats", type=int, default=5, help="timed repeats per row; the tables quote medians "
+                    "(default 5)")
     e = ap.add_argument_group("--engine")
     e.add_argument("--sizes", default="2:64,2:128,2:256,3:16,3:32,3:64", help="d:L,... lattices")
-    e.add_argument("--precision", default="float64,float32")
+    e.add_argument("--precision", default="float64,float32", help="stress precisions of the engine table, "
+                   "comma-separated (default float64,float32)")
     e.add_argument("--events", type=int, default=None, help="events per timed repeat (default ~4e8/N)")
     e.add_argument("--warmup", type=float, default=5.0, help="warm-up strain before timing")
     e.add_argument("--far-sizes", default="2:64,2:128,2:256,2:512,2:1024,3:16,3:32,3:48,3:64",
                    help="d:L,... lattices of the direct/deferred far-field table (empty: no table)")
-    e.add_argument("--far-protocols", default="fixed_stress,extremal,fixed_rate")
-    e.add_argument("--far-precision", default="float64", choices=("float64", "float32"))
+    e.add_argument("--far-protocols", default="fixed_stress,extremal,fixed_rate",
+                   help="protocols of the far-field table, comma-separated (default all three)")
+    e.add_argument("--far-precision", default="float64", choices=("float64", "float32"),
+                   help="stress precision of the far-field table (default float64)")
     e.add_argument("--far-events", type=int, default=None, help="events per timed repeat (default 2e9/N in "
                    "[3000, 20000])")
     e.add_argument("--far-settle", type=float, default=0.05, help="strain per site run on the deferred path "
@@ -614,27 +678,31 @@ def parser() -> argparse.ArgumentParser:
     h.add_argument("--thread-sizes", default="2:256,2:512,2:1024,3:32,3:48,3:64", help="d:L,... lattices")
     f = ap.add_argument_group("--fft")
     f.add_argument("--fft-lattices", default="2:256", help="d:L,... flowing lattices")
-    f.add_argument("--flow-fraction", type=float, default=0.01)
-    f.add_argument("--flow-strain", type=float, default=0.05)
+    f.add_argument("--flow-fraction", type=float, default=0.01, help="fixed-rate unstable fraction of the flowing "
+                   "lattices (default 0.01)")
+    f.add_argument("--flow-strain", type=float, default=0.05, help="strain timed per repeat (default 0.05)")
     f.add_argument("--dt", default="0.1,0.2,0.5", help="time steps dt,...")
     f.add_argument("--fft-precision", default="float64", help="float64,float32: one table each")
     t = ap.add_argument_group("--tradeoff")
-    t.add_argument("--tradeoff-L", type=int, default=64)
-    t.add_argument("--realisations", type=int, default=8)
-    t.add_argument("--tradeoff-strain", type=float, default=60.0)
-    t.add_argument("--tradeoff-warmup", type=float, default=30.0)
-    t.add_argument("--flow-sigma", type=float, default=0.6)
+    t.add_argument("--tradeoff-L", type=int, default=64, help="2D lattice of the speed/accuracy table (default 64)")
+    t.add_argument("--realisations", type=int, default=8, help="realisations per variant (default 8)")
+    t.add_argument("--tradeoff-strain", type=float, default=60.0, help="recorded strain per realisation "
+                   "(default 60)")
+    t.add_argument("--tradeoff-warmup", type=float, default=30.0, help="warm-up strain per realisation "
+                   "(default 30)")
+    t.add_argument("--flow-sigma", type=float, default=0.6, help="Sigma of the flow-rate rows (default 0.6)")
     k = ap.add_argument_group("--kicks")
     k.add_argument("--kick-sizes", default="2:64,2:128,2:256,3:16,3:32", help="d:L,... lattices")
     k.add_argument("--kick-A", default="1,0.1", help="kick amplitudes A,...")
-    k.add_argument("--kick-rules", default="propagator,propagator_same_centre")
+    k.add_argument("--kick-rules", default="propagator,propagator_same_centre",
+                   help="protocol.kick rules compared, comma-separated")
     k.add_argument("--kick-sigma2", type=float, default=0.5, help="Sigma of the 2D rows")
     k.add_argument("--kick-sigma3", type=float, default=0.48, help="Sigma of the 3D rows")
-    k.add_argument("--kick-avalanches", type=int, default=200)
-    k.add_argument("--kick-warmup", type=float, default=5.0)
+    k.add_argument("--kick-avalanches", type=int, default=200, help="avalanches timed per row (default 200)")
+    k.add_argument("--kick-warmup", type=float, default=5.0, help="warm-up strain before timing (default 5)")
     m = ap.add_argument_group("--ensemble")
-    m.add_argument("--np", type=int, default=2)
-    m.add_argument("--per-rank", type=int, default=2)
+    m.add_argument("--np", type=int, default=2, help="MPI ranks of the ensemble run (default 2)")
+    m.add_argument("--per-rank", type=int, default=2, help="realisations per rank (default 2)")
     m.add_argument("--set", action="append", default=None, help="scene overrides of the ensemble scene")
     return ap
 

@@ -515,16 +515,11 @@ def _campaign_parser() -> tuple[argparse.ArgumentParser, dict]:
                         "where its cache lacks it)")
     j.add_argument("--cost-cache", default=None, metavar="PATH", help="cost model cache (as for plan)")
     f = subs["fit"]
-    from .analysis.main import EXIT_RULE
+    from .analysis.main import EXIT_RULE, _table_options
     f.epilog = _wrap("Every fit option (--window, --n-resamples, ...: `python -m epm_mpi fit --help`) is passed "
                      "on.\n\n" + EXIT_RULE.format(no_output=", or no finished output",
                                                   strict_extra=", or an output is missing"))
-    f.add_argument("--wide", action="store_true",
-                   help="print the text table one line a row however wide (default: rows that do not fit the "
-                        "terminal are printed as blocks, one cell a field)")
-    f.add_argument("--strict", action="store_true",
-                   help="exit 1 when any row failed or was refused or an output is missing, not only when no "
-                        "table could be made")
+    _table_options(f)  # --wide, --strict: as fit's
     # One fit can feed both outputs: with FILE each is written there (after the fit succeeded), without
     # it printed; the bootstrap of a production table takes minutes, so it should not run twice.
     f.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",

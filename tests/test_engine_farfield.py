@@ -306,22 +306,23 @@ def test_unsupported_combinations_are_refused(over, word):
 
 def test_auto_keeps_the_direct_path_on_small_lattices():
     """The pinned scenes (small L) run the path they always ran; auto chooses deferred only where measured
-    faster (per precision and protocol), and never where it is refused."""
+    faster (per precision and protocol: farfield.AUTO_MIN_L), never where it is refused."""
     for over in (("lattice.L=64",), ("lattice.d=3", "lattice.L=16")):
         assert Realisation(scene(*over), 0).far is None
     pays = farfield.deferred_pays
-    assert pays(scene("lattice.L=1024")) and pays(scene("lattice.d=3", "lattice.L=48"))
-    assert pays(scene("lattice.L=1024", "protocol.kind=fixed_stress", "protocol.sigma=0.52"))
-    assert not pays(scene("lattice.L=512")) and not pays(scene("lattice.L=512", "protocol.kind=fixed_stress"))
-    assert pays(scene("lattice.L=1024", "protocol.kind=fixed_rate")) and pays(scene("lattice.d=3", "lattice.L=48",
-                                                                                   "protocol.kind=fixed_rate"))
-    assert not pays(scene("lattice.L=512", "protocol.kind=fixed_rate"))
-    # float32: the direct path is twice as fast, so only 3D from L = 48 (2D L = 1024 was 0.90-1.14)
-    assert not pays(scene("lattice.L=1024", "engine.precision=float32"))
-    assert not pays(scene("lattice.L=1024", "engine.precision=float32", "protocol.kind=fixed_stress",
-                          "protocol.sigma=0.52"))
-    assert pays(scene("lattice.d=3", "lattice.L=48", "engine.precision=float32"))
-    assert not pays(scene("lattice.d=3", "lattice.L=48", "engine.precision=float32", "protocol.kind=fixed_rate"))
+    for kind in ("extremal", "fixed_stress", "fixed_rate"):
+        k = f"protocol.kind={kind}"
+        # float64: 2D from L = 256, 3D from 48 (3D L = 32 was within 20% of break-even)
+        assert pays(scene(k, "lattice.L=256")) and pays(scene(k, "lattice.L=1024"))
+        assert not pays(scene(k, "lattice.L=128"))
+        assert pays(scene(k, "lattice.d=3", "lattice.L=48")) and not pays(scene(k, "lattice.d=3", "lattice.L=32"))
+        # float32: the direct path is twice as fast, so 2D from 512, 3D from 48
+        f32 = "engine.precision=float32"
+        assert not pays(scene(k, f32, "lattice.L=256")) and pays(scene(k, f32, "lattice.L=512"))
+        assert pays(scene(k, f32, "lattice.d=3", "lattice.L=48"))
+        assert not pays(scene(k, f32, "lattice.d=3", "lattice.L=32"))
+        # odd L: the folded table needs G(r) = G(L - r), so auto keeps the direct path
+        assert not pays(scene(k, "lattice.L=1023")) and not pays(scene(k, "lattice.d=3", "lattice.L=49"))
     assert not pays(scene("lattice.L=1024", "engine.dynamics=auto"))
 
 

@@ -740,16 +740,15 @@ def deferred_pays(scene) -> bool:
 
 
 # smallest L (per precision, protocol and d) where engine.far_field = auto chooses the deferred path: faster
-# in every run measured (2026-12-21, docs/performance.md 1b), deferred/direct:
-# float64 fixed stress and extremal: 2D 0.88-0.97 (L = 256), 0.6-1.7 (512: break-even, so direct), 2.0-3.1
-#   (1024); 3D 1.07-1.22 (32), 2.1 (48), 1.36-1.84 (64);
-# float64 fixed rate: 2D 0.88-1.01 (512), 2.08-2.22 (1024); 3D 0.92 (32), 1.28-2.05 (48), 1.17-1.18 (64);
-# float32 fixed stress and extremal (the direct path is ~2x faster in float32, the FFT is float64 either way):
-#   2D 0.67-0.71 (512), 0.90-1.14 (1024: direct); 3D 0.71-0.75 (32), 1.21-1.42 (48), 0.99-1.14 (64:
-#   break-even); float32 fixed rate not measured (direct).
+# in every row measured (2026-12-22, docs/performance.md 1b, bench --engine with nothing else running;
+# deferred/direct), with the direct path kept where a row was within ~20% of break-even:
+# float64: 2D 1.25-1.54 (L = 256), 1.81-2.94 (512), 4.00-5.94 (1024); 3D 1.14-1.24 (32: kept direct),
+#   2.34-2.61 (48), 3.22-3.66 (64), 7.1-10.1 (96), the three protocols;
+# float32 (the direct path is ~2x faster in float32, the FFT is float64 either way): 2D 0.66-1.13 (256),
+#   1.21-1.58 (512), 2.04-2.32 (1024); 3D 0.97-1.05 (32), 1.75-2.35 (48), 2.01-2.95 (64).
 AUTO_MIN_L = {
-    "float64": {"fixed_stress": {2: 1024, 3: 48}, "extremal": {2: 1024, 3: 48}, "fixed_rate": {2: 1024, 3: 48}},
-    "float32": {"fixed_stress": {3: 48}, "extremal": {3: 48}},
+    "float64": {"fixed_stress": {2: 256, 3: 48}, "extremal": {2: 256, 3: 48}, "fixed_rate": {2: 256, 3: 48}},
+    "float32": {"fixed_stress": {2: 512, 3: 48}, "extremal": {2: 512, 3: 48}, "fixed_rate": {2: 512, 3: 48}},
 }
 
 

@@ -212,6 +212,11 @@ def run_equilibrations(camp: Campaign, directory: Path, runs: list[Run], comm, l
     waves, each holding the runs whose sources exist or were made by an earlier wave."""
     if comm.rank == 0:
         (directory / runs[0].state_file).parent.mkdir(parents=True, exist_ok=True)
+        if log:  # the equilibrations are a campaign's first compile
+            from .. import jit
+            msg = jit.notice()
+            if msg:
+                log(msg)
     comm.barrier()
     for wave in equilibration_waves(with_tiling_sources(camp, directory, runs)):
         _equilibration_wave(wave, directory, comm, log, checkpoint_interval)

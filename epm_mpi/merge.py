@@ -110,6 +110,14 @@ def plan(paths) -> tuple[Scene, list[Part], list[str]]:
                                  f"({', '.join(sorted(a ^ b))} in one only): written by incompatible epm_mpi "
                                  f"versions ({ref.res['attrs'].get('epm_mpi_version')}, "
                                  f"{p.res['attrs'].get('epm_mpi_version')})")
+        # e.g. signal_blocks gained the sums of S^j and T^j: an older file's rows are narrower
+        for k in sorted(set(ref.res["realisations"]) & set(p.res["realisations"])):
+            sa, sb = np.shape(ref.res["realisations"][k])[1:], np.shape(p.res["realisations"][k])[1:]
+            if sa != sb:
+                raise MergeError(f"{p.path} and {ref.path} hold /realisations/{k} rows of different shapes "
+                                 f"({sb} and {sa}): written by incompatible epm_mpi versions "
+                                 f"({p.res['attrs'].get('epm_mpi_version')}, "
+                                 f"{ref.res['attrs'].get('epm_mpi_version')}); rerun the older part")
     parts.sort(key=lambda p: p.first)
     for a, b in zip(parts, parts[1:]):
         if b.first <= a.last:

@@ -32,8 +32,14 @@ from . import registry
 from .engine import layout
 from .scene import Scene
 
-SIGNAL_FIELDS = ("n", "dgamma", "int_sigma", "int_sigma2", "increment", "increment2",
-                 "onset", "onset2", "drop", "drop2")
+#: The powers of S and of T (from the onset) summed in the signal blocks: <X^(k+1)>/<X^k> for k = 1..4 reads
+#: the cut-off at four levels (analysis/exponents/cutoff.py) and needs X^1 .. X^5 exactly, not from the binned
+#: histograms. Files written before they were recorded have only the ten first columns (SIGNAL_FIELDS_V1).
+SIGNAL_POWERS = 5
+SIGNAL_FIELDS_V1 = ("n", "dgamma", "int_sigma", "int_sigma2", "increment", "increment2",
+                    "onset", "onset2", "drop", "drop2")
+SIGNAL_FIELDS = SIGNAL_FIELDS_V1 + tuple(f"S{j}" for j in range(1, SIGNAL_POWERS + 1)) \
+    + tuple(f"T{j}" for j in range(1, SIGNAL_POWERS + 1))
 FLOW_FIELDS = ("time", "dgamma", "int_sigma_dt", "events")
 
 
@@ -211,9 +217,12 @@ def _feed_signal(obs: "Observables", av: AvalancheRows) -> None:
     onset_strain = (av.gamma0 - av.gamma_start) / obs.N
     blk = np.clip((onset_strain / obs.block_strain).astype(np.int64), 0, blocks.shape[0] - 1)
     # Sigma(gamma) falls with slope -1 during an avalanche: integrate the linear descent.
+    T = av.T_onset
     cols = np.stack([np.ones_like(S), dgam, dgam * (s0 - dgam / 2),
                      dgam * (s0 * s0 - s0 * dgam + dgam * dgam / 3),
-                     drive, drive * drive, s0, s0 * s0, dgam, dgam * dgam], axis=1)
+                     drive, drive * drive, s0, s0 * s0, dgam, dgam * dgam]
+                    + [S ** j for j in range(1, SIGNAL_POWERS + 1)]
+                    + [T ** j for j in range(1, SIGNAL_POWERS + 1)], axis=1)
     np.add.at(blocks, blk, cols)
 
 
@@ -437,3 +446,15 @@ def signal_stats(blocks: np.ndarray) -> dict:
     var = max(f["int_sigma2"] / g - mean * mean, 0.0)
     return {"sigma_mean": mean, "sigma_std": math.sqrt(var), "mean_increment": f["increment"] / n,
             "mean_drop": f["drop"] / n, "sigma_onset_mean": f["onset"] / n}
+
+
+def signal_moment_sums(blocks: np.ndarray, what: str) -> np.ndarray | None:
+    """Per realisation, the sums of X^0 .. X^SIGNAL_POWERS (X = S, or T from the onset) over its avalanches,
+    from (n_real, blocks, fields) signal blocks: (n_real, SIGNAL_POWERS + 1). None when the file predates
+    these columns (its blocks have only SIGNAL_FIELDS_V1): the caller falls back to the histogram."""
+    b = np.asarray(blocks, float)
+    if b.ndim != 3 or b.shape[2] < len(SIGNAL_FIELDS):
+        return None
+    f = {k: i for i, k in enumerate(SIGNAL_FIELDS)}
+    cols = [f["n"]] + [f[f"{what}{j}"] for j in range(1, SIGNAL_POWERS + 1)]
+    return b.sum(axis=1)[:, cols]

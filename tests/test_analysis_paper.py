@@ -199,8 +199,9 @@ def test_refused_collapse_with_tau_fixed_is_shown_not_used(three_sizes):
     assert rep.paper["d_f"] is shown and rep.get("d_f", "tau fixed") is None
     assert any("with tau fixed: refused" in m and "systematic-interval rule" in m for m in rep.errors)
     # the scaling relations use the moment ratio instead
-    (nu_rel,) = [p for rel, p, _ in rep.predictions if rel.startswith("nu")]
-    assert "moments k=2" in nu_rel.source
+    # (the relations at each level of the cut-off follow it, each naming its level)
+    ((rel, nu_rel),) = [(rel, p) for rel, p, _ in rep.predictions if rel.startswith("nu") and "(d_f:" in rel]
+    assert "moments k=2" in nu_rel.source and rel == "nu = 1/(d-d_f) (d_f: moments k=2)"
     text = format_text(rep)
     assert "d_f [collapse, tau fixed (refused)]" in text and "refused" in text
 

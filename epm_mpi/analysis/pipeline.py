@@ -35,7 +35,7 @@ from .common import MICROSCOPIC, AnalysisError, label, n_realisations
 from .exponents import add_paper_rows
 from .exponents.beta import add_flow
 from .exponents.critical_stress import ExtremalSizes, goodness_of_L_fits, nu_and_sigma_c, signal_statistics
-from .exponents.cutoff import DURATION_AXIS, SIZE_AXIS, add_cutoff_exponent, add_d_f_tau_fixed
+from .exponents.cutoff import DURATION_AXIS, SIZE_AXIS, add_cutoff_exponent, add_cutoff_levels, add_d_f_tau_fixed
 from .exponents.flow_points import rule_sigma_c
 from .exponents.tau import add_tau_overlaps, tau_of_file
 from .exponents.theta import theta_from_increment, theta_from_px
@@ -157,6 +157,7 @@ def analyse(results: list[dict], options: Options | None = None, resampler: Resa
     _fixed_stress(rep, files.fixed_stress, opt, resampler, exps)
     if len({r["scene"].lattice.L for r in files.extremal_fit}) >= 2:
         add_d_f_tau_fixed(rep, files.extremal_fit, opt, resampler, exps)
+        add_cutoff_levels(rep, files.extremal_fit, opt, resampler, exps)
     rep.data["flow_sigma_c"] = rule_sigma_c(opt, exps)[0]
     flow_rows = add_flow(rep, files.flow, sizes, opt, resampler, exps) if files.flow else []
     add_predictions(rep, resampler, exps, files.d, opt)

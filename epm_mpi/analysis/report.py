@@ -78,6 +78,7 @@ class Exponents:
     d_f_tau_fixed: Estimate | None = None    # d_f of the rho(S, L) collapse with tau fixed to the fixed-stress tau
     beta_near: Estimate | None = None        # beta from Herschel-Bulkley near Sigma_c, every size
     beta_collapse: Estimate | None = None    # beta from the flow-curve collapse
+    cutoff_levels: dict = field(default_factory=dict)  # d_f / z -> its estimates at every level of the cut-off
 
 
 def attempt(report: Report, what: str, fn, shown: list | None = None):

@@ -19,6 +19,8 @@ import numpy as np
 
 from ..common import MICROSCOPIC, AnalysisError, NotApplicable, Refused, Window, label, need
 from ..methods import collapse as col
+from ...observables import signal_moment_sums
+from ..methods import levels as lv
 from ..methods import moments
 from ..methods.bootstrap import Estimate, Resampler
 from ..methods.systematics import collapse_quality_interval, collapse_systematic, noise, widen_to_systematic
@@ -56,14 +58,6 @@ class Collapse:
 
     exponent: Estimate
     tau: Estimate
-
-
-@dataclass
-class MomentRatios:
-    """The cut-off exponent from <X^2>/<X> and from <X^3>/<X^2> against L."""
-
-    second_over_first: Estimate
-    third_over_second: Estimate
 
 
 def counts_of(axis: CollapseAxis, files: list[dict]) -> str:
@@ -141,29 +135,44 @@ def collapse(files: list[dict], axis: CollapseAxis, opt: Options, resampler: Res
 
 #: The raw per-avalanche column holding the same quantity as a histogram (moments from it when recorded).
 RAGGED_OF = {"S_counts": "aval_S", "T_onset_counts": "aval_T_onset", "T_counts": "aval_T"}
+#: The histograms whose variable the signal blocks sum the powers of (observables.SIGNAL_FIELDS: S, and T
+#: from the onset).
+SIGNAL_OF = {"S_counts": "S", "T_onset_counts": "T"}
 
 
-def moment_ratios(files: list[dict], axis: CollapseAxis, resampler: Resampler) -> MomentRatios:
-    """The cut-off exponent as the slope of <X^(k+1)>/<X^k> against L (k = 1, 2), from the raw samples
-    when recorded, else from the histogram."""
-    what, counts, sym = axis.what, counts_of(axis, files), axis.exponent
+def moment_sums(r: dict, axis: CollapseAxis, counts: str) -> tuple[np.ndarray, str]:
+    """Per realisation, the sums of X^0 .. X^5, and where they come from: the raw samples when recorded, the
+    exact sums of the signal blocks, else (older files) the histogram, every avalanche at its bin's centre."""
     raw = RAGGED_OF[counts]
-    sums = []
-    for r in files:
-        if raw in r.get("ragged", {}):
-            sums.append(moments.moment_sums_from_samples(r["ragged"][raw]))
-        else:
-            sums.append(moments.moment_sums_from_counts(need(r, counts, f"{sym} from moment ratios"), r["edges"][what]))
+    if raw in r.get("ragged", {}):
+        return moments.moment_sums_from_samples(r["ragged"][raw]), raw
+    sb = r.get("realisations", {}).get("signal_blocks")
+    if counts in SIGNAL_OF and sb is not None:
+        got = signal_moment_sums(sb, SIGNAL_OF[counts])
+        if got is not None:
+            return got, "signal_blocks"
+    return (moments.moment_sums_from_counts(need(r, counts, f"{axis.exponent} from moment ratios"),
+                                            r["edges"][axis.what]),
+            f"{counts}: binned, older file without the sums of {axis.what}^j")
+
+
+def moment_ratios(files: list[dict], axis: CollapseAxis, resampler: Resampler) -> list[Estimate]:
+    """The cut-off exponent as the slope of <X^(k+1)>/<X^k> against L, k = 1..4 (each ratio reads the
+    cut-off further out), by size pair (``extra['by_pair']``) and over all sizes."""
+    what, counts, sym = axis.what, counts_of(axis, files), axis.exponent
+    got = [moment_sums(r, axis, counts) for r in files]
     Ls = [r["scene"].lattice.L for r in files]
     if len(set(Ls)) < 2:
         raise NotApplicable(f"{sym} from moment ratios needs extremal files at 2 or more sizes, got L = {Ls}")
-    used = raw if all(raw in r.get("ragged", {}) for r in files) else counts
+    used = ", ".join(sorted({u for _, u in got}))
     out = []
-    for k in (1, 2):
-        e = moments.moment_ratio_estimate(sums, Ls, k, resampler, [label(r) for r in files], name=sym, what=what)
-        e.source += f" ({used}" + (f": {DURATIONS[counts]})" if axis is DURATION_AXIS else ")")
+    for k in moments.MOMENT_KS:
+        e = moments.moment_ratio_estimate([g for g, _ in got], Ls, k, resampler, [label(r) for r in files],
+                                          name=sym, what=what)
+        e.source += f" ({used}" + (f"; {DURATIONS[counts]})" if axis is DURATION_AXIS else ")")
+        e.extra["level"] = f"moments k={k}"
         out.append(e)
-    return MomentRatios(*out)
+    return out
 
 
 def collapse_tau_fixed(files: list[dict], tau: Estimate, opt: Options, resampler: Resampler) -> Estimate:
@@ -221,14 +230,14 @@ def add_cutoff_exponent(rep: Report, files: list[dict], axis: CollapseAxis, opt:
         rep.rows.extend([c.exponent, c.tau])
     mom = attempt(rep, f"{sym} from moment ratios of rho({what}, L)", partial(moment_ratios, files, axis, resampler))
     if mom:
-        rep.rows.extend([mom.second_over_first, mom.third_over_second])
-    best = c.exponent if c else (mom.third_over_second if mom else None)
+        rep.rows.extend(mom)
+    best = c.exponent if c else (mom[1] if mom else None)
     if axis is SIZE_AXIS:
         exps.d_f, exps.d_f_tau = best, c.tau if c else None
     else:
         exps.z = best
     if c and mom:
-        m = mom.third_over_second
+        m = mom[1]
         if abs(c.exponent.value - m.value) > math.hypot(c.exponent.err, m.err):
             e = c.exponent
             rep.warnings.append(
@@ -257,6 +266,82 @@ def add_d_f_tau_fixed(rep: Report, files: list[dict], opt: Options, resampler: R
                             f"and the moment ratio <S^3>/<S^2> ({m.value:.4g} [{m.lo:.4g}, {m.hi:.4g}]) disagree "
                             f"beyond their intervals: the tau of fixed stress may not be the tau of the extremal "
                             f"files, or a size is not yet in its scaling regime")
+
+
+#: What the paper row of each axis reads, said in its row: the model paper collapses the cut-off by eye.
+READS = ("the paper collapses the cut-off by eye; the chi2 collapse over every bin above the window's lower end "
+         "stands in for it, and which level that reads is measured, not assumed")
+
+
+def levels_by_axis(files: list[dict], axis: CollapseAxis, tau: Estimate, opt: Options,
+                   resampler: Resampler) -> tuple[dict, dict]:
+    """The exponent of ``axis`` at every level of its cut-off (:mod:`..methods.levels`), and the shape test,
+    with ``tau`` (varied over its interval by the paired bootstrap)."""
+    counts = counts_of(axis, files)
+    fs = sorted(files, key=lambda r: r["scene"].lattice.L)
+    if len({r["scene"].lattice.L for r in fs}) < 3:
+        raise NotApplicable(f"the levels of the cut-off of rho({axis.what}, L) need extremal files at 3 or more "
+                            f"sizes (a slope and the test of its shape)")
+    hs = [need(r, counts, f"the levels of the cut-off of rho({axis.what}, L)") for r in fs]
+    given = opt.window(axis.window)
+    lo = MICROSCOPIC if given.lo is None else given.lo
+    est, shape = lv.level_estimates(hs, [r["edges"][axis.what] for r in fs], [r["scene"].lattice.L for r in fs],
+                                    tau, lo, resampler, [label(r) for r in fs], axis.exponent, axis.what)
+    for e in est.values():
+        e.source += f" ({_data_of(axis, counts)}; tau = {tau.value:.4g} [{tau.extra.get('from', '')}])"
+    return est, shape
+
+
+def apply_levels(row: Estimate, level_rows: list[Estimate], shape: dict, axis: CollapseAxis) -> None:
+    """The rule of the cut-off's paper row (docs/analysis.md, "The cut-off by level"): it carries the
+    estimate at every level and the shape test; when the shape drifts with L, its status says so and its
+    interval is widened to hold every level's estimate (the row's own interval is kept as
+    ``ci_before_levels``)."""
+    sym, what = axis.exponent, axis.what
+    lv_d = {(e.extra.get("level") or e.extra["from"]): [e.value, e.lo, e.hi] for e in level_rows}
+    near = min(level_rows, key=lambda e: abs(e.value - row.value))
+    row.extra["levels"] = lv_d
+    row.extra["shape_test"] = shape
+    row.extra["level_read"] = (f"{READS}; its value is nearest the {near.extra.get('level') or near.extra['from']} "
+                               f"estimate ({near.value:.4g})")
+    if not shape["drifts"]:
+        return
+    vals = [e.value for e in level_rows]
+    row.extra["ci_before_levels"] = [row.lo, row.hi]
+    row.lo, row.hi = min(row.lo, *vals), max(row.hi, *vals)
+    lo, hi = shape["slope_ci"]
+    row.extra["status"] = (f"the cut-off changes shape with L: {sym} depends on the level read "
+                           f"({shape['width']} ~ L^{shape['slope']:.3g} [{lo:.3g}, {hi:.3g}]; {sym} from "
+                           f"{min(vals):.4g} to {max(vals):.4g} over the levels, the interval spans them)")
+
+
+def _tau_of_T(rep: Report) -> Estimate | None:
+    return next((e for e in rep.rows if e.name == DURATION_AXIS.tau_name), None)
+
+
+def add_cutoff_levels(rep: Report, files: list[dict], opt: Options, resampler: Resampler, exps: Exponents) -> None:
+    """d_f and z at every level of their cut-offs, the shape test, and the rule on their paper rows. tau of
+    S: the fixed-stress tau the paper's collapse fixes (else the rho(S, L) collapse's); of T: the rho(T, L)
+    collapse's."""
+    paper = {"d_f": rep.paper.get("d_f"), **paper_row(rep)}
+    for axis, tau in ((SIZE_AXIS, tau_for_collapse(exps, opt) or exps.d_f_tau), (DURATION_AXIS, _tau_of_T(rep))):
+        sym, what = axis.exponent, axis.what
+        if tau is None or tau.replicates is None:
+            rep.skipped.append(f"{sym} by level of the cut-off: no tau for {what}^tau rho({what})")
+            continue
+        got = attempt(rep, f"{sym} by level of the cut-off of rho({what}, L)",
+                      partial(levels_by_axis, files, axis, tau, opt, resampler))
+        if not got:
+            continue
+        est, shape = got
+        moms = [e for e in rep.rows if e.name == sym and str(e.extra.get("from", "")).startswith("moments k=")]
+        level_rows = moms + list(est.values())
+        rep.rows.extend(est.values())
+        exps.cutoff_levels[sym] = level_rows
+        rep.data.setdefault("cutoff_levels", {})[sym] = {"shape": shape, "tau": tau.value, "levels": {
+            e.extra["level"]: e.value for e in est.values()}}
+        if paper.get(sym) is not None:
+            apply_levels(paper[sym], level_rows, shape, axis)
 
 
 def paper_row(rep: Report) -> dict:

@@ -11,7 +11,9 @@ from ..common import AnalysisError, geometric_centres
 from .bootstrap import Estimate, Resampler
 from .fits import line_chi2_dof
 
-MOMENT_POWERS = 4  # sums of S^0 .. S^3 per realisation: ratios <S^(k+1)>/<S^k> for k = 1, 2
+MOMENT_POWERS = 6  # sums of S^0 .. S^5 per realisation: ratios <S^(k+1)>/<S^k> for k = 1 .. 4
+#: The ratios read, from the shoulder of the cut-off (k = 1) to its far tail (k = 4).
+MOMENT_KS = (1, 2, 3, 4)
 
 
 def moment_sums_from_samples(samples: list[np.ndarray]) -> np.ndarray:
@@ -80,5 +82,9 @@ def moment_ratio_estimate(sums: list[np.ndarray], Ls, k: int, resampler: Resampl
                     pass
             sy.append(float(np.std(reps, ddof=1)) if len(reps) > 1 else math.nan)
     est.apply_scale_factor("chi2/dof", line_chi2_dof(logL, y, np.array(sy)))
+    order = np.argsort(Ls)
+    est.extra["by_pair"] = [{"L": [float(Ls[a]), float(Ls[b])], "value": float((y[b] - y[a]) / (logL[b] - logL[a])),
+                             "err": float(math.hypot(sy[a], sy[b]) / (logL[b] - logL[a]))}
+                            for a, b in zip(order[:-1], order[1:])]
     est.extra.update({"from": f"moments k={k}", "k": k, "L": Ls, "log_ratio": y, "log_ratio_err": np.array(sy)})
     return est

@@ -25,18 +25,38 @@ class ScalingRelation:
     measured: Estimate | None
 
 
+def _level(e: Estimate | None) -> str:
+    """Which d_f (or z) a relation uses, said in the relation: its estimator, and the level of the cut-off."""
+    if e is None:
+        return "none"
+    lvl = e.extra.get("level")
+    return f"level {lvl}" if lvl and not str(lvl).startswith("moments") else (lvl or e.extra.get("from") or e.method)
+
+
 def scaling_relations(exps: Exponents, d: int, opt: Options) -> list[ScalingRelation]:
+    """The relations with the d_f (and z) of the table, then nu and tau again with d_f at every level of the
+    cut-off (``exps.cutoff_levels``): where the cut-off changes shape with L, d_f depends on the level read,
+    and so do they."""
     theta = pick_theta(exps, opt)
     taus = exps.tau_per_file
     tau_measured = exps.tau or (tau_for_collapse(exps, opt) if taus else exps.d_f_tau)
     beta_measured = exps.beta_near or exps.beta
-    return [
-        ScalingRelation("tau = 2 - theta/(theta+1) d/d_f", "tau (predicted)", (("theta", theta), ("d_f", exps.d_f)),
-                        partial(tau_prediction, d=d), tau_measured),
-        ScalingRelation("beta = 1 + z/(d-d_f)", "beta (predicted)", (("z", exps.z), ("d_f", exps.d_f)),
-                        partial(beta_prediction, d=d), beta_measured),
-        ScalingRelation("nu = 1/(d-d_f)", "nu (predicted)", (("d_f", exps.d_f),), partial(nu_prediction, d=d), exps.nu),
+    on = f"d_f: {_level(exps.d_f)}"
+    out = [
+        ScalingRelation(f"tau = 2 - theta/(theta+1) d/d_f ({on})", "tau (predicted)",
+                        (("theta", theta), ("d_f", exps.d_f)), partial(tau_prediction, d=d), tau_measured),
+        ScalingRelation(f"beta = 1 + z/(d-d_f) ({on}, z: {_level(exps.z)})", "beta (predicted)",
+                        (("z", exps.z), ("d_f", exps.d_f)), partial(beta_prediction, d=d), beta_measured),
+        ScalingRelation(f"nu = 1/(d-d_f) ({on})", "nu (predicted)", (("d_f", exps.d_f),),
+                        partial(nu_prediction, d=d), exps.nu),
     ]
+    for e in exps.cutoff_levels.get("d_f", []):
+        at = f"d_f at {_level(e)}"
+        out += [ScalingRelation(f"nu = 1/(d-d_f) ({at})", "nu (predicted)", (("d_f", e),),
+                                partial(nu_prediction, d=d), exps.nu),
+                ScalingRelation(f"tau = 2 - theta/(theta+1) d/d_f ({at})", "tau (predicted)",
+                                (("theta", theta), ("d_f", e)), partial(tau_prediction, d=d), tau_measured)]
+    return out
 
 
 def tau_prediction(theta, d_f, d):

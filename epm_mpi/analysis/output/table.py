@@ -62,7 +62,10 @@ def _row(e: Estimate) -> tuple:
 
 
 def _status(e: Estimate) -> str:
-    return "refused" if e.refused else "accepted"
+    """refused, accepted, or accepted with what its rule found (the cut-off changing shape with L)."""
+    if e.refused:
+        return "refused"
+    return f"accepted: {e.extra['status']}" if e.extra.get("status") else "accepted"
 
 
 def by_exponent(report) -> list[dict]:

@@ -133,7 +133,7 @@ def test_collapse_that_does_not_collapse_is_refused_and_moments_reported():
     assert "moment ratios" in msg
     # the refused collapse is shown, marked, with its value and chi2, and is not what d_f means elsewhere
     assert {x.extra["from"] for x in rep.rows if x.name == "d_f"} == {"collapse (refused)", "moments k=1",
-                                                                       "moments k=2"}
+                                                                       "moments k=2", "moments k=3", "moments k=4"}
     (shown,) = [x for x in rep.rows if x.name == "d_f" and x.refused]
     assert shown.gof["statistic"] == "chi2/pt" and shown.gof["value"] > 10
     # refused by the systematic-interval rule (the sizes do not agree), not by its chi2 alone

@@ -235,7 +235,10 @@ def _paper_estimates_alone():
     tau = tau_mod.tau_from_overlap(fs, opt, Resampler(*seed))
     same(tau, rep.paper["tau"])
     d_f = cutoff.collapse_tau_fixed(ext, rep.paper["tau"], opt, Resampler(*seed))
-    same(d_f, rep.paper["d_f"])
+    row = rep.paper["d_f"]  # the levels' rule (cutoff.apply_levels) may have widened it after: compare before
+    assert "levels" in row.extra and "shape_test" in row.extra
+    lo, hi = row.extra.get("ci_before_levels", [row.lo, row.hi])
+    assert (d_f.name, d_f.value, d_f.lo, d_f.hi) == (row.name, row.value, lo, hi)
     points = flow_points.FlowPoints(windows=[r["realisations"]["flow_windows"] for r in flows],
                              keys=[r["path"] for r in flows], Ls=np.array([r["scene"].lattice.L for r in flows], float))
     nu, sigma_c = rep.get("nu"), rep.get("Sigma_c")

@@ -153,7 +153,7 @@ def moment_sums(r: dict, axis: CollapseAxis, counts: str) -> tuple[np.ndarray, s
             return got, "signal_blocks"
     return (moments.moment_sums_from_counts(need(r, counts, f"{axis.exponent} from moment ratios"),
                                             r["edges"][axis.what]),
-            f"{counts}: binned, older file without the sums of {axis.what}^j")
+            f"{counts}, binned: an older file, without the exact sums of {axis.what}^j")
 
 
 def moment_ratios(files: list[dict], axis: CollapseAxis, resampler: Resampler) -> list[Estimate]:
@@ -169,7 +169,7 @@ def moment_ratios(files: list[dict], axis: CollapseAxis, resampler: Resampler) -
     for k in moments.MOMENT_KS:
         e = moments.moment_ratio_estimate([g for g, _ in got], Ls, k, resampler, [label(r) for r in files],
                                           name=sym, what=what)
-        e.source += f" ({used}" + (f"; {DURATIONS[counts]})" if axis is DURATION_AXIS else ")")
+        e.source += f" ({_data_of(axis, counts)}; moments from {used})"
         e.extra["level"] = f"moments k={k}"
         out.append(e)
     return out

@@ -19,6 +19,7 @@ import numpy as np
 
 from ..common import AnalysisError, geometric_centres
 from .bootstrap import Estimate, Resampler
+from .fits import line_chi2_dof
 
 #: The levels of the cut-off, as fractions of the peak of X^tau rho(X), and their names in the rows.
 LEVELS = {"1/2": 0.5, "1/e": math.exp(-1.0), "0.1": 0.1, "0.01": 0.01}
@@ -49,7 +50,7 @@ def scaled_curve(counts: np.ndarray, edges: np.ndarray, tau: float, x_min: float
 
 def crossings(logx: np.ndarray, y: np.ndarray, fractions) -> np.ndarray:
     """log X where ``y`` first falls below each fraction of its peak, on the large-X side of the peak,
-    interpolated linearly in (log X, y) between the last bin above and the first below."""
+    interpolated linearly in (log X, log y) between the last bin above and the first below."""
     if y.size < 3:
         raise AnalysisError("cut-off levels: fewer than 3 bins above the lower end")
     # the peak of a plateau is the largest of its noisy bins: read it on the mean of three neighbours
@@ -66,7 +67,11 @@ def crossings(logx: np.ndarray, y: np.ndarray, fractions) -> np.ndarray:
                                 f"histogram (its last bin is at X = {math.exp(logx[-1]):.3g})")
         j = p + int(below[0])
         y0, y1 = y[j - 1], y[j]
-        out.append(logx[j - 1] + (y0 - t) / (y0 - y1) * (logx[j] - logx[j - 1]))
+        # the cut-off falls by a decade or more between bins far out: interpolate log y, which is smooth
+        # there (linear in y would place the level at the wrong fraction of the bin, differently at each L);
+        # an empty bin below the level leaves only the linear form
+        f = (math.log(y0 / t) / math.log(y0 / y1)) if y1 > 0 else (y0 - t) / (y0 - y1)
+        out.append(logx[j - 1] + f * (logx[j] - logx[j - 1]))
     return np.array(out)
 
 
@@ -93,19 +98,31 @@ def exponents_from_positions(pos: dict, logL: np.ndarray) -> dict:
         out[name] = slope_all
         for i, (a, b) in enumerate(pairs):
             out[f"{name}@{i}"] = pair_slope(a, b)
-    for n in LEVELS:
-        y = pos[n]
-        put(n, _slope(logL, y), lambda a, b, y=y: (y[b] - y[a]) / (logL[b] - logL[a]))
-    for band in BANDS:
-        ys = [pos[f"{band}:{i}"] for i in range(BAND_POINTS)]
-        put(band, float(np.mean([_slope(logL, y) for y in ys])),
-            lambda a, b, ys=ys: float(np.mean([(y[b] - y[a]) / (logL[b] - logL[a]) for y in ys])))
+    # a band's slope (the mean of its levels' slopes) is the slope of its levels' mean position
+    ys = {n: pos[n] for n in LEVELS}
+    ys.update({band: np.mean([pos[f"{band}:{i}"] for i in range(BAND_POINTS)], axis=0) for band in BANDS})
     far, near = SHAPE_LEVELS
-    w = pos[far] - pos[near]
-    put("shape", _slope(logL, w), lambda a, b: (w[b] - w[a]) / (logL[b] - logL[a]))
-    for i in range(logL.size):
-        out[f"width#{i}"] = float(w[i])
+    ys["shape"] = pos[far] - pos[near]
+    for n, y in ys.items():
+        put(n, _slope(logL, y), lambda a, b, y=y: (y[b] - y[a]) / (logL[b] - logL[a]))
+        for i in range(logL.size):
+            out[f"{n}#{i}"] = float(y[i])
     return out
+
+
+def _widen_by_line_fit(e: Estimate, got: dict, key: str, logL: np.ndarray) -> None:
+    """The bootstrap sees the counting noise of each L's position, not how far the positions miss a line
+    (the interpolation between log bins moves a level by up to a fraction of a bin, differently at each L):
+    the chi2/dof of the line with the bootstrap errors widens the interval (Estimate.apply_scale_factor), as
+    for the moment ratios. Its per-L positions and errors are kept in ``extra``."""
+    y = np.array([got[f"{key}#{i}"].value for i in range(logL.size)])
+    sy = []
+    for i in range(logL.size):
+        r = got[f"{key}#{i}"].replicates
+        r = r[np.isfinite(r)]
+        sy.append(float(np.std(r, ddof=1)) if r.size > 1 else math.nan)
+    e.apply_scale_factor("chi2/dof", line_chi2_dof(logL, y, np.array(sy)))
+    e.extra.update({"log_position": y, "log_position_err": np.array(sy)})
 
 
 def _values(d: dict, layout: list) -> list:
@@ -163,15 +180,17 @@ def level_estimates(hists: list[np.ndarray], edges: list[np.ndarray], Ls, tau: E
                         f"levels {hi:g} to {lo:g} of its peak, ~ L^{name}")
             e.extra["from"] = f"{key} collapse"
         e.window = {what: [x_min, None], "L": [float(Ls.min()), float(Ls.max())]}
+        _widen_by_line_fit(e, got, key, logL)
         e.extra.update({"level": key, "tau": tau.value, "by_pair": by_pair(key),
                         "tau_moved": {k: (v[key] if isinstance(v, dict) else v) for k, v in at_tau.items()}})
         out[key] = e
     s = got["shape"]
+    _widen_by_line_fit(s, got, "shape", logL)
     far, near = SHAPE_LEVELS
     shape = {"width": f"{what}_{far} / {what}_{near}", "L": Ls.tolist(),
-             "log_width": [got[f"width#{i}"].value for i in range(Ls.size)],
-             "log_width_ci": [[got[f"width#{i}"].lo, got[f"width#{i}"].hi] for i in range(Ls.size)],
-             "slope": s.value, "slope_ci": [s.lo, s.hi], "by_pair": by_pair("shape"),
+             "log_width": [got[f"shape#{i}"].value for i in range(Ls.size)],
+             "log_width_ci": [[got[f"shape#{i}"].lo, got[f"shape#{i}"].hi] for i in range(Ls.size)],
+             "slope": s.value, "slope_ci": [s.lo, s.hi], "gof": s.gof, "by_pair": by_pair("shape"),
              "confidence": s.confidence,
              "drifts": not (s.lo <= 0.0 <= s.hi)}
     return out, shape

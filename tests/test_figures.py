@@ -56,7 +56,7 @@ def test_every_figure_is_a_readable_png_titled_with_the_table_row(smoke_fit):
                 continue
             e = row["estimate"]
             assert f"{e['value']:.4g}" == v and f"{e['ci'][0]:.4g}" == lo and f"{e['ci'][1]:.4g}" == hi, f["title"]
-            assert st == row["status"], f["title"]
+            assert row["status"].split(":")[0] == st, f["title"]  # "accepted: <what its rule found>"
     drawn = {f["file"] for f in listed}
     # the smoke campaign has extremal (2 sizes) and fixed-stress P(x) files: at least these
     assert {"sigma_c_nu.png", "px_sigma_c.png"} <= drawn

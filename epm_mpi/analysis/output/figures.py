@@ -10,6 +10,8 @@ compare it with the table without reading pixels.
 * ``tau_sigma_c.png``: rho(S, L) at the Sigma of the paper's tau, every size; the row's window shaded, its
   power law, and the pulls of the fitted file under it;
 * ``collapse_S.png``, ``collapse_T.png``: rho(S, L) with tau fixed, rho(T, L): raw and rescaled;
+* ``cutoff_levels_S.png``, ``cutoff_levels_T.png``: X^tau rho(X, L) against X / L^exponent at the exponent of
+  each level of the cut-off (methods/levels.py), the shape test in the title;
 * ``px_sigma_c.png``: P(x) at the Sigma of the paper's theta, every size; the line (the row) and the
   offset form on the largest L, the window shaded;
 * ``sigma_c_nu.png``: <Sigma>(L) against deltaSigma(L) with the extrapolation, deltaSigma(L) with nu;
@@ -186,6 +188,38 @@ def fig_collapse(results, rep, outdir, paths, out, what):
     if note:
         a1.text(0.02, 0.02, pn.wrap(note, 70), transform=a1.transAxes, fontsize=6, va="bottom")
     _save(fig, outdir, [f"collapse_{what}.png"], paths, pn.describe(sym, e), [e], out)
+
+
+def fig_cutoff_levels(results, rep, outdir, paths, out, what):
+    """X^tau rho(X, L) against X / L^exponent at the exponent of each level of the cut-off: which part of
+    the curve collapses at which exponent; the shape test in the title."""
+    sym = "d_f" if what == "S" else "z"
+    got = (rep.data.get("cutoff_levels") or {}).get(sym)
+    rows = [e for e in rep.rows if e.name == sym and e.extra.get("level") and "by_pair" in e.extra
+            and not str(e.extra["level"]).startswith("moments")]
+    if not got or not rows:
+        return
+    key = "S_counts" if what == "S" else ("T_onset_counts" if "T_onset" in rows[0].source else "T_counts")
+    curves = pn.sizes(results, key, what)
+    if len(curves) < 2:
+        return
+    from ..methods.levels import BANDS, LEVELS, band_levels
+    n = len(rows)
+    fig, axes = pn.plt().subplots(2, (n + 1) // 2, figsize=(4.2 * ((n + 1) // 2), 7.6), squeeze=False)
+    for ax, e in zip(axes.ravel(), rows):
+        lvl = e.extra["level"]
+        qs = [LEVELS[lvl]] if lvl in LEVELS else list(band_levels(lvl)) if lvl in BANDS else []
+        pn.cutoff_level(ax, curves, what, sym, e.value, got["tau"], qs, f"level {lvl}", e.window[what][0])
+    axes.ravel()[0].legend(fontsize=6)
+    for ax in axes.ravel()[n:]:
+        ax.set_visible(False)
+    sh = got["shape"]
+    paper = rep.paper.get(sym)
+    title = f"{pn.describe(sym, paper)}; tau = {got['tau']:.4g}"
+    if not sh["drifts"]:  # a drift is in the row's status already
+        title += (f"; shape test: {sh['width']} ~ L^{sh['slope']:.3g} [{sh['slope_ci'][0]:.3g}, "
+                  f"{sh['slope_ci'][1]:.3g}], fixed within errors")
+    _save(fig, outdir, [f"cutoff_levels_{what}.png"], paths, pn.wrap(title, 150), [paper] + rows, out)
 
 
 def fig_rho(results, rep, outdir, paths, what):
@@ -391,6 +425,8 @@ def paper_figures(results: list[dict], report, outdir: str, also_sigma_L: bool =
     fig_tau(results, report, outdir, paths, out)
     fig_collapse(results, report, outdir, paths, out, "S")
     fig_collapse(results, report, outdir, paths, out, "T")
+    fig_cutoff_levels(results, report, outdir, paths, out, "S")
+    fig_cutoff_levels(results, report, outdir, paths, out, "T")
     fig_px_sigma_c(results, report, outdir, paths, out)
     fig_sigma_c_nu(report, outdir, paths, out, ["sigma_c_nu.png"] + (["sigma_L.png"] if also_sigma_L else []))
     fig_theta_increment(report, outdir, paths, out)

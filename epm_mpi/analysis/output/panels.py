@@ -26,7 +26,9 @@ def status(e) -> str:
     them, are drawn and say so."""
     if e is None:
         return "not measured"
-    return "refused" if e.refused else "accepted"
+    if e.refused:
+        return "refused"
+    return f"accepted: {e.extra['status']}" if e.extra.get("status") else "accepted"
 
 
 def describe(sym: str, e) -> str:
@@ -267,3 +269,21 @@ def block_means(ax, series, nm):
     ax.set_xlabel("strain block of the recorded part")
     ax.set_ylabel(nm)
     ax.legend(fontsize=6)
+
+
+def cutoff_level(ax, curves, what, sym, exponent, tau, fractions, name, x_min):
+    """X^tau rho(X, L) over its peak against X / L^exponent, every size, from ``x_min`` (the lower end the
+    levels are read above): the curves meet where ``exponent`` (the level ``name``'s) holds; the level's
+    fractions of the peak drawn across."""
+    for L, x, y in curves:
+        keep = x >= x_min
+        x, y = x[keep], y[keep]
+        w = x ** tau * y
+        peak = np.convolve(w, np.ones(3) / 3, mode="same").max()  # as methods.levels reads it
+        ax.loglog(x / L ** exponent, w / peak, "o-", ms=2, lw=0.7, label=f"L={L}")
+    for q in fractions:
+        ax.axhline(q, color="0.5", lw=0.6, ls="--")
+    ax.set_ylim(3e-3, 3)
+    ax.set_xlabel(rf"${what} / L^{{{sym}}}$")
+    ax.set_ylabel(rf"${what}^\tau\rho({what}, L)$ / peak")
+    ax.set_title(f"{name}: ${sym}$ = {exponent:.4g}", fontsize=8)

@@ -75,7 +75,9 @@ def by_exponent(report) -> list[dict]:
     paper = getattr(report, "paper", {}) or {}
     for exp, names in EXPONENT_ROWS.items():
         p = paper.get(exp)
-        out.append({"exponent": exp, "role": "paper", "method": PAPER_METHODS.get(exp, ""),
+        # the cut-off's rows say which level of it they read, and why that one (cutoff.apply_levels)
+        read = f"; {p.extra['level_read']}" if p is not None and p.extra.get("level_read") else ""
+        out.append({"exponent": exp, "role": "paper", "method": PAPER_METHODS.get(exp, "") + read,
                     "estimate": p, "status": _status(p) if p is not None else "not measured"})
         for e in report.rows:
             if e.name in names and e is not p:

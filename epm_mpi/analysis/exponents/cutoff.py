@@ -146,14 +146,14 @@ def moment_sums(r: dict, axis: CollapseAxis, counts: str) -> tuple[np.ndarray, s
     raw = RAGGED_OF[counts]
     if raw in r.get("ragged", {}):
         return moments.moment_sums_from_samples(r["ragged"][raw]), raw
+    hist = need(r, counts, f"{axis.exponent} from moment ratios")
     sb = r.get("realisations", {}).get("signal_blocks")
-    if counts in SIGNAL_OF and sb is not None:
-        got = signal_moment_sums(sb, SIGNAL_OF[counts])
-        if got is not None:
-            return got, "signal_blocks"
-    return (moments.moment_sums_from_counts(need(r, counts, f"{axis.exponent} from moment ratios"),
-                                            r["edges"][axis.what]),
-            f"{counts}, binned: an older file, without the exact sums of {axis.what}^j")
+    got = signal_moment_sums(sb, SIGNAL_OF[counts]) if counts in SIGNAL_OF and sb is not None else None
+    # both count every recorded avalanche once: blocks that count others were not written by the run
+    if got is not None and np.array_equal(got[:, 0], np.asarray(hist).sum(axis=1)):
+        return got, "signal_blocks"
+    why = "an older file, without the exact sums" if got is None else "the signal blocks count other avalanches"
+    return moments.moment_sums_from_counts(hist, r["edges"][axis.what]), f"{counts}, binned: {why} of {axis.what}^j"
 
 
 def moment_ratios(files: list[dict], axis: CollapseAxis, resampler: Resampler) -> list[Estimate]:

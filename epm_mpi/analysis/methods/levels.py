@@ -142,6 +142,9 @@ def level_estimates(hists: list[np.ndarray], edges: list[np.ndarray], Ls, tau: E
     if np.unique(Ls).size < 3:
         raise AnalysisError(f"cut-off levels need 3 or more sizes for a slope and its test, got L = "
                             f"{sorted(set(int(v) for v in Ls))}")
+    if np.unique(Ls).size != Ls.size or np.any(np.diff(Ls) <= 0):
+        raise AnalysisError(f"cut-off levels need one histogram per size, sorted by L, got L = "
+                            f"{[int(v) for v in Ls]}")
     logL = np.log(Ls)
     edges = [np.asarray(e, float) for e in edges]
 

@@ -111,3 +111,19 @@ def test_an_older_and_a_newer_part_are_not_merged(files, tmp_path):
     with pytest.raises(merge.MergeError, match="signal_blocks rows of different shapes"):
         merge.merge_files([files["A"], old], tmp_path / "mixed.h5")
     assert not (tmp_path / "mixed.h5").exists()
+
+
+def test_sizes_with_and_without_the_exact_sums_all_take_the_histogram(files):
+    """A slope through exact sums at one L and bin-centre sums at another would carry the binning error at
+    one end only: every size falls back to the histogram together."""
+    import dataclasses
+    res = store.read_results(files["ALL"])
+    new = {**res, "ragged": {}, "path": "new"}
+    big = {**_older(res), "path": "old"}
+    big["scene"] = res["scene"].replace(lattice=dataclasses.replace(res["scene"].lattice, L=16))
+    from epm_mpi.analysis.methods.bootstrap import Resampler
+    rows = cutoff.moment_ratios([new, big], cutoff.SIZE_AXIS, Resampler(20))
+    assert len(rows) == 4 and all("binned at every size" in e.source for e in rows)
+    rows = cutoff.moment_ratios([new, {**new, "path": "new2", "scene": big["scene"]}], cutoff.SIZE_AXIS,
+                                Resampler(20))
+    assert all("moments from signal_blocks" in e.source for e in rows)

@@ -161,6 +161,11 @@ def moment_ratios(files: list[dict], axis: CollapseAxis, resampler: Resampler) -
     cut-off further out), by size pair (``extra['by_pair']``) and over all sizes."""
     what, counts, sym = axis.what, counts_of(axis, files), axis.exponent
     got = [moment_sums(r, axis, counts) for r in files]
+    if len({u.split(",")[0] for _, u in got}) > 1:
+        # the bin-centre error is nearly one factor at every L and cancels in the slope only if every size
+        # carries it: exact sums at some sizes and binned ones at others would bend the line
+        got = [(moments.moment_sums_from_counts(need(r, counts, f"{sym} from moment ratios"), r["edges"][what]),
+                f"{counts}, binned at every size: some files lack the exact sums of {what}^j") for r in files]
     Ls = [r["scene"].lattice.L for r in files]
     if len(set(Ls)) < 2:
         raise NotApplicable(f"{sym} from moment ratios needs extremal files at 2 or more sizes, got L = {Ls}")

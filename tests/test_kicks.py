@@ -183,18 +183,21 @@ def _digest(r):
 # commit 5f30746 (the engine before the kick-rule change; `_digest` below, run on that commit). The
 # protocols that never use the propagator kick, and the meanfield kernel (which drew a new centre per kick
 # already), must be bitwise unchanged by it; so must the same-centre rule, under its new name.
+# Re-pinned once at issue 34 (the eshelby G made exactly symmetric, kernels.symmetrised: with that step
+# undone the fixed-rate, fixed-stress and same-centre digests of 5f30746 came back bitwise; meanfield did not
+# move) and issue 36 (signal_blocks with the sums of S^1..S^5 and T^1..T^5: the two extremal scenes).
 PINNED = {
-    "extremal_2d": (["lattice.L=16", "run.warmup_strain=1", "run.strain=3"], "3751362079f12ac828b2ac2ca3e6e1cbd7b0210d"),
-    "extremal_3d": (["lattice.d=3", "lattice.L=8", "run.warmup_strain=1", "run.strain=2"], "760b35a12c342d3ecab846b6228414e0bb09b15c"),
-    "fixed_rate_2d": (["lattice.L=16", "protocol.kind=fixed_rate", "run.warmup_strain=0.5", "run.strain=1"], "20c3b96b2bb421b867c20667c2a3a7629375a83a"),
+    "extremal_2d": (["lattice.L=16", "run.warmup_strain=1", "run.strain=3"], "b67750242c13271ac4719650cad0216da36eb89e"),
+    "extremal_3d": (["lattice.d=3", "lattice.L=8", "run.warmup_strain=1", "run.strain=2"], "8e68e0e9c2315b3dd3c7c4a327c3718cd3116a80"),
+    "fixed_rate_2d": (["lattice.L=16", "protocol.kind=fixed_rate", "run.warmup_strain=0.5", "run.strain=1"], "86fc495a386f687de55ac7507291b1a3fa7106c8"),
     "fixed_rate_auto": (["lattice.L=16", "protocol.kind=fixed_rate", "engine.dynamics=auto",
-                         "engine.fft_threshold=8", "run.warmup_strain=0.5", "run.strain=1"], "65a5817e5fc98d8c207f2faec7396aee4d060af5"),
+                         "engine.fft_threshold=8", "run.warmup_strain=0.5", "run.strain=1"], "c399c5cd36b0770305cfc03d477c4fb0d26dc3dc"),
     "fixed_stress_weakest": (["lattice.L=16", "protocol.kind=fixed_stress", "protocol.kick=weakest",
-                              "protocol.sigma=0.45", "run.warmup_strain=1", "run.strain=3"], "f613e16ea618c9ccfae8200a18e93b380adab730"),
+                              "protocol.sigma=0.45", "run.warmup_strain=1", "run.strain=3"], "3de37831cd4fc65fda9238c34b4bcc405f972993"),
     "meanfield_fixed_stress": (["lattice.L=16", "model.kernel=meanfield", "protocol.kind=fixed_stress",
                                 "protocol.sigma=0.3", "run.warmup_strain=1", "run.strain=3"], "8ee5148d5b6f42be14dcc1d1ca51a6921efd94d6"),
     "same_centre": (["lattice.L=16", "protocol.kind=fixed_stress", "protocol.kick=propagator_same_centre",
-                     "protocol.sigma=0.45", "run.warmup_strain=1", "run.strain=3"], "8067e332f7a0b7538220fa95a865c199a80a3b40"),
+                     "protocol.sigma=0.45", "run.warmup_strain=1", "run.strain=3"], "c2738cc1f8a8451d2c75783700d3e867fae22784"),
 }
 
 

@@ -14,12 +14,26 @@ Extrapolation to sizes that were not measured, the rule:
 
 * e(L): each event yields dgamma = sigma_i + eps = O(1), so e is L-independent
   to leading order; the value at the largest calibrated size is used.
-* t(L) = a + b N: a fixed overhead per event plus one dense update of the N
-  sites (every yield changes every stress, SPEC §1), fitted by least squares
-  through the calibrated sizes (a, b >= 0). The engine's site-update rate
-  still rises with N beyond the calibrated sizes (docs/performance.md:
-  1.8e9/s at 2D L = 64, 3.3e9/s at L = 256), so the extrapolation
-  over-estimates large lattices, by up to about 2x; it never flatters them.
+* t(L) on the direct path = a + b N: a fixed overhead per event plus one
+  dense update of the N sites (every yield changes every stress, SPEC §1),
+  fitted by least squares through the calibrated sizes (a, b >= 0). The
+  engine's site-update rate still rises with N beyond the calibrated sizes
+  (docs/performance.md: 1.8e9/s at 2D L = 64, 3.3e9/s at L = 256), so the
+  extrapolation over-estimates large lattices, by up to about 2x; it never
+  flatters them.
+* t(L) on the deferred far field (engine/farfield.py; where a realisation of
+  the scene takes it, ``farfield.chosen``): measured at the smallest size
+  where it runs (``engine.far_field = auto``: farfield.AUTO_MIN_L, 2D L = 256
+  or 512, 3D L = 48), then scaled by ``deferred_growth``. At its best batch
+  length an event costs about 2 sqrt(T_flush c t / 2) (docs/performance.md,
+  issue 34), with T_flush the FFT pair and streamed pass, ~ N log N: so
+  t ~ sqrt(N log N). Checked on bench --engine's rows (2026-12-22, float64):
+  from 2D L = 256, 27.2 and 57.2 us predicted at 512 and 1024 against 26.7
+  and 57.1 measured (extremal); from 3D L = 48, 42.9 and 82.6 at 64 and 96
+  against 40.3 and 78.2. Fixed rate grows faster (its weakest-site search
+  walks every exact site): N^0.75, which gave 2D L = 1024 +24%, 3D L = 96
+  -17% against the bench. Pricing the deferred sizes as the direct path
+  (before issue 38) over-estimated the 3D extremal L = 64 by 2.8x.
 
 The cache (JSON) is per machine: ``$EPM_MPI_COST_CACHE`` if set, else
 ``$XDG_CACHE_HOME/epm_mpi/cost_model.json`` (``~/.cache/epm_mpi/...``), with
@@ -77,12 +91,24 @@ def machine() -> dict:
     return {"host": host(), "cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version()}
 
 
+def deferred(scene: Scene) -> bool:
+    """Whether a realisation of ``scene`` runs the deferred far field (the realisation's own rule)."""
+    from .engine import farfield
+    return farfield.chosen(scene)
+
+
+def deferred_growth(N: float, kind: str) -> float:
+    """How the deferred path's seconds per event grow with N (module docstring): sqrt(N log N), fixed rate
+    N^0.75."""
+    return N ** 0.75 if kind == "fixed_rate" else math.sqrt(N * math.log(N))
+
+
 def lattice_key(scene: Scene) -> str:
     """What the cost depends on: the lattice and everything that changes the work per event or per strain."""
     s, p, e = scene, scene.protocol, scene.engine
     k = {"d": s.lattice.d, "L": s.lattice.L, "protocol": p.kind, "kernel": s.model.kernel,
          "discretisation": s.model.discretisation, "precision": e.precision, "dynamics": e.dynamics,
-         "eps": s.model.eps}
+         "eps": s.model.eps, "far_field": "deferred" if deferred(scene) else "direct"}
     if e.dynamics != "exact":
         k["dt"] = e.dt
     if p.kind == "fixed_stress":
@@ -147,6 +173,7 @@ def measure(scene: Scene) -> dict:
 
 
 def calibration_sizes(d: int, sizes) -> list[int]:
+    """The small sizes calibrated for the direct path's a + b N (at most CALIBRATION_MAX_SITES sites)."""
     small = sorted({L for L in sizes if L ** d <= CALIBRATION_MAX_SITES})
     for L in DEFAULT_CALIBRATION_SIZES.get(d, ()):
         if len(small) >= 2:
@@ -156,12 +183,42 @@ def calibration_sizes(d: int, sizes) -> list[int]:
     return sorted(small)
 
 
+def at_size(scene: Scene, L: int) -> Scene:
+    return dataclasses.replace(scene, lattice=dataclasses.replace(scene.lattice, L=L))
+
+
+def deferred_calibration_size(scene: Scene, sizes) -> int | None:
+    """Where the deferred path is calibrated when some of ``sizes`` run it, and the small sizes do not: the
+    smallest size at which engine.far_field = auto takes it (a few seconds to tens of seconds of running),
+    or the smallest such member size if that is smaller. None if no size runs it, or the small ones do."""
+    from .engine import farfield
+    big = sorted(L for L in sizes if deferred(at_size(scene, L)))
+    if not big or any(deferred(at_size(scene, L)) for L in calibration_sizes(scene.lattice.d, sizes)):
+        return None
+    table = farfield.AUTO_MIN_L[scene.engine.precision].get(scene.protocol.kind, {})
+    Lt = table.get(scene.lattice.d, big[0])
+    Lt += Lt % 2
+    return min(big[0], Lt) if deferred(at_size(scene, Lt)) else big[0]
+
+
+def calibration_points(scene: Scene, sizes) -> list[int]:
+    """Every size calibrated for a family of ``sizes``: the direct path's small ones and, where some size runs
+    the deferred far field, one size of that path."""
+    pts = calibration_sizes(scene.lattice.d, sizes)
+    Ld = deferred_calibration_size(scene, sizes)
+    return sorted(set(pts) | ({Ld} if Ld else set()))
+
+
 @dataclasses.dataclass
 class Model:
     """e(L) and t(L) of one run family (one member and one Sigma or fraction), from calibrated sizes."""
 
     points: dict          # L -> cache entry
     d: int
+    scene: Scene | None = None   # the family's scene (its path at each L); None: every size direct
+
+    def _deferred(self, L: int) -> bool:
+        return self.scene is not None and deferred(at_size(self.scene, L))
 
     def per_strain_site(self, L: int) -> float:
         if L in self.points:
@@ -171,8 +228,16 @@ class Model:
     def seconds_per_event(self, L: int) -> float:
         if L in self.points:
             return self.points[L]["seconds_per_event"]
-        Ns = np.array([Lc ** self.d for Lc in sorted(self.points)], float)
-        ts = np.array([self.points[Lc]["seconds_per_event"] for Lc in sorted(self.points)], float)
+        path = self._deferred(L)
+        same = sorted(Lc for Lc in self.points if self._deferred(Lc) == path)
+        if path and same:  # scaled from the nearest calibrated deferred size below L (else the smallest)
+            Lc = max([c for c in same if c <= L] or same[:1])
+            kind = self.scene.protocol.kind
+            return self.points[Lc]["seconds_per_event"] * deferred_growth(L ** self.d, kind) / deferred_growth(
+                Lc ** self.d, kind)
+        same = [Lc for Lc in same if not path] or sorted(self.points)  # no deferred point: direct prices
+        Ns = np.array([Lc ** self.d for Lc in same], float)
+        ts = np.array([self.points[Lc]["seconds_per_event"] for Lc in same], float)
         a, b = fit_overhead_plus_sites(Ns, ts)
         return a + b * L ** self.d
 
@@ -198,18 +263,19 @@ def model_for(scene: Scene, sizes, cache: Cache, force: bool = False, log=None) 
     """Calibrate (or read from the cache) ``scene`` at its calibration sizes."""
     d = scene.lattice.d
     pts = {}
-    for L in calibration_sizes(d, sizes):
-        sc = dataclasses.replace(scene, lattice=dataclasses.replace(scene.lattice, L=L))
+    for L in calibration_points(scene, sizes):
+        sc = at_size(scene, L)
         key = lattice_key(sc)
         entry = None if force else cache.get(key)
         if entry is None:
             if log is not None:
                 log(f"calibrating {d}D L={L} {scene.protocol.kind}"
-                    + (f" Sigma={scene.protocol.sigma:g}" if scene.protocol.kind == "fixed_stress" else ""))
+                    + (f" Sigma={scene.protocol.sigma:g}" if scene.protocol.kind == "fixed_stress" else "")
+                    + (" (deferred far field)" if deferred(sc) else ""))
             entry = measure(sc)
             cache.put(key, entry)
         pts[L] = entry
-    return Model(pts, d)
+    return Model(pts, d, scene)
 
 
 def format_hours(h: float) -> str:

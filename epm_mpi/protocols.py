@@ -123,9 +123,8 @@ class Realisation:
                                      yield_centre=np.zeros(n_y, np.int64))
         self.top_window = np.full(1, 0.01)  # fixed_rate FFT steps: width of the top-up's gathering (a speed hint)
         row_arrays = core.row_arrays(propagator, self.N, shape3[2])  # the state's, once it is made
-        ff = scene.engine.far_field
         self.far = None  # the deferred far field (engine/farfield.py), derived data rebuilt at every chunk
-        if ff == "deferred" or (ff == "auto" and farfield.deferred_pays(scene)):
+        if farfield.chosen(scene):
             self.far = farfield.FarField(propagator, shape3, self.dtype, threads=scene.engine.threads,
                                          planning=scene.engine.fft_planning)
         if self.dynamics != "exact":

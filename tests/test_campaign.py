@@ -140,12 +140,37 @@ def _fake_cache(tmp_path, camp, e=1.25, t0=1e-6, b=1e-9):
     """A cache whose entries follow t = t0 + b N exactly, e events per strain per site."""
     c = cost.Cache(tmp_path / "cache.json")
     for runs in cp.families(camp).values():
-        for L in cost.calibration_sizes(2, [r.L for r in runs]):
-            sc = runs[0].scene
-            sc = dataclasses.replace(sc, lattice=dataclasses.replace(sc.lattice, L=L))
-            c.put(cost.lattice_key(sc), {"events_per_strain_site": e, "seconds_per_event": t0 + b * L * L})
+        for L in cost.calibration_points(runs[0].scene, [r.L for r in runs]):
+            sc = cost.at_size(runs[0].scene, L)
+            N = sc.N
+            c.put(cost.lattice_key(sc), {"events_per_strain_site": e, "seconds_per_event": t0 + b * N})
     c.save()
     return c
+
+
+def test_deferred_sizes_are_priced_from_a_calibration_of_the_deferred_path(tmp_path):
+    """3D extremal at L = 8, 16 and 64: L = 64 runs the deferred far field (auto), so the family is also
+    calibrated where auto first takes it (L = 48, not 64: seconds, not minutes), and L = 64 is priced from
+    there by sqrt(N log N), not by the direct path's a + b N. A direct-only scene keeps a + b N."""
+    text = GOOD.replace("d = 2", "d = 3").replace("sizes = [8, 16]", "sizes = [8, 16, 64]")
+    camp = cp.load(_write(tmp_path, text))
+    scene = next(r.scene for r in camp.runs if r.member == "ext")
+    assert cost.calibration_points(scene, [8, 16, 64]) == [8, 16, 48]
+    assert [cost.deferred(cost.at_size(scene, L)) for L in (16, 48, 64)] == [False, True, True]
+    cache = _fake_cache(tmp_path, camp, t0=1e-6, b=1e-9)
+    fams = [runs for runs in cp.families(camp).values() if runs[0].member == "ext"]
+    model = cost.model_for(fams[0][0].scene, [r.L for r in fams[0]], cache)
+    t48 = 1e-6 + 1e-9 * 48 ** 3
+    growth = math.sqrt(64 ** 3 * math.log(64 ** 3)) / math.sqrt(48 ** 3 * math.log(48 ** 3))
+    assert model.seconds_per_event(64) == pytest.approx(t48 * growth)
+    assert model.seconds_per_event(64) < 1e-6 + 1e-9 * 64 ** 3  # cheaper than the direct extrapolation
+    assert model.seconds_per_event(32) == pytest.approx(1e-6 + 1e-9 * 32 ** 3)  # L = 32 runs direct
+    # a keyed difference: the direct and deferred calibrations of one size are two entries
+    direct = dataclasses.replace(scene, engine=dataclasses.replace(scene.engine, far_field="direct"))
+    assert cost.lattice_key(cost.at_size(direct, 48)) != cost.lattice_key(cost.at_size(scene, 48))
+    assert cost.calibration_points(direct, [8, 16, 64]) == [8, 16]
+    # fixed rate grows as N^0.75
+    assert cost.deferred_growth(16.0, "fixed_rate") == pytest.approx(8.0)
 
 
 def test_overhead_plus_sites_fit_recovers_its_parameters_and_never_goes_negative():

@@ -729,6 +729,13 @@ def fft_error_coefficient(Gfar: np.ndarray) -> float:
     return f * (g1 + g2 + 1.0) + asym
 
 
+def chosen(scene) -> bool:
+    """Whether a realisation of ``scene`` runs the deferred path: engine.far_field = deferred, or auto where
+    it pays. The one rule, read by the realisation (protocols.py) and by the cost model (cost.py)."""
+    ff = scene.engine.far_field
+    return ff == "deferred" or (ff == "auto" and deferred_pays(scene))
+
+
 def deferred_pays(scene) -> bool:
     """engine.far_field = auto: the lattices where the deferred path was measured faster (docs/performance.md,
     section 1b: bench --engine, paired runs from stationary states), per precision and protocol; everywhere

@@ -55,6 +55,14 @@ def _files(ck, pattern):
     return sorted(ck.glob(pattern)) if ck.exists() else []
 
 
+def _unfinished(ck) -> bool:
+    """A realisation done and another one's partial state on disk."""
+    if not ck.exists():
+        return False
+    st = restart.Checkpoint(ck, None).status()
+    return bool(st["done"]) and bool(set(st["partial"]) - set(st["done"]))
+
+
 def test_state_round_trip_through_a_checkpoint_file(tmp_path):
     sc = scene_from_dict(tomllib.loads(LONG), ["run.strain=200", "engine.chunk_events=5000",
                                                "observables.record=S,T,signal,px,avalanches"])
@@ -92,9 +100,10 @@ def test_sigkill_then_restart_gives_identical_results(tmp_path, reference):
     ck = restart.default_dir(out)
     p = start(["run", f, "-o", out, "-q", "--checkpoint-interval", "0.2"], cwd=tmp_path)
     try:
-        # killed in the middle: one realisation finished, the next one partly done
-        wait_for(lambda: _files(ck, "done-*.npz") and _files(ck, "state-*.npz"), 120,
-                 "a finished and a partial realisation in the checkpoint", p)
+        # killed in the middle: one realisation finished, the next one partly done. The partial state must be
+        # another realisation's: save_done writes done-i before it removes state-i, so for a moment both of
+        # one realisation are on disk (seen in CI under load: killed then, the checkpoint held no partial)
+        wait_for(lambda: _unfinished(ck), 120, "a finished and a partial realisation in the checkpoint", p)
     finally:
         kill_group(p, signal.SIGKILL)
         p.wait(timeout=30)

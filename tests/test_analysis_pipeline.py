@@ -245,3 +245,25 @@ def _paper_estimates_alone():
     same(beta.beta_near_sigma_c(points, sigma_c, opt, Resampler(*seed), nu),
          next(e for e in rep.rows if e.extra.get("from") == "HB near Sigma_c"))
     same(beta.flow_collapse(points, nu, sigma_c, opt, Resampler(*seed)), rep.paper["beta"])
+
+
+def test_two_extremal_files_at_one_size_use_the_larger_ensemble_and_say_so(tiny):
+    """A tiling source's stub (campaigns/extremal_3d_96.toml: its L = 48 is one short realisation) beside the
+    size's own ensemble: the larger one is fitted, whichever comes first, and a warning names both."""
+    import dataclasses
+    s, d = tiny["ext8"]
+    full = results_from_realisations(s, d, "full_L8.h5")
+    stub_scene = s.replace(run=dataclasses.replace(s.run, realisations=1, strain=1.0))
+    stub = results_from_realisations(stub_scene, d[:1], "stub_L8.h5")
+    other = results_from_realisations(*tiny["ext16"], "ext16")
+    opt, rs = Options(), Resampler(30, 0.9, 0)
+    for order in ([stub, full, other], [full, stub, other]):
+        rep = analyse(order, opt, rs)
+        ds = rep.get("deltaSigma")
+        assert ds is not None
+        assert not any("two extremal files" in m for m in rep.errors)
+        w = [m for m in rep.warnings if "two extremal files at L = 8" in m]
+        assert len(w) == 1 and "full_L8.h5 (4 realisations x 3 strain) is used" in w[0] and "stub_L8.h5" in w[0]
+    a = analyse([full, other], opt, rs).get("<Sigma>")
+    b = analyse([stub, full, other], opt, rs).get("<Sigma>")
+    assert a.value == b.value and a.lo == b.lo and a.hi == b.hi  # the stub takes no part in the fit

@@ -91,6 +91,17 @@ def split_ensemble_warnings(results: list[dict]) -> list[str]:
     return out
 
 
+def _recorded_strain(res: dict) -> float:
+    """Realisations x recorded strain of a file: the size of its ensemble."""
+    sc = res["scene"]
+    return len(sc.realisation_indices) * sc.run.strain
+
+
+def _recorded_text(res: dict) -> str:
+    sc = res["scene"]
+    return f"{len(sc.realisation_indices)} realisations x {sc.run.strain:g} strain"
+
+
 @dataclass
 class _Files:
     extremal: list          # one per L, increasing L
@@ -115,14 +126,18 @@ def _classify(results: list[dict], rep: Report, opt: Options) -> _Files:
     if len(dims) > 1:
         rep.errors.append(f"extremal files mix d = {dims}: pass files of one dimension per fit")
         ext = [r for r in ext if r["scene"].lattice.d == dims[0]]
-    seen = {}
-    for r in ext:
-        L = r["scene"].lattice.L
-        if L in seen:
-            rep.errors.append(f"two extremal files at L = {L} ({seen[L]} and {label(r)}): the second is ignored")
-        else:
-            seen[L] = label(r)
-    ext = sorted([r for r in ext if seen.get(r["scene"].lattice.L) == label(r)], key=lambda r: r["scene"].lattice.L)
+    by_L: dict[int, dict] = {}
+    for r in ext:  # one ensemble a size: the one that recorded more strain (e.g. a tiling source's stub beside
+        L = r["scene"].lattice.L  # the size's own ensemble, campaigns/extremal_3d_96.toml), and the reader told
+        if L not in by_L:
+            by_L[L] = r
+            continue
+        keep, drop = sorted((by_L[L], r), key=_recorded_strain, reverse=True)
+        by_L[L] = keep
+        rep.warnings.append(f"two extremal files at L = {L}: {label(keep)} ({_recorded_text(keep)}) is used, "
+                            f"{label(drop)} ({_recorded_text(drop)}) is not (one ensemble a size; parts of one "
+                            "ensemble are merged first: python -m epm_mpi merge)")
+    ext = [by_L[L] for L in sorted(by_L)]
     Lwin = opt.window("L")
     ext_fit = [r for r in ext if (Lwin.lo is None or r["scene"].lattice.L >= Lwin.lo)
                and (Lwin.hi is None or r["scene"].lattice.L <= Lwin.hi)]

@@ -197,7 +197,6 @@ def deferred_calibration_size(scene: Scene, sizes) -> int | None:
         return None
     table = farfield.AUTO_MIN_L[scene.engine.precision].get(scene.protocol.kind, {})
     Lt = table.get(scene.lattice.d, big[0])
-    Lt += Lt % 2
     return min(big[0], Lt) if deferred(at_size(scene, Lt)) else big[0]
 
 
@@ -235,9 +234,9 @@ class Model:
             kind = self.scene.protocol.kind
             return self.points[Lc]["seconds_per_event"] * deferred_growth(L ** self.d, kind) / deferred_growth(
                 Lc ** self.d, kind)
-        same = [Lc for Lc in same if not path] or sorted(self.points)  # no deferred point: direct prices
-        Ns = np.array([Lc ** self.d for Lc in same], float)
-        ts = np.array([self.points[Lc]["seconds_per_event"] for Lc in same], float)
+        pts = same if same and not path else sorted(self.points)  # a deferred size with no deferred point:
+        Ns = np.array([Lc ** self.d for Lc in pts], float)      # direct prices (an upper estimate)
+        ts = np.array([self.points[Lc]["seconds_per_event"] for Lc in pts], float)
         a, b = fit_overhead_plus_sites(Ns, ts)
         return a + b * L ** self.d
 

@@ -69,21 +69,19 @@ def level_series(table_json: Path) -> dict:
     return out
 
 
-REFUSED: list[str] = []   # the pairs and sizes whose fit the rule refused, with its reason (into the JSON)
-
-
-def tau_series(directory: Path, resampler: Resampler) -> dict:
-    """'tau overlap' -> [(L_small, L_large, value, err)], 'tau single [10, 100]' -> [(L, L, value, err)]."""
+def tau_series(directory: Path, resampler: Resampler) -> tuple[dict, list[str]]:
+    """('tau overlap' -> [(L_small, L_large, value, err)], 'tau single [10, 100]' -> [(L, L, value, err)]),
+    and the pairs and sizes whose fit the rule refused, each with its reason."""
     files = [store.read_results(p) for p in sorted(Path(directory).glob("fixed_stress_L*_sigma*.h5"))]
     files.sort(key=lambda r: r["scene"].lattice.L)
     opt = Options()
-    pairs, single = [], []
+    pairs, single, refused = [], [], []
     for a, b in zip(files, files[1:]):
         try:
             e = tau_mod.tau_from_overlap([a, b], opt, resampler)
         except AnalysisError as exc:
-            REFUSED.append(f"{directory}: tau overlap L={a['scene'].lattice.L}/{b['scene'].lattice.L}: {exc}")
-            print(REFUSED[-1], file=sys.stderr)
+            refused.append(f"{directory}: tau overlap L={a['scene'].lattice.L}/{b['scene'].lattice.L}: {exc}")
+            print(refused[-1], file=sys.stderr)
             continue
         pairs.append((a["scene"].lattice.L, b["scene"].lattice.L, e.value, 0.5 * (e.hi - e.lo) / 1.96))
     shared = Options(windows={"S": Window(*SHARED_WINDOW)})
@@ -92,11 +90,12 @@ def tau_series(directory: Path, resampler: Resampler) -> dict:
         try:
             e = tau_mod.tau_of_file(r, shared, resampler)
         except AnalysisError as exc:
-            REFUSED.append(f"{directory}: tau single L={L}: {exc}")
-            print(REFUSED[-1], file=sys.stderr)
+            refused.append(f"{directory}: tau single L={L}: {exc}")
+            print(refused[-1], file=sys.stderr)
             continue
         single.append((L, L, e.value, 0.5 * (e.hi - e.lo) / 1.96))
-    return {"tau overlap (pair)": pairs, f"tau single size, S in [{SHARED_WINDOW[0]:g}, {SHARED_WINDOW[1]:g}]": single}
+    return ({"tau overlap (pair)": pairs, f"tau single size, S in [{SHARED_WINDOW[0]:g}, {SHARED_WINDOW[1]:g}]": single},
+            refused)
 
 
 def inverse_L(p, what: str) -> float:
@@ -134,13 +133,16 @@ def main(argv=None) -> int:
     ap.add_argument("--n-resamples", type=int, default=200, help="bootstrap replicates of the tau fits (default 200)")
     args = ap.parse_args(argv)
     series: dict[int, dict] = {}
+    refused: list[str] = []
     resampler = Resampler(args.n_resamples)
     for spec in args.table:
         d, path = spec.split("=", 1)
         series.setdefault(int(d), {}).update(level_series(Path(path)))
     for spec in args.tau:
         d, path = spec.split("=", 1)
-        series.setdefault(int(d), {}).update(tau_series(Path(path), resampler))
+        taus, why = tau_series(Path(path), resampler)
+        series.setdefault(int(d), {}).update(taus)
+        refused += why
     if not series:
         ap.error("nothing to draw: give --table D=JSON and/or --tau D=DIR")
 
@@ -182,7 +184,7 @@ def main(argv=None) -> int:
     fig.tight_layout()
     fig.savefig(args.out, dpi=80)
     print(f"wrote {args.out}")
-    out["refused"] = REFUSED
+    out["refused"] = refused
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
         print(f"wrote {args.json}")

@@ -94,6 +94,18 @@ def test_resume_refuses_another_scene(tmp_path):
         restart.Checkpoint.discard(tmp_path / "notours")
 
 
+def test_a_realisation_finishing_is_not_a_partial_one(tmp_path):
+    """The kill test's wait condition: done-i beside state-i (save_done between its two steps) is not yet a
+    partial realisation; another index's state is."""
+    ck = tmp_path / "ck"
+    ck.mkdir()
+    (ck / "done-000000.npz").write_bytes(b"")
+    (ck / "state-000000.npz").write_bytes(b"")
+    assert not _unfinished(ck)
+    (ck / "state-000001.npz").write_bytes(b"")
+    assert _unfinished(ck)
+
+
 def test_sigkill_then_restart_gives_identical_results(tmp_path, reference):
     f = _scene_file(tmp_path)
     out = tmp_path / "o.h5"

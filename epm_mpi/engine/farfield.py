@@ -323,6 +323,26 @@ def _apply_exact(s, unst, tree, row_counts, Gf, elist, ne, n0, n1, n2, i0, i1, i
     return nunst
 
 
+@nb.njit(inline="always")
+def _near_run(s, ex, Gnear, smax, o, j2a, j2b, g, a, qrow, b):
+    """Deferred sites j2a .. j2b - 1 of a row (offset o) take the near kick (table entries from g on), patch by
+    patch, each patch's smax raised to its largest deferred stress: no wraparound or patch lookup per site."""
+    t = j2a
+    while t < j2b:
+        e = min((t // b + 1) * b, j2b)
+        m = -np.inf
+        for j2 in range(t, e):
+            j = _unsigned(o + j2)
+            v = s[j] + a * Gnear[_unsigned(g + j2 - j2a)]
+            if ex[j] == 0:
+                s[j] = v
+                m = v if v > m else m
+        q = qrow + t // b
+        if m > smax[q]:
+            smax[q] = m
+        t = e
+
+
 @nb.njit(**_no_refcount)
 def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
              ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs, geo, pof):
@@ -361,19 +381,19 @@ def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
         for a1 in range(-R, R + 1):
             j1 = i1 + a1
             j1 = j1 + n1 if j1 < 0 else (j1 - n1 if j1 >= n1 else j1)
-            g = ((a0 + R0) * w2 + a1 + R) * w2 + R
+            g = ((a0 + R0) * w2 + a1 + R) * w2  # the table's entry for a2 = -R
             o = (j0 * n1 + j1) * n2
             qrow = (pof[0, j0] * Q1 + pof[1, j1]) * Q2
-            for a2 in range(-R, R + 1):
-                j2 = i2 + a2
-                j2 = j2 + n2 if j2 < 0 else (j2 - n2 if j2 >= n2 else j2)
-                j = _unsigned(o + j2)
-                if ex[j] == 0:
-                    v = s[j] + a * Gnear[_unsigned(g + a2)]
-                    s[j] = v
-                    q = qrow + pof[2, j2]
-                    if v > smax[q]:
-                        smax[q] = v
+            # the row's box, i2 - R .. i2 + R, as at most two runs that do not wrap
+            lo = i2 - R
+            if lo < 0:
+                _near_run(s, ex, Gnear, smax, o, lo + n2, n2, g, a, qrow, b)
+                _near_run(s, ex, Gnear, smax, o, 0, i2 + R + 1, g - lo, a, qrow, b)
+            elif i2 + R >= n2:
+                _near_run(s, ex, Gnear, smax, o, lo, n2, g, a, qrow, b)
+                _near_run(s, ex, Gnear, smax, o, 0, i2 + R + 1 - n2, g + n2 - lo, a, qrow, b)
+            else:
+                _near_run(s, ex, Gnear, smax, o, lo, i2 + R + 1, g, a, qrow, b)
     c2 = _cycles()
     fi[F_CYC + 1] += c2 - c1
     # 3. patch bounds: the deferred sum at the patch's centre site (exact, signed) and a bound on how far any
@@ -835,7 +855,10 @@ class FarField:
         # the folded tables: in the stress dtype for exact updates (the direct path's very values), in float64
         # for catch-ups (the deferred sum is float64, as the FFT's)
         self.Gf = fold(np.ascontiguousarray(G, dtype=dtype).reshape(kshape), d)
-        self.Gf64 = fold(np.ascontiguousarray(G, dtype=np.float64).reshape(kshape), d)
+        # one array when the stress is float64: exact updates and catch-ups then share one table's cache lines
+        # (two copies of the same values took twice the L2: 0.53 MB at 2D L = 512, 2.1 MB at 1024)
+        self.Gf64 = (self.Gf if self.Gf.dtype == np.float64
+                     else fold(np.ascontiguousarray(G, dtype=np.float64).reshape(kshape), d))
         if not np.array_equal(unfold(self.Gf, d, L).reshape(G.shape), G):
             raise ValueError("the deferred far field needs a propagator with the kernel's symmetries to the last "
                              "bit (kernels.symmetrised)")
@@ -931,9 +954,9 @@ class FarField:
     def table_bytes(self) -> dict:
         """Bytes of the propagator-derived tables of this path (the folded ones, the near box, the bound
         tables), and of its per-site and per-patch state."""
-        tables = sum(a.nbytes for a in (self.Gf, self.Gf64, self.Gnear, self.GVc, self.GVv))
-        if self.Gf.dtype == np.float64:
-            tables -= self.Gf64.nbytes  # the same values: numpy keeps two copies, but one would do
+        tables = sum(a.nbytes for a in (self.Gf, self.Gnear, self.GVc, self.GVv))
+        if self.Gf64 is not self.Gf:
+            tables += self.Gf64.nbytes
         state = sum(a.nbytes for a in (self.ex, self.elist, self.B, self.smax, self.hits, self.fev, self.famp))
         return {"tables": tables, "state": state, "fft_spectrum": self.conv.Khat.nbytes}
 

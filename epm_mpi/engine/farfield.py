@@ -325,22 +325,34 @@ def _apply_exact(s, unst, tree, row_counts, Gf, elist, ne, n0, n1, n2, i0, i1, i
 
 @nb.njit(inline="always")
 def _near_run(s, ex, Gnear, smax, o, j2a, j2b, g, a, qrow, b):
-    """Deferred sites j2a .. j2b - 1 of a row (offset o) take the near kick (table entries from g on), patch by
-    patch, each patch's smax raised to its largest deferred stress: no wraparound or patch lookup per site."""
+    """Deferred sites j2a .. j2b - 1 of a row (offset o) take the near kick (table entries from g on); then each
+    patch's smax is raised to its largest deferred stress. No wraparound or patch lookup per site."""
+    for j2 in range(j2a, j2b):
+        j = _unsigned(o + j2)
+        # a multiply by 0 or 1 rather than a branch, so that the loop vectorises: an exact site (it took the
+        # whole propagator already) adds +0, which leaves its stress as it is
+        keep = np.float64(ex[j] == 0)
+        s[j] = s[j] + (a * keep) * Gnear[_unsigned(g + j2 - j2a)]
+    q2 = j2a // b  # one division a run: the patches then follow one another every b sites
     t = j2a
     while t < j2b:
-        e = min((t // b + 1) * b, j2b)
-        m = -np.inf
-        for j2 in range(t, e):
-            j = _unsigned(o + j2)
-            v = s[j] + a * Gnear[_unsigned(g + j2 - j2a)]
-            if ex[j] == 0:
-                s[j] = v
-                m = v if v > m else m
-        q = qrow + t // b
-        if m > smax[q]:
-            smax[q] = m
+        e = min((q2 + 1) * b, j2b)
+        m = _deferred_max(s, ex, o, t, e)
+        if m > smax[qrow + q2]:
+            smax[qrow + q2] = m
         t = e
+        q2 += 1
+
+
+@nb.njit(inline="always", fastmath={"nnan"}, error_model="numpy")
+def _deferred_max(s, ex, o, t, e):
+    """The largest stress among the deferred sites t .. e - 1 of a row (-inf if none); nnan lets the max
+    vectorise (a stress is never NaN here: run_chunk stops on a non-finite one)."""
+    m = -np.inf
+    for j2 in range(t, e):
+        j = _unsigned(o + j2)
+        m = max(m, s[j] if ex[j] == 0 else -np.inf)
+    return m
 
 
 @nb.njit(**_no_refcount)
@@ -794,7 +806,7 @@ def defaults(d: int, L: int) -> dict:
     """Patch size b, near-box radius R, largest batch F of a lattice: the best of a few tried per size
     (docs/performance.md, section 1b; bench --engine)."""
     if d == 2:
-        return dict(b=8, R=10, F=2048) if L <= 512 else dict(b=16, R=16, F=2048)
+        return dict(b=8, R=14, F=2048) if L <= 256 else dict(b=16, R=24, F=2048)
     return dict(b=4, R=4, F=2048)
 
 

@@ -524,6 +524,23 @@ def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, B, smax, G
     return best
 
 
+@nb.njit(inline="always", fastmath={"nnan"}, error_model="numpy")
+def _mark_block(s, unst, ex, o, n, lim):
+    """Sites o .. o + n - 1: ex = 1 where the stress is within the margin of threshold or the site is unstable,
+    else 0; returns the largest stress of the others (-inf if none) and how many were marked. Selects, no
+    branches, so that it vectorises (nnan: a stress is never NaN here)."""
+    m = -np.inf
+    cnt = 0
+    for k in range(n):
+        j = _unsigned(o + k)
+        v = np.float64(s[j])
+        mark = v >= lim or unst[j] != 0
+        ex[j] = np.uint8(mark)
+        m = max(m, -np.inf if mark else v)
+        cnt += np.int64(mark)
+    return m, cnt
+
+
 @nb.njit(**_opts)
 def ff_rebatch(s, unst, thr, conv, add, ex, elist, B, smax, fi, ffs, n0, n1, n2, geo, pof):
     """Start a batch on the current field in one row-major pass: with ``add``, every deferred site first takes
@@ -557,18 +574,14 @@ def ff_rebatch(s, unst, thr, conv, add, ex, elist, B, smax, fi, ffs, n0, n1, n2,
                     viol += np.int64(deferred and v >= tn)
             qrow = (pof[0, j0] * Q1 + pof[1, j1]) * Q2
             for q2 in range(Q2):
-                mx = -np.inf
-                for j2 in range(q2 * b, (q2 + 1) * b):
-                    j = _unsigned(o + j2)
-                    v = np.float64(s[j])
-                    if v >= lim or unst[j] != 0:
-                        ex[j] = 1
-                        elist[ne, 0] = j
-                        elist[ne, 1], elist[ne, 2], elist[ne, 3] = j0, j1, j2
-                        ne += 1
-                    else:
-                        ex[j] = 0
-                        mx = max(mx, v)
+                mx, cnt = _mark_block(s, unst, ex, o + q2 * b, b, lim)
+                if cnt:  # rare: a site within the margin of threshold, or unstable, is listed
+                    for j2 in range(q2 * b, (q2 + 1) * b):
+                        j = _unsigned(o + j2)
+                        if ex[j]:
+                            elist[ne, 0] = j
+                            elist[ne, 1], elist[ne, 2], elist[ne, 3] = j0, j1, j2
+                            ne += 1
                 q = qrow + q2
                 smax[q] = max(smax[q], mx)
     fi[F_VIOLATIONS] += viol

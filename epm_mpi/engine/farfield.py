@@ -792,12 +792,12 @@ def deferred_pays(scene) -> bool:
 
 
 # smallest L (per precision, protocol and d) where engine.far_field = auto chooses the deferred path: faster
-# in every row measured (2026-12-22, docs/performance.md 1b, bench --engine with nothing else running;
-# deferred/direct), with the direct path kept where a row was within ~20% of break-even:
-# float64: 2D 1.25-1.54 (L = 256), 1.81-2.94 (512), 4.00-5.94 (1024); 3D 1.14-1.24 (32: kept direct),
-#   2.34-2.61 (48), 3.22-3.66 (64), 7.1-10.1 (96), the three protocols;
-# float32 (the direct path is ~2x faster in float32, the FFT is float64 either way): 2D 0.66-1.13 (256),
-#   1.21-1.58 (512), 2.04-2.32 (1024); 3D 0.97-1.05 (32), 1.75-2.35 (48), 2.01-2.95 (64).
+# in every row measured (docs/performance.md 1b, bench --engine with nothing else running; deferred/direct),
+# with the direct path kept where a row was within ~20% of break-even or the pinned scenes run (3D L = 32).
+# Second pass of issue 34 (2026-12-22), float64: 2D 1.46-2.33 (L = 256), 2.32-2.97 (512), 4.90-6.45 (1024);
+#   3D 1.26-1.48 (32: kept direct, as the pinned 3D scenes ran), 2.46-2.88 (48), 3.28-3.95 (64), 6.0-7.6 (96);
+# float32 (the direct path is ~2x faster in float32, the FFT is float64 either way): 2D 1.07-1.51 (256: kept
+#   direct, within 20%), 1.54-1.70 (512), 2.04-2.79 (1024); 3D 0.93-0.96 (32), 2.14-2.38 (48), 2.52-3.19 (64).
 AUTO_MIN_L = {
     "float64": {"fixed_stress": {2: 256, 3: 48}, "extremal": {2: 256, 3: 48}, "fixed_rate": {2: 256, 3: 48}},
     "float32": {"fixed_stress": {2: 512, 3: 48}, "extremal": {2: 512, 3: 48}, "fixed_rate": {2: 512, 3: 48}},

@@ -85,12 +85,39 @@ def overlap_pairs(files: list[str], resampler: Resampler) -> list[dict]:
     return out
 
 
+def figure(groups: list[dict], out: str, tau_ref: float = 1.3) -> None:
+    """One panel per series: S^tau_ref rho(S) of each file (pooled realisations, log bins), the shared window
+    shaded, so that a change of slope on it between sizes or stresses is seen, not only fitted."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(groups), figsize=(4.2 * len(groups), 3.6), squeeze=False)
+    for ax, g in zip(axes[0], groups):
+        for x in g["rows"]:
+            r = store.read_results(x["file"])
+            e = np.asarray(r["edges"]["S"], float)
+            n = np.asarray(r["realisations"]["S_counts"], float).sum(axis=0)[1:-1]  # under/overflow dropped
+            mid, rho = np.sqrt(e[:-1] * e[1:]), n / np.diff(e) / max(n.sum(), 1.0)
+            keep = rho > 0
+            lab = f"L = {x['L']}, Sigma = {x['sigma']:.4f}" + (f": tau {x['tau']:.2f}" if x["tau"] is not None else "")
+            ax.loglog(mid[keep], mid[keep] ** tau_ref * rho[keep], "o-", ms=2.5, lw=1, label=lab)
+        ax.axvspan(*SHARED_WINDOW, color="0.9", zorder=0)
+        ax.set_xlabel("S")
+        ax.set_ylabel(f"S^{tau_ref:g} rho(S)")
+        ax.set_title(g["name"], fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--group", nargs="+", action="append", required=True, metavar=("NAME", "FILE"),
                     help="a series: its name, then its results files")
     ap.add_argument("--n-resamples", type=int, default=200, help="bootstrap replicates per fit (default 200)")
     ap.add_argument("--json", default=None, metavar="FILE")
+    ap.add_argument("--figure", default=None, metavar="PNG", help="S^1.3 rho(S) of every file, a panel per series")
     args = ap.parse_args(argv)
     for g in args.group:
         if len(g) < 2:
@@ -113,6 +140,8 @@ def main(argv=None) -> int:
                  else f"refused: {x['refused']}")
             print(f"| {name}: overlap of L = {x['L'][0]}/{x['L'][1]} (the paper's rule) | | | | | | | | {t} |")
         groups.append({"name": name, "rows": rows, "overlap": pairs})
+    if args.figure:
+        figure(groups, args.figure)
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"window": list(SHARED_WINDOW), "n_resamples": args.n_resamples,

@@ -75,7 +75,7 @@ def overlap_pairs(files: list[str], resampler: Resampler) -> list[dict]:
             if a["scene"].lattice.L == b["scene"].lattice.L:
                 continue
             x = {"L": [int(a["scene"].lattice.L), int(b["scene"].lattice.L)], "sigma": float(a["scene"].protocol.sigma),
-                 "kick": a["scene"].protocol.kick}
+                 "kick": a["scene"].protocol.kick, "files": [str(a["path"]), str(b["path"])]}
             try:
                 e = tau_mod.tau_from_overlap([a, b], Options(), resampler)
                 x.update(tau=float(e.value), ci=[float(e.lo), float(e.hi)])

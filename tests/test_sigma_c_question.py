@@ -20,6 +20,7 @@ def test_overlap_pairs_only_sizes_of_one_series():
     pairs = sq.overlap_pairs(files, Resampler(20))
     # the below-Sigma_c file between them (other Sigma, other kick) neither pairs nor breaks the weakest pair
     assert [(p["L"], p["kick"]) for p in pairs] == [([128, 256], "weakest")]
+    assert [f.split("/")[-1] for f in pairs[0]["files"]] == ["weakest_L128_sigmaSigma_c.h5", "weakest_L256_sigmaSigma_c.h5"]
 
 
 def test_a_row_reports_its_refusal_instead_of_dropping_it():

@@ -33,18 +33,20 @@ import sys
 import numpy as np
 
 from epm_mpi import store
-from epm_mpi.analysis.common import AnalysisError, Window
+from epm_mpi.analysis.common import AnalysisError, Window, geometric_centres
 from epm_mpi.analysis.exponents import tau as tau_mod
 from epm_mpi.analysis.methods.bootstrap import Resampler
 from epm_mpi.analysis.report import Options
+from epm_mpi.observables import density
 
 #: the window shared by every size (docs/model.md's, and the effective-exponent figure's)
 SHARED_WINDOW = (10.0, 100.0)
 
 
-def row(path: str, resampler: Resampler) -> dict:
-    """tau on the shared window, with its interval, and what the run was: L, Sigma, kick, A, <S>."""
-    r = store.read_results(path)
+def row(r: dict, resampler: Resampler) -> dict:
+    """tau on the shared window, with its interval, and what the run was (``r``: store.read_results of one
+    file): L, Sigma, kick, A, <S>."""
+    path = str(r["path"])
     sc = r["scene"]
     real = r["realisations"]
     counts = np.asarray(real["counts"], float).sum(axis=0)  # events, avalanches, kicks, loads
@@ -60,12 +62,11 @@ def row(path: str, resampler: Resampler) -> dict:
     return out
 
 
-def overlap_pairs(files: list[str], resampler: Resampler) -> list[dict]:
+def overlap_pairs(results: list[dict], resampler: Resampler) -> list[dict]:
     """tau by the paper's rule (exponents.tau.tau_from_overlap) for each consecutive pair of sizes within each
-    series of one Sigma, kick and A among ``files`` (files of other series in between do not break a pair)."""
+    series of one Sigma, kick and A among ``results`` (files of other series in between do not break a pair)."""
     series: dict = {}
-    for f in files:
-        r = store.read_results(f)
+    for r in results:
         p = r["scene"].protocol
         series.setdefault((float(p.sigma), p.kick, float(p.A)), []).append(r)
     out = []
@@ -93,11 +94,10 @@ def figure(groups: list[dict], out: str, tau_ref: float = 1.3) -> None:
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, len(groups), figsize=(4.2 * len(groups), 3.6), squeeze=False)
     for ax, g in zip(axes[0], groups):
-        for x in g["rows"]:
-            r = store.read_results(x["file"])
+        for x, r in zip(g["rows"], g["results"]):
             e = np.asarray(r["edges"]["S"], float)
-            n = np.asarray(r["realisations"]["S_counts"], float).sum(axis=0)[1:-1]  # under/overflow dropped
-            mid, rho = np.sqrt(e[:-1] * e[1:]), n / np.diff(e) / max(n.sum(), 1.0)
+            rho = density(np.asarray(r["realisations"]["S_counts"], float).sum(axis=0), e)
+            mid = geometric_centres(e)
             keep = rho > 0
             lab = f"L = {x['L']}, Sigma = {x['sigma']:.4f}" + (f": tau {x['tau']:.2f}" if x["tau"] is not None else "")
             ax.loglog(mid[keep], mid[keep] ** tau_ref * rho[keep], "o-", ms=2.5, lw=1, label=lab)
@@ -128,25 +128,26 @@ def main(argv=None) -> int:
     print("| series | L | Sigma | kick | A | realisations | avalanches | <S> (events per avalanche) | tau |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name, *files in args.group:
-        rows = [row(f, resampler) for f in files]
+        results = [store.read_results(f) for f in files]  # each file read once: rows, pairs and figure
+        rows = [row(r, resampler) for r in results]
         for x in rows:
             t = (f"{x['tau']:.3f} [{x['ci'][0]:.3f}, {x['ci'][1]:.3f}]" if x["tau"] is not None
                  else f"refused: {x['refused']}")
             print(f"| {name} | {x['L']} | {x['sigma']:.4f} | {x['kick']} | {x['A']:g} | {x['realisations']} | "
                   f"{x['avalanches']} | {x['mean_S']:.1f} | {t} |")
-        pairs = overlap_pairs(files, resampler)
+        pairs = overlap_pairs(results, resampler)
         for x in pairs:
             t = (f"{x['tau']:.3f} [{x['ci'][0]:.3f}, {x['ci'][1]:.3f}]" if x["tau"] is not None
                  else f"refused: {x['refused']}")
             print(f"| {name}: overlap of L = {x['L'][0]}/{x['L'][1]} (the paper's rule) | | | | | | | | {t} |")
-        groups.append({"name": name, "rows": rows, "overlap": pairs})
+        groups.append({"name": name, "rows": rows, "overlap": pairs, "results": results})
     if args.figure:
         figure(groups, args.figure)
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"window": list(SHARED_WINDOW), "n_resamples": args.n_resamples,
                        "machine": f"{platform.processor() or platform.machine()}, Python {platform.python_version()}",
-                       "groups": groups}, f, indent=1)
+                       "groups": [{k: v for k, v in g.items() if k != "results"} for g in groups]}, f, indent=1)
     return 0
 
 

@@ -432,3 +432,29 @@ def test_kick_limit_is_reported_on_the_deferred_path(F):
     r.far = farfield.FarField(r.params.propagator, r.params.shape, r.dtype, F=F)
     with pytest.raises(EngineError, match="max_kicks"):
         r.run()
+
+
+def test_a_batch_starts_with_the_sites_within_the_margin_of_threshold_exact():
+    """ff_rebatch (the batch start, and every flush): a stable site closer to threshold than the margin, or an
+    unstable one, is exact and listed in site order; every other site is deferred, its patch's smax its
+    largest stress (the rounding the margin covers could otherwise carry such a site over unseen)."""
+    L, d = 16, 2
+    G_doubled = kernels._doubled(d, L, "eshelby", "continuum", 0.5, 0, "float64").reshape(-1)
+    shape, N = (1, L, L), L * L
+    far = farfield.FarField(G_doubled, shape, np.float64, b=4, R=1, F=64)
+    thr = 1.0
+    s = np.linspace(0.0, 0.9, N)
+    near, unstable = [37, 200], [91]
+    s[near] = thr - 1e-15  # within the margin 8 u (|thr| + 2) of threshold, below it
+    s[unstable] = thr + 0.5
+    unst = (s >= thr).astype(np.uint8)
+    ex, elist, B, smax, *_ = far.arrays()
+    farfield.ff_rebatch(s, unst, thr, s, False, ex, elist, B, smax, far.fi, far.ffs, *shape, far.geo, far.pof)
+    ne = int(far.fi[farfield.F_NE])
+    assert list(elist[:ne, 0]) == sorted(near + unstable)
+    assert np.array_equal(np.nonzero(far.exact_sites())[0], sorted(near + unstable))
+    b = far.geo[farfield.G_B]
+    patch = (np.arange(N) // L // b) * (L // b) + (np.arange(N) % L) // b
+    for q in range(smax.size):
+        mine = (patch == q) & ~far.exact_sites()
+        assert smax[q] == s[mine].max()

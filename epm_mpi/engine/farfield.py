@@ -139,6 +139,18 @@ def _prefetch(typingctx, arr, idx):
     return nb.types.none(arr, nb.types.intp), codegen
 
 
+@intrinsic
+def _maxnum(typingctx, a, b):
+    """max(a, b) as llvm.maxnum: LLVM vectorises a reduction of it, while the select that max() and a
+    comparison give stays scalar (its vectoriser wants a function-wide no-NaN attribute numba never sets,
+    fastmath or not: measured, no vmaxpd in the loop). Same value as max() for the finite stresses here."""
+    def codegen(context, builder, sig, args):
+        f64 = ir.DoubleType()
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(f64, [f64, f64]), "llvm.maxnum.f64")
+        return builder.call(fn, args)
+    return nb.types.float64(nb.types.float64, nb.types.float64), codegen
+
+
 @nb.njit(inline="always")
 def _margin(ffs, thr):
     return ffs[FS_FFT_C] * ffs[FS_SABS] + 8.0 * ffs[FS_U] * (abs(thr) + 2.0)
@@ -344,14 +356,14 @@ def _near_run(s, ex, Gnear, smax, o, j2a, j2b, g, a, qrow, b):
         q2 += 1
 
 
-@nb.njit(inline="always", fastmath={"nnan"}, error_model="numpy")
+@nb.njit(inline="always")
 def _deferred_max(s, ex, o, t, e):
-    """The largest stress among the deferred sites t .. e - 1 of a row (-inf if none); nnan lets the max
-    vectorise (a stress is never NaN here: run_chunk stops on a non-finite one)."""
+    """The largest stress among the deferred sites t .. e - 1 of a row (-inf if none), by _maxnum so that it
+    vectorises (a stress is never NaN here: run_chunk stops on a non-finite one)."""
     m = -np.inf
     for j2 in range(t, e):
         j = _unsigned(o + j2)
-        m = max(m, s[j] if ex[j] == 0 else -np.inf)
+        m = _maxnum(m, np.float64(s[j]) if ex[j] == 0 else -np.inf)
     return m
 
 
@@ -524,19 +536,21 @@ def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, B, smax, G
     return best
 
 
-@nb.njit(inline="always", fastmath={"nnan"}, error_model="numpy")
+@nb.njit(inline="always")
 def _mark_block(s, unst, ex, o, n, lim):
     """Sites o .. o + n - 1: ex = 1 where the stress is within the margin of threshold or the site is unstable,
     else 0; returns the largest stress of the others (-inf if none) and how many were marked. Selects, no
-    branches, so that it vectorises (nnan: a stress is never NaN here)."""
+    branches, and the stores in a loop of their own: a reduction beside a store stays scalar (measured)."""
     m = -np.inf
-    cnt = 0
     for k in range(n):
         j = _unsigned(o + k)
         v = np.float64(s[j])
-        mark = v >= lim or unst[j] != 0
+        m = _maxnum(m, -np.inf if (v >= lim) | (unst[j] != 0) else v)  # not `or`: its short circuit branches
+    cnt = 0
+    for k in range(n):
+        j = _unsigned(o + k)
+        mark = (np.float64(s[j]) >= lim) | (unst[j] != 0)
         ex[j] = np.uint8(mark)
-        m = max(m, -np.inf if mark else v)
         cnt += np.int64(mark)
     return m, cnt
 

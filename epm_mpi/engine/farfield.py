@@ -336,40 +336,38 @@ def _apply_exact(s, unst, tree, row_counts, Gf, elist, ne, n0, n1, n2, i0, i1, i
 
 
 @nb.njit(inline="always")
-def _near_run(s, ex, Gnear, smax, o, j2a, j2b, g, a, qrow, b):
-    """Deferred sites j2a .. j2b - 1 of a row (offset o) take the near kick (table entries from g on); then each
-    patch's smax is raised to its largest deferred stress. No wraparound or patch lookup per site."""
-    for j2 in range(j2a, j2b):
-        j = _unsigned(o + j2)
-        # a multiply by 0 or 1 rather than a branch, so that the loop vectorises: an exact site (it took the
-        # whole propagator already) adds +0, which leaves its stress as it is
-        keep = np.float64(ex[j] == 0)
-        s[j] = s[j] + (a * keep) * Gnear[_unsigned(g + j2 - j2a)]
-    q2 = j2a // b  # one division a run: the patches then follow one another every b sites
-    t = j2a
-    while t < j2b:
-        e = min((q2 + 1) * b, j2b)
-        m = _deferred_max(s, ex, o, t, e)
-        if m > smax[qrow + q2]:
-            smax[qrow + q2] = m
-        t = e
-        q2 += 1
+def _wrap(j, n):
+    """j on a periodic axis of n sites, for j in (-n, 2n)."""
+    return j + n if j < 0 else (j - n if j >= n else j)
 
 
 @nb.njit(inline="always")
-def _deferred_max(s, ex, o, t, e):
-    """The largest stress among the deferred sites t .. e - 1 of a row (-inf if none), by _maxnum so that it
-    vectorises (a stress is never NaN here: run_chunk stops on a non-finite one)."""
-    m = -np.inf
-    for j2 in range(t, e):
+def _near_run(s, ex, Gnear, colmax, o, j2a, j2b, g, a, c0):
+    """Deferred sites j2a .. j2b - 1 of a row (offset o) take the near kick (table entries from g on), and the
+    band's column maxima (from column c0 on) are raised to their new stresses. No wraparound or patch lookup
+    per site."""
+    for j2 in range(j2a, j2b):
         j = _unsigned(o + j2)
-        m = _maxnum(m, np.float64(s[j]) if ex[j] == 0 else -np.inf)
+        # a multiply by 0 or 1 rather than a branch, so that the loop vectorises: an exact site (it took the
+        # whole propagator already) adds +0, which leaves its stress as it is, and stays out of the maxima
+        keep = ex[j] == 0
+        v = s[j] + (a * np.float64(keep)) * Gnear[_unsigned(g + j2 - j2a)]
+        s[j] = v
+        c = _unsigned(c0 + j2 - j2a)
+        colmax[c] = _maxnum(colmax[c], np.float64(v) if keep else -np.inf)
+
+
+@nb.njit(inline="always")
+def _column_max(colmax, t, e):
+    m = -np.inf
+    for c in range(t, e):
+        m = _maxnum(m, colmax[_unsigned(c)])
     return m
 
 
 @nb.njit(**_no_refcount)
 def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
-             ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs, geo, pof):
+             ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
     """One event of amplitude amp at site (thr: the threshold after it): the direct update's unstable set."""
     i0, i1, i2 = _coords(site, n1, n2)
     a = s.dtype.type(amp)
@@ -395,29 +393,52 @@ def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
     c1 = _cycles()
     fi[F_CYC] += c1 - c0
     # 2. the near box of every deferred site, now, from its own small dense table (no integer division:
-    #    patches are looked up in pof)
+    #    patches are looked up in pof), band by band: the box rows that share a patch row keep a running
+    #    maximum per column (colmax, elementwise: it vectorises), reduced once per patch at the band's end
+    #    instead of once per row and patch (the reductions, most of them over part of a patch, were 2/3 of
+    #    the box's time)
     R0, R = geo[G_R0], geo[G_R]
     Q1, Q2 = geo[G_Q1], geo[G_Q2]
     w2 = 2 * R + 1
-    for a0 in range(-R0, R0 + 1):
-        j0 = i0 + a0
-        j0 = j0 + n0 if j0 < 0 else (j0 - n0 if j0 >= n0 else j0)
-        for a1 in range(-R, R + 1):
-            j1 = i1 + a1
-            j1 = j1 + n1 if j1 < 0 else (j1 - n1 if j1 >= n1 else j1)
-            g = ((a0 + R0) * w2 + a1 + R) * w2  # the table's entry for a2 = -R
-            o = (j0 * n1 + j1) * n2
+    lo = i2 - R
+    a0 = -R0
+    while a0 <= R0:
+        j0 = _wrap(i0 + a0, n0)
+        e0 = min(R0, a0 + (pof[0, j0] + 1) * b0 - 1 - j0)  # the last box layer in this patch layer
+        a1 = -R
+        while a1 <= R:
+            j1 = _wrap(i1 + a1, n1)
+            e1 = min(R, a1 + (pof[1, j1] + 1) * b - 1 - j1)  # the last box row in this patch row
+            for c in range(w2):
+                colmax[c] = -np.inf
+            for r0 in range(a0, e0 + 1):
+                k0 = _wrap(i0 + r0, n0)
+                for r1 in range(a1, e1 + 1):
+                    k1 = _wrap(i1 + r1, n1)
+                    g = ((r0 + R0) * w2 + r1 + R) * w2  # the table's entry for a2 = -R
+                    o = (k0 * n1 + k1) * n2
+                    # the row's box, i2 - R .. i2 + R, as at most two runs that do not wrap
+                    if lo < 0:
+                        _near_run(s, ex, Gnear, colmax, o, lo + n2, n2, g, a, 0)
+                        _near_run(s, ex, Gnear, colmax, o, 0, i2 + R + 1, g - lo, a, -lo)
+                    elif i2 + R >= n2:
+                        _near_run(s, ex, Gnear, colmax, o, lo, n2, g, a, 0)
+                        _near_run(s, ex, Gnear, colmax, o, 0, i2 + R + 1 - n2, g + n2 - lo, a, n2 - lo)
+                    else:
+                        _near_run(s, ex, Gnear, colmax, o, lo, i2 + R + 1, g, a, 0)
+            # each patch the band's columns cross: box column c is site column i2 - R + c (periodic)
             qrow = (pof[0, j0] * Q1 + pof[1, j1]) * Q2
-            # the row's box, i2 - R .. i2 + R, as at most two runs that do not wrap
-            lo = i2 - R
-            if lo < 0:
-                _near_run(s, ex, Gnear, smax, o, lo + n2, n2, g, a, qrow, b)
-                _near_run(s, ex, Gnear, smax, o, 0, i2 + R + 1, g - lo, a, qrow, b)
-            elif i2 + R >= n2:
-                _near_run(s, ex, Gnear, smax, o, lo, n2, g, a, qrow, b)
-                _near_run(s, ex, Gnear, smax, o, 0, i2 + R + 1 - n2, g + n2 - lo, a, qrow, b)
-            else:
-                _near_run(s, ex, Gnear, smax, o, lo, i2 + R + 1, g, a, qrow, b)
+            c = 0
+            while c < w2:
+                j2 = _wrap(lo + c, n2)
+                q2 = pof[2, j2]
+                e = min(w2, c + (q2 + 1) * b - j2)
+                m = _column_max(colmax, c, e)
+                if m > smax[qrow + q2]:
+                    smax[qrow + q2] = m
+                c = e
+            a1 = e1 + 1
+        a0 = e0 + 1
     c2 = _cycles()
     fi[F_CYC + 1] += c2 - c1
     # 3. patch bounds: the deferred sum at the patch's centre site (exact, signed) and a bound on how far any
@@ -611,14 +632,14 @@ def ff_rebatch(s, unst, thr, conv, add, ex, elist, B, smax, fi, ffs, n0, n1, n2,
 
 @nb.njit(**_no_refcount)
 def _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, site, amp, fixed_strain, plastic,
-              trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs, geo, pof):
+              trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
     """core._apply_event / _plastic_event (a yield when ``plastic``, else a kick) on the deferred path."""
     if plastic:
         gpl[site] += amp
     if fixed_strain:
         sc[THR] += amp / s.size
     ic[NUNST] = ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, sc[THR], ic[NUNST],
-                         ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs, geo, pof)
+                         ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof)
     if not plastic:
         return
     sc[GAMMA] += amp
@@ -637,7 +658,7 @@ def _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, site, amp, fix
 @nb.njit(**_opts)
 def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain,
            n_target, max_kicks, buf, rest_target, limit_target, max_events, trace,
-           ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs, geo, pof):
+           ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
     """core.run_chunk (exact dynamics) on the deferred path; returns BATCH_FULL when the batch waits for its FFT.
 
     Every random draw and every bookkeeping step is the one of core.run_chunk and core._at_rest, in order.
@@ -702,7 +723,7 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
                     e = eps * (2.0 * rng.random() - 1.0)
                     dg = (s[j] + 1.0 - sc[THR]) + e
                     _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, j, dg, fixed_strain,
-                              True, trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs,
+                              True, trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs,
                               geo, pof)
                     ic[KICKS] += 1
             else:
@@ -714,7 +735,7 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
                         break
                     i = int(rng.random() * N)
                     _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, i, A, False, False,
-                              trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs, geo,
+                              trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo,
                               pof)
                     fi[F_KICKS] += 1
                 if ic[NUNST] == 0:
@@ -739,7 +760,7 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
         e = eps * (2.0 * rng.random() - 1.0)
         dg = (s[site] + 1.0 - sc[THR]) + e
         _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, site, dg, fixed_strain, True, trace,
-                  ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, fev, famp, fi, ffs, geo, pof)
+                  ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof)
         if kind == FIXED_RATE:
             _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gf64, fev, famp,
                        fi, ffs, geo)
@@ -974,6 +995,7 @@ class FarField:
         self.B = np.zeros((2, P))  # per patch: the deferred sum at its centre site, the bound on departures
         self.smax = np.full(P, -np.inf)
         self.hits = np.zeros(Q[0] * Q[1], np.int64)  # the patch rows an event's bounds found at threshold
+        self.colmax = np.zeros(2 * R + 1)  # the near box's running maxima per column, band by band
         self.fev = np.zeros((F + 1, 4), np.int64)
         self.famp = np.zeros(F + 1)
         self.fsite = self.fev[:, 0]
@@ -988,7 +1010,7 @@ class FarField:
 
     def arrays(self):
         return (self.ex, self.elist, self.B, self.smax, self.GVc, self.GVv, self.Gf, self.Gf64, self.Gnear,
-                self.hits, self.fev, self.famp, self.fi, self.ffs, self.geo, self.pof)
+                self.hits, self.colmax, self.fev, self.famp, self.fi, self.ffs, self.geo, self.pof)
 
     def table_bytes(self) -> dict:
         """Bytes of the propagator-derived tables of this path (the folded ones, the near box, the bound
@@ -996,7 +1018,7 @@ class FarField:
         tables = sum(a.nbytes for a in (self.Gf, self.Gnear, self.GVc, self.GVv))
         if self.Gf64 is not self.Gf:
             tables += self.Gf64.nbytes
-        state = sum(a.nbytes for a in (self.ex, self.elist, self.B, self.smax, self.hits, self.fev, self.famp))
+        state = sum(a.nbytes for a in (self.ex, self.elist, self.B, self.smax, self.hits, self.colmax, self.fev, self.famp))
         return {"tables": tables, "state": state, "fft_spectrum": self.conv.Khat.nbytes}
 
     def exact_sites(self) -> np.ndarray:

@@ -254,14 +254,21 @@ def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, 
     for j0 in range(q0 * b0, (q0 + 1) * b0):
         for j1 in range(q1 * b, (q1 + 1) * b):
             o = (j0 * n1 + j1) * n2
+            # a vectorised pass (the largest deferred stress below level, and whether any reaches it), then the
+            # rare catch-ups: the sites caught up are exact afterwards, so the maximum is the one of the others
+            cnt = 0
             for j2 in range(q2 * b, (q2 + 1) * b):
-                j = o + j2
-                if ex[j] == 0:
-                    if s[j] >= level:
+                j = _unsigned(o + j2)
+                v = np.float64(s[j])
+                deferred = ex[j] == 0
+                mx = _maxnum(mx, v if deferred & (v < level) else -np.inf)
+                cnt += np.int64(deferred & (v >= level))
+            if cnt:
+                for j2 in range(q2 * b, (q2 + 1) * b):
+                    j = o + j2
+                    if ex[j] == 0 and s[j] >= level:
                         nunst = _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, Gf64,
                                             fev, famp, fi, geo)
-                    elif s[j] > mx:
-                        mx = s[j]
     smax[q] = mx
     fi[F_WORK] += b0 * b * b * geo[G_P_SCAN]
     fi[F_TOTAL_WORK] += b0 * b * b

@@ -358,7 +358,7 @@ def _near_run(s, ex, Gnear, colmax, o, j2a, j2b, g, a, c0):
         # a multiply by 0 or 1 rather than a branch, so that the loop vectorises: an exact site (it took the
         # whole propagator already) adds +0, which leaves its stress as it is, and stays out of the maxima
         keep = ex[j] == 0
-        v = s[j] + (a * np.float64(keep)) * Gnear[_unsigned(g + j2 - j2a)]
+        v = s.dtype.type(s[j] + (a * np.float64(keep)) * Gnear[_unsigned(g + j2 - j2a)])  # the value stored
         s[j] = v
         c = _unsigned(c0 + j2 - j2a)
         colmax[c] = _maxnum(colmax[c], np.float64(v) if keep else -np.inf)

@@ -840,6 +840,9 @@ def deferred_pays(scene) -> bool:
 #   3D 1.26-1.48 (32: kept direct, as the pinned 3D scenes ran), 2.46-2.88 (48), 3.28-3.95 (64), 6.0-7.6 (96);
 # float32 (the direct path is ~2x faster in float32, the FFT is float64 either way): 2D 1.07-1.51 (256: kept
 #   direct, within 20%), 1.54-1.70 (512), 2.04-2.79 (1024); 3D 0.93-0.96 (32), 2.14-2.38 (48), 2.52-3.19 (64).
+# Third pass (2026-12-24, four runs), float64: 2D 1.47-2.77 (256), 2.36-3.56 (512), 5.03-7.13 (1024); 3D 1.39-1.57
+#   (32), 2.46-2.91 (48), 3.10-4.23 (64), 6.92-11.42 (96); float32: 2D 1.13-1.63, 1.62-1.84, 2.23-2.84; 3D
+#   0.92-0.98, 2.15-2.61, 2.39-3.64. The same choices.
 AUTO_MIN_L = {
     "float64": {"fixed_stress": {2: 256, 3: 48}, "extremal": {2: 256, 3: 48}, "fixed_rate": {2: 256, 3: 48}},
     "float32": {"fixed_stress": {2: 512, 3: 48}, "extremal": {2: 512, 3: 48}, "fixed_rate": {2: 512, 3: 48}},

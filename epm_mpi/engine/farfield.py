@@ -730,8 +730,8 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
                     e = eps * (2.0 * rng.random() - 1.0)
                     dg = (s[j] + 1.0 - sc[THR]) + e
                     _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, j, dg, fixed_strain,
-                              True, trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs,
-                              geo, pof)
+                              True, trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp,
+                              fi, ffs, geo, pof)
                     ic[KICKS] += 1
             else:
                 # random propagator kicks (core.random_kicks); a flush may fall between two of them
@@ -742,8 +742,8 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
                         break
                     i = int(rng.random() * N)
                     _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, i, A, False, False,
-                              trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo,
-                              pof)
+                              trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi,
+                              ffs, geo, pof)
                     fi[F_KICKS] += 1
                 if ic[NUNST] == 0:
                     if fi[F_FLUSH_NOW]:
@@ -1028,7 +1028,8 @@ class FarField:
         tables = sum(a.nbytes for a in (self.Gf, self.Gnear, self.GVc, self.GVv))
         if self.Gf64 is not self.Gf:
             tables += self.Gf64.nbytes
-        state = sum(a.nbytes for a in (self.ex, self.elist, self.B, self.smax, self.hits, self.colmax, self.fev, self.famp))
+        state = sum(a.nbytes for a in (self.ex, self.elist, self.B, self.smax, self.hits, self.colmax, self.fev,
+                                       self.famp))
         return {"tables": tables, "state": state, "fft_spectrum": self.conv.Khat.nbytes}
 
     def exact_sites(self) -> np.ndarray:

@@ -73,8 +73,9 @@ def test_deferred_path_gives_the_direct_trajectory(over):
     b.far.clear_counters()
     assert_same_run(a, b)
     fi = b.far.fi
-    # the path was exercised: batches flushed, sites deferred and caught up, no bound violated
+    # the path was exercised: batches flushed, sites deferred, caught up and sent back, no bound violated
     assert fi[farfield.F_FLUSHES] > 5 and fi[farfield.F_CATCHUPS] > 0 and fi[farfield.F_VIOLATIONS] == 0
+    assert fi[farfield.F_REDEFERRED] > 0
 
 
 @pytest.mark.parametrize("over", [CASES[0], CASES[1], CASES[7]], ids=lambda o: ",".join(o))
@@ -230,8 +231,8 @@ def test_no_deferred_site_is_unstable_once_its_updates_are_applied(seed, d, even
         core.fenwick_add(tree, j, 1)
         row_counts[core.RC_UNSTABLE, j // L] += 1
     nunst = int(unst.sum())
-    ex, elist, B, smax, *_ = far.arrays()
-    farfield.ff_rebatch(s, unst, thr, s, False, ex, elist, B, smax, far.fi, far.ffs, *shape, far.geo, far.pof)
+    ex, elist, eacc, B, smax, *_ = far.arrays()
+    farfield.ff_rebatch(s, unst, thr, s, False, ex, elist, eacc, B, smax, far.fi, far.ffs, *shape, far.geo, far.pof)
     s0 = s.copy()
     direct = s.copy()
     G = G_doubled.reshape(shape[0], shape[1], 2 * L)[:, :, :L]
@@ -448,8 +449,8 @@ def test_a_batch_starts_with_the_sites_within_the_margin_of_threshold_exact():
     s[near] = thr - 1e-15  # within the margin 8 u (|thr| + 2) of threshold, below it
     s[unstable] = thr + 0.5
     unst = (s >= thr).astype(np.uint8)
-    ex, elist, B, smax, *_ = far.arrays()
-    farfield.ff_rebatch(s, unst, thr, s, False, ex, elist, B, smax, far.fi, far.ffs, *shape, far.geo, far.pof)
+    ex, elist, eacc, B, smax, *_ = far.arrays()
+    farfield.ff_rebatch(s, unst, thr, s, False, ex, elist, eacc, B, smax, far.fi, far.ffs, *shape, far.geo, far.pof)
     ne = int(far.fi[farfield.F_NE])
     assert list(elist[:ne, 0]) == sorted(near + unstable)
     assert np.array_equal(np.nonzero(far.exact_sites())[0], sorted(near + unstable))

@@ -94,20 +94,25 @@ F_APPLIES = 10  # events applied (yields and kicks) since the counters were clea
 F_EXACT_WORK = 11  # of F_TOTAL_WORK: exact-site updates
 F_CATCHUP_WORK = 12  # of F_TOTAL_WORK: catch-up terms
 F_BATCH_CATCHUPS = 13  # sites caught up in this batch (the flush rule's growth of the next event's cost)
-F_CYC = 14  # cycles per phase (PHASES, in this order): the profile bench --engine prints
+F_SWEPT = 14  # events in the batch at the last re-deferral sweep (_redefer)
+F_REDEFERRED = 15  # exact sites sent back to being deferred since the counters were cleared
+F_CYC = 16  # cycles per phase (PHASES, in this order): the profile bench --engine prints
 PHASES = ("exact", "near", "bounds", "catch-ups", "weakest", "flush pass")
 N_FI = F_CYC + len(PHASES)
 # geometry geo: slots
 G_B0, G_B, G_R0, G_R, G_Q0, G_Q1, G_Q2, G_FMAX, G_FLUSH_COST, G_H, G_D3 = range(11)
 G_P_EXACT, G_P_NEAR, G_P_BOUND, G_P_CATCH, G_P_SCAN = range(11, 16)  # prices (PRICES) of each unit of work
 G_NROWS, G_ROW = 16, 17  # rows of the bound tables (folded), and their length: Q2, or 2 Q2 where doubled
-N_GEO = 18
+G_SWEEP = 18  # events between two re-deferral sweeps of the exact list (_redefer)
+N_GEO = 19
 # float state ffs: slots
 FS_SABS = 0  # sum of |amplitude| over the batch
 FS_FFT_C = 1  # FFT rounding bound per unit of sum |amplitude| (fft_error_coefficient)
 FS_U = 2  # unit roundoff of the stress dtype
 FS_HEADROOM = 3  # a patch found at its bound catches up its sites within this many times the departure bound
-N_FS = 4
+FS_REDEFER = 4  # an exact site whose stress without this batch's far field is below threshold by more than
+#   this many times its patch's departure bound (and the centre sum) goes back to being deferred
+N_FS = 5
 
 _B_SLACK = 1.0 + 2e-9  # covers the rounding of the sum of <= 2^20 non-negative bound increments (relative 2^20 u)
 
@@ -206,7 +211,7 @@ def _near(j0, j1, j2, i0, i1, i2, n0, n1, n2, R0, R):
 
 
 @nb.njit(**_no_refcount)
-def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, Gf64, fev, famp, fi, geo):
+def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, eacc, Gf64, fev, famp, fi, geo):
     """Deferred site j caught up (the batch's far field added in one rounding) and listed exact; returns nunst
     (it is unstable if the catch-up says so: the event under way pushed it over)."""
     nf = fi[F_NF]
@@ -230,6 +235,7 @@ def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, 
     k = fi[F_NE]
     elist[k, 0] = j
     elist[k, 1], elist[k, 2], elist[k, 3] = j0, j1, j2
+    eacc[k] = acc  # the far field it has had from this batch (_redefer takes it back out)
     fi[F_NE] = k + 1
     fi[F_WORK] += nf * geo[G_P_CATCH]
     fi[F_TOTAL_WORK] += nf
@@ -245,7 +251,7 @@ def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, 
 
 
 @nb.njit(**_no_refcount)
-def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, Gf64, fev, famp, fi, geo,
+def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, eacc, Gf64, fev, famp, fi, geo,
                     smax):
     """Make exact every deferred site of patch q with s >= level; then recompute the patch's smax."""
     b0, b = geo[G_B0], geo[G_B]
@@ -267,7 +273,7 @@ def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, 
                 for j2 in range(q2 * b, (q2 + 1) * b):
                     j = o + j2
                     if ex[j] == 0 and s[j] >= level:
-                        nunst = _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, Gf64,
+                        nunst = _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, eacc, Gf64,
                                             fev, famp, fi, geo)
     smax[q] = mx
     fi[F_WORK] += b0 * b * b * geo[G_P_SCAN]
@@ -276,20 +282,21 @@ def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, 
 
 
 @nb.njit(**_no_refcount)
-def _sort_exact(elist, ne, n1, n2):
+def _sort_exact(elist, eacc, ne, n1, n2):
     """The exact list in site order (heapsort in place: the callers allocate nothing), so that an event walks
     the stress and the flags forwards instead of gathering at random."""
     for start in range(ne // 2 - 1, -1, -1):
-        _sift(elist, start, ne)
+        _sift(elist, eacc, start, ne)
     for end in range(ne - 1, 0, -1):
         elist[0, 0], elist[end, 0] = elist[end, 0], elist[0, 0]
-        _sift(elist, 0, end)
+        eacc[0], eacc[end] = eacc[end], eacc[0]
+        _sift(elist, eacc, 0, end)
     for k in range(ne):
         elist[k, 1], elist[k, 2], elist[k, 3] = _coords(elist[k, 0], n1, n2)
 
 
 @nb.njit(**_no_refcount)
-def _sift(a, root, end):
+def _sift(a, eacc, root, end):
     while True:
         child = 2 * root + 1
         if child >= end:
@@ -299,6 +306,7 @@ def _sift(a, root, end):
         if a[root, 0] >= a[child, 0]:
             return
         a[root, 0], a[child, 0] = a[child, 0], a[root, 0]
+        eacc[root], eacc[child] = eacc[child], eacc[root]
         root = child
 
 
@@ -325,13 +333,23 @@ def _bound_run(B0, B1, smax, GVc, GVv, p, g, n, amp, aa, lim):
 
 
 @nb.njit(**_no_refcount)
-def _apply_exact(s, unst, tree, row_counts, Gf, elist, ne, n0, n1, n2, i0, i1, i2, a, tn, nunst, H, d3):
+def _apply_exact(s, unst, tree, row_counts, Gf, elist, eacc, ne, n0, n1, n2, i0, i1, i2, a, tn, nunst, H, d3, R0,
+                 R):
     """Every exact site takes the whole propagator now, as in the direct path (the folded table: it stays in
-    cache where the full one made every update a miss)."""
+    cache where the full one made every update a miss); eacc adds its far part."""
     for k in range(ne):
         j = _unsigned(elist[k, 0])
         _prefetch(s, elist[min(k + 16, ne - 1), 0])  # the sites are sparse: each its own line, a miss to hide
-        v = s[j] + a * Gf[_unsigned(_folded(elist[k, 1], elist[k, 2], elist[k, 3], i0, i1, i2, n0, n1, n2, H, d3))]
+        f1, f2 = _fold(elist[k, 2] - i1, n1), _fold(elist[k, 3] - i2, n2)
+        if d3:
+            f0 = _fold(elist[k, 1] - i0, n0)
+            u = a * Gf[_unsigned(_tri(f0, f1) * H + f2)]
+            near = (f0 <= R0) & (f1 <= R) & (f2 <= R)
+        else:
+            u = a * Gf[_unsigned(_tri(f1, f2))]
+            near = (f1 <= R) & (f2 <= R)
+        v = s[j] + u
+        eacc[k] += 0.0 if near else np.float64(u)
         s[j] = v
         now = 1 if v >= tn else 0
         if now != unst[j]:
@@ -373,8 +391,45 @@ def _column_max(colmax, t, e):
 
 
 @nb.njit(**_no_refcount)
+def _redefer(s, unst, ex, elist, eacc, B, smax, fi, ffs, geo, pof, thr):
+    """Exact sites far below threshold go back to being deferred: the far field this batch gave them (eacc) is
+    taken back out of their stress, so that the flush gives it again with the rest, and they are kept only
+    while that stress, the patch's centre sum and FS_REDEFER times its departure bound stay below the limit
+    (a site that yielded, or one a loose bound caught up, then stops costing an update every event). The list
+    is compacted in order, so its sorted prefix stays sorted."""
+    lim = thr - _margin(ffs, thr)
+    hr = ffs[FS_REDEFER] * _B_SLACK
+    Q1, Q2 = geo[G_Q1], geo[G_Q2]
+    ne, ns = fi[F_NE], fi[F_SORTED]
+    w = 0
+    sorted_kept = 0
+    for k in range(ne):
+        j = elist[k, 0]
+        back = False
+        if unst[j] == 0:
+            q = (pof[0, elist[k, 1]] * Q1 + pof[1, elist[k, 2]]) * Q2 + pof[2, elist[k, 3]]
+            st = s.dtype.type(np.float64(s[j]) - eacc[k])
+            if np.float64(st) + B[0, q] + hr * B[1, q] < lim:
+                s[j] = st
+                ex[j] = 0
+                if st > smax[q]:
+                    smax[q] = st
+                back = True
+        if not back:
+            if w != k:
+                elist[w, 0], elist[w, 1], elist[w, 2], elist[w, 3] = elist[k, 0], elist[k, 1], elist[k, 2], elist[k, 3]
+                eacc[w] = eacc[k]
+            w += 1
+        if k == ns - 1:
+            sorted_kept = w
+    fi[F_REDEFERRED] += ne - w
+    fi[F_NE] = w
+    fi[F_SORTED] = sorted_kept
+
+
+@nb.njit(**_no_refcount)
 def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
-             ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
+             ex, elist, eacc, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
     """One event of amplitude amp at site (thr: the threshold after it): the direct update's unstable set."""
     i0, i1, i2 = _coords(site, n1, n2)
     a = s.dtype.type(amp)
@@ -391,12 +446,15 @@ def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
     ffs[FS_SABS] += abs(amp)
     # 1. the exact sites (kept in site order, see _sort_exact: the stress and flags are then walked forwards)
     c0 = _cycles()
+    if nf - fi[F_SWEPT] >= geo[G_SWEEP]:
+        _redefer(s, unst, ex, elist, eacc, B, smax, fi, ffs, geo, pof, thr)
+        fi[F_SWEPT] = nf
     ne = fi[F_NE]
     if ne - fi[F_SORTED] > max(64, fi[F_SORTED]):
-        _sort_exact(elist, ne, n1, n2)
+        _sort_exact(elist, eacc, ne, n1, n2)
         fi[F_SORTED] = ne
-    nunst = _apply_exact(s, unst, tree, row_counts, Gf, elist, ne, n0, n1, n2, i0, i1, i2, a, tn, nunst, geo[G_H],
-                         geo[G_D3])
+    nunst = _apply_exact(s, unst, tree, row_counts, Gf, elist, eacc, ne, n0, n1, n2, i0, i1, i2, a, tn, nunst,
+                         geo[G_H], geo[G_D3], geo[G_R0], geo[G_R])
     c1 = _cycles()
     fi[F_CYC] += c1 - c0
     # 2. the near box of every deferred site, now, from its own small dense table (no integer division:
@@ -490,7 +548,7 @@ def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
         for q in range(base, base + Q2):
             if _hit(smax[q], B0[q], B1[q], lim):
                 level = lim - B0[q] - hr * _B_SLACK * B1[q]
-                nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, Gf64,
+                nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, eacc, Gf64,
                                         fev, famp, fi, geo, smax)
     fi[F_CYC + 3] += _cycles() - c3
     # cost model: flush once the next event's expected cost exceeds the batch's mean cost per event, flush
@@ -511,7 +569,7 @@ def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
 
 
 @nb.njit(**_no_refcount)
-def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, B, smax, Gf64, fev, famp, fi, ffs, geo):
+def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, eacc, B, smax, Gf64, fev, famp, fi, ffs, geo):
     """The stable site of largest stress (-1 if none): the one a full scan of the current field finds.
 
     Every deferred site whose x could be at or below the best exact candidate's is caught up first (its
@@ -536,7 +594,7 @@ def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, B, smax, G
     nunst = 0
     if bq >= 0 and blb <= c:
         ne0 = fi[F_NE]
-        nunst = _catch_up_patch(s, unst, tree, row_counts, bq, smax[bq], n0, n1, n2, tn, nunst, ex, elist, Gf64,
+        nunst = _catch_up_patch(s, unst, tree, row_counts, bq, smax[bq], n0, n1, n2, tn, nunst, ex, elist, eacc, Gf64,
                                 fev, famp, fi, geo, smax)
         for k in range(ne0, fi[F_NE]):
             j = elist[k, 0]
@@ -546,7 +604,7 @@ def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, B, smax, G
         if thr - smax[q] - B[0, q] - _B_SLACK * B[1, q] - m <= c:
             ne0 = fi[F_NE]
             level = thr - c - B[0, q] - _B_SLACK * B[1, q] - m
-            nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, Gf64,
+            nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, eacc, Gf64,
                                     fev, famp, fi, geo, smax)
             for k in range(ne0, fi[F_NE]):
                 j = elist[k, 0]
@@ -584,7 +642,7 @@ def _mark_block(s, unst, ex, o, n, lim):
 
 
 @nb.njit(**_opts)
-def ff_rebatch(s, unst, thr, conv, add, ex, elist, B, smax, fi, ffs, n0, n1, n2, geo, pof):
+def ff_rebatch(s, unst, thr, conv, add, ex, elist, eacc, B, smax, fi, ffs, n0, n1, n2, geo, pof):
     """Start a batch on the current field in one row-major pass: with ``add``, every deferred site first takes
     the finished batch's convolution (exact sites have it; a deferred site landing at or above threshold is a
     violation); then exact = every site within the margin of threshold (the unstable ones included), each
@@ -623,6 +681,7 @@ def ff_rebatch(s, unst, thr, conv, add, ex, elist, B, smax, fi, ffs, n0, n1, n2,
                         if ex[j]:
                             elist[ne, 0] = j
                             elist[ne, 1], elist[ne, 2], elist[ne, 3] = j0, j1, j2
+                            eacc[ne] = 0.0
                             ne += 1
                 q = qrow + q2
                 smax[q] = max(smax[q], mx)
@@ -633,20 +692,21 @@ def ff_rebatch(s, unst, thr, conv, add, ex, elist, B, smax, fi, ffs, n0, n1, n2,
     fi[F_WORK] = 0
     fi[F_BATCH_CATCHUPS] = 0
     fi[F_FLUSH_NOW] = 0
+    fi[F_SWEPT] = 0
     B[...] = 0.0
     fi[F_CYC + 5] += _cycles() - c0
 
 
 @nb.njit(**_no_refcount)
 def _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, site, amp, fixed_strain, plastic,
-              trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
+              trace, ex, elist, eacc, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
     """core._apply_event / _plastic_event (a yield when ``plastic``, else a kick) on the deferred path."""
     if plastic:
         gpl[site] += amp
     if fixed_strain:
         sc[THR] += amp / s.size
     ic[NUNST] = ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, sc[THR], ic[NUNST],
-                         ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof)
+                         ex, elist, eacc, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof)
     if not plastic:
         return
     sc[GAMMA] += amp
@@ -665,7 +725,7 @@ def _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, site, amp, fix
 @nb.njit(**_opts)
 def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain,
            n_target, max_kicks, buf, rest_target, limit_target, max_events, trace,
-           ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
+           ex, elist, eacc, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
     """core.run_chunk (exact dynamics) on the deferred path; returns BATCH_FULL when the batch waits for its FFT.
 
     Every random draw and every bookkeeping step is the one of core.run_chunk and core._at_rest, in order.
@@ -685,7 +745,7 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
             if kind == FIXED_RATE:
                 if ic[IN_AVALANCHE] == 0:
                     _start_avalanche(sc, ic, 0.0)
-                _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gf64, fev,
+                _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, eacc, B, smax, Gf64, fev,
                            famp, fi, ffs, geo)
                 if ic[NUNST] == 0:
                     code = STRAIN_LIMIT
@@ -714,7 +774,7 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
                 code = BUFFER_FULL
                 break
             if kind == EXTREMAL or kick == KICK_WEAKEST:
-                j = ff_weakest(s, unst, tree, row_counts, n0, n1, n2, sc[THR], ex, elist, B, smax, Gf64, fev, famp,
+                j = ff_weakest(s, unst, tree, row_counts, n0, n1, n2, sc[THR], ex, elist, eacc, B, smax, Gf64, fev, famp,
                                fi, ffs, geo)
                 if j < 0:
                     code = NOT_FINITE
@@ -730,7 +790,7 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
                     e = eps * (2.0 * rng.random() - 1.0)
                     dg = (s[j] + 1.0 - sc[THR]) + e
                     _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, j, dg, fixed_strain,
-                              True, trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp,
+                              True, trace, ex, elist, eacc, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp,
                               fi, ffs, geo, pof)
                     ic[KICKS] += 1
             else:
@@ -742,7 +802,7 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
                         break
                     i = int(rng.random() * N)
                     _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, i, A, False, False,
-                              trace, ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi,
+                              trace, ex, elist, eacc, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi,
                               ffs, geo, pof)
                     fi[F_KICKS] += 1
                 if ic[NUNST] == 0:
@@ -767,22 +827,22 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
         e = eps * (2.0 * rng.random() - 1.0)
         dg = (s[site] + 1.0 - sc[THR]) + e
         _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, site, dg, fixed_strain, True, trace,
-                  ex, elist, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof)
+                  ex, elist, eacc, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof)
         if kind == FIXED_RATE:
-            _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gf64, fev, famp,
+            _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, eacc, B, smax, Gf64, fev, famp,
                        fi, ffs, geo)
     ic[REASON] = code
     return code
 
 
 @nb.njit(**_no_refcount)
-def _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, B, smax, Gf64, fev, famp, fi, ffs,
+def _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, eacc, B, smax, Gf64, fev, famp, fi, ffs,
                geo):
     """core._top_up: k missing unstable sites are k loads of the weakest stable site (the same as its k-th
     selection)."""
     k = n_target - ic[NUNST]
     for _ in range(k):
-        j = ff_weakest(s, unst, tree, row_counts, n0, n1, n2, sc[THR], ex, elist, B, smax, Gf64, fev, famp, fi,
+        j = ff_weakest(s, unst, tree, row_counts, n0, n1, n2, sc[THR], ex, elist, eacc, B, smax, Gf64, fev, famp, fi,
                        ffs, geo)
         if j < 0:
             return
@@ -901,7 +961,7 @@ class FarField:
 
     def __init__(self, G_doubled: np.ndarray, shape: tuple, dtype, *, b: int | None = None, R: int | None = None,
                  F: int | None = None, bound_scale: float = 1.0, headroom: float = 1.2, planning: str = "measure",
-                 threads: int = 1, prices: dict | None = None):
+                 threads: int = 1, prices: dict | None = None, redefer: float = 2.0, sweep: int = 16):
         n0, n1, n2 = (int(n) for n in shape)
         d = 2 if n0 == 1 else 3
         L = n2
@@ -996,12 +1056,14 @@ class FarField:
         self.geo[:G_H] = [b0, b, R0, R, Q[0], Q[1], Q[2], F, int(pr["flush"] * N)]
         self.geo[G_H], self.geo[G_D3], self.geo[G_NROWS], self.geo[G_ROW] = L // 2 + 1, int(d == 3), self.nrows, GVc.shape[2]
         self.geo[G_P_EXACT:G_P_SCAN + 1] = [pr["exact"], pr["near"], pr["bound"], pr["catch"], pr["scan"]]
+        self.geo[G_SWEEP] = sweep
         # the patch of each coordinate, per axis (rows 0, 1, 2)
         self.pof = np.zeros((3, max(n0, n1, n2)), np.int64)
         for ax, (n, bb) in enumerate(((n0, b0), (n1, b), (n2, b))):
             self.pof[ax, :n] = np.arange(n) // bb
         self.ex = np.zeros(N, np.uint8)  # 1: the site is exact (current)
         self.elist = np.zeros((N, 4), np.int64)  # the exact sites: index, its three coordinates
+        self.eacc = np.zeros(N)  # per listed exact site, the far field this batch has given it
         self.B = np.zeros((2, P))  # per patch: the deferred sum at its centre site, the bound on departures
         self.smax = np.full(P, -np.inf)
         self.hits = np.zeros(Q[0] * Q[1], np.int64)  # the patch rows an event's bounds found at threshold
@@ -1014,12 +1076,13 @@ class FarField:
         # the FFT's rounding, and that of the centre sums (<= F u sum|amp| max|G_far|, doubled)
         self.ffs[FS_FFT_C] = fft_error_coefficient(Gfar.reshape(kshape)) + 2.0 * F * 2.0 ** -53 * np.abs(Gfar).max()
         self.ffs[FS_HEADROOM] = headroom
+        self.ffs[FS_REDEFER] = redefer
         self.ffs[FS_U] = 2.0 ** -24 if np.dtype(dtype) == np.float32 else 2.0 ** -53
         self.conv = fft.Convolver(Gfar.reshape(kshape), threads, planning, "float64")
         self.fft_seconds = 0.0  # wall time in the FFT pair since the counters were cleared (the bench's profile)
 
     def arrays(self):
-        return (self.ex, self.elist, self.B, self.smax, self.GVc, self.GVv, self.Gf, self.Gf64, self.Gnear,
+        return (self.ex, self.elist, self.eacc, self.B, self.smax, self.GVc, self.GVv, self.Gf, self.Gf64, self.Gnear,
                 self.hits, self.colmax, self.fev, self.famp, self.fi, self.ffs, self.geo, self.pof)
 
     def table_bytes(self) -> dict:
@@ -1028,7 +1091,7 @@ class FarField:
         tables = sum(a.nbytes for a in (self.Gf, self.Gnear, self.GVc, self.GVv))
         if self.Gf64 is not self.Gf:
             tables += self.Gf64.nbytes
-        state = sum(a.nbytes for a in (self.ex, self.elist, self.B, self.smax, self.hits, self.colmax, self.fev,
+        state = sum(a.nbytes for a in (self.ex, self.elist, self.eacc, self.B, self.smax, self.hits, self.colmax, self.fev,
                                        self.famp))
         return {"tables": tables, "state": state, "fft_spectrum": self.conv.Khat.nbytes}
 
@@ -1037,7 +1100,7 @@ class FarField:
         return self.ex != 0
 
     def clear_counters(self):
-        self.fi[[F_TOTAL_WORK, F_CATCHUPS, F_FLUSHES, F_APPLIES, F_EXACT_WORK, F_CATCHUP_WORK]] = 0
+        self.fi[[F_TOTAL_WORK, F_CATCHUPS, F_FLUSHES, F_APPLIES, F_EXACT_WORK, F_CATCHUP_WORK, F_REDEFERRED]] = 0
         self.fi[F_CYC:F_CYC + len(PHASES)] = 0
         self.fft_seconds = 0.0
 
@@ -1051,12 +1114,12 @@ class FarField:
         t = time.perf_counter()
         conv = self.conv.sources(core.scatter_sources, src, self.famp, nf)
         self.fft_seconds += time.perf_counter() - t
-        ff_rebatch(st.stress, st.unstable, st.scalars[THR], conv, True, self.ex, self.elist, self.B, self.smax,
+        ff_rebatch(st.stress, st.unstable, st.scalars[THR], conv, True, self.ex, self.elist, self.eacc, self.B, self.smax,
                    self.fi, self.ffs, *self.shape, self.geo, self.pof)
 
     def reset(self, state) -> None:
         st = state
-        ff_rebatch(st.stress, st.unstable, st.scalars[THR], st.stress, False, self.ex, self.elist, self.B, self.smax,
+        ff_rebatch(st.stress, st.unstable, st.scalars[THR], st.stress, False, self.ex, self.elist, self.eacc, self.B, self.smax,
                    self.fi, self.ffs, *self.shape, self.geo, self.pof)
 
 

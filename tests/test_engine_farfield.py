@@ -75,7 +75,8 @@ def test_deferred_path_gives_the_direct_trajectory(over):
     fi = b.far.fi
     # the path was exercised: batches flushed, sites deferred, caught up and sent back, no bound violated
     assert fi[farfield.F_FLUSHES] > 5 and fi[farfield.F_CATCHUPS] > 0 and fi[farfield.F_VIOLATIONS] == 0
-    assert fi[farfield.F_REDEFERRED] > 0
+    # sent back: every protocol but fixed rate (farfield.run_chunk keeps its exact sites)
+    assert (fi[farfield.F_REDEFERRED] > 0) == (b.params.protocol != core.FIXED_RATE)
 
 
 @pytest.mark.parametrize("over", [CASES[0], CASES[1], CASES[7]], ids=lambda o: ",".join(o))

@@ -28,6 +28,10 @@ rounding of the non-negative sum B[1]. Such a site is stable at this event in ex
 the flush in floating point. Every other site is *exact*: it is caught up (its deferred sum formed
 directly, one term per batch event) and from then on takes every event's whole propagator at once, as in
 the direct path, so its unstable flag is decided on its current stress. Unstable sites are always exact.
+An exact site keeps the far field the batch has given it (``eacc``); every ``sweep`` events, a stable one
+whose stress without it lies below the limit by ``redefer`` times its patch's departure bound (and the centre
+sum) has it taken back out and is deferred again, so that the flush gives it once more with the rest: a
+site that yielded, or one a loose bound caught up, stops costing an update at every event.
 A patch is scanned only when its largest stored stress plus its bound reaches the threshold; it then
 catches up its sites within ``headroom`` times its departure bound.
 
@@ -446,7 +450,7 @@ def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
     ffs[FS_SABS] += abs(amp)
     # 1. the exact sites (kept in site order, see _sort_exact: the stress and flags are then walked forwards)
     c0 = _cycles()
-    if nf - fi[F_SWEPT] >= geo[G_SWEEP]:
+    if geo[G_SWEEP] and nf - fi[F_SWEPT] >= geo[G_SWEEP]:
         _redefer(s, unst, ex, elist, eacc, B, smax, fi, ffs, geo, pof, thr)
         fi[F_SWEPT] = nf
     ne = fi[F_NE]
@@ -1057,6 +1061,7 @@ class FarField:
         self.geo[G_H], self.geo[G_D3], self.geo[G_NROWS], self.geo[G_ROW] = L // 2 + 1, int(d == 3), self.nrows, GVc.shape[2]
         self.geo[G_P_EXACT:G_P_SCAN + 1] = [pr["exact"], pr["near"], pr["bound"], pr["catch"], pr["scan"]]
         self.geo[G_SWEEP] = sweep
+        self.sweep = sweep
         # the patch of each coordinate, per axis (rows 0, 1, 2)
         self.pof = np.zeros((3, max(n0, n1, n2)), np.int64)
         for ax, (n, bb) in enumerate(((n0, b0), (n1, b), (n2, b))):
@@ -1136,6 +1141,9 @@ def run_chunk(state, params, buffers, far: FarField, *, rest_target: float, limi
                          "non-meanfield kernels only")
     ic = st.int_scalars
     ev0 = int(ic[EVENTS])
+    # fixed rate holds 1% of the sites unstable and searches the weakest site at every event: its exact list
+    # is mostly sites it needs again soon, and sending them back was no gain there (docs/performance.md 1b)
+    far.geo[G_SWEEP] = 0 if p.protocol == FIXED_RATE else far.sweep
     far.reset(st)
     while True:
         left = int(max_events - (ic[EVENTS] - ev0))

@@ -338,22 +338,26 @@ def _bound_run(B0, B1, smax, GVc, GVv, p, g, n, amp, aa, lim):
 
 @nb.njit(**_no_refcount)
 def _apply_exact(s, unst, tree, row_counts, Gf, elist, eacc, ne, n0, n1, n2, i0, i1, i2, a, tn, nunst, H, d3, R0,
-                 R):
+                 R, track):
     """Every exact site takes the whole propagator now, as in the direct path (the folded table: it stays in
-    cache where the full one made every update a miss); eacc adds its far part."""
+    cache where the full one made every update a miss); with ``track`` (the re-deferral sweeps are on) eacc
+    adds its far part."""
     for k in range(ne):
         j = _unsigned(elist[k, 0])
         _prefetch(s, elist[min(k + 16, ne - 1), 0])  # the sites are sparse: each its own line, a miss to hide
-        f1, f2 = _fold(elist[k, 2] - i1, n1), _fold(elist[k, 3] - i2, n2)
-        if d3:
-            f0 = _fold(elist[k, 1] - i0, n0)
-            u = a * Gf[_unsigned(_tri(f0, f1) * H + f2)]
-            near = (f0 <= R0) & (f1 <= R) & (f2 <= R)
+        if track:
+            f1, f2 = _fold(elist[k, 2] - i1, n1), _fold(elist[k, 3] - i2, n2)
+            if d3:
+                f0 = _fold(elist[k, 1] - i0, n0)
+                u = a * Gf[_unsigned(_tri(f0, f1) * H + f2)]
+                near = (f0 <= R0) & (f1 <= R) & (f2 <= R)
+            else:
+                u = a * Gf[_unsigned(_tri(f1, f2))]
+                near = (f1 <= R) & (f2 <= R)
+            eacc[k] += 0.0 if near else np.float64(u)
         else:
-            u = a * Gf[_unsigned(_tri(f1, f2))]
-            near = (f1 <= R) & (f2 <= R)
+            u = a * Gf[_unsigned(_folded(elist[k, 1], elist[k, 2], elist[k, 3], i0, i1, i2, n0, n1, n2, H, d3))]
         v = s[j] + u
-        eacc[k] += 0.0 if near else np.float64(u)
         s[j] = v
         now = 1 if v >= tn else 0
         if now != unst[j]:
@@ -458,7 +462,7 @@ def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
         _sort_exact(elist, eacc, ne, n1, n2)
         fi[F_SORTED] = ne
     nunst = _apply_exact(s, unst, tree, row_counts, Gf, elist, eacc, ne, n0, n1, n2, i0, i1, i2, a, tn, nunst,
-                         geo[G_H], geo[G_D3], geo[G_R0], geo[G_R])
+                         geo[G_H], geo[G_D3], geo[G_R0], geo[G_R], geo[G_SWEEP] != 0)
     c1 = _cycles()
     fi[F_CYC] += c1 - c0
     # 2. the near box of every deferred site, now, from its own small dense table (no integer division:

@@ -345,18 +345,10 @@ def _apply_exact(s, unst, tree, row_counts, Gf, elist, eacc, ne, n0, n1, n2, i0,
     for k in range(ne):
         j = _unsigned(elist[k, 0])
         _prefetch(s, elist[min(k + 16, ne - 1), 0])  # the sites are sparse: each its own line, a miss to hide
-        if track:
-            f1, f2 = _fold(elist[k, 2] - i1, n1), _fold(elist[k, 3] - i2, n2)
-            if d3:
-                f0 = _fold(elist[k, 1] - i0, n0)
-                u = a * Gf[_unsigned(_tri(f0, f1) * H + f2)]
-                near = (f0 <= R0) & (f1 <= R) & (f2 <= R)
-            else:
-                u = a * Gf[_unsigned(_tri(f1, f2))]
-                near = (f1 <= R) & (f2 <= R)
-            eacc[k] += 0.0 if near else np.float64(u)
-        else:
-            u = a * Gf[_unsigned(_folded(elist[k, 1], elist[k, 2], elist[k, 3], i0, i1, i2, n0, n1, n2, H, d3))]
+        e0, e1, e2 = elist[k, 1], elist[k, 2], elist[k, 3]
+        u = a * Gf[_unsigned(_folded(e0, e1, e2, i0, i1, i2, n0, n1, n2, H, d3))]
+        if track:  # the near box's part is not deferred for anyone: only the far part is kept
+            eacc[k] += 0.0 if _near(e0, e1, e2, i0, i1, i2, n0, n1, n2, R0, R) else np.float64(u)
         v = s[j] + u
         s[j] = v
         now = 1 if v >= tn else 0

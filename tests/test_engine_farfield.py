@@ -232,7 +232,7 @@ def test_no_deferred_site_is_unstable_once_its_updates_are_applied(seed, d, even
         core.fenwick_add(tree, j, 1)
         row_counts[core.RC_UNSTABLE, j // L] += 1
     nunst = int(unst.sum())
-    ex, elist, eacc, B, smax, *_ = far.arrays()
+    ex, elist, eacc, B, smax = far.ex, far.elist, far.eacc, far.B, far.smax
     farfield.ff_rebatch(s, unst, thr, s, False, ex, elist, eacc, B, smax, far.fi, far.ffs, *shape, far.geo, far.pof)
     s0 = s.copy()
     direct = s.copy()
@@ -450,7 +450,7 @@ def test_a_batch_starts_with_the_sites_within_the_margin_of_threshold_exact():
     s[near] = thr - 1e-15  # within the margin 8 u (|thr| + 2) of threshold, below it
     s[unstable] = thr + 0.5
     unst = (s >= thr).astype(np.uint8)
-    ex, elist, eacc, B, smax, *_ = far.arrays()
+    ex, elist, eacc, B, smax = far.ex, far.elist, far.eacc, far.B, far.smax
     farfield.ff_rebatch(s, unst, thr, s, False, ex, elist, eacc, B, smax, far.fi, far.ffs, *shape, far.geo, far.pof)
     ne = int(far.fi[farfield.F_NE])
     assert list(elist[:ne, 0]) == sorted(near + unstable)

@@ -215,25 +215,27 @@ def _near(j0, j1, j2, i0, i1, i2, n0, n1, n2, R0, R):
 
 
 @nb.njit(**_no_refcount)
-def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, eacc, Gf64, fev, famp, fi, geo):
+def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, eacc, gidx, Gf64, fev, famp, fi, geo):
     """Deferred site j caught up (the batch's far field added in one rounding) and listed exact; returns nunst
     (it is unstable if the catch-up says so: the event under way pushed it over)."""
     nf = fi[F_NF]
     j0, j1, j2 = _coords(j, n1, n2)
     H, d3, R0, R = geo[G_H], geo[G_D3], geo[G_R0], geo[G_R]
-    acc = 0.0
+    zero = Gf64.size - 1  # the table's last entry is 0.0: the near box's terms (FarField)
+    # the indices first, then the gathers: a loop of independent loads, no select between them
     if d3:
         for e in range(nf):
             f0, f1, f2 = _fold(j0 - fev[e, 1], n0), _fold(j1 - fev[e, 2], n1), _fold(j2 - fev[e, 3], n2)
-            g = Gf64[_unsigned(_tri(f0, f1) * H + f2)]
-            # the near box took this event's propagator at once: only the far part is owed (a select, not a
-            # branch; adding +-0 leaves the sum as skipping the term did)
-            acc += famp[e] * (0.0 if f0 <= R0 and f1 <= R and f2 <= R else g)
+            # the near box took this event's propagator at once: only the far part is owed (adding +-0 leaves
+            # the sum as skipping the term did)
+            gidx[e] = zero if (f0 <= R0) & (f1 <= R) & (f2 <= R) else _tri(f0, f1) * H + f2
     else:
         for e in range(nf):
             f1, f2 = _fold(j1 - fev[e, 2], n1), _fold(j2 - fev[e, 3], n2)
-            g = Gf64[_unsigned(_tri(f1, f2))]
-            acc += famp[e] * (0.0 if f1 <= R and f2 <= R else g)
+            gidx[e] = zero if (f1 <= R) & (f2 <= R) else _tri(f1, f2)
+    acc = 0.0
+    for e in range(nf):
+        acc += famp[e] * Gf64[_unsigned(gidx[e])]
     s[j] = s.dtype.type(np.float64(s[j]) + acc)
     ex[j] = 1
     k = fi[F_NE]
@@ -255,7 +257,7 @@ def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, 
 
 
 @nb.njit(**_no_refcount)
-def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, eacc, Gf64, fev, famp, fi, geo,
+def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, eacc, gidx, Gf64, fev, famp, fi, geo,
                     smax):
     """Make exact every deferred site of patch q with s >= level; then recompute the patch's smax."""
     b0, b = geo[G_B0], geo[G_B]
@@ -277,7 +279,7 @@ def _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, 
                 for j2 in range(q2 * b, (q2 + 1) * b):
                     j = o + j2
                     if ex[j] == 0 and s[j] >= level:
-                        nunst = _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, eacc, Gf64,
+                        nunst = _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, eacc, gidx, Gf64,
                                             fev, famp, fi, geo)
     smax[q] = mx
     fi[F_WORK] += b0 * b * b * geo[G_P_SCAN]
@@ -429,7 +431,7 @@ def _redefer(s, unst, ex, elist, eacc, B, smax, fi, ffs, geo, pof, thr):
 
 @nb.njit(**_no_refcount)
 def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
-             ex, elist, eacc, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
+             ex, elist, eacc, gidx, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
     """One event of amplitude amp at site (thr: the threshold after it): the direct update's unstable set."""
     i0, i1, i2 = _coords(site, n1, n2)
     a = s.dtype.type(amp)
@@ -548,7 +550,7 @@ def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
         for q in range(base, base + Q2):
             if _hit(smax[q], B0[q], B1[q], lim):
                 level = lim - B0[q] - hr * _B_SLACK * B1[q]
-                nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, eacc, Gf64,
+                nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, eacc, gidx, Gf64,
                                         fev, famp, fi, geo, smax)
     fi[F_CYC + 3] += _cycles() - c3
     # cost model: flush once the next event's expected cost exceeds the batch's mean cost per event, flush
@@ -569,7 +571,7 @@ def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
 
 
 @nb.njit(**_no_refcount)
-def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, eacc, B, smax, Gf64, fev, famp, fi, ffs, geo):
+def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, eacc, gidx, B, smax, Gf64, fev, famp, fi, ffs, geo):
     """The stable site of largest stress (-1 if none): the one a full scan of the current field finds.
 
     Every deferred site whose x could be at or below the best exact candidate's is caught up first (its
@@ -594,7 +596,7 @@ def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, eacc, B, s
     nunst = 0
     if bq >= 0 and blb <= c:
         ne0 = fi[F_NE]
-        nunst = _catch_up_patch(s, unst, tree, row_counts, bq, smax[bq], n0, n1, n2, tn, nunst, ex, elist, eacc, Gf64,
+        nunst = _catch_up_patch(s, unst, tree, row_counts, bq, smax[bq], n0, n1, n2, tn, nunst, ex, elist, eacc, gidx, Gf64,
                                 fev, famp, fi, geo, smax)
         for k in range(ne0, fi[F_NE]):
             j = elist[k, 0]
@@ -604,7 +606,7 @@ def ff_weakest(s, unst, tree, row_counts, n0, n1, n2, thr, ex, elist, eacc, B, s
         if thr - smax[q] - B[0, q] - _B_SLACK * B[1, q] - m <= c:
             ne0 = fi[F_NE]
             level = thr - c - B[0, q] - _B_SLACK * B[1, q] - m
-            nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, eacc, Gf64,
+            nunst = _catch_up_patch(s, unst, tree, row_counts, q, level, n0, n1, n2, tn, nunst, ex, elist, eacc, gidx, Gf64,
                                     fev, famp, fi, geo, smax)
             for k in range(ne0, fi[F_NE]):
                 j = elist[k, 0]
@@ -699,14 +701,14 @@ def ff_rebatch(s, unst, thr, conv, add, ex, elist, eacc, B, smax, fi, ffs, n0, n
 
 @nb.njit(**_no_refcount)
 def _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, site, amp, fixed_strain, plastic,
-              trace, ex, elist, eacc, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
+              trace, ex, elist, eacc, gidx, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
     """core._apply_event / _plastic_event (a yield when ``plastic``, else a kick) on the deferred path."""
     if plastic:
         gpl[site] += amp
     if fixed_strain:
         sc[THR] += amp / s.size
     ic[NUNST] = ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, sc[THR], ic[NUNST],
-                         ex, elist, eacc, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof)
+                         ex, elist, eacc, gidx, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof)
     if not plastic:
         return
     sc[GAMMA] += amp
@@ -725,7 +727,7 @@ def _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, site, amp, fix
 @nb.njit(**_opts)
 def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, A, eps, fixed_strain,
            n_target, max_kicks, buf, rest_target, limit_target, max_events, trace,
-           ex, elist, eacc, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
+           ex, elist, eacc, gidx, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof):
     """core.run_chunk (exact dynamics) on the deferred path; returns BATCH_FULL when the batch waits for its FFT.
 
     Every random draw and every bookkeeping step is the one of core.run_chunk and core._at_rest, in order.
@@ -745,7 +747,7 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
             if kind == FIXED_RATE:
                 if ic[IN_AVALANCHE] == 0:
                     _start_avalanche(sc, ic, 0.0)
-                _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, eacc, B, smax, Gf64, fev,
+                _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, eacc, gidx, B, smax, Gf64, fev,
                            famp, fi, ffs, geo)
                 if ic[NUNST] == 0:
                     code = STRAIN_LIMIT
@@ -774,7 +776,7 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
                 code = BUFFER_FULL
                 break
             if kind == EXTREMAL or kick == KICK_WEAKEST:
-                j = ff_weakest(s, unst, tree, row_counts, n0, n1, n2, sc[THR], ex, elist, eacc, B, smax, Gf64, fev, famp,
+                j = ff_weakest(s, unst, tree, row_counts, n0, n1, n2, sc[THR], ex, elist, eacc, gidx, B, smax, Gf64, fev, famp,
                                fi, ffs, geo)
                 if j < 0:
                     code = NOT_FINITE
@@ -790,7 +792,7 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
                     e = eps * (2.0 * rng.random() - 1.0)
                     dg = (s[j] + 1.0 - sc[THR]) + e
                     _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, j, dg, fixed_strain,
-                              True, trace, ex, elist, eacc, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp,
+                              True, trace, ex, elist, eacc, gidx, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp,
                               fi, ffs, geo, pof)
                     ic[KICKS] += 1
             else:
@@ -802,7 +804,7 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
                         break
                     i = int(rng.random() * N)
                     _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, i, A, False, False,
-                              trace, ex, elist, eacc, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi,
+                              trace, ex, elist, eacc, gidx, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi,
                               ffs, geo, pof)
                     fi[F_KICKS] += 1
                 if ic[NUNST] == 0:
@@ -827,22 +829,22 @@ def ff_run(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, rng, kind, kick, 
         e = eps * (2.0 * rng.random() - 1.0)
         dg = (s[site] + 1.0 - sc[THR]) + e
         _ff_event(s, gpl, unst, tree, row_counts, n0, n1, n2, sc, ic, site, dg, fixed_strain, True, trace,
-                  ex, elist, eacc, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof)
+                  ex, elist, eacc, gidx, B, smax, GVc, GVv, Gf, Gf64, Gnear, hits, colmax, fev, famp, fi, ffs, geo, pof)
         if kind == FIXED_RATE:
-            _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, eacc, B, smax, Gf64, fev, famp,
+            _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, eacc, gidx, B, smax, Gf64, fev, famp,
                        fi, ffs, geo)
     ic[REASON] = code
     return code
 
 
 @nb.njit(**_no_refcount)
-def _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, eacc, B, smax, Gf64, fev, famp, fi, ffs,
+def _ff_top_up(s, unst, tree, row_counts, n0, n1, n2, sc, ic, n_target, ex, elist, eacc, gidx, B, smax, Gf64, fev, famp, fi, ffs,
                geo):
     """core._top_up: k missing unstable sites are k loads of the weakest stable site (the same as its k-th
     selection)."""
     k = n_target - ic[NUNST]
     for _ in range(k):
-        j = ff_weakest(s, unst, tree, row_counts, n0, n1, n2, sc[THR], ex, elist, eacc, B, smax, Gf64, fev, famp, fi,
+        j = ff_weakest(s, unst, tree, row_counts, n0, n1, n2, sc[THR], ex, elist, eacc, gidx, B, smax, Gf64, fev, famp, fi,
                        ffs, geo)
         if j < 0:
             return
@@ -984,11 +986,11 @@ class FarField:
         G = np.asarray(G_doubled).reshape(n0, n1, 2 * n2)[:, :, :n2]
         # the folded tables: in the stress dtype for exact updates (the direct path's very values), in float64
         # for catch-ups (the deferred sum is float64, as the FFT's)
-        self.Gf = fold(np.ascontiguousarray(G, dtype=dtype).reshape(kshape), d)
+        self.Gf = np.append(fold(np.ascontiguousarray(G, dtype=dtype).reshape(kshape), d), np.zeros(1, dtype))
         # one array when the stress is float64: exact updates and catch-ups then share one table's cache lines
         # (two copies of the same values took twice the L2: 0.53 MB at 2D L = 512, 2.1 MB at 1024)
         self.Gf64 = (self.Gf if self.Gf.dtype == np.float64
-                     else fold(np.ascontiguousarray(G, dtype=np.float64).reshape(kshape), d))
+                     else np.append(fold(np.ascontiguousarray(G, dtype=np.float64).reshape(kshape), d), 0.0))
         if not np.array_equal(unfold(self.Gf, d, L).reshape(G.shape), G):
             raise ValueError("the deferred far field needs a propagator with the kernel's symmetries to the last "
                              "bit (kernels.symmetrised)")
@@ -1065,6 +1067,7 @@ class FarField:
         self.ex = np.zeros(N, np.uint8)  # 1: the site is exact (current)
         self.elist = np.zeros((N, 4), np.int64)  # the exact sites: index, its three coordinates
         self.eacc = np.zeros(N)  # per listed exact site, the far field this batch has given it
+        self.gidx = np.zeros(F + 1, np.int64)  # a catch-up's folded-table index of each batch event (_make_exact)
         self.B = np.zeros((2, P))  # per patch: the deferred sum at its centre site, the bound on departures
         self.smax = np.full(P, -np.inf)
         self.hits = np.zeros(Q[0] * Q[1], np.int64)  # the patch rows an event's bounds found at threshold
@@ -1083,7 +1086,7 @@ class FarField:
         self.fft_seconds = 0.0  # wall time in the FFT pair since the counters were cleared (the bench's profile)
 
     def arrays(self):
-        return (self.ex, self.elist, self.eacc, self.B, self.smax, self.GVc, self.GVv, self.Gf, self.Gf64, self.Gnear,
+        return (self.ex, self.elist, self.eacc, self.gidx, self.B, self.smax, self.GVc, self.GVv, self.Gf, self.Gf64, self.Gnear,
                 self.hits, self.colmax, self.fev, self.famp, self.fi, self.ffs, self.geo, self.pof)
 
     def table_bytes(self) -> dict:

@@ -204,7 +204,7 @@ def _deferred_sums(far, G_doubled, n0, n1, n2):
     G = _far_part(G_doubled, far)
     out = np.zeros((n0, n1, n2))
     for e in range(nf):
-        i0, i1, i2 = far.fev[e, 1:]
+        i0, i1, i2 = far.fev[1:, e]
         out += far.famp[e] * np.roll(G, (i0, i1, i2), axis=(0, 1, 2))
     return out.reshape(-1)
 
@@ -256,7 +256,7 @@ def test_no_deferred_site_is_unstable_once_its_updates_are_applied(seed, d, even
         assert nunst == unst.sum()
     D = _deferred_sums(far, G_doubled, *shape)
     nf = int(far.fi[farfield.F_NF])
-    conv = far.conv.sources(core.scatter_sources, np.ascontiguousarray(far.fev[:nf, 0]), far.famp, nf).copy()
+    conv = far.conv.sources(core.scatter_sources, np.ascontiguousarray(far.fev[0, :nf]), far.famp, nf).copy()
     err = np.abs(conv - D).max()
     assert err <= far.ffs[farfield.FS_FFT_C] * np.abs(far.famp[:nf]).sum()
     far.flush(_State(s, unst))

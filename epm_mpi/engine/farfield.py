@@ -225,13 +225,13 @@ def _make_exact(s, unst, tree, row_counts, j, n0, n1, n2, tn, nunst, ex, elist, 
     # the indices first, then the gathers: a loop of independent loads, no select between them
     if d3:
         for e in range(nf):
-            f0, f1, f2 = _fold(j0 - fev[e, 1], n0), _fold(j1 - fev[e, 2], n1), _fold(j2 - fev[e, 3], n2)
+            f0, f1, f2 = _fold(j0 - fev[1, e], n0), _fold(j1 - fev[2, e], n1), _fold(j2 - fev[3, e], n2)
             # the near box took this event's propagator at once: only the far part is owed (adding +-0 leaves
             # the sum as skipping the term did)
             gidx[e] = zero if (f0 <= R0) & (f1 <= R) & (f2 <= R) else _tri(f0, f1) * H + f2
     else:
         for e in range(nf):
-            f1, f2 = _fold(j1 - fev[e, 2], n1), _fold(j2 - fev[e, 3], n2)
+            f1, f2 = _fold(j1 - fev[2, e], n1), _fold(j2 - fev[3, e], n2)
             gidx[e] = zero if (f1 <= R) & (f2 <= R) else _tri(f1, f2)
     acc = 0.0
     for e in range(nf):
@@ -439,10 +439,10 @@ def ff_apply(s, unst, tree, row_counts, n0, n1, n2, site, amp, thr, nunst,
     b0, b = geo[G_B0], geo[G_B]
     # the event joins the batch (its far field, for deferred sites, waits for the flush)
     nf = fi[F_NF]
-    fev[nf, 0] = site
-    fev[nf, 1] = i0
-    fev[nf, 2] = i1
-    fev[nf, 3] = i2
+    fev[0, nf] = site
+    fev[1, nf] = i0
+    fev[2, nf] = i1
+    fev[3, nf] = i2
     famp[nf] = amp
     fi[F_NF] = nf + 1
     ffs[FS_SABS] += abs(amp)
@@ -1072,9 +1072,10 @@ class FarField:
         self.smax = np.full(P, -np.inf)
         self.hits = np.zeros(Q[0] * Q[1], np.int64)  # the patch rows an event's bounds found at threshold
         self.colmax = np.zeros(2 * R + 1)  # the near box's running maxima per column, band by band
-        self.fev = np.zeros((F + 1, 4), np.int64)
+        # the batch's events by column (site, its coordinates), so that a catch-up's index pass reads rows
+        self.fev = np.zeros((4, F + 1), np.int64)
         self.famp = np.zeros(F + 1)
-        self.fsite = self.fev[:, 0]
+        self.fsite = self.fev[0]
         self.fi = np.zeros(N_FI, np.int64)
         self.ffs = np.zeros(N_FS)
         # the FFT's rounding, and that of the centre sums (<= F u sum|amp| max|G_far|, doubled)
@@ -1114,7 +1115,7 @@ class FarField:
         if nf == 0:
             self.fi[F_FLUSH_NOW] = 0
             return
-        src = np.ascontiguousarray(self.fev[:nf, 0])
+        src = self.fev[0, :nf]
         t = time.perf_counter()
         conv = self.conv.sources(core.scatter_sources, src, self.famp, nf)
         self.fft_seconds += time.perf_counter() - t

@@ -393,7 +393,10 @@ def bench_far(d: int, L: int, kind: str, repeats: int, events: int | None, settl
     N = r.N
     st = r.state
     tol = 1e-10 if precision == "float64" else 1e-4  # float32: the paths' float32 roundings differ from the first flush
-    n_ev = events or int(min(20000, max(3000, 2e9 / N)))
+    # at least 8000 events: every engine call ends with a flush (the field is current between calls), and a
+    # batch is ~1000 events at 2D L = 1024, so 3000 events (the floor before) paid one flush in three for that
+    # end rather than the ~1 in 2000 of a production chunk (engine.chunk_events)
+    n_ev = events or int(min(20000, max(8000, 2e9 / N)))
 
     def run(far, n):
         st.int_scalars[core.NBUF] = 0
@@ -670,7 +673,7 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--far-precision", default="float64", choices=("float64", "float32"),
                    help="stress precision of the far-field table (default float64)")
     e.add_argument("--far-events", type=int, default=None, help="events per timed repeat (default 2e9/N in "
-                   "[3000, 20000])")
+                   "[8000, 20000])")
     e.add_argument("--far-settle", type=float, default=0.05, help="strain per site run on the deferred path "
                    "before timing (a tiled start settles)")
     h = ap.add_argument_group("--threads")

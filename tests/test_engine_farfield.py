@@ -89,7 +89,7 @@ def test_small_patches_and_short_batches_give_the_same_trajectory(over):
 
 @pytest.mark.parametrize("over, far", [
     (("lattice.L=64", "protocol.kind=fixed_stress", "protocol.sigma=0.52"), dict(b=16, R=16, F=512)),
-    (("lattice.d=3", "lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=0.5"), dict(b=4, R=4, F=256)),
+    (("lattice.d=3", "lattice.L=16", "protocol.kind=fixed_stress", "protocol.sigma=0.5"), dict(b=4, R=6, F=256)),
 ], ids=["2d-defaults-of-L1024", "3d-defaults-of-L48"])
 def test_the_large_lattice_parameters_give_the_same_trajectory(over, far):
     """The patch size, near box and batch auto uses on large lattices (farfield.defaults), on a small one."""

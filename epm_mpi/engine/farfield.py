@@ -927,7 +927,9 @@ def defaults(d: int, L: int) -> dict:
     (docs/performance.md, section 1b; bench --engine)."""
     if d == 2:
         return dict(b=8, R=14, F=2048) if L <= 256 else dict(b=16, R=24, F=2048)
-    return dict(b=4, R=4, F=2048)
+    # 3D: R = 6 (the box 2197 sites) against 4 (729): fewer sites caught up and kept exact per event, paired
+    # 1.08-1.09x at L = 64 and 96, 1.02 at 48 (docs/performance.md 1b, third pass)
+    return dict(b=4, R=6, F=2048)
 
 
 def fold(G: np.ndarray, d: int) -> np.ndarray:

@@ -926,7 +926,9 @@ def defaults(d: int, L: int) -> dict:
     """Patch size b, near-box radius R, largest batch F of a lattice: the best of a few tried per size
     (docs/performance.md, section 1b; bench --engine)."""
     if d == 2:
-        return dict(b=8, R=14, F=2048) if L <= 256 else dict(b=16, R=24, F=2048)
+        # 2D L >= 1024: R = 32 against 24 (once catch-ups got cheaper): paired 1.08x (extremal and fixed stress),
+        # the same at 512 (docs/performance.md 1b, fourth pass)
+        return dict(b=8, R=14, F=2048) if L <= 256 else dict(b=16, R=24 if L < 1024 else 32, F=2048)
     # 3D: R = 6 (the box 2197 sites) against 4 (729): fewer sites caught up and kept exact per event, paired
     # 1.08-1.09x at L = 64 and 96, 1.02 at 48 (docs/performance.md 1b, third pass)
     return dict(b=4, R=6, F=2048)

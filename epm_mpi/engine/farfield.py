@@ -37,7 +37,9 @@ catches up its sites within ``headroom`` times its departure bound.
 
 Tables. G is exactly symmetric under each axis flip and the x-y swap (kernels.symmetrised), so exact updates
 and catch-ups read one folded table (``fold``: 1/8 of the lattice in 2D, 1/16 in 3D) that stays in cache,
-the very values the direct path reads from the full one; the near box reads its own dense table. The bound
+the very values the direct path reads from the full one; the near box reads its own dense table. A catch-up
+forms its terms' table indices first (the batch's events are kept by column, and the near box's terms index
+a 0.0 appended to the folded table) and gathers after, so that its loads are independent of one another. The bound
 tables (the centre kick and departure bound of every patch centre, phase by phase) are float32 (the centre
 kick's rounding is added to the departure bound, rounded up) and folded over the row axes. The bound pass is
 a count that vectorises and lists the patch rows it found at threshold; only those are scanned.

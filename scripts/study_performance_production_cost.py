@@ -4,7 +4,7 @@
 What one production run costs per unit strain on the deferred far field against the direct path, at the same
 L, from the production run's own stationary state:
 
-    python scripts/production_cost.py [STATE.h5] [--strain 1.0] [--repeats 2] [--json OUT.json]
+    python scripts/study_performance_production_cost.py [STATE.h5] [--strain 1.0] [--repeats 2] [--json OUT.json]
 
 STATE.h5 (default: the 3D extremal L = 64 equilibration of campaigns/extremal_3d_large.toml, the size of the
 cut-off issue) is branched as `campaign run` branches it (its own scene: kernel, eps, protocol, seed), and each

@@ -32,13 +32,13 @@ from epm_mpi.scene import scene_from_dict
 DEFAULT_STATE = "docs/results/extremal_3d_large/equilibration/extremal_L64.state.h5"
 
 
-def segment(path: str, far_field: str, strain: float, index: int) -> dict:
-    """One recorded segment of ``strain`` from the state at ``path`` on one path: wall, events, strain."""
-    eq = store.read_state_file(path)["scene"]
+def segment(path: str, eq, branch, far_field: str, strain: float, index: int) -> dict:
+    """One recorded segment of ``strain`` from the equilibrated state ``branch`` (of scene ``eq``, read from
+    ``path``) on one path: wall, events, strain."""
     scene = scene_from_dict(eq.to_dict(), [f"run.branch_from={path}", "run.decorrelation_strain=0",
                                            f"run.strain={strain}", "run.realisations=1",
                                            f"engine.far_field={far_field}"])
-    r = Realisation(scene, index, branch=branching.load(scene))
+    r = Realisation(scene, index, branch=branch)
     e0 = int(r.state.int_scalars[core.EVENTS])
     t = time.perf_counter()
     r.run()
@@ -62,11 +62,14 @@ def main(argv=None) -> int:
     if a.strain <= 0 or a.repeats < 1:
         print(f"--strain must be > 0 (got {a.strain}) and --repeats >= 1 (got {a.repeats})", file=sys.stderr)
         return 2
+    st = store.read_state_file(a.state)["scene"]
+    # the state file read and checked once (branching.load: the branch every segment starts from)
+    branch = branching.load(scene_from_dict(st.to_dict(), [f"run.branch_from={a.state}", "run.realisations=1"]))
     rows = []
-    segment(a.state, "deferred", min(a.strain, 0.01), 10 ** 6)  # compiles both paths' functions, untimed
-    segment(a.state, "direct", min(a.strain, 0.01), 10 ** 6)
+    segment(a.state, st, branch, "deferred", min(a.strain, 0.01), 10 ** 6)  # compiles both paths, untimed
+    segment(a.state, st, branch, "direct", min(a.strain, 0.01), 10 ** 6)
     for k in range(a.repeats):
-        pair = [segment(a.state, p, a.strain, k) for p in (("direct", "deferred") if k % 2 == 0
+        pair = [segment(a.state, st, branch, p, a.strain, k) for p in (("direct", "deferred") if k % 2 == 0
                                                          else ("deferred", "direct"))]
         for row in pair:
             row["repeat"] = k
@@ -76,7 +79,6 @@ def main(argv=None) -> int:
     by = {p: [r for r in rows if r["path"] == p] for p in ("direct", "deferred")}
     same = all(d["events"] == f["events"] for d, f in zip(by["direct"], by["deferred"]))
     ratios = [d["s_per_strain"] / f["s_per_strain"] for d, f in zip(by["direct"], by["deferred"])]
-    st = store.read_state_file(a.state)["scene"]
     out = {"machine": bench.machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "state": a.state,
            "d": st.lattice.d, "L": st.lattice.L, "protocol": st.protocol.kind, "strain_per_segment": a.strain,
            "direct_s_per_strain": statistics.median(r["s_per_strain"] for r in by["direct"]),

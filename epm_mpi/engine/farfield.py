@@ -935,7 +935,7 @@ def defaults(d: int, L: int) -> dict:
         # the same at 512 (docs/performance.md 1b, fourth pass)
         return dict(b=8, R=14, F=2048) if L <= 256 else dict(b=16, R=24 if L < 1024 else 32, F=2048)
     # 3D: R = 6 (the box 2197 sites) against 4 (729): fewer sites caught up and kept exact per event, paired
-    # 1.08-1.09x at L = 64 and 96, 1.02 at 48 (docs/performance.md 1b, third pass)
+    # 1.08-1.09x at L = 64 and 96, 1.02 at 48 (docs/performance.md 1b, fourth pass)
     return dict(b=4, R=6, F=2048)
 
 
@@ -994,12 +994,14 @@ class FarField:
         kshape = (n1, n2) if d == 2 else (n0, n1, n2)
         G = np.asarray(G_doubled).reshape(n0, n1, 2 * n2)[:, :, :n2]
         # the folded tables: in the stress dtype for exact updates (the direct path's very values), in float64
-        # for catch-ups (the deferred sum is float64, as the FFT's)
-        self.Gf = np.append(fold(np.ascontiguousarray(G, dtype=dtype).reshape(kshape), d), np.zeros(1, dtype))
+        # for catch-ups (the deferred sum is float64, as the FFT's); each ends with one 0.0 past the folded
+        # values, the entry a catch-up's near-box terms index (_make_exact)
+        def folded(dt):
+            return np.append(fold(np.ascontiguousarray(G, dtype=dt).reshape(kshape), d), np.zeros(1, dt))
+        self.Gf = folded(dtype)
         # one array when the stress is float64: exact updates and catch-ups then share one table's cache lines
         # (two copies of the same values took twice the L2: 0.53 MB at 2D L = 512, 2.1 MB at 1024)
-        self.Gf64 = (self.Gf if self.Gf.dtype == np.float64
-                     else np.append(fold(np.ascontiguousarray(G, dtype=np.float64).reshape(kshape), d), 0.0))
+        self.Gf64 = self.Gf if self.Gf.dtype == np.float64 else folded(np.float64)
         if not np.array_equal(unfold(self.Gf, d, L).reshape(G.shape), G):
             raise ValueError("the deferred far field needs a propagator with the kernel's symmetries to the last "
                              "bit (kernels.symmetrised)")
@@ -1084,7 +1086,6 @@ class FarField:
         # the batch's events by column (site, its coordinates), so that a catch-up's index pass reads rows
         self.fev = np.zeros((4, F + 1), np.int64)
         self.famp = np.zeros(F + 1)
-        self.fsite = self.fev[0]
         self.fi = np.zeros(N_FI, np.int64)
         self.ffs = np.zeros(N_FS)
         # the FFT's rounding, and that of the centre sums (<= F u sum|amp| max|G_far|, doubled)
